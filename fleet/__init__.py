@@ -1,0 +1,1 @@
+"""Flexible hierarchical formations of unicycle robots over Zenoh."""

@@ -1,0 +1,352 @@
+"""One robot's agent: what a real robot runs on its own computer.
+
+Every control period it reads its vehicle's pose through the bridge and publishes it, builds
+its virtual leader from its reference robot's published virtual leader (extrapolated to now
+by that message's timestamp) and its level's transform, tracks it with the law C, and
+publishes its own virtual leader for the robots below. It holds a liveliness token while it
+runs. A reference older than `stale_after_s` stops the robot until fresh data returns.
+
+The leader's virtual leader is its path. It waits (bounded) until every robot of the config is
+alive, then sets off, announces the fleet's start on `mission` and carries out the config's
+schedule by publishing formation commands on the same keys an operator would use.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+import zenoh
+
+from bridges.base import Bridge, MeasuredPose
+from fleet.commands import CommandRejected, FormationBook, to_message
+from fleet.config import FleetConfig
+from fleet.formation.hierarchy import Label, Robot
+from fleet.formation.paths import LeaderState
+from fleet.formation.tracking import control, tracking_error
+from fleet.formation.virtual_leader import Kinematics, UnicyclePose
+from fleet.process import RateLimitedLog
+from fleet.wire import FormationMsg, Keys, Mission, Pose, Reference, Status, WireError, decode, encode
+from sim.vehicle import arc
+
+log = logging.getLogger("fleet.agent")
+
+STATUS_PERIOD_S = 0.5
+SYNC_PERIOD_S = 3.0
+QUERY_TIMEOUT_S = 1.0
+MAX_POSE_EXTRAPOLATION_S = 0.5
+SCHEDULE_LEAD_S = 1.0  # the leader publishes a scheduled command this long before it starts
+
+
+def reference_message(t_s: float, point: Kinematics, pose: UnicyclePose) -> Reference:
+    return Reference(
+        t=t_s,
+        x=float(point.position_m[0]),
+        y=float(point.position_m[1]),
+        vx=float(point.velocity_mps[0]),
+        vy=float(point.velocity_mps[1]),
+        ax=float(point.acceleration_mps2[0]),
+        ay=float(point.acceleration_mps2[1]),
+        theta=float(pose.theta_rad),
+        v=float(pose.v_mps),
+        omega=float(pose.omega_radps),
+    )
+
+
+def kinematics_of(reference: Reference) -> Kinematics:
+    return Kinematics(
+        np.array([reference.x, reference.y]),
+        np.array([reference.vx, reference.vy]),
+        np.array([reference.ax, reference.ay]),
+    )
+
+
+def extrapolated_pose(pose: MeasuredPose, now_s: float) -> tuple[float, float, float]:
+    """The measured pose carried to now along its own arc (measurements arrive a little late)."""
+    dt = min(max(now_s - pose.t_s, 0.0), MAX_POSE_EXTRAPOLATION_S)
+    if dt == 0.0:
+        return pose.x_m, pose.y_m, pose.theta_rad
+    x, y, theta = arc(
+        np.array([pose.x_m]), np.array([pose.y_m]), np.array([pose.theta_rad]),
+        np.array([pose.v_mps]), np.array([pose.omega_radps]), dt,
+    )
+    return float(x[0]), float(y[0]), float(theta[0])
+
+
+@dataclass
+class Counters:
+    periods: int = 0
+    missed_periods: int = 0
+    rejected: int = 0
+    stale_periods: int = 0
+
+
+class Agent:
+    """The control loop of one robot; the session and bridge are given, so tests can drive it."""
+
+    def __init__(
+        self,
+        config: FleetConfig,
+        label: Label,
+        session: zenoh.Session,
+        bridge: Bridge,
+        clock: Callable[[], float] = time.time,
+    ) -> None:
+        self.config = config
+        self.formation = config.formation()
+        self.robot = self.formation.hierarchy.by_label(label)
+        self.label = label
+        self.session = session
+        self.bridge = bridge
+        self.clock = clock
+        self.keys = Keys(config.fleet.name)
+        self.book = FormationBook(self.formation)
+        self.counters = Counters()
+        self.warnings = RateLimitedLog(log)
+        self.is_leader = self.robot.reference is None
+        self.path = config.leader.build()
+        self.mission_t0: float | None = None
+        self.state = "starting"
+        self.detail = ""
+        self._last_reference: Reference | None = None
+        self._last_error_m = 0.0
+        self._pending_replies: list[tuple[float, zenoh.handlers.Handler[zenoh.Reply]]] = []
+        self._alive: set[str] = set()
+        self._alive_lock = threading.Lock()
+        self._schedule: list[tuple[int, FormationMsg]] = []
+
+    # ----- set-up -------------------------------------------------------------------------
+    def _declare(self) -> None:
+        s, k = self.session, self.keys
+        drop = zenoh.CongestionControl.DROP
+        self.pose_pub = s.declare_publisher(k.pose(self.label), congestion_control=drop, express=True)
+        self.reference_pub = s.declare_publisher(k.reference(self.label), congestion_control=drop, express=True)
+        self.status_pub = s.declare_publisher(k.status(self.label), congestion_control=drop)
+        self.token = s.liveliness().declare_token(k.alive(self.label))
+        self.formation_sub = s.declare_subscriber(f"{k.prefix}/formation/*", zenoh.handlers.FifoChannel(256))
+        self.formation_queryable = s.declare_queryable(f"{k.prefix}/formation/*", zenoh.handlers.FifoChannel(64))
+        self.mission_sub = s.declare_subscriber(k.mission, zenoh.handlers.RingChannel(4))
+        if self.is_leader:
+            self.mission_queryable = s.declare_queryable(k.mission, zenoh.handlers.FifoChannel(64))
+            self.alive_sub = s.liveliness().declare_subscriber(f"{k.prefix}/alive/**", self._on_alive, history=True)
+        else:
+            parent = self.formation.hierarchy.robots[self.robot.reference]  # type: ignore[index]
+            self.reference_sub = s.declare_subscriber(k.reference(parent.label), zenoh.handlers.RingChannel(8))
+        self._query_formation()
+        if not self.is_leader:
+            self._pending_replies.append((self.clock() + QUERY_TIMEOUT_S, s.get(k.mission, timeout=QUERY_TIMEOUT_S)))
+
+    def _on_alive(self, sample: zenoh.Sample) -> None:
+        key = str(sample.key_expr)
+        with self._alive_lock:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self._alive.add(key)
+            else:
+                self._alive.discard(key)
+
+    def _query_formation(self) -> None:
+        handler = self.session.get(f"{self.keys.prefix}/formation/*", timeout=QUERY_TIMEOUT_S)
+        self._pending_replies.append((self.clock() + QUERY_TIMEOUT_S, handler))
+
+    # ----- inputs -------------------------------------------------------------------------
+    def _reject(self, what: str, error: Exception, now: float) -> None:
+        self.counters.rejected += 1
+        self.warnings.warning(what, f"rejected {what}: {error}", now)
+
+    def _accept_formation(self, key: str, payload: bytes, now: float) -> None:
+        try:
+            level = int(key.rsplit("/", 1)[1])
+            message = decode(FormationMsg, payload)
+            if self.book.accept(level, message):
+                log.info(
+                    "formation level %d -> phi=%.3f alpha=%.3f beta=%.3f gamma=%.3f from %+.2f s over %.2f s",
+                    level, message.phi, message.alpha, message.beta, message.gamma, message.start - now, message.duration,
+                )
+        except (WireError, CommandRejected, ValueError) as error:
+            self._reject(f"formation command on {key}", error, now)
+
+    def _accept_mission(self, payload: bytes, now: float) -> None:
+        try:
+            mission = decode(Mission, payload)
+        except WireError as error:
+            self._reject("mission", error, now)
+            return
+        if self.mission_t0 != mission.t0:
+            self.mission_t0 = mission.t0
+            log.info("fleet started at %.3f", mission.t0)
+
+    def _drain(self, now: float) -> None:
+        while (sample := self.formation_sub.try_recv()) is not None:
+            self._accept_formation(str(sample.key_expr), sample.payload.to_bytes(), now)
+        while (sample := self.mission_sub.try_recv()) is not None:
+            self._accept_mission(sample.payload.to_bytes(), now)
+        while (query := self.formation_queryable.try_recv()) is not None:
+            with query:
+                for level in range(1, len(self.formation.levels) + 1):
+                    key = self.keys.formation(level)
+                    if query.key_expr.intersects(key):
+                        for message in self.book.history(level):
+                            query.reply(key, encode(message))
+        if self.is_leader:
+            while (query := self.mission_queryable.try_recv()) is not None:
+                with query:
+                    if self.mission_t0 is not None:
+                        query.reply(self.keys.mission, encode(Mission(t0=self.mission_t0)))
+        else:
+            while (sample := self.reference_sub.try_recv()) is not None:
+                try:
+                    self._last_reference = decode(Reference, sample.payload.to_bytes())
+                except WireError as error:
+                    self._reject("reference", error, now)
+        self._pending_replies = [
+            (deadline, handler) for deadline, handler in self._pending_replies
+            if self._drain_replies(handler, now) and now < deadline
+        ]
+
+    def _drain_replies(self, handler: zenoh.handlers.Handler[zenoh.Reply], now: float) -> bool:
+        """Take the replies that have arrived; False once the query is complete."""
+        try:
+            while (reply := handler.try_recv()) is not None:
+                if reply.ok is None:
+                    continue
+                key = str(reply.ok.key_expr)
+                if key == self.keys.mission:
+                    self._accept_mission(reply.ok.payload.to_bytes(), now)
+                else:
+                    self._accept_formation(key, reply.ok.payload.to_bytes(), now)
+        except zenoh.ZError:  # the channel is closed: every reply is in
+            return False
+        return True
+
+    # ----- the leader's mission -----------------------------------------------------------
+    def _missing_robots(self) -> list[str]:
+        with self._alive_lock:
+            alive = set(self._alive)
+        return [str(r.label) for r in self.formation.hierarchy.robots if self.keys.alive(r.label) not in alive]
+
+    def _maybe_set_off(self, now: float, started_s: float) -> None:
+        missing = self._missing_robots()
+        waited = now - started_s
+        if missing and waited < self.config.fleet.start_timeout_s:
+            self.detail = f"waiting for {len(missing)} robots"
+            return
+        if missing:
+            log.warning("setting off after %.0f s without %s", waited, ", ".join(missing))
+        self.mission_t0 = now
+        self.session.put(self.keys.mission, encode(Mission(t0=now)))
+        self._schedule = [(level, to_message(c)) for level, c in self.config.schedule_commands(now)]
+        log.info("fleet started at %.3f with %d robots", now, len(self.formation.hierarchy) - len(missing))
+
+    def _publish_due_commands(self, now: float) -> None:
+        due = [(level, m) for level, m in self._schedule if m.start - SCHEDULE_LEAD_S <= now]
+        for level, message in due:
+            self.session.put(
+                self.keys.formation(level), encode(message),
+                congestion_control=zenoh.CongestionControl.BLOCK,
+            )
+            self._accept_formation(self.keys.formation(level), encode(message), now)
+        self._schedule = [item for item in self._schedule if item not in due]
+
+    def _leader_reference(self, now: float) -> tuple[Kinematics, UnicyclePose]:
+        t = now - self.mission_t0 if self.mission_t0 is not None else 0.0
+        state: LeaderState = self.path.at(t)
+        point = state.kinematics()
+        pose = UnicyclePose(
+            np.asarray(state.x_m), np.asarray(state.y_m), np.asarray(state.theta_rad),
+            np.asarray(state.v_mps), np.asarray(state.omega_radps),
+        )
+        return point, pose
+
+    # ----- one control period -------------------------------------------------------------
+    def _reference(self, now: float) -> tuple[Kinematics, UnicyclePose] | None:
+        if self.is_leader:
+            return self._leader_reference(now)
+        parent = self._last_reference
+        if parent is None or now - parent.t > self.config.fleet.stale_after_s or parent.t - now > 1.0:
+            return None
+        centre = kinematics_of(parent).extrapolated(now - parent.t)
+        return self.formation.slot(self.robot.number, centre, parent.theta, now)
+
+    def step(self) -> None:
+        now = self.clock()
+        self._drain(now)
+        pose = self.bridge.latest_pose()
+        if pose is not None:
+            self.pose_pub.put(encode(Pose(t=pose.t_s, x=pose.x_m, y=pose.y_m, theta=pose.theta_rad, v=pose.v_mps, omega=pose.omega_radps)))
+        reference = self._reference(now)
+        if reference is None or pose is None:
+            self.counters.stale_periods += 1
+            self.bridge.send(0.0, 0.0)
+            new_state = "stale" if pose is not None else "no-pose"
+            if new_state != self.state:
+                age = "none yet" if self._last_reference is None else f"{now - self._last_reference.t:.2f} s old"
+                log.warning("%s: stopping the robot (reference %s)", new_state, age)
+            self.state, self.detail = new_state, "reference stale" if pose is not None else "no pose from vehicle"
+            return
+        point, target = reference
+        x, y, theta = extrapolated_pose(pose, now)
+        error = tracking_error(x, y, theta, target)
+        v, omega = control(error, target, self.config.gains.build())
+        self.bridge.send(float(v), float(omega))
+        self.reference_pub.put(encode(reference_message(now, point, target)))
+        self._last_error_m = math.hypot(float(error.x_m), float(error.y_m))
+        if self.state != "running":
+            log.info("running: tracking %s", "the leader's path" if self.is_leader else "its virtual leader")
+        self.state, self.detail = "running", ""
+        if not self.bridge.health().ok:
+            self.state, self.detail = "degraded", self.bridge.health().detail
+
+    def _publish_status(self, now: float) -> None:
+        status = Status(
+            t=now, state=self.state, detail=self.detail[:200], tracking_error_m=self._last_error_m,
+            rejected=self.counters.rejected,
+        )
+        self.status_pub.put(encode(status))
+
+    def run(self, stop: threading.Event, duration_s: float | None = None) -> None:
+        """Run until `stop` is set (or for `duration_s`), then stop the vehicle and undeclare."""
+        self._declare()
+        period = self.config.period_s
+        started = time.monotonic()
+        started_wall = self.clock()
+        next_tick = started
+        next_status = started
+        next_sync = started + SYNC_PERIOD_S
+        try:
+            while not stop.is_set():
+                if duration_s is not None and time.monotonic() - started >= duration_s:
+                    break
+                now = self.clock()
+                if self.is_leader:
+                    if self.mission_t0 is None:
+                        self._maybe_set_off(now, started_wall)
+                    self._publish_due_commands(now)
+                self.step()
+                self.counters.periods += 1
+                tick = time.monotonic()
+                if tick >= next_status:
+                    self._publish_status(self.clock())
+                    next_status = tick + STATUS_PERIOD_S
+                if tick >= next_sync:
+                    self._query_formation()
+                    next_sync = tick + SYNC_PERIOD_S
+                next_tick += period
+                delay = next_tick - time.monotonic()
+                if delay < 0.0:
+                    missed = int(-delay / period) + 1
+                    self.counters.missed_periods += missed
+                    next_tick += missed * period
+                    delay += missed * period
+                stop.wait(delay)
+        finally:
+            self.state = "stopped"
+            try:
+                self.bridge.stop()
+            finally:
+                self._publish_status(self.clock())
+                self.token.undeclare()

@@ -1,0 +1,246 @@
+"""The `fleet` command. Bad configs and arguments end with one line on stderr and exit status 2."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import NoReturn
+
+from fleet.config import ConfigError, FleetConfig, load_config
+from fleet.formation.hierarchy import Label
+
+EXIT_USAGE = 2
+REPO_ROOT = Path(__file__).resolve().parents[1]
+DEMO_CONFIG = REPO_ROOT / "configs" / "example1.toml"
+
+
+class UsageError(Exception):
+    """A command line that cannot be carried out; one line for the user."""
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> NoReturn:
+        raise UsageError(f"{self.prog}: {message}")
+
+
+def _config(path: str) -> FleetConfig:
+    return load_config(path)
+
+
+def _label(config: FleetConfig, text: str) -> Label:
+    try:
+        label = Label.parse(text)
+    except ValueError as error:
+        raise UsageError(f"--robot: {error}") from None
+    labels = config.robot_labels()
+    if label not in labels:
+        shown = ", ".join(str(lab) for lab in labels[:12]) + (", ..." if len(labels) > 12 else "")
+        raise UsageError(f"--robot: no robot {label} in fleet {config.fleet.name} (robots: {shown})")
+    return label
+
+
+def _positive(name: str, value: float | None) -> float | None:
+    if value is not None and not value > 0.0:
+        raise UsageError(f"{name}: must be > 0 (got {value:g})")
+    return value
+
+
+# ----- commands ---------------------------------------------------------------------------------
+def cmd_router(args: argparse.Namespace) -> int:
+    from fleet.process import die_with_launcher, setup_logging, stop_on_signals
+    from fleet.router import run_router
+
+    config = _config(args.config)
+    setup_logging("router", args.verbose)
+    die_with_launcher()
+    run_router(config, stop_on_signals())
+    return 0
+
+
+def cmd_agent(args: argparse.Namespace) -> int:
+    from bridges.factory import make_bridge
+    from fleet.agent import Agent
+    from fleet.process import die_with_launcher, setup_logging, stop_on_signals
+    from fleet.zenoh_session import open_session
+
+    config = _config(args.config)
+    label = _label(config, args.robot)
+    _positive("--duration", args.duration)
+    log = setup_logging(f"agent {label}", args.verbose)
+    stop = stop_on_signals()
+    die_with_launcher()
+    bridge = make_bridge(config, label, time.time)
+    with open_session(config.zenoh, wait_s=30.0) as session:
+        bridge.start()
+        agent = Agent(config, label, session, bridge)
+        log.info("robot %s (number %d) up, %s bridge, %.0f Hz", label, agent.robot.number, config.bridge.kind, config.fleet.rate_hz)
+        agent.run(stop, args.duration)
+        c = agent.counters
+        log.info("stopped after %d periods (%d missed, %d stale, %d payloads rejected)", c.periods, c.missed_periods, c.stale_periods, c.rejected)
+    return 0
+
+
+def cmd_launch(args: argparse.Namespace) -> int:
+    from fleet.launch import launch
+    from fleet.process import setup_logging, stop_on_signals
+
+    config = _config(args.config)
+    _positive("--duration", args.duration)
+    setup_logging("launch", args.verbose)
+    stop = stop_on_signals()
+    status = launch(config, args.config, stop, args.duration, args.record, Path(args.log_dir) if args.log_dir else None)
+    if status == 0 and args.record:
+        print(f"recording: {args.record}")
+    return status
+
+
+def cmd_sim(args: argparse.Namespace) -> int:
+    from fleet.record import Recording
+    from sim.world import simulate
+
+    config = _config(args.config)
+    duration = _positive("--duration", args.duration) or 60.0
+    recording = Recording(args.record) if args.record else None
+    bar = _progress_bar(duration)
+    try:
+        result = simulate(config, duration, time.time(), recording, progress=bar)
+    finally:
+        bar(duration, done=True)
+        if recording is not None:
+            recording.close()
+    error = result.formation_error_m()
+    print(
+        f"simulated {len(result.t_s)} steps of {len(result.poses[0])} robots; "
+        f"final formation error max {error[-1].max():.4f} m, mean {error[-1].mean():.4f} m"
+    )
+    if args.record:
+        print(f"recording: {args.record}")
+    return 0
+
+
+def cmd_record(args: argparse.Namespace) -> int:
+    from fleet.process import die_with_launcher, setup_logging, stop_on_signals
+    from fleet.record import record_fleet
+
+    config = _config(args.config)
+    setup_logging("record", args.verbose)
+    stop = stop_on_signals()
+    die_with_launcher()
+    record_fleet(config, args.output, stop)
+    return 0
+
+
+def cmd_plot(args: argparse.Namespace) -> int:
+    from fleet.plot import load_run, plot_run
+
+    if not Path(args.recording).is_file():
+        raise UsageError(f"{args.recording}: no such recording")
+    run = load_run(args.recording)
+    print(f"plot: {plot_run(run, args.output, title=Path(args.recording).name)}")
+    return 0
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    from fleet.launch import launch
+    from fleet.plot import load_run, plot_run
+    from fleet.process import setup_logging, stop_on_signals
+
+    if not DEMO_CONFIG.is_file():
+        raise UsageError(f"the demo needs {DEMO_CONFIG} (run it from a clone of the repository)")
+    config = _config(str(DEMO_CONFIG))
+    out = Path(args.out)
+    recording = out / "demo.mcap"
+    setup_logging("demo", args.verbose)
+    stop = stop_on_signals()
+    print(f"Example 1 of the paper: {len(config.robot_labels())} robots, each its own process, for {args.duration:g} s")
+    status = launch(config, str(DEMO_CONFIG), stop, args.duration, str(recording), out / "logs")
+    if status != 0:
+        return status
+    picture = plot_run(load_run(recording), out / "demo.png", title="Example 1: F1 = diag(1, 2), F2 = R(pi/6)")
+    print(f"recording: {recording}\npicture:   {picture}")
+    return 0
+
+
+def _progress_bar(total_s: float) -> Callable[..., None]:
+    from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
+
+    progress = Progress(TextColumn("sim"), BarColumn(), TextColumn("{task.completed:.0f}/{task.total:.0f} s"), TimeRemainingColumn(), transient=True)
+    task = progress.add_task("sim", total=total_s)
+    progress.start()
+
+    def update(elapsed_s: float, done: bool = False) -> None:
+        progress.update(task, completed=elapsed_s)
+        if done:
+            progress.stop()
+
+    return update
+
+
+# ----- parser -----------------------------------------------------------------------------------
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="fleet", description=__doc__)
+    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    p = sub.add_parser("router", help="run a zenoh router for the fleet")
+    p.add_argument("config")
+    p.set_defaults(func=cmd_router)
+
+    p = sub.add_parser("agent", help="run one robot's agent")
+    p.add_argument("config")
+    p.add_argument("--robot", required=True, help="LEVEL/I/J, e.g. 0/0/0 for the leader")
+    p.add_argument("--duration", type=float, help="stop after S seconds")
+    p.set_defaults(func=cmd_agent)
+
+    p = sub.add_parser("launch", help="run the whole fleet, one process per robot")
+    p.add_argument("config")
+    p.add_argument("--duration", type=float, help="seconds after the fleet's start")
+    p.add_argument("--record", metavar="FILE.mcap")
+    p.add_argument("--log-dir", help="where each process's log goes (default out/<fleet>-logs)")
+    p.set_defaults(func=cmd_launch)
+
+    p = sub.add_parser("sim", help="the whole fleet in one process, no network: the ideal run")
+    p.add_argument("config")
+    p.add_argument("--duration", type=float, default=60.0)
+    p.add_argument("--record", metavar="FILE.mcap")
+    p.set_defaults(func=cmd_sim)
+
+    p = sub.add_parser("record", help="record every key of a running fleet to MCAP")
+    p.add_argument("config")
+    p.add_argument("-o", "--output", required=True, metavar="FILE.mcap")
+    p.set_defaults(func=cmd_record)
+
+    p = sub.add_parser("plot", help="draw a recorded run")
+    p.add_argument("recording", metavar="FILE.mcap")
+    p.add_argument("-o", "--output", required=True, metavar="FILE.png")
+    p.set_defaults(func=cmd_plot)
+
+    p = sub.add_parser("demo", help="Example 1 for about a minute, then its picture")
+    p.add_argument("--duration", type=float, default=60.0)
+    p.add_argument("--out", default="out/demo")
+    p.set_defaults(func=cmd_demo)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    try:
+        args = build_parser().parse_args(argv)
+        return int(args.func(args))
+    except (ConfigError, UsageError) as error:
+        print(f"fleet: error: {error}", file=sys.stderr)
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        return 130
+    except Exception as error:  # the shells report what failed in one line; -v shows the trace
+        if logging.getLogger().isEnabledFor(logging.DEBUG):
+            raise
+        print(f"fleet: {type(error).__name__}: {error}", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,273 @@
+"""The fleet's TOML configuration: one pydantic model, and the one-line error a user sees.
+
+The tables and keys of issue 2 are a contract; new keys extend it with defaults. Unknown keys
+are rejected, so a typo is named instead of silently ignored.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from pathlib import Path
+from typing import Annotated, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+from fleet.formation.formation import Formation, LevelSpec
+from fleet.formation.hierarchy import Label, LevelShape
+from fleet.formation.paths import Circle, LeaderPath, Line, SpeedProfile
+from fleet.formation.timeline import FormationCommand
+from fleet.formation.tracking import Gains
+from fleet.formation.transform import TransformParams, validation_error
+
+FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
+PositiveFloat = Annotated[float, Field(gt=0.0, allow_inf_nan=False)]
+NonNegativeFloat = Annotated[float, Field(ge=0.0, allow_inf_nan=False)]
+
+
+class ConfigError(Exception):
+    """A config that cannot be used; the message is one line naming the field."""
+
+
+class _Table(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class FleetTable(_Table):
+    name: str = Field(pattern=r"^[A-Za-z0-9_\-]+$")
+    rate_hz: PositiveFloat = 50.0
+    start_timeout_s: PositiveFloat = 30.0
+    """How long the leader waits for every robot before it sets off anyway."""
+    stale_after_s: PositiveFloat = 0.5
+    """A reference older than this stops the robot."""
+    datum: tuple[FiniteFloat, FiniteFloat] = (-35.363261, 149.165230)
+    """The fleet frame's origin [lat_deg, lon_deg] (ArduPilot SITL's default home)."""
+
+    @field_validator("rate_hz")
+    @classmethod
+    def _rate_sane(cls, value: float) -> float:
+        if value > 1000.0:
+            raise ValueError("must be at most 1000 Hz")
+        return value
+
+
+class LeaderTable(_Table):
+    path: Literal["line", "circle"] = "circle"
+    speed_mps: NonNegativeFloat = 1.0
+    radius_m: FiniteFloat = 10.0
+    start: tuple[FiniteFloat, FiniteFloat, FiniteFloat] = (0.0, 0.0, 0.0)
+    ramp_s: NonNegativeFloat = 0.0
+    """Min-jerk ramp from rest to speed_mps; 0 steps straight to full speed."""
+
+    @model_validator(mode="after")
+    def _radius_for_circle(self) -> LeaderTable:
+        if self.path == "circle" and abs(self.radius_m) < 1e-3:
+            raise ValueError("radius_m: a circle needs a radius of at least 1 mm in magnitude")
+        return self
+
+    def build(self) -> LeaderPath:
+        profile = SpeedProfile(self.speed_mps, self.ramp_s)
+        x, y, theta = self.start
+        if self.path == "line":
+            return Line(x, y, theta, profile)
+        return Circle(x, y, theta, self.radius_m, profile)
+
+
+class GainsTable(_Table):
+    kx: PositiveFloat = 1.0
+    ky: PositiveFloat = 1.0
+    ktheta: PositiveFloat = 1.0
+
+    def build(self) -> Gains:
+        return Gains(self.kx, self.ky, self.ktheta)
+
+
+class TransformTable(_Table):
+    phi: FiniteFloat = 0.0
+    alpha: FiniteFloat = 1.0
+    beta: FiniteFloat = 1.0
+    gamma: FiniteFloat = 0.0
+
+    @model_validator(mode="after")
+    def _valid(self) -> TransformTable:
+        error = validation_error(self.build())
+        if error is not None:
+            raise ValueError(error)
+        return self
+
+    def build(self) -> TransformParams:
+        return TransformParams(self.phi, self.alpha, self.beta, self.gamma)
+
+
+class PartialTransformTable(_Table):
+    """Only the parameters named change."""
+
+    phi: FiniteFloat | None = None
+    alpha: FiniteFloat | None = None
+    beta: FiniteFloat | None = None
+    gamma: FiniteFloat | None = None
+
+    def applied_to(self, base: TransformParams) -> TransformParams:
+        return TransformParams(
+            base.phi if self.phi is None else self.phi,
+            base.alpha if self.alpha is None else self.alpha,
+            base.beta if self.beta is None else self.beta,
+            base.gamma if self.gamma is None else self.gamma,
+        )
+
+
+class LevelTable(_Table):
+    children: Annotated[int, Field(ge=1, le=1000)]
+    offsets: list[tuple[FiniteFloat, FiniteFloat]]
+    transform: TransformTable = TransformTable()
+    parents: list[int] | None = None
+    """Optional tree inside each group: parent of child j (0 = the sub-leader, q = child q)."""
+
+    @model_validator(mode="after")
+    def _consistent(self) -> LevelTable:
+        if len(self.offsets) != self.children:
+            raise ValueError(f"offsets: {self.children} children need {self.children} offsets, got {len(self.offsets)}")
+        try:
+            self.shape()
+        except ValueError as error:
+            raise ValueError(f"parents: {error}") from None
+        return self
+
+    def shape(self) -> LevelShape:
+        return LevelShape(self.children, None if self.parents is None else tuple(self.parents))
+
+
+class ScheduleEntry(_Table):
+    at_s: NonNegativeFloat
+    level: Annotated[int, Field(ge=1)]
+    transform: PartialTransformTable
+    duration_s: NonNegativeFloat = 0.0
+
+
+class SimTable(_Table):
+    start_error: tuple[FiniteFloat, FiniteFloat, FiniteFloat] = (0.0, 0.0, 0.0)
+    """Every follower starts this far (dx, dy, dθ) from its slot."""
+
+
+class RobotTable(_Table):
+    """Vehicle limits, used by the simulated vehicles and by preflight checks."""
+
+    max_speed_mps: PositiveFloat = 2.0
+    max_omega_radps: PositiveFloat = 2.0
+
+
+class BridgeTable(_Table):
+    kind: Literal["sim", "sitl", "mavlink"] = "sim"
+
+
+class ZenohTable(_Table):
+    router: str = "tcp/127.0.0.1:7447"
+    """Where `fleet router` listens, and what agents connect to unless `connect` says otherwise."""
+    connect: list[str] | None = None
+    """Routers to connect to, tried in turn (failover); defaults to [router]."""
+
+    @field_validator("router")
+    @classmethod
+    def _endpoint(cls, value: str) -> str:
+        if "/" not in value:
+            raise ValueError(f"an endpoint is PROTOCOL/HOST:PORT, e.g. tcp/127.0.0.1:7447 (got {value!r})")
+        return value
+
+    def endpoints(self) -> list[str]:
+        return list(self.connect) if self.connect else [self.router]
+
+
+class FleetConfig(_Table):
+    fleet: FleetTable
+    leader: LeaderTable = LeaderTable()
+    gains: GainsTable = GainsTable()
+    levels: list[LevelTable] = Field(min_length=1)
+    schedule: list[ScheduleEntry] = []
+    sim: SimTable = SimTable()
+    robot: RobotTable = RobotTable()
+    bridge: BridgeTable = BridgeTable()
+    zenoh: ZenohTable = ZenohTable()
+
+    @model_validator(mode="after")
+    def _schedule_fits(self) -> FleetConfig:
+        self.schedule_commands(0.0)  # raises ValueError naming the entry
+        return self
+
+    def formation(self) -> Formation:
+        """A fresh pure formation with every level at its initial transform (no commands yet)."""
+        return Formation(
+            [LevelSpec(level.shape(), tuple(level.offsets), level.transform.build()) for level in self.levels]
+        )
+
+    def schedule_commands(self, fleet_start_s: float) -> list[tuple[int, FormationCommand]]:
+        """The schedule as full-target commands (level, command), each merged onto the one before."""
+        current = {k: level.transform.build() for k, level in enumerate(self.levels, start=1)}
+        commands: list[tuple[int, FormationCommand]] = []
+        for index, entry in sorted(enumerate(self.schedule), key=lambda item: item[1].at_s):
+            if entry.level > len(self.levels):
+                raise ValueError(f"schedule[{index}].level: the config has {len(self.levels)} levels, got {entry.level}")
+            target = entry.transform.applied_to(current[entry.level])
+            error = validation_error(target)
+            if error is not None:
+                raise ValueError(f"schedule[{index}].transform: {error}")
+            current[entry.level] = target
+            commands.append((entry.level, FormationCommand(fleet_start_s + entry.at_s, target, entry.duration_s)))
+        return commands
+
+    def start_pose(self, number: int) -> tuple[float, float, float]:
+        """Where a simulated robot starts: its slot before the fleet moves, plus `[sim] start_error`."""
+        _, poses = self.formation().virtual_leaders(self.leader.build().at(0.0), t_s=0.0)
+        x, y, theta = float(poses.x_m[number]), float(poses.y_m[number]), float(poses.theta_rad[number])
+        if number == 0:
+            return x, y, theta
+        dx, dy, dtheta = self.sim.start_error
+        return x + dx, y + dy, theta + dtheta
+
+    def robot_labels(self) -> list[Label]:
+        return [robot.label for robot in self.formation().hierarchy.robots]
+
+    @property
+    def period_s(self) -> float:
+        return 1.0 / self.fleet.rate_hz
+
+
+def _location(loc: tuple[int | str, ...]) -> str:
+    text = ""
+    for part in loc:
+        if isinstance(part, int):
+            text += f"[{part}]"
+        else:
+            text += ("." if text else "") + str(part)
+    return text
+
+
+def _describe(error: ValidationError) -> str:
+    first = error.errors()[0]
+    where = _location(tuple(p for p in first["loc"] if not str(p).startswith("function-after")))
+    message = first["msg"].removeprefix("Value error, ")
+    if first["type"] == "extra_forbidden":
+        message = "unknown key (check its spelling and table)"
+    elif first["type"] == "missing":
+        message = "required key is missing"
+    return f"{where}: {message}" if where else message
+
+
+def parse_config(text: str, source: str = "<config>") -> FleetConfig:
+    """Parse TOML text into a validated config, or raise ConfigError with one readable line."""
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as error:
+        raise ConfigError(f"{source}: not valid TOML: {error}") from None
+    try:
+        return FleetConfig.model_validate(data)
+    except ValidationError as error:
+        raise ConfigError(f"{source}: {_describe(error)}") from None
+
+
+def load_config(path: str | Path) -> FleetConfig:
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as error:
+        raise ConfigError(f"{path}: cannot read config: {error.strerror}") from None
+    return parse_config(text, str(path))
+

@@ -1,0 +1,67 @@
+"""Process hygiene shared by every long-running command: signals, parent death, logging."""
+
+from __future__ import annotations
+
+import ctypes
+import logging
+import os
+import signal
+import sys
+import threading
+
+# Set by `fleet launch` in the environment of every process it starts.
+LAUNCHER_PID_ENV = "FLEET_LAUNCHER_PID"
+_PR_SET_PDEATHSIG = 1
+
+
+def stop_on_signals() -> threading.Event:
+    """An event set by SIGTERM or SIGINT, so the main loop can reach its `finally` and close."""
+    stop = threading.Event()
+
+    def handler(signum: int, _frame: object) -> None:
+        stop.set()
+
+    signal.signal(signal.SIGTERM, handler)
+    signal.signal(signal.SIGINT, handler)
+    return stop
+
+
+def die_with_launcher() -> None:
+    """If started by `fleet launch`, receive SIGTERM when the launcher dies, even by SIGKILL."""
+    launcher = os.environ.get(LAUNCHER_PID_ENV)
+    if not launcher or not sys.platform.startswith("linux"):
+        return
+    libc = ctypes.CDLL(None, use_errno=True)
+    libc.prctl(_PR_SET_PDEATHSIG, signal.SIGTERM, 0, 0, 0)
+    if os.getppid() != int(launcher):  # the launcher died before prctl took effect
+        os.kill(os.getpid(), signal.SIGTERM)
+
+
+def setup_logging(name: str, verbose: bool = False) -> logging.Logger:
+    logging.basicConfig(
+        level=logging.DEBUG if verbose else logging.INFO,
+        format=f"%(asctime)s {name} %(levelname)s %(message)s",
+        datefmt="%H:%M:%S",
+        stream=sys.stderr,
+    )
+    return logging.getLogger(name)
+
+
+class RateLimitedLog:
+    """Log a recurring problem at most once per `period_s`, with the count of those suppressed."""
+
+    def __init__(self, log: logging.Logger, period_s: float = 5.0) -> None:
+        self._log = log
+        self._period_s = period_s
+        self._last: dict[str, float] = {}
+        self._suppressed: dict[str, int] = {}
+
+    def warning(self, topic: str, message: str, now_s: float) -> None:
+        last = self._last.get(topic)
+        if last is not None and now_s - last < self._period_s:
+            self._suppressed[topic] = self._suppressed.get(topic, 0) + 1
+            return
+        suppressed = self._suppressed.pop(topic, 0)
+        suffix = f" ({suppressed} more since last report)" if suppressed else ""
+        self._log.warning("%s%s", message, suffix)
+        self._last[topic] = now_s

@@ -1,0 +1,1 @@
+"""Simulated vehicles: the unicycle model, the one-process fleet and the SITL rover."""
