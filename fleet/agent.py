@@ -302,9 +302,11 @@ class Agent:
             self.state, self.detail = "degraded", self.bridge.health().detail
 
     def _publish_status(self, now: float) -> None:
+        health = self.bridge.health()
         status = Status(
             t=now, state=self.state, detail=self.detail[:200], tracking_error_m=self._last_error_m,
-            rejected=self.counters.rejected,
+            rejected=self.counters.rejected, bridge=health.state, armed=health.armed, mode=health.mode[:32],
+            link_age_s=max(0.0, health.link_age_s), missed_periods=self.counters.missed_periods,
         )
         self.status_pub.put(encode(status))
 

@@ -155,8 +155,68 @@ class RobotTable(_Table):
     max_omega_radps: PositiveFloat = 2.0
 
 
+class BridgeRobotTable(_Table):
+    """Per-robot overrides of the MAVLink link, keyed by the robot's label "L/I/J"."""
+
+    url: str | None = None
+    system_id: Annotated[int, Field(ge=1, le=255)] | None = None
+
+
+SIGNING_KEY_ENV = "FLEET_MAVLINK_SIGNING_KEY"
+
+
 class BridgeTable(_Table):
+    """How agents reach their vehicles. `sim`: in-process unicycle; `sitl`: `fleet launch` also
+    starts SITL rovers; `mavlink`: existing vehicles (real rovers or any SITL) at `url`."""
+
     kind: Literal["sim", "sitl", "mavlink"] = "sim"
+    url: str = "tcp:127.0.0.1:{port}"
+    """pymavlink connection string; {port} = base_port + 10 × robot number, {id} = robot number."""
+    base_port: Annotated[int, Field(ge=1, le=65535)] = 5760
+    system_id: Annotated[int, Field(ge=1, le=255)] = 1
+    """The vehicle's MAVLink system id (ArduPilot SITL uses 1 on every instance)."""
+    robots: dict[str, BridgeRobotTable] = {}
+    connect_timeout_s: PositiveFloat = 15.0
+    arm_timeout_s: PositiveFloat = 90.0
+    """How long to keep retrying to arm while the autopilot refuses (pre-arm checks)."""
+    silent_after_s: PositiveFloat = 2.0
+    """No heartbeat for this long: the vehicle is reported lost and the link is reopened."""
+    on_stop: Literal["hold", "disarm", "none"] = "hold"
+    telemetry_hz: PositiveFloat = 25.0
+    signing_key: str | None = Field(default=None, pattern=r"^[0-9a-fA-F]{64}$")
+    """MAVLink 2 signing key, 64 hex digits; else taken from $FLEET_MAVLINK_SIGNING_KEY if set."""
+
+    @field_validator("robots")
+    @classmethod
+    def _labels(cls, value: dict[str, BridgeRobotTable]) -> dict[str, BridgeRobotTable]:
+        for key in value:
+            Label.parse(key)
+        return value
+
+    def port_for(self, number: int) -> int:
+        return self.base_port + 10 * number
+
+    def url_for(self, number: int, label: Label) -> str:
+        override = self.robots.get(label.key())
+        template = override.url if override is not None and override.url else self.url
+        return template.format(port=self.port_for(number), id=number)
+
+
+class SitlTable(_Table):
+    """The SITL rover's vehicle model and the faults it can inject."""
+
+    max_accel_mps2: PositiveFloat = 2.0
+    time_constant_s: NonNegativeFloat = 0.15
+    """First-order response of speed and turn rate to their targets."""
+    position_noise_m: NonNegativeFloat = 0.0
+    latency_s: NonNegativeFloat = 0.0
+    packet_loss: Annotated[float, Field(ge=0.0, lt=1.0)] = 0.0
+    prearm_delay_s: NonNegativeFloat = 0.0
+    """Arming is refused (with a PreArm STATUSTEXT) for this long after start."""
+    require_signing: bool = False
+    """Refuse unsigned commands; the key is `[bridge] signing_key` or $FLEET_MAVLINK_SIGNING_KEY."""
+    physics_hz: PositiveFloat = 100.0
+    seed: int = 0
 
 
 class ZenohTable(_Table):
@@ -185,6 +245,7 @@ class FleetConfig(_Table):
     sim: SimTable = SimTable()
     robot: RobotTable = RobotTable()
     bridge: BridgeTable = BridgeTable()
+    sitl: SitlTable = SitlTable()
     zenoh: ZenohTable = ZenohTable()
 
     @model_validator(mode="after")

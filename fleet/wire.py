@@ -100,6 +100,12 @@ class Status(Message):
     detail: str = Field(default="", max_length=200)
     tracking_error_m: Annotated[float, Field(ge=0.0, allow_inf_nan=False)] = 0.0
     rejected: Annotated[int, Field(ge=0)] = 0
+    bridge: str = Field(default="ok", max_length=16)
+    """The bridge's state: ok, connecting, degraded or lost."""
+    armed: bool = False
+    mode: str = Field(default="", max_length=32)
+    link_age_s: Annotated[float, Field(ge=0.0, allow_inf_nan=False)] = 0.0
+    missed_periods: Annotated[int, Field(ge=0)] = 0
 
 
 M = TypeVar("M", bound=Message)

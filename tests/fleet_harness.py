@@ -1,0 +1,166 @@
+"""What integration tests share: configs on free ports, real processes, a watching zenoh client.
+
+Every test fleet gets its own fleet name and router port, so tests never hear each other, and
+every process a test starts is stopped by it; `assert_no_processes` proves nothing was left.
+"""
+
+from __future__ import annotations
+
+import copy
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+import tomllib
+import uuid
+from collections import defaultdict
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import tomli_w
+import zenoh
+
+from fleet.config import FleetConfig, load_config
+from fleet.formation.hierarchy import Label
+from fleet.wire import Pose, Reference, Status, WireError, decode
+from fleet.zenoh_session import open_session
+
+REPO = Path(__file__).resolve().parents[1]
+CONFIGS = REPO / "configs"
+
+
+def free_tcp_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _merge(base: dict[str, Any], overrides: dict[str, Any]) -> dict[str, Any]:
+    merged = copy.deepcopy(base)
+    for key, value in overrides.items():
+        if isinstance(value, dict) and isinstance(merged.get(key), dict):
+            merged[key] = _merge(merged[key], value)
+        else:
+            merged[key] = value
+    return merged
+
+
+def write_config(directory: Path, base: str | Path | dict[str, Any] = "example1.toml", **overrides: Any) -> Path:
+    """A config file in `directory`: `base` (a file in configs/ or a dict) with tables overridden,
+    a unique fleet name and a free router port."""
+    data = base if isinstance(base, dict) else tomllib.loads((CONFIGS / base).read_text())
+    data = _merge(data, overrides)
+    data.setdefault("fleet", {})["name"] = f"t{uuid.uuid4().hex[:10]}"
+    data.setdefault("zenoh", {})["router"] = f"tcp/127.0.0.1:{free_tcp_port()}"
+    path = directory / f"{data['fleet']['name']}.toml"
+    path.write_text(tomli_w.dumps(data))
+    return path
+
+
+def fleet_cmd(*args: str) -> list[str]:
+    return [sys.executable, "-m", "fleet", *args]
+
+
+def run_fleet(*args: str, timeout_s: float = 60.0) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(fleet_cmd(*args), capture_output=True, text=True, timeout=timeout_s, cwd=REPO)
+
+
+def processes_mentioning(marker: str) -> list[tuple[int, str]]:
+    """Live processes whose command line contains `marker` (e.g. a test's config path)."""
+    found = []
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit() or int(entry.name) == os.getpid():
+            continue
+        try:
+            cmdline = (entry / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+            state = next((line for line in (entry / "status").read_text().splitlines() if line.startswith("State:")), "")
+        except OSError:
+            continue
+        if marker in cmdline and "zombie" not in state:
+            found.append((int(entry.name), cmdline.strip()))
+    return found
+
+
+def assert_no_processes(marker: str, within_s: float = 10.0) -> None:
+    deadline = time.monotonic() + within_s
+    while (left := processes_mentioning(marker)) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert not left, f"processes left behind: {left}"
+
+
+@contextmanager
+def launched(config_path: Path, *extra: str, log_dir: Path | None = None) -> Iterator[subprocess.Popen[str]]:
+    """`fleet launch CONFIG` as a real child process; stopped with SIGTERM and checked clean."""
+    args = ["launch", str(config_path), *extra]
+    if log_dir is not None:
+        args += ["--log-dir", str(log_dir)]
+    process = subprocess.Popen(
+        fleet_cmd(*args), cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
+    )
+    try:
+        yield process
+    finally:
+        if process.poll() is None:
+            process.send_signal(signal.SIGTERM)
+        try:
+            process.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            process.kill()
+            process.wait()
+        if process.stdout is not None:
+            process.stdout.close()
+        assert_no_processes(str(config_path))
+
+
+@dataclass
+class Watcher:
+    """A zenoh client of the test's own that keeps every pose, reference and status it hears."""
+
+    config: FleetConfig
+    poses: dict[Label, list[Pose]] = field(default_factory=lambda: defaultdict(list))
+    references: dict[Label, list[Reference]] = field(default_factory=lambda: defaultdict(list))
+    statuses: dict[Label, list[Status]] = field(default_factory=lambda: defaultdict(list))
+    rejected: int = 0
+    lock: threading.Lock = field(default_factory=threading.Lock)
+
+    def on_sample(self, sample: zenoh.Sample) -> None:
+        parts = str(sample.key_expr).split("/")
+        kinds = {"pose": (Pose, self.poses), "reference": (Reference, self.references), "status": (Status, self.statuses)}
+        if len(parts) != 6 or parts[2] not in kinds:
+            return
+        model, store = kinds[parts[2]]
+        try:
+            message = decode(model, sample.payload.to_bytes())
+        except WireError:
+            self.rejected += 1
+            return
+        with self.lock:
+            store[Label.parse("/".join(parts[3:]))].append(message)  # type: ignore[arg-type]
+
+    def latest(self, label: Label) -> tuple[Pose | None, Reference | None]:
+        with self.lock:
+            poses, refs = self.poses.get(label), self.references.get(label)
+            return (poses[-1] if poses else None, refs[-1] if refs else None)
+
+    def wait_for(self, predicate: Any, timeout_s: float, what: str) -> None:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if predicate():
+                return
+            time.sleep(0.1)
+        raise AssertionError(f"timed out after {timeout_s:.0f} s waiting for {what}")
+
+
+@contextmanager
+def watching(config_path: Path, wait_s: float = 20.0) -> Iterator[Watcher]:
+    config = load_config(config_path)
+    watcher = Watcher(config)
+    with open_session(config.zenoh, wait_s=wait_s) as session:
+        session.declare_subscriber(f"fleet/{config.fleet.name}/**", watcher.on_sample)
+        yield watcher
