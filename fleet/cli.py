@@ -104,10 +104,13 @@ def cmd_sim(args: argparse.Namespace) -> int:
 
     config = _config(args.config)
     duration = _positive("--duration", args.duration) or 60.0
-    recording = Recording(args.record) if args.record else None
+    recording = Recording(args.record, config=config, config_text=Path(args.config).read_text()) if args.record else None
     bar = _progress_bar(duration)
     try:
-        result = simulate(config, duration, time.time(), recording, progress=bar)
+        t0 = time.time()
+        if recording is not None:
+            _record_alive(recording, config, t0)
+        result = simulate(config, duration, t0, recording, progress=bar)
     finally:
         bar(duration, done=True)
         if recording is not None:
@@ -130,8 +133,19 @@ def cmd_record(args: argparse.Namespace) -> int:
     setup_logging("record", args.verbose)
     stop = stop_on_signals()
     die_with_launcher()
-    record_fleet(config, args.output, stop)
+    record_fleet(config, args.output, stop, config_text=Path(args.config).read_text())
     return 0
+
+
+def _record_alive(recording: object, config: FleetConfig, t_s: float) -> None:
+    """In a sim every robot is alive from the start: say so as a live recorder would."""
+    from fleet.record import Liveliness, Recording
+    from fleet.wire import Keys
+
+    assert isinstance(recording, Recording)
+    keys = Keys(config.fleet.name)
+    for label in config.robot_labels():
+        recording.write(keys.alive(label), Liveliness(t=t_s, alive=True), t_s)
 
 
 def cmd_plot(args: argparse.Namespace) -> int:

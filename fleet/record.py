@@ -3,6 +3,11 @@
 `Recording` is the file; it knows nothing of zenoh, so `fleet sim` writes to it directly on its
 simulated clock and `fleet record` feeds it from a live fleet. Chunks are finished every
 `FLUSH_PERIOD_S`, so a recorder that is killed leaves a file readable up to its last flush.
+
+Given the fleet's config, a recording also holds what Foxglove shows with no set-up: the scene
+of `fleet.scene_foxglove` (`/scene`, `/tf`, `/formation_error`) every `SCENE_PERIOD_S` of log
+time, and the config's TOML text as metadata `fleet-config` (key `toml`). Liveliness changes go
+on the `alive/<level>/<i>/<j>` topics as JSON `Liveliness`.
 """
 
 from __future__ import annotations
@@ -18,12 +23,32 @@ import zenoh
 from mcap.writer import CompressionType, Writer
 
 from fleet.config import FleetConfig
+from fleet.scene import SceneState, formation_error
+from fleet.scene_foxglove import (
+    ERROR_TOPIC,
+    SCENE_TOPIC,
+    TF_TOPIC,
+    encode_error,
+    error_json_schema,
+    frame_transforms,
+    scene_update,
+    schema_record,
+)
 from fleet.wire import FormationMsg, Mission, Pose, Reference, Status, WireError, Message, decode
 from fleet.zenoh_session import open_session
 
 log = logging.getLogger("fleet.record")
 
 FLUSH_PERIOD_S = 1.0
+SCENE_PERIOD_S = 0.1
+CONFIG_METADATA = "fleet-config"
+
+
+class Liveliness(Message):
+    """A recorded liveliness change of a robot's token: `alive` is False when it went away."""
+
+    t: float
+    alive: bool
 
 # The payload model of each key family, by the path segment after `fleet/<name>/`.
 MODELS: dict[str, type[Message]] = {
@@ -43,7 +68,13 @@ def model_for_key(key: str) -> type[Message] | None:
 class Recording:
     """An MCAP file being written; thread-safe, finished by `close()`."""
 
-    def __init__(self, path: str | Path) -> None:
+    def __init__(
+        self,
+        path: str | Path,
+        config: FleetConfig | None = None,
+        config_text: str | None = None,
+        scene_period_s: float = SCENE_PERIOD_S,
+    ) -> None:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._file = self.path.open("wb")
@@ -55,6 +86,13 @@ class Recording:
         self._last_flush = time.monotonic()
         self.messages = 0
         self._closed = False
+        self._scene = SceneState(config.formation().hierarchy) if config is not None else None
+        self._scene_period_s = scene_period_s
+        self._next_scene_s = float("-inf")
+        self._last_log_s: float | None = None
+        if config_text is not None:
+            name = config.fleet.name if config is not None else ""
+            self._writer.add_metadata(CONFIG_METADATA, {"toml": config_text, "fleet": name})
 
     def _schema(self, model: type[Message]) -> int:
         name = model.__name__
@@ -68,9 +106,58 @@ class Recording:
             self._channels[topic] = self._writer.register_channel(topic, "json", self._schema(model))
         return self._channels[topic]
 
+    def _foxglove_channel(self, topic: str, message_type: Any) -> int:
+        if topic not in self._channels:
+            record = schema_record(message_type)
+            if record.name not in self._schemas:
+                self._schemas[record.name] = self._writer.register_schema(record.name, record.encoding, record.data)
+            self._channels[topic] = self._writer.register_channel(topic, record.message_encoding, self._schemas[record.name])
+        return self._channels[topic]
+
+    def _json_channel(self, topic: str, name: str, schema: dict[str, Any]) -> int:
+        if topic not in self._channels:
+            if name not in self._schemas:
+                self._schemas[name] = self._writer.register_schema(name, "jsonschema", json.dumps(schema).encode())
+            self._channels[topic] = self._writer.register_channel(topic, "json", self._schemas[name])
+        return self._channels[topic]
+
     def write(self, topic: str, message: Message, log_time_s: float, publish_time_s: float | None = None) -> None:
         data = json.dumps(message.model_dump()).encode()
         self.write_json(topic, type(message), data, log_time_s, publish_time_s)
+        if self._scene is not None:
+            with self._lock:
+                self._observe(topic, message, log_time_s)
+
+    def _observe(self, topic: str, message: Message, log_time_s: float) -> None:
+        """Feed the scene; when the log time passes the next scene instant, write the scene as it
+        stood at the previous message (so every robot of one sim step is in it)."""
+        assert self._scene is not None
+        if self._closed:
+            return
+        if log_time_s >= self._next_scene_s and self._last_log_s is not None and log_time_s > self._last_log_s:
+            if self._scene.poses:
+                self._write_scene(self._last_log_s)
+            self._next_scene_s = log_time_s + self._scene_period_s
+        self._scene.observe(topic, message)
+        self._last_log_s = log_time_s if self._last_log_s is None else max(self._last_log_s, log_time_s)
+
+    def _write_scene(self, t_s: float) -> None:
+        assert self._scene is not None
+        scene = self._scene.snapshot(t_s)
+        log_ns = int(t_s * 1e9)
+        update, transforms = scene_update(scene), frame_transforms(scene)
+        error = formation_error(scene, self._scene.levels)
+        for topic, kind, data in ((SCENE_TOPIC, type(update), update.encode()), (TF_TOPIC, type(transforms), transforms.encode())):
+            self._writer.add_message(self._foxglove_channel(topic, kind), log_time=log_ns, data=data, publish_time=log_ns)
+        channel = self._json_channel(ERROR_TOPIC, "FormationError", error_json_schema())
+        self._writer.add_message(channel, log_time=log_ns, data=encode_error(error), publish_time=log_ns)
+
+    def flush(self) -> None:
+        """Finish the chunk in progress and hand it to the OS: a SIGKILL loses nothing before this."""
+        with self._lock:
+            if not self._closed:
+                self._writer.flush()
+                self._last_flush = time.monotonic()
 
     def write_json(
         self, topic: str, model: type[Message], data: bytes, log_time_s: float, publish_time_s: float | None = None
@@ -91,6 +178,8 @@ class Recording:
         with self._lock:
             if self._closed:
                 return
+            if self._scene is not None and self._last_log_s is not None and self._scene.poses:
+                self._write_scene(self._last_log_s)
             self._closed = True
             self._writer.finish()
             self._file.close()
@@ -105,10 +194,15 @@ def message_time(message: Message, fallback_s: float) -> float:
     return fallback_s
 
 
-def record_fleet(config: FleetConfig, path: str | Path, stop: threading.Event) -> int:
-    """`fleet record`: every key of the fleet into `path` until `stop`; returns messages written."""
-    recording = Recording(path)
+def record_fleet(config: FleetConfig, path: str | Path, stop: threading.Event, config_text: str | None = None) -> int:
+    """`fleet record`: every key of the fleet into `path` until `stop`; returns messages written.
+
+    The same `Recording` as `fleet sim --record`, fed from a zenoh subscription on the fleet's
+    keys and its liveliness tokens; flushed every `FLUSH_PERIOD_S` even when the fleet is silent.
+    """
+    recording = Recording(path, config=config, config_text=config_text)
     rejected = 0
+    prefix = f"fleet/{config.fleet.name}"
 
     def on_sample(sample: zenoh.Sample) -> None:
         nonlocal rejected
@@ -124,13 +218,19 @@ def record_fleet(config: FleetConfig, path: str | Path, stop: threading.Event) -
         now = time.time()
         recording.write(key, message, log_time_s=now, publish_time_s=message_time(message, now))
 
+    def on_alive(sample: zenoh.Sample) -> None:
+        now = time.time()
+        alive = sample.kind == zenoh.SampleKind.PUT
+        recording.write(str(sample.key_expr), Liveliness(t=now, alive=alive), log_time_s=now)
+
     try:
         with open_session(config.zenoh) as session:
-            prefix = f"fleet/{config.fleet.name}"
             session.declare_subscriber(f"{prefix}/**", on_sample)
+            session.liveliness().declare_subscriber(f"{prefix}/alive/**", on_alive, history=True)
             token = session.liveliness().declare_token(f"{prefix}/tools/record")
             log.info("recording fleet/%s/** to %s", config.fleet.name, path)
-            stop.wait()
+            while not stop.wait(FLUSH_PERIOD_S):
+                recording.flush()
             token.undeclare()
     finally:
         recording.close()
