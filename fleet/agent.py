@@ -14,7 +14,6 @@ schedule by publishing formation commands on the same keys an operator would use
 from __future__ import annotations
 
 import logging
-import math
 import threading
 import time
 from collections.abc import Callable
@@ -28,7 +27,7 @@ from fleet.commands import CommandRejected, FormationBook, to_message
 from fleet.config import FleetConfig
 from fleet.formation.hierarchy import Label, Robot
 from fleet.formation.paths import LeaderState
-from fleet.formation.tracking import control, tracking_error
+from fleet.formation.steering import at_rest, steer
 from fleet.formation.virtual_leader import Kinematics, UnicyclePose
 from fleet.process import RateLimitedLog
 from fleet.wire import FormationMsg, Keys, Mission, Pose, Reference, Status, WireError, decode, encode
@@ -110,6 +109,8 @@ class Agent:
         self.warnings = RateLimitedLog(log)
         self.is_leader = self.robot.reference is None
         self.path = config.leader.build()
+        self.gains = config.gains.build()
+        self.rest = config.rest.build()
         self.mission_t0: float | None = None
         self.state = "starting"
         self.detail = ""
@@ -127,7 +128,6 @@ class Agent:
         self.pose_pub = s.declare_publisher(k.pose(self.label), congestion_control=drop, express=True)
         self.reference_pub = s.declare_publisher(k.reference(self.label), congestion_control=drop, express=True)
         self.status_pub = s.declare_publisher(k.status(self.label), congestion_control=drop)
-        self.token = s.liveliness().declare_token(k.alive(self.label))
         self.formation_sub = s.declare_subscriber(f"{k.prefix}/formation/*", zenoh.handlers.FifoChannel(256))
         self.formation_queryable = s.declare_queryable(f"{k.prefix}/formation/*", zenoh.handlers.FifoChannel(64))
         self.mission_sub = s.declare_subscriber(k.mission, zenoh.handlers.RingChannel(4))
@@ -139,7 +139,13 @@ class Agent:
             self.reference_sub = s.declare_subscriber(k.reference(parent.label), zenoh.handlers.RingChannel(8))
         self._query_formation()
         if not self.is_leader:
-            self._pending_replies.append((self.clock() + QUERY_TIMEOUT_S, s.get(k.mission, timeout=QUERY_TIMEOUT_S)))
+            self._query_mission()
+        # Last, so that whoever sees this robot alive can also reach its subscribers.
+        self.token = s.liveliness().declare_token(k.alive(self.label))
+
+    def _query_mission(self) -> None:
+        handler = self.session.get(self.keys.mission, timeout=QUERY_TIMEOUT_S)
+        self._pending_replies.append((self.clock() + QUERY_TIMEOUT_S, handler))
 
     def _on_alive(self, sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)
@@ -272,6 +278,12 @@ class Agent:
         centre = kinematics_of(parent).extrapolated(now - parent.t)
         return self.formation.slot(self.robot.number, centre, parent.theta, now)
 
+    def _hold(self, state: str, detail: str, message: str) -> None:
+        self.bridge.send(0.0, 0.0)
+        if state != self.state:
+            (log.info if state == "waiting" else log.warning)("%s: %s", state, message)
+        self.state, self.detail = state, detail
+
     def step(self) -> None:
         now = self.clock()
         self._drain(now)
@@ -279,27 +291,28 @@ class Agent:
         if pose is not None:
             self.pose_pub.put(encode(Pose(t=pose.t_s, x=pose.x_m, y=pose.y_m, theta=pose.theta_rad, v=pose.v_mps, omega=pose.omega_radps)))
         reference = self._reference(now)
-        if reference is None or pose is None:
+        if reference is None:
             self.counters.stale_periods += 1
-            self.bridge.send(0.0, 0.0)
-            new_state = "stale" if pose is not None else "no-pose"
-            if new_state != self.state:
-                age = "none yet" if self._last_reference is None else f"{now - self._last_reference.t:.2f} s old"
-                log.warning("%s: stopping the robot (reference %s)", new_state, age)
-            self.state, self.detail = new_state, "reference stale" if pose is not None else "no pose from vehicle"
+            age = "none yet" if self._last_reference is None else f"{now - self._last_reference.t:.2f} s old"
+            self._hold("stale", "reference stale", f"stopping the robot (reference {age})")
             return
         point, target = reference
-        x, y, theta = extrapolated_pose(pose, now)
-        error = tracking_error(x, y, theta, target)
-        v, omega = control(error, target, self.config.gains.build())
-        self.bridge.send(float(v), float(omega))
         self.reference_pub.put(encode(reference_message(now, point, target)))
-        self._last_error_m = math.hypot(float(error.x_m), float(error.y_m))
-        if self.state != "running":
-            log.info("running: tracking %s", "the leader's path" if self.is_leader else "its virtual leader")
-        self.state, self.detail = "running", ""
-        if not self.bridge.health().ok:
-            self.state, self.detail = "degraded", self.bridge.health().detail
+        if pose is None:
+            self._hold("no-pose", "no pose from vehicle", "stopping the robot (no pose from the vehicle yet)")
+            return
+        if self.mission_t0 is None and bool(at_rest(target)):
+            self._hold("waiting", "waiting for the fleet to start", "holding still until the leader sets off")
+            return
+        x, y, theta = extrapolated_pose(pose, now)
+        v, omega, error_m = steer(x, y, theta, target, self.gains, self.rest)
+        self.bridge.send(float(v), float(omega))
+        self._last_error_m = float(error_m)
+        health = self.bridge.health()
+        state = "running" if health.ok else "degraded"
+        if state != self.state:
+            log.info("%s: tracking %s", state, "the leader's path" if self.is_leader else "its virtual leader")
+        self.state, self.detail = state, "" if health.ok else health.detail
 
     def _publish_status(self, now: float) -> None:
         health = self.bridge.health()
@@ -336,6 +349,8 @@ class Agent:
                     next_status = tick + STATUS_PERIOD_S
                 if tick >= next_sync:
                     self._query_formation()
+                    if self.mission_t0 is None and not self.is_leader:
+                        self._query_mission()
                     next_sync = tick + SYNC_PERIOD_S
                 next_tick += period
                 delay = next_tick - time.monotonic()

@@ -15,6 +15,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 from fleet.formation.formation import Formation, LevelSpec
 from fleet.formation.hierarchy import Label, LevelShape
 from fleet.formation.paths import Circle, LeaderPath, Line, SpeedProfile
+from fleet.formation.steering import RestPolicy
 from fleet.formation.timeline import FormationCommand
 from fleet.formation.tracking import Gains
 from fleet.formation.transform import TransformParams, validation_error
@@ -143,6 +144,25 @@ class ScheduleEntry(_Table):
     duration_s: NonNegativeFloat = 0.0
 
 
+class RestTable(_Table):
+    """What a robot does while its reference is at rest (v̄ = ω̄ = 0), where C cannot converge."""
+
+    policy: Literal["park", "hold"] = "park"
+    k_rho: PositiveFloat = 0.5
+    k_alpha: PositiveFloat = 1.5
+    h: PositiveFloat = 1.0
+    tolerance_m: PositiveFloat = 0.02
+
+    @model_validator(mode="after")
+    def _gains(self) -> RestTable:
+        if self.k_alpha <= self.k_rho:
+            raise ValueError(f"k_alpha must exceed k_rho for the parking law (got {self.k_alpha:g} <= {self.k_rho:g})")
+        return self
+
+    def build(self) -> RestPolicy:
+        return RestPolicy(self.policy, self.k_rho, self.k_alpha, self.h, self.tolerance_m)
+
+
 class SimTable(_Table):
     start_error: tuple[FiniteFloat, FiniteFloat, FiniteFloat] = (0.0, 0.0, 0.0)
     """Every follower starts this far (dx, dy, dθ) from its slot."""
@@ -240,6 +260,7 @@ class FleetConfig(_Table):
     fleet: FleetTable
     leader: LeaderTable = LeaderTable()
     gains: GainsTable = GainsTable()
+    rest: RestTable = RestTable()
     levels: list[LevelTable] = Field(min_length=1)
     schedule: list[ScheduleEntry] = []
     sim: SimTable = SimTable()

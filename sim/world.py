@@ -16,7 +16,7 @@ from numpy.typing import NDArray
 
 from fleet.commands import to_message
 from fleet.config import FleetConfig
-from fleet.formation.tracking import control, tracking_error
+from fleet.formation.steering import steer
 from fleet.record import Recording
 from fleet.wire import Keys, Mission, Pose, Reference
 from sim.vehicle import VehicleLimits, VehicleState, step
@@ -53,6 +53,7 @@ def simulate(
     hierarchy = formation.hierarchy
     path = config.leader.build()
     gains = config.gains.build()
+    rest = config.rest.build()
     limits = limits_of(config)
     keys = Keys(config.fleet.name)
     labels = [robot.label for robot in hierarchy.robots]
@@ -76,8 +77,7 @@ def simulate(
         elapsed = k * period
         t = t0_s + elapsed
         points, targets = formation.virtual_leaders(path.at(elapsed), t)
-        error = tracking_error(state.x_m, state.y_m, state.theta_rad, targets)
-        v, omega = control(error, targets, gains)
+        v, omega, _ = steer(state.x_m, state.y_m, state.theta_rad, targets, gains, rest)
         times[k] = t
         poses[k] = np.stack([state.x_m, state.y_m, state.theta_rad], axis=-1)
         slots[k] = points.position_m

@@ -1,0 +1,121 @@
+"""Example 1 as separate processes over a real zenoh router, watched by the test's own client."""
+
+from __future__ import annotations
+
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+
+from fleet.config import load_config
+from fleet.formation.hierarchy import LEADER
+from fleet_harness import launched, run_fleet, watching, write_config
+
+pytestmark = pytest.mark.integration
+
+# A formation change on two levels, so that Ḟ and F̈ enter the references while robots move.
+SCHEDULE = [
+    {"at_s": 8.0, "level": 1, "transform": {"beta": 1.0, "phi": 0.3}, "duration_s": 4.0},
+    {"at_s": 10.0, "level": 2, "transform": {"alpha": 1.5, "gamma": 0.3}, "duration_s": 4.0},
+]
+
+
+def slot_distance(pose, reference) -> float:  # type: ignore[no-untyped-def]
+    """Distance from a pose to its robot's slot carried to the pose's timestamp."""
+    dt = pose.t - reference.t
+    x = reference.x + reference.vx * dt + 0.5 * reference.ax * dt * dt
+    y = reference.y + reference.vy * dt + 0.5 * reference.ay * dt * dt
+    return math.hypot(pose.x - x, pose.y - y)
+
+
+def test_example1_converges_with_every_robot_in_its_own_process(tmp_path: Path) -> None:
+    config_path = write_config(tmp_path)
+    config = load_config(config_path)
+    labels = config.robot_labels()
+    with launched(config_path, "--duration", "40", log_dir=tmp_path / "logs") as launcher:
+        with watching(config_path) as watcher:
+            watcher.wait_for(lambda: all(watcher.latest(label)[0] for label in labels), 60, "a pose from every robot")
+            # Every robot is its own process: nine agents besides the router.
+            start_errors = [slot_distance(*watcher.latest(label)) for label in labels[1:]]
+            time.sleep(25.0)
+            errors = {label: slot_distance(*watcher.latest(label)) for label in labels}
+        assert launcher.wait(timeout=60) == 0, "fleet launch --duration must end by itself with status 0"
+    # The followers start 0.58 m off their slots; the ideal run is within 1 mm after 20 s.
+    assert min(start_errors) > 0.3, f"followers should start off their slots: {start_errors}"
+    worst = max(errors.values())
+    assert worst < 0.05, f"formation error after settling: {errors}"
+    assert errors[LEADER] < 0.05
+
+
+def test_three_levels_track_a_scheduled_change_at_two_levels(tmp_path: Path) -> None:
+    base = {
+        "fleet": {"name": "x", "rate_hz": 50.0, "start_timeout_s": 30.0},
+        "leader": {"path": "line", "speed_mps": 0.8, "start": [0.0, 0.0, 0.0], "ramp_s": 2.0},
+        "gains": {"kx": 1.5, "ky": 1.0, "ktheta": 1.5},
+        "levels": [
+            {"children": 2, "offsets": [[-2.0, 3.0], [-2.0, -3.0]], "transform": {"alpha": 1.0, "beta": 1.5}},
+            {"children": 2, "offsets": [[-1.5, 1.0], [-1.5, -1.0]], "transform": {"phi": 0.2}},
+            {"children": 1, "offsets": [[-1.5, 0.0]]},
+        ],
+        "schedule": SCHEDULE,
+        "sim": {"start_error": [0.0, 0.0, 0.0]},
+    }
+    config_path = write_config(tmp_path, base)
+    config = load_config(config_path)
+    labels = config.robot_labels()
+    assert len(labels) == 1 + 2 + 4 + 4
+    record = tmp_path / "run.mcap"
+    with launched(config_path, "--duration", "20", "--record", str(record), log_dir=tmp_path / "logs") as launcher:
+        with watching(config_path) as watcher:
+            watcher.wait_for(lambda: all(watcher.latest(label)[0] for label in labels), 60, "a pose from every robot")
+            watcher.wait_for(lambda: launcher.poll() is not None, 80, "the launch to finish")
+    assert launcher.returncode == 0
+    # Through both transitions (8–14 s after the start) every robot stays close to its slot:
+    # the references carry Ḟ and F̈, so the slots' own motion is fed forward.
+    t0 = _mission_start(record)
+    worst = 0.0
+    for label in labels:
+        pairs = list(zip(watcher.poses[label], watcher.references[label]))
+        during = [slot_distance(p, r) for p, r in pairs if t0 + 7.0 <= p.t <= t0 + 16.0]
+        assert len(during) > 100, f"{label}: too few samples during the transitions ({len(during)})"
+        worst = max(worst, max(during))
+    assert worst < 0.1, f"worst slot distance through the formation changes: {worst:.3f} m"
+    # Formation commands were published for both levels and recorded.
+    with record.open("rb") as stream:
+        topics = {channel.topic for _, channel, _ in make_reader(stream).iter_messages()}
+    prefix = f"fleet/{config.fleet.name}"
+    assert {f"{prefix}/formation/1", f"{prefix}/formation/2"} <= topics
+
+
+def _mission_start(record: Path) -> float:
+    import json
+
+    with record.open("rb") as stream:
+        for _, channel, message in make_reader(stream).iter_messages():
+            if channel.topic.endswith("/mission"):
+                return float(json.loads(message.data)["t0"])
+    raise AssertionError("the recording has no mission message")
+
+
+def test_sim_and_launch_agree(tmp_path: Path) -> None:
+    config_path = write_config(tmp_path, schedule=[SCHEDULE[0]])
+    sim_record, launch_record = tmp_path / "sim.mcap", tmp_path / "launch.mcap"
+    result = run_fleet("sim", str(config_path), "--duration", "20", "--record", str(sim_record), timeout_s=120)
+    assert result.returncode == 0, result.stderr
+    with launched(config_path, "--duration", "20", "--record", str(launch_record), log_dir=tmp_path / "logs") as launcher:
+        assert launcher.wait(timeout=120) == 0
+    from fleet.plot import load_run
+
+    sim, live = load_run(sim_record), load_run(launch_record)
+    assert set(sim.poses) == set(live.poses)
+    for label in sim.poses:
+        # Compare on time since each run's start: the same path, the same change at 8 s.
+        s, l = sim.poses[label], live.poses[label]
+        for elapsed in (5.0, 12.0, 18.0):
+            ps = [np.interp(sim.t0_s + elapsed, s[:, 0], s[:, k]) for k in (1, 2)]
+            pl = [np.interp(live.t0_s + elapsed, l[:, 0], l[:, k]) for k in (1, 2)]
+            gap = math.dist(ps, pl)
+            assert gap < 0.15, f"{label} at {elapsed} s: sim and launch differ by {gap:.3f} m"

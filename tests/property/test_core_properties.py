@@ -1,0 +1,159 @@
+"""Laws of the formation core that must hold for every input, checked with hypothesis."""
+
+import math
+
+import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from fleet.formation.formation import Formation, LevelSpec
+from fleet.formation.hierarchy import LevelShape
+from fleet.formation.paths import Circle, Line, SpeedProfile
+from fleet.formation.timeline import FormationCommand
+from fleet.formation.tracking import (
+    Gains,
+    control,
+    error_dynamics,
+    linearisation,
+    lyapunov,
+    lyapunov_rate,
+    routh_hurwitz_stable,
+    characteristic_coefficients,
+    tracking_error,
+)
+from fleet.formation.transform import TransformParams, decompose, derivatives, matrix
+from fleet.formation.virtual_leader import UnicyclePose
+
+finite = st.floats(-3.0, 3.0, allow_nan=False)
+positive = st.floats(0.2, 3.0)
+
+
+@st.composite
+def transforms(draw: st.DrawFn) -> TransformParams:
+    alpha, beta = draw(positive), draw(positive)
+    limit = 0.95 * math.sqrt(alpha * beta)
+    gamma = draw(st.floats(-limit, limit))
+    return TransformParams(draw(st.floats(-3.1, 3.1)), alpha, beta, gamma)
+
+
+@given(transforms())
+def test_decompose_inverts_matrix(params: TransformParams) -> None:
+    back = decompose(matrix(params))
+    np.testing.assert_allclose(back.as_array(), params.as_array(), atol=1e-9)
+    np.testing.assert_allclose(matrix(back), matrix(params), atol=1e-12)
+
+
+@given(transforms(), st.tuples(finite, finite, finite, finite), st.tuples(finite, finite, finite, finite))
+def test_f_derivatives_match_finite_differences(
+    p0: TransformParams, rate: tuple[float, ...], accel: tuple[float, ...]
+) -> None:
+    r, a = np.array(rate), np.array(accel)
+
+    def params_at(t: float) -> TransformParams:
+        return TransformParams.from_array(p0.as_array() + r * t + 0.5 * a * t * t)
+
+    h = 1e-4
+    f, f1, f2 = derivatives(p0, TransformParams.from_array(r), TransformParams.from_array(a))
+    fd1 = (matrix(params_at(h)) - matrix(params_at(-h))) / (2 * h)
+    fd2 = (matrix(params_at(h)) - 2 * matrix(params_at(0.0)) + matrix(params_at(-h))) / h**2
+    np.testing.assert_allclose(f, matrix(p0), atol=1e-12)
+    np.testing.assert_allclose(f1, fd1, atol=1e-6)
+    np.testing.assert_allclose(f2, fd2, atol=1e-3)
+
+
+@st.composite
+def moving_formations(draw: st.DrawFn) -> tuple[Formation, object, float]:
+    """Three levels (one with a chain inside), each mid-way through a formation change."""
+    shapes = [LevelShape(2), LevelShape(2, (0, 1)), LevelShape(1)]
+    levels = []
+    for shape in shapes:
+        offsets = tuple((draw(finite), draw(finite)) for _ in range(shape.children))
+        levels.append(LevelSpec(shape, offsets, draw(transforms())))
+    formation = Formation(levels)
+    t = draw(st.floats(1.0, 20.0))
+    for level in (1, 2, 3):
+        start = t - draw(st.floats(0.1, 3.0))
+        formation.timeline(level).add(FormationCommand(start, draw(transforms()), draw(st.floats(3.5, 8.0))))
+    speed = draw(st.floats(0.3, 2.0))
+    if draw(st.booleans()):
+        path = Circle(0.0, 0.0, draw(finite), draw(st.sampled_from([-8.0, 5.0, 12.0])), SpeedProfile(speed, 25.0))
+    else:
+        path = Line(1.0, -2.0, draw(finite), SpeedProfile(speed, 25.0))
+    return formation, path, t
+
+
+@settings(max_examples=60, deadline=None)
+@given(moving_formations())
+def test_composed_t_matches_finite_differences_of_position(case: tuple[Formation, object, float]) -> None:
+    formation, path, t = case
+    h = 1e-4
+
+    def at(s: float):  # type: ignore[no-untyped-def]
+        return formation.virtual_leaders(path.at(s), s)  # type: ignore[attr-defined]
+
+    points, poses = at(t)
+    before, _ = at(t - h)
+    after, _ = at(t + h)
+    velocity = (after.position_m - before.position_m) / (2 * h)
+    acceleration = (after.position_m - 2 * points.position_m + before.position_m) / h**2
+    np.testing.assert_allclose(points.velocity_mps, velocity, atol=2e-5)
+    np.testing.assert_allclose(points.acceleration_mps2, acceleration, atol=5e-2)
+    speed = np.linalg.norm(velocity, axis=1)
+    moving = speed > 1e-2
+    np.testing.assert_allclose(poses.v_mps[moving], speed[moving], atol=2e-5)
+    heading = np.arctan2(velocity[:, 1], velocity[:, 0])
+    np.testing.assert_allclose(np.angle(np.exp(1j * (poses.theta_rad - heading)))[moving], 0.0, atol=1e-6)
+    # ω is the rate of the heading of the composed position
+    _, poses_after = at(t + h)
+    _, poses_before = at(t - h)
+    dtheta = np.angle(np.exp(1j * (poses_after.theta_rad - poses_before.theta_rad))) / (2 * h)
+    well_moving = speed > 0.2
+    np.testing.assert_allclose(poses.omega_radps[well_moving], dtheta[well_moving], atol=2e-3, rtol=1e-3)
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    st.floats(-1.5, 1.5), st.floats(-1.5, 1.5), st.floats(-2.5, 2.5),
+    st.floats(0.0, 2.0), st.floats(-0.8, 0.8), positive, positive, positive,
+)
+def test_lyapunov_never_increases_along_the_closed_loop(
+    dx: float, dy: float, dtheta: float, v_ref: float, omega_ref: float, kx: float, ky: float, kt: float
+) -> None:
+    """Integrate the robot and a unicycle reference finely with C in the loop; V must not grow."""
+    gains = Gains(kx, ky, kt)
+    robot = np.array([dx, dy, dtheta])
+    reference = np.array([0.0, 0.0, 0.0])
+    dt = 1e-3
+    values = []
+    for _ in range(3000):
+        target = UnicyclePose(*(np.asarray(v) for v in (reference[0], reference[1], reference[2], v_ref, omega_ref)))
+        error = tracking_error(robot[0], robot[1], robot[2], target)
+        v, omega = control(error, target, gains)
+        values.append(float(lyapunov(error, gains)))
+        # V̇ from the error dynamics (5) equals the closed form (11)
+        de = error_dynamics(error, v, omega, target)
+        vdot = float(error.x_m * de[0] + error.y_m * de[1] + np.sin(error.theta_rad) * de[2] / gains.ky)
+        assert vdot <= 1e-12
+        assert math.isclose(vdot, float(lyapunov_rate(error, gains)), rel_tol=1e-9, abs_tol=1e-12)
+        for state, (lin, ang) in ((robot, (float(v), float(omega))), (reference, (v_ref, omega_ref))):
+            mid = state[2] + 0.5 * ang * dt
+            state += np.array([lin * math.cos(mid) * dt, lin * math.sin(mid) * dt, ang * dt])
+    diffs = np.diff(values)
+    assert diffs.max() <= 1e-6, f"V grew by {diffs.max():.2e}"
+
+
+# Either exactly zero or clearly not: eigenvalues of a barely moving reference sit within
+# rounding of the imaginary axis, where no numerical verdict is meaningful.
+reference_rate = st.one_of(st.just(0.0), st.floats(0.01, 3.0), st.floats(-3.0, -0.01))
+
+
+@settings(max_examples=200)
+@given(reference_rate, reference_rate, positive, positive, positive)
+def test_eigenvalues_agree_with_routh_hurwitz(v: float, omega: float, kx: float, ky: float, kt: float) -> None:
+    gains = Gains(kx, ky, kt)
+    eigenvalues = np.linalg.eigvals(linearisation(v, omega, gains))
+    verdict = routh_hurwitz_stable(*characteristic_coefficients(v, omega, gains))
+    assert verdict == bool(eigenvalues.real.max() < 0.0)
+    if v == 0.0 and omega == 0.0:
+        assert not verdict  # Theorem 2 needs a moving reference
+        assert eigenvalues.real.max() == 0.0

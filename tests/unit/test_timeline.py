@@ -1,0 +1,51 @@
+import numpy as np
+import pytest
+
+from fleet.formation.timeline import FormationCommand, Timeline, min_jerk
+from fleet.formation.transform import InvalidTransform, TransformParams
+
+BASE = TransformParams(0.0, 1.0, 2.0, 0.0)
+
+
+def test_min_jerk_starts_and_ends_at_rest() -> None:
+    assert min_jerk(0.0) == (0.0, 0.0, 0.0)
+    assert min_jerk(1.0) == (1.0, 0.0, 0.0)
+    s, ds, dds = min_jerk(0.5)
+    assert s == pytest.approx(0.5) and ds == pytest.approx(1.875) and dds == pytest.approx(0.0)
+
+
+def test_a_command_moves_the_named_level_from_its_start() -> None:
+    timeline = Timeline(BASE)
+    timeline.add(FormationCommand(10.0, TransformParams(0.0, 1.0, 1.0, 0.0), 4.0))
+    assert timeline.at(9.99).value == BASE
+    assert timeline.at(12.0).value.beta == pytest.approx(1.5)
+    assert timeline.at(12.0).rate.beta == pytest.approx(-1.875 / 4.0)
+    assert timeline.at(14.0).value.beta == pytest.approx(1.0)
+    assert timeline.at(100.0).rate.beta == 0.0
+
+
+def test_a_command_interrupting_a_transition_starts_from_where_the_level_is() -> None:
+    timeline = Timeline(BASE)
+    timeline.add(FormationCommand(0.0, TransformParams(0.0, 1.0, 1.0, 0.0), 4.0))
+    timeline.add(FormationCommand(2.0, TransformParams(0.0, 3.0, 1.5, 0.0), 2.0))
+    assert timeline.at(2.0).value.beta == pytest.approx(1.5)  # the first transition's midpoint
+    assert timeline.at(2.0).value.alpha == pytest.approx(1.0)
+    assert timeline.at(4.0).value.alpha == pytest.approx(3.0)
+
+
+def test_arrival_order_does_not_matter() -> None:
+    a = FormationCommand(1.0, TransformParams(0.2, 1.0, 1.0, 0.0), 2.0)
+    b = FormationCommand(2.0, TransformParams(0.0, 2.0, 1.0, 0.5), 1.0)
+    first, second = Timeline(BASE), Timeline(BASE)
+    first.add(a), first.add(b)
+    second.add(b), second.add(a)
+    for t in np.linspace(0.0, 4.0, 41):
+        assert first.at(t) == second.at(t)
+    assert not first.add(a), "a repeated command is recognised as known"
+
+
+def test_invalid_targets_cannot_become_commands() -> None:
+    with pytest.raises(InvalidTransform):
+        FormationCommand(0.0, TransformParams(0.0, 1.0, 1.0, 2.0), 1.0)
+    with pytest.raises(ValueError, match="duration"):
+        FormationCommand(0.0, BASE, -1.0)
