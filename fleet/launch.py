@@ -1,9 +1,10 @@
-"""`fleet launch`: the router (unless one answers), one `fleet agent` process per robot, a recorder.
+"""`fleet launch`: the router (unless one answers), one `fleet agent` process per robot, a recorder,
+and with `[bridge] kind = "sitl"` one `fleet sitl` rover per robot, up before the agents.
 
 Every child runs in its own session (so a terminal's Ctrl-C reaches only the launcher, which
 then stops them in order) and asks the kernel for SIGTERM should the launcher die, even by
 SIGKILL. On the way out agents are stopped first, so their vehicles get a last zero command,
-then the recorder, then the router; whatever has not left after a grace period is killed.
+then the SITL rovers, then the recorder, then the router; whatever has not left after a grace period is killed.
 """
 
 from __future__ import annotations
@@ -11,6 +12,7 @@ from __future__ import annotations
 import logging
 import os
 import signal
+import socket
 import subprocess
 import sys
 import threading
@@ -22,6 +24,7 @@ from typing import IO
 import zenoh
 
 from fleet.config import FleetConfig
+from fleet.formation.hierarchy import Label
 from fleet.process import LAUNCHER_PID_ENV
 from fleet.wire import Keys, Mission, WireError, decode
 from fleet.zenoh_session import open_session, reachable
@@ -30,6 +33,7 @@ log = logging.getLogger("fleet.launch")
 
 GRACE_S = 5.0
 ROUTER_WAIT_S = 10.0
+SITL_WAIT_S = 20.0
 
 
 @dataclass
@@ -89,8 +93,10 @@ class Supervisor:
 
     def stop_all(self) -> None:
         agents = [c for c in self.children if c.name.startswith("agent")]
-        others = [c for c in self.children if c not in agents]
-        self.stop(agents)
+        rovers = [c for c in self.children if c.name.startswith("sitl")]
+        others = [c for c in self.children if c not in agents and c not in rovers]
+        self.stop(agents)  # first, so every bridge sends its zero speed and HOLD to a live rover
+        self.stop(rovers)
         self.stop(list(reversed(others)))  # recorder before router
 
 
@@ -157,6 +163,8 @@ def launch(
             if record_path:
                 supervisor.start("recorder", fleet_command("record", config_path, "-o", record_path))
                 _wait_for_token(session, f"{keys.prefix}/tools/record", 10.0, stop)
+            if config.bridge.kind == "sitl" and not _start_rovers(config, config_path, supervisor, stop):
+                return 0 if stop.is_set() else 1
             for label in labels:
                 supervisor.start(f"agent-{label}", fleet_command("agent", config_path, "--robot", str(label)))
             log.info("started %d agents; logs in %s", len(labels), supervisor.log_dir)
@@ -184,6 +192,51 @@ def launch(
         supervisor.stop_all()
     log.info("fleet stopped; every process it started has exited")
     return 0
+
+
+def rover_address(config: FleetConfig, number: int, label: Label) -> tuple[str, int]:
+    """Where robot `number`'s SITL rover listens: its `tcp:HOST:PORT` url, else 127.0.0.1 and
+    its port (base_port + 10 × number)."""
+    url = config.bridge.url_for(number, label)
+    if url.startswith("tcp:"):
+        host, _, port = url[4:].rpartition(":")
+        if host and port.isdigit():
+            return host, int(port)
+    return "127.0.0.1", config.bridge.port_for(number)
+
+
+def _accepts(address: tuple[str, int]) -> bool:
+    try:
+        with socket.create_connection(address, timeout=0.5):
+            return True
+    except OSError:
+        return False
+
+
+def _start_rovers(config: FleetConfig, config_path: str, supervisor: Supervisor, stop: threading.Event) -> bool:
+    """One `fleet sitl` per robot, then wait (bounded) until each one's port accepts connections."""
+    robots = config.formation().hierarchy.robots
+    rovers = [
+        (supervisor.start(f"sitl-{robot.label}", fleet_command("sitl", config_path, "--robot", str(robot.label))),
+         rover_address(config, robot.number, robot.label))
+        for robot in robots
+    ]
+    deadline = time.monotonic() + SITL_WAIT_S
+    waiting = list(rovers)
+    while waiting and not stop.is_set():
+        waiting = [(child, address) for child, address in waiting if not _accepts(address)]
+        for child, _ in waiting:
+            if child.process.poll() is not None:
+                log.error("%s exited with %s before listening:\n%s", child.name, child.process.returncode, child.tail())
+                return False
+        if waiting and time.monotonic() > deadline:
+            names = ", ".join(f"{child.name} ({host}:{port})" for child, (host, port) in waiting)
+            log.error("SITL rovers not listening after %.0f s: %s", SITL_WAIT_S, names)
+            return False
+        if waiting:
+            stop.wait(0.1)
+    log.info("started %d SITL rovers", len(rovers))
+    return not stop.is_set()
 
 
 def _wait_for_token(session: zenoh.Session, key: str, timeout_s: float, stop: threading.Event) -> bool:
