@@ -158,6 +158,57 @@ def cmd_plot(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_view(args: argparse.Namespace) -> int:
+    from fleet.process import die_with_launcher, setup_logging, stop_on_signals
+    from fleet.view import serve_view
+
+    config = _config(args.config)
+    if not 0 <= args.port <= 65535:
+        raise UsageError(f"--port: must be 0..65535 (got {args.port})")
+    setup_logging("view", args.verbose)
+    stop = stop_on_signals()
+    die_with_launcher()
+    serve_view(config, stop, host=args.host, port=args.port)
+    return 0
+
+
+def cmd_status(args: argparse.Namespace) -> int:
+    from fleet.process import stop_on_signals
+    from fleet.status import observe_once, render_table, to_json, watch
+
+    config = _config(args.config)
+    window = _positive("--window", args.window) or 2.0
+    stop = stop_on_signals()
+    if args.once:
+        status = observe_once(config, window, stop)
+        if args.json:
+            print(to_json(status))
+        else:
+            from rich.console import Console
+
+            Console().print(render_table(status))
+        return 0
+    if args.json:
+        raise UsageError("--json needs --once")
+    watch(config, stop, window)
+    return 0
+
+
+def cmd_replay(args: argparse.Namespace) -> int:
+    from fleet.process import setup_logging, stop_on_signals
+    from fleet.replay import replay
+
+    config = _config(args.config)
+    speed = _positive("--speed", args.speed) or 1.0
+    if not Path(args.recording).is_file():
+        raise UsageError(f"{args.recording}: no such recording")
+    setup_logging("replay", args.verbose)
+    stop = stop_on_signals()
+    count = replay(config, args.recording, stop, speed=speed, retime=args.retime)
+    print(f"replayed {count} messages from {args.recording}")
+    return 0
+
+
 def cmd_demo(args: argparse.Namespace) -> int:
     from fleet.launch import launch
     from fleet.plot import load_run, plot_run
@@ -232,6 +283,26 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("recording", metavar="FILE.mcap")
     p.add_argument("-o", "--output", required=True, metavar="FILE.png")
     p.set_defaults(func=cmd_plot)
+
+    p = sub.add_parser("view", help="serve the live scene on a Foxglove WebSocket")
+    p.add_argument("config")
+    p.add_argument("--host", default="127.0.0.1")
+    p.add_argument("--port", type=int, default=8765)
+    p.set_defaults(func=cmd_view)
+
+    p = sub.add_parser("status", help="a live table of the fleet's robots")
+    p.add_argument("config")
+    p.add_argument("--once", action="store_true", help="observe for --window seconds, print once, exit")
+    p.add_argument("--json", action="store_true", help="with --once: one JSON document")
+    p.add_argument("--window", type=float, default=2.0, help="observation window / rate window [s]")
+    p.set_defaults(func=cmd_status)
+
+    p = sub.add_parser("replay", help="publish a recording back onto zenoh")
+    p.add_argument("config", help="the config whose [zenoh] to connect with")
+    p.add_argument("recording", metavar="FILE.mcap")
+    p.add_argument("--speed", type=float, default=1.0)
+    p.add_argument("--retime", action="store_true", help="rewrite message times to now")
+    p.set_defaults(func=cmd_replay)
 
     p = sub.add_parser("demo", help="Example 1 for about a minute, then its picture")
     p.add_argument("--duration", type=float, default=60.0)

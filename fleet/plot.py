@@ -149,6 +149,7 @@ def plot_run(run: Run, output: str | Path, title: str = "") -> Path:
         text = f"L{level}: φ={command['phi']:.2f} α={command['alpha']:.2f} β={command['beta']:.2f}"
         ax_err.annotate(text, (begin, 1.0), xycoords=("data", "axes fraction"), xytext=(3, -12), textcoords="offset points", fontsize=7, rotation=0)
     ax_err.set_yscale("symlog", linthresh=0.01)
+    ax_err.set_ylim(bottom=0.0)
     ax_err.set_xlabel("time since start [s]")
     ax_err.set_ylabel("distance from slot [m]")
     ax_err.set_title("formation error per level (dashed: formation commands)")
