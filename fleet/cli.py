@@ -148,6 +148,27 @@ def _record_alive(recording: object, config: FleetConfig, t_s: float) -> None:
         recording.write(keys.alive(label), Liveliness(t=t_s, alive=True), t_s)
 
 
+def cmd_sitl(args: argparse.Namespace) -> int:
+    from fleet.process import die_with_launcher, setup_logging, stop_on_signals
+
+    config = _config(args.config)
+    if args.robot is not None:
+        from sim.sitl import run_rover
+
+        label = _label(config, args.robot)
+        setup_logging(f"sitl {label}", args.verbose)
+        stop = stop_on_signals()
+        die_with_launcher()
+        run_rover(config, label, stop)
+        return 0
+    from sim.sitl_fleet import run_sitl_fleet
+
+    setup_logging("sitl", args.verbose)
+    stop = stop_on_signals()
+    die_with_launcher()
+    return run_sitl_fleet(config, args.config, stop, Path(args.log_dir) if args.log_dir else None)
+
+
 def cmd_plot(args: argparse.Namespace) -> int:
     from fleet.plot import load_run, plot_run
 
@@ -278,6 +299,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("config")
     p.add_argument("-o", "--output", required=True, metavar="FILE.mcap")
     p.set_defaults(func=cmd_record)
+
+    p = sub.add_parser("sitl", help="SITL rovers (MAVLink 2 on TCP base_port + 10 x number), one process each")
+    p.add_argument("config")
+    p.add_argument("--robot", help="LEVEL/I/J: run only this robot's rover, in the foreground")
+    p.add_argument("--log-dir", help="where each rover's log goes (default out/<fleet>-sitl-logs)")
+    p.set_defaults(func=cmd_sitl)
 
     p = sub.add_parser("plot", help="draw a recorded run")
     p.add_argument("recording", metavar="FILE.mcap")

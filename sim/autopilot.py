@@ -1,0 +1,302 @@
+"""The SITL rover's autopilot: ArduPilot Rover's modes, arming and GUIDED targets, on injected time.
+
+No sockets, no MAVLink encoding: the endpoint (`sim.sitl`) decodes messages into calls here and
+encodes this state into telemetry. Numbers that the wire shares (custom modes, MAV_RESULT,
+MAV_SEVERITY, POSITION_TARGET_TYPEMASK bits, MAV_FRAME) keep their MAVLink values so the shell
+passes them through unchanged. The semantics follow /work/shared/notes/mavlink-rover.md:
+targets count only armed in GUIDED, a target older than 3 s stops the rover once with a warning,
+and the vehicle itself is `sim.vehicle`'s unicycle (ENU, fleet frame) stepped at a fixed rate.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from enum import IntEnum
+
+import numpy as np
+
+from sim.vehicle import VehicleLimits, VehicleState, step
+
+TARGET_TIMEOUT_S = 3.0
+"""Rover/mode_guided.cpp: no target for this long and GUIDED stops the vehicle."""
+FORCE_MAGIC = 21196
+"""param2 of MAV_CMD_COMPONENT_ARM_DISARM that skips the arming (or disarming) checks."""
+HEADING_GAIN_PER_S = 2.0
+"""Turn rate per radian of heading error when a target gives a heading instead of a turn rate."""
+MAX_CATCH_UP_S = 2.0
+"""After a longer stall (a suspended process) the physics skips ahead instead of replaying it."""
+
+
+class Mode(IntEnum):
+    """Rover/mode.h custom mode numbers."""
+
+    MANUAL = 0
+    ACRO = 1
+    STEERING = 3
+    HOLD = 4
+    LOITER = 5
+    FOLLOW = 6
+    SIMPLE = 7
+    DOCK = 8
+    CIRCLE = 9
+    AUTO = 10
+    RTL = 11
+    SMART_RTL = 12
+    GUIDED = 15
+    INITIALISING = 16
+
+
+SIMULATED_MODES = frozenset({Mode.MANUAL, Mode.HOLD, Mode.GUIDED})
+"""Modes this rover can enter; the others exist in Rover but need a mission, RC or a home to chase."""
+
+
+class Result(IntEnum):
+    """MAV_RESULT values."""
+
+    ACCEPTED = 0
+    TEMPORARILY_REJECTED = 1
+    DENIED = 2
+    UNSUPPORTED = 3
+    FAILED = 4
+
+
+class Severity(IntEnum):
+    """MAV_SEVERITY values."""
+
+    CRITICAL = 2
+    ERROR = 3
+    WARNING = 4
+    NOTICE = 5
+    INFO = 6
+
+
+class Frame(IntEnum):
+    """The MAV_FRAME values Rover accepts in SET_POSITION_TARGET_LOCAL_NED."""
+
+    LOCAL_NED = 1
+    LOCAL_OFFSET_NED = 7
+    BODY_NED = 8
+    BODY_OFFSET_NED = 9
+
+
+# POSITION_TARGET_TYPEMASK bits
+IGNORE_POSITION = 0x007
+IGNORE_VX = 0x008
+IGNORE_VY = 0x010
+IGNORE_ACCEL = 0x1C0
+IGNORE_YAW = 0x400
+IGNORE_YAW_RATE = 0x800
+VELOCITY_AND_YAW_RATE_MASK = 1511
+"""0x05E7: use vx, vy and yaw_rate; the mask a v/ω bridge sends."""
+
+
+@dataclass(frozen=True)
+class StatusText:
+    severity: Severity
+    text: str
+
+
+@dataclass(frozen=True)
+class GuidedTarget:
+    """What GUIDED is steering to: a speed (m/s, negative = reverse) with either a turn rate
+    (ENU, rad/s, counter-clockwise) or a heading (ENU, rad)."""
+
+    speed_mps: float
+    omega_radps: float | None
+    heading_rad: float | None
+    received_s: float
+
+
+@dataclass(frozen=True)
+class RoverSettings:
+    max_speed_mps: float = 2.0
+    """WP_SPEED: targets are capped to it."""
+    max_omega_radps: float = 2.0
+    """ATC_STR_RAT_MAX."""
+    max_accel_mps2: float = 2.0
+    time_constant_s: float = 0.15
+    physics_hz: float = 100.0
+    prearm_delay_s: float = 0.0
+    initial_mode: Mode = Mode.MANUAL
+
+    def __post_init__(self) -> None:
+        for name in ("max_speed_mps", "max_omega_radps", "max_accel_mps2", "physics_hz"):
+            if not getattr(self, name) > 0.0:
+                raise ValueError(f"{name} must be > 0, got {getattr(self, name)!r}")
+        if self.time_constant_s < 0.0 or self.prearm_delay_s < 0.0:
+            raise ValueError("time_constant_s and prearm_delay_s must be >= 0")
+
+
+def wrap_pi(angle_rad: float) -> float:
+    return (angle_rad + math.pi) % (2.0 * math.pi) - math.pi
+
+
+class RoverAutopilot:
+    """One rover's autopilot and vehicle. Every method takes the current time `now_s` (any
+    monotonic clock, seconds); call `advance(now_s)` often to integrate the vehicle."""
+
+    def __init__(self, start_pose_enu: tuple[float, float, float], settings: RoverSettings, now_s: float) -> None:
+        x_m, y_m, theta_rad = start_pose_enu
+        self.settings = settings
+        self.boot_s = now_s
+        self.mode = settings.initial_mode
+        self.armed = False
+        self.target: GuidedTarget | None = None
+        self.vehicle = VehicleState.at(np.array([x_m]), np.array([y_m]), np.array([theta_rad]))
+        self._physics_s = now_s
+        self._limits = self._vehicle_limits()
+        self._texts: list[StatusText] = []
+        self.commanded_mps = 0.0
+        self.commanded_radps = 0.0
+
+    # ----- what the shell reports ---------------------------------------------------------------
+    @property
+    def pose_enu(self) -> tuple[float, float, float]:
+        return float(self.vehicle.x_m[0]), float(self.vehicle.y_m[0]), float(self.vehicle.theta_rad[0])
+
+    @property
+    def speed_mps(self) -> float:
+        return float(self.vehicle.v_mps[0])
+
+    @property
+    def omega_radps(self) -> float:
+        """Actual turn rate, ENU (counter-clockwise positive)."""
+        return float(self.vehicle.omega_radps[0])
+
+    def time_boot_ms(self, now_s: float) -> int:
+        return max(0, int((now_s - self.boot_s) * 1000.0)) & 0xFFFFFFFF
+
+    def prearm_ok(self, now_s: float) -> bool:
+        return now_s - self.boot_s >= self.settings.prearm_delay_s
+
+    def drain_texts(self) -> list[StatusText]:
+        """STATUSTEXTs raised since the last call, oldest first; every link gets them."""
+        texts, self._texts = self._texts, []
+        return texts
+
+    # ----- commands -----------------------------------------------------------------------------
+    def arm(self, now_s: float, force: bool = False) -> Result:
+        """MAV_CMD_COMPONENT_ARM_DISARM param1 = 1: refused (FAILED, with a PreArm text) until
+        the estimator is ready, unless forced; arming an armed rover is accepted."""
+        if self.armed:
+            return Result.ACCEPTED
+        if not force and not self.prearm_ok(now_s):
+            self._say(Severity.CRITICAL, "PreArm: AHRS: waiting for home")
+            return Result.FAILED
+        self.armed = True
+        self._say(Severity.INFO, "Throttle armed")
+        return Result.ACCEPTED
+
+    def disarm(self, now_s: float, force: bool = False) -> Result:
+        if not self.armed:
+            return Result.ACCEPTED
+        self.armed = False
+        self.target = None
+        self._say(Severity.INFO, "Throttle disarmed")
+        return Result.ACCEPTED
+
+    def set_mode(self, custom_mode: int, now_s: float) -> Result:
+        """A custom mode number; unknown or not simulated modes fail like Rover's set_mode."""
+        try:
+            mode = Mode(custom_mode)
+        except ValueError:
+            self._say(Severity.WARNING, f"No such mode {custom_mode}")
+            return Result.FAILED
+        if mode not in SIMULATED_MODES:
+            self._say(Severity.WARNING, "Flight mode change failed")
+            return Result.FAILED
+        if mode != self.mode:
+            self.mode = mode
+            self.target = None  # GUIDED starts by holding where it is
+        return Result.ACCEPTED
+
+    def set_position_target(
+        self, now_s: float, frame: int, type_mask: int, vx_mps: float, vy_mps: float, yaw_rad: float, yaw_rate_radps: float
+    ) -> bool:
+        """SET_POSITION_TARGET_LOCAL_NED, never acknowledged. Velocities and yaw are NED
+        (yaw_rate positive clockwise). Returns whether it became the GUIDED target."""
+        if self.mode != Mode.GUIDED or not self.armed:
+            return False
+        if frame not in Frame._value2member_map_:
+            return False
+        use_position = (type_mask & IGNORE_POSITION) != IGNORE_POSITION
+        use_velocity = not type_mask & (IGNORE_VX | IGNORE_VY)  # either ignore bit drops the velocity
+        accel_ignored = bool(type_mask & IGNORE_ACCEL)  # every accel bit clear: rejected
+        use_yaw = not type_mask & IGNORE_YAW
+        use_yaw_rate = not type_mask & IGNORE_YAW_RATE
+        if use_position or not accel_ignored:
+            return False  # position targets are not simulated; accelerations Rover rejects
+        _, _, theta = self.pose_enu
+        speed, heading = 0.0, None
+        if use_velocity:
+            speed = min(math.hypot(vx_mps, vy_mps), self._limits.max_speed_mps)
+            course_ned = math.atan2(vy_mps, vx_mps)
+            if frame in (Frame.BODY_NED, Frame.BODY_OFFSET_NED):
+                heading = wrap_pi(theta - course_ned)
+            else:
+                heading = wrap_pi(math.pi / 2.0 - course_ned)
+            if (use_yaw or use_yaw_rate) and vx_mps < 0.0:
+                speed = -speed  # Rover drives backwards when vx is negative and yaw is given
+        if use_yaw and not use_yaw_rate:
+            heading = wrap_pi(math.pi / 2.0 - yaw_rad)
+            if frame in (Frame.BODY_NED, Frame.BODY_OFFSET_NED):
+                heading = wrap_pi(theta - yaw_rad)
+        if use_yaw_rate and not use_yaw:
+            self.target = GuidedTarget(speed, -yaw_rate_radps, None, now_s)
+        elif use_velocity or use_yaw:
+            if use_yaw and use_yaw_rate:
+                return False  # yaw and yaw rate together: not a combination Rover takes
+            self.target = GuidedTarget(speed, None, heading, now_s)
+        else:
+            return False
+        return True
+
+    def set_limits(self, max_speed_mps: float | None = None, max_omega_radps: float | None = None) -> None:
+        """WP_SPEED / ATC_STR_RAT_MAX changed by PARAM_SET."""
+        changes = {}
+        if max_speed_mps is not None and max_speed_mps > 0.0:
+            changes["max_speed_mps"] = max_speed_mps
+        if max_omega_radps is not None and max_omega_radps > 0.0:
+            changes["max_omega_radps"] = max_omega_radps
+        if changes:
+            self.settings = RoverSettings(**{**self.settings.__dict__, **changes})
+            self._limits = self._vehicle_limits()
+
+    # ----- time ---------------------------------------------------------------------------------
+    def advance(self, now_s: float) -> None:
+        """Integrate the vehicle up to `now_s` in fixed steps of 1 / physics_hz."""
+        dt_s = 1.0 / self.settings.physics_hz
+        if now_s - self._physics_s > MAX_CATCH_UP_S:
+            self._physics_s = now_s - MAX_CATCH_UP_S
+        while self._physics_s + dt_s <= now_s:
+            self._physics_s += dt_s
+            v_mps, omega_radps = self._command(self._physics_s)
+            self.commanded_mps, self.commanded_radps = v_mps, omega_radps
+            step(self.vehicle, np.array([v_mps]), np.array([omega_radps]), dt_s, self._limits)
+
+    def next_step_s(self) -> float:
+        return self._physics_s + 1.0 / self.settings.physics_hz
+
+    def _command(self, t_s: float) -> tuple[float, float]:
+        if not self.armed or self.mode != Mode.GUIDED or self.target is None:
+            return 0.0, 0.0
+        if t_s - self.target.received_s > TARGET_TIMEOUT_S:
+            self.target = None
+            self._say(Severity.WARNING, "target not received last 3secs, stopping")
+            return 0.0, 0.0
+        target = self.target
+        if target.omega_radps is not None:
+            omega = target.omega_radps
+        elif target.heading_rad is not None:
+            omega = HEADING_GAIN_PER_S * wrap_pi(target.heading_rad - self.pose_enu[2])
+        else:
+            omega = 0.0
+        return target.speed_mps, omega
+
+    def _vehicle_limits(self) -> VehicleLimits:
+        s = self.settings
+        return VehicleLimits(s.max_speed_mps, s.max_omega_radps, s.max_accel_mps2, s.time_constant_s)
+
+    def _say(self, severity: Severity, text: str) -> None:
+        self._texts.append(StatusText(severity, text))
