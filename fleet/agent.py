@@ -25,7 +25,8 @@ import zenoh
 from bridges.base import Bridge, MeasuredPose
 from fleet.commands import CommandRejected, FormationBook, to_message
 from fleet.config import FleetConfig
-from fleet.formation.hierarchy import Label, Robot
+from fleet.formation.formation import Heading
+from fleet.formation.hierarchy import Label
 from fleet.formation.paths import LeaderState
 from fleet.formation.steering import at_rest, steer
 from fleet.formation.virtual_leader import Kinematics, UnicyclePose
@@ -42,7 +43,7 @@ MAX_POSE_EXTRAPOLATION_S = 0.5
 SCHEDULE_LEAD_S = 1.0  # the leader publishes a scheduled command this long before it starts
 
 
-def reference_message(t_s: float, point: Kinematics, pose: UnicyclePose) -> Reference:
+def reference_message(t_s: float, point: Kinematics, pose: UnicyclePose, heading: Heading) -> Reference:
     return Reference(
         t=t_s,
         x=float(point.position_m[0]),
@@ -54,6 +55,18 @@ def reference_message(t_s: float, point: Kinematics, pose: UnicyclePose) -> Refe
         theta=float(pose.theta_rad),
         v=float(pose.v_mps),
         omega=float(pose.omega_radps),
+        leader_theta=heading.theta_rad,
+        leader_omega=heading.omega_radps,
+        leader_domega=heading.domega_radps2,
+    )
+
+
+def heading_of(reference: Reference, dt_s: float) -> Heading:
+    """The leader's heading carried by a reference message, extrapolated by dt."""
+    return Heading(
+        reference.leader_theta + reference.leader_omega * dt_s + 0.5 * reference.leader_domega * dt_s * dt_s,
+        reference.leader_omega + reference.leader_domega * dt_s,
+        reference.leader_domega,
     )
 
 
@@ -115,6 +128,8 @@ class Agent:
         self.state = "starting"
         self.detail = ""
         self._last_reference: Reference | None = None
+        self._last_parent_pose: Pose | None = None
+        self.parent_pose_sub: zenoh.Subscriber[zenoh.handlers.Handler[zenoh.Sample]] | None = None
         self._last_error_m = 0.0
         self._pending_replies: list[tuple[float, zenoh.handlers.Handler[zenoh.Reply]]] = []
         self._alive: set[str] = set()
@@ -137,6 +152,8 @@ class Agent:
         else:
             parent = self.formation.hierarchy.robots[self.robot.reference]  # type: ignore[index]
             self.reference_sub = s.declare_subscriber(k.reference(parent.label), zenoh.handlers.RingChannel(8))
+            if self.formation.level_of(self.robot.number).reference == "actual":
+                self.parent_pose_sub = s.declare_subscriber(k.pose(parent.label), zenoh.handlers.RingChannel(8))
         self._query_formation()
         if not self.is_leader:
             self._query_mission()
@@ -209,6 +226,11 @@ class Agent:
                     self._last_reference = decode(Reference, sample.payload.to_bytes())
                 except WireError as error:
                     self._reject("reference", error, now)
+            while self.parent_pose_sub is not None and (sample := self.parent_pose_sub.try_recv()) is not None:
+                try:
+                    self._last_parent_pose = decode(Pose, sample.payload.to_bytes())
+                except WireError as error:
+                    self._reject("parent pose", error, now)
         self._pending_replies = [
             (deadline, handler) for deadline, handler in self._pending_replies
             if self._drain_replies(handler, now) and now < deadline
@@ -258,7 +280,7 @@ class Agent:
             self._accept_formation(self.keys.formation(level), encode(message), now)
         self._schedule = [item for item in self._schedule if item not in due]
 
-    def _leader_reference(self, now: float) -> tuple[Kinematics, UnicyclePose]:
+    def _leader_reference(self, now: float) -> tuple[Kinematics, UnicyclePose, Heading]:
         t = now - self.mission_t0 if self.mission_t0 is not None else 0.0
         state: LeaderState = self.path.at(t)
         point = state.kinematics()
@@ -266,17 +288,30 @@ class Agent:
             np.asarray(state.x_m), np.asarray(state.y_m), np.asarray(state.theta_rad),
             np.asarray(state.v_mps), np.asarray(state.omega_radps),
         )
-        return point, pose
+        return point, pose, Heading(state.theta_rad, state.omega_radps, state.domega_radps2)
 
     # ----- one control period -------------------------------------------------------------
-    def _reference(self, now: float) -> tuple[Kinematics, UnicyclePose] | None:
+    def _fresh(self, t_s: float, now: float) -> bool:
+        return -1.0 < now - t_s <= self.config.fleet.stale_after_s
+
+    def _reference(self, now: float) -> tuple[Kinematics, UnicyclePose, Heading] | None:
         if self.is_leader:
             return self._leader_reference(now)
         parent = self._last_reference
-        if parent is None or now - parent.t > self.config.fleet.stale_after_s or parent.t - now > 1.0:
+        if parent is None or not self._fresh(parent.t, now):
             return None
-        centre = kinematics_of(parent).extrapolated(now - parent.t)
-        return self.formation.slot(self.robot.number, centre, parent.theta, now)
+        dt = now - parent.t
+        centre = kinematics_of(parent).extrapolated(dt)
+        heading = heading_of(parent, dt)
+        actual = None
+        parent_pose = self._last_parent_pose
+        if parent_pose is not None and self._fresh(parent_pose.t, now):
+            x, y, _ = extrapolated_pose(
+                MeasuredPose(parent_pose.t, parent_pose.x, parent_pose.y, parent_pose.theta, parent_pose.v, parent_pose.omega), now
+            )
+            actual = np.array([x, y])
+        point, pose = self.formation.slot(self.robot.number, centre, parent.theta, now, heading, actual)
+        return point, pose, heading
 
     def _hold(self, state: str, detail: str, message: str) -> None:
         self.bridge.send(0.0, 0.0)
@@ -296,8 +331,8 @@ class Agent:
             age = "none yet" if self._last_reference is None else f"{now - self._last_reference.t:.2f} s old"
             self._hold("stale", "reference stale", f"stopping the robot (reference {age})")
             return
-        point, target = reference
-        self.reference_pub.put(encode(reference_message(now, point, target)))
+        point, target, heading = reference
+        self.reference_pub.put(encode(reference_message(now, point, target, heading)))
         if pose is None:
             self._hold("no-pose", "no pose from vehicle", "stopping the robot (no pose from the vehicle yet)")
             return

@@ -122,6 +122,10 @@ class LevelTable(_Table):
     transform: TransformTable = TransformTable()
     parents: list[int] | None = None
     """Optional tree inside each group: parent of child j (0 = the sub-leader, q = child q)."""
+    frame: Literal["world", "leader"] = "world"
+    """world: F acts in the world frame (the paper); leader: the level turns with the leader's heading."""
+    reference: Literal["virtual", "actual"] = "virtual"
+    """virtual: build on the reference robot's virtual leader; actual: on its measured position."""
 
     @model_validator(mode="after")
     def _consistent(self) -> LevelTable:
@@ -277,7 +281,10 @@ class FleetConfig(_Table):
     def formation(self) -> Formation:
         """A fresh pure formation with every level at its initial transform (no commands yet)."""
         return Formation(
-            [LevelSpec(level.shape(), tuple(level.offsets), level.transform.build()) for level in self.levels]
+            [
+                LevelSpec(level.shape(), tuple(level.offsets), level.transform.build(), level.frame, level.reference)
+                for level in self.levels
+            ]
         )
 
     def schedule_commands(self, fleet_start_s: float) -> list[tuple[int, FormationCommand]]:

@@ -75,6 +75,10 @@ class Reference(Message):
     theta: Angle
     v: Speed
     omega: Rate
+    # The fleet leader's heading and its rates, handed down so "leader"-frame levels can turn.
+    leader_theta: Angle = 0.0
+    leader_omega: Rate = 0.0
+    leader_domega: Annotated[float, _bounded(MAX_ACCEL_MPS2)] = 0.0
 
 
 class FormationMsg(Message):

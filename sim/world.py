@@ -76,7 +76,7 @@ def simulate(
     for k in range(steps + 1):
         elapsed = k * period
         t = t0_s + elapsed
-        points, targets = formation.virtual_leaders(path.at(elapsed), t)
+        points, targets = formation.virtual_leaders(path.at(elapsed), t, np.stack([state.x_m, state.y_m], axis=-1))
         v, omega, _ = steer(state.x_m, state.y_m, state.theta_rad, targets, gains, rest)
         times[k] = t
         poses[k] = np.stack([state.x_m, state.y_m, state.theta_rad], axis=-1)

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 from numpy.typing import NDArray
@@ -17,18 +18,36 @@ from fleet.formation.hierarchy import Hierarchy, LevelShape
 from fleet.formation.paths import LeaderState
 from fleet.formation.timeline import Timeline
 from fleet.formation.transform import TransformParams, derivatives
-from fleet.formation.virtual_leader import Kinematics, UnicyclePose, place, pose_of
+from fleet.formation.virtual_leader import Kinematics, UnicyclePose, leader_frame, place, pose_of
 
 Array = NDArray[np.float64]
 
 
 @dataclass(frozen=True)
+class Heading:
+    """The heading a "leader"-frame level turns with (the fleet leader's) and its two rates."""
+
+    theta_rad: float = 0.0
+    omega_radps: float = 0.0
+    domega_radps2: float = 0.0
+
+
+@dataclass(frozen=True)
 class LevelSpec:
-    """One level: its shape, the offset h of child j = 1..children, and its initial transform."""
+    """One level: its shape, the offset h of child j = 1..children, and its initial transform.
+
+    `frame`: "world" applies F in the world frame (the paper); "leader" turns the level's
+    offsets with the fleet leader's heading, ξ = ξ_C + Q(θ₀)·F·h.
+    `reference`: "virtual" builds on the reference robot's virtual leader (Section IV-A);
+    "actual" on its measured position (Example 1's level-2 law), keeping the virtual leader's
+    velocity and acceleration for the feedforward.
+    """
 
     shape: LevelShape
     offsets_m: tuple[tuple[float, float], ...]
     transform: TransformParams
+    frame: Literal["world", "leader"] = "world"
+    reference: Literal["virtual", "actual"] = "virtual"
 
 
 class Formation:
@@ -55,22 +74,45 @@ class Formation:
             raise ValueError(f"level must be 1..{len(self.levels)} (got {level})")
         return self.timelines[level - 1]
 
-    def transform_at(self, level: int, t_s: float) -> tuple[Array, Array, Array]:
-        """F, Ḟ, F̈ of `level` at time t."""
+    def level_of(self, number: int) -> LevelSpec:
+        return self.levels[self.hierarchy.robots[number].label.level - 1]
+
+    def transform_at(self, level: int, t_s: float, heading: Heading = Heading()) -> tuple[Array, Array, Array]:
+        """F, Ḟ, F̈ of `level` at time t, in the world frame (turned with `heading` if the level asks)."""
         state = self.timeline(level).at(t_s)
-        return derivatives(state.value, state.rate, state.acceleration)
+        f, f_dot, f_ddot = derivatives(state.value, state.rate, state.acceleration)
+        if self.levels[level - 1].frame == "leader":
+            return leader_frame(f, f_dot, f_ddot, heading.theta_rad, heading.omega_radps, heading.domega_radps2)
+        return f, f_dot, f_ddot
 
     def slot(
-        self, number: int, reference: Kinematics, reference_theta_rad: float, t_s: float
+        self,
+        number: int,
+        reference: Kinematics,
+        reference_theta_rad: float,
+        t_s: float,
+        heading: Heading = Heading(),
+        actual_position_m: Array | None = None,
     ) -> tuple[Kinematics, UnicyclePose]:
-        """Robot `number`'s virtual leader, one step of T from its reference robot's virtual leader."""
-        level = self.hierarchy.robots[number].label.level
-        f, f_dot, f_ddot = self.transform_at(level, t_s)
+        """Robot `number`'s virtual leader, one step of T from its reference robot's virtual leader.
+
+        `actual_position_m` is the reference robot's measured position, used by levels whose
+        `reference` is "actual"; without it (no measurement yet) the virtual one stands in.
+        """
+        spec = self.level_of(number)
+        if spec.reference == "actual" and actual_position_m is not None:
+            reference = Kinematics(np.asarray(actual_position_m, dtype=np.float64), reference.velocity_mps, reference.acceleration_mps2)
+        f, f_dot, f_ddot = self.transform_at(self.hierarchy.robots[number].label.level, t_s, heading)
         point = place(reference, f, f_dot, f_ddot, self.offsets_m[number])
         return point, pose_of(point, reference_theta_rad)
 
-    def virtual_leaders(self, leader: LeaderState, t_s: float) -> tuple[Kinematics, UnicyclePose]:
-        """Every robot's virtual leader at time t (robot 0's is the leader's own reference)."""
+    def virtual_leaders(
+        self, leader: LeaderState, t_s: float, actual_positions_m: Array | None = None
+    ) -> tuple[Kinematics, UnicyclePose]:
+        """Every robot's virtual leader at time t (robot 0's is the leader's own reference).
+
+        `actual_positions_m` (N, 2) are the robots' measured positions, for "actual" levels.
+        """
         n = len(self.hierarchy)
         position = np.zeros((n, 2))
         velocity = np.zeros((n, 2))
@@ -79,12 +121,15 @@ class Formation:
         root = leader.kinematics()
         position[0], velocity[0], acceleration[0] = root.position_m, root.velocity_mps, root.acceleration_mps2
         theta[0] = leader.theta_rad
+        heading = Heading(leader.theta_rad, leader.omega_radps, leader.domega_radps2)
         references = self._references
         for level, batches in enumerate(self._level_batches, start=1):
-            f, f_dot, f_ddot = self.transform_at(level, t_s)
+            f, f_dot, f_ddot = self.transform_at(level, t_s, heading)
+            actual = self.levels[level - 1].reference == "actual" and actual_positions_m is not None
             for depth_members in batches:
                 refs = references[depth_members]
-                centre = Kinematics(position[refs], velocity[refs], acceleration[refs])
+                centre_position = actual_positions_m[refs] if actual else position[refs]  # type: ignore[index]
+                centre = Kinematics(centre_position, velocity[refs], acceleration[refs])
                 point = place(centre, f, f_dot, f_ddot, self.offsets_m[depth_members])
                 pose = pose_of(point, theta[refs])
                 position[depth_members] = point.position_m

@@ -40,7 +40,7 @@ class RestPolicy:
     tolerance_m: float = 0.02
 
 
-def at_rest(reference: UnicyclePose) -> Array:
+def at_rest(reference: UnicyclePose) -> NDArray[np.bool_]:
     return (np.abs(reference.v_mps) < REST_SPEED_MPS) & (np.abs(reference.omega_radps) < REST_RATE_RADPS)
 
 

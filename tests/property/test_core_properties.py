@@ -63,15 +63,17 @@ def test_f_derivatives_match_finite_differences(
 
 @st.composite
 def moving_formations(draw: st.DrawFn) -> tuple[Formation, object, float]:
-    """Three levels (one with a chain inside), each mid-way through a formation change."""
-    shapes = [LevelShape(2), LevelShape(2, (0, 1)), LevelShape(1)]
+    """Five levels (chains and forks inside some), each mid-way through a formation change,
+    each in the world frame or the leader's."""
+    shapes = [LevelShape(2), LevelShape(3, (0, 1, 1)), LevelShape(1), LevelShape(2, (0, 1)), LevelShape(1)]
     levels = []
     for shape in shapes:
         offsets = tuple((draw(finite), draw(finite)) for _ in range(shape.children))
-        levels.append(LevelSpec(shape, offsets, draw(transforms())))
+        frame = draw(st.sampled_from(["world", "leader"]))
+        levels.append(LevelSpec(shape, offsets, draw(transforms()), frame))
     formation = Formation(levels)
     t = draw(st.floats(1.0, 20.0))
-    for level in (1, 2, 3):
+    for level in range(1, len(shapes) + 1):
         start = t - draw(st.floats(0.1, 3.0))
         formation.timeline(level).add(FormationCommand(start, draw(transforms()), draw(st.floats(3.5, 8.0))))
     speed = draw(st.floats(0.3, 2.0))
