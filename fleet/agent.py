@@ -31,6 +31,7 @@ from fleet.formation.paths import LeaderState
 from fleet.formation.steering import at_rest, steer
 from fleet.formation.virtual_leader import Kinematics, UnicyclePose
 from fleet.process import RateLimitedLog
+from fleet.zenoh_session import get_all
 from fleet.wire import FormationMsg, Keys, Mission, Pose, Reference, Status, WireError, decode, encode
 from sim.vehicle import arc
 
@@ -173,7 +174,7 @@ class Agent:
                 self._alive.discard(key)
 
     def _query_formation(self) -> None:
-        handler = self.session.get(f"{self.keys.prefix}/formation/*", timeout=QUERY_TIMEOUT_S)
+        handler = get_all(self.session, f"{self.keys.prefix}/formation/*", QUERY_TIMEOUT_S)
         self._pending_replies.append((self.clock() + QUERY_TIMEOUT_S, handler))
 
     # ----- inputs -------------------------------------------------------------------------

@@ -230,6 +230,60 @@ def cmd_replay(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_formation(args: argparse.Namespace) -> int:
+    import json
+
+    from fleet.commands import CommandRejected
+    from fleet.operator import book_from, held_commands, report, set_formation
+    from fleet.wire import Keys
+    from fleet.zenoh_session import open_session
+
+    config = _config(args.config)
+    if args.action == "set":
+        changes = {"phi": args.phi, "alpha": args.alpha, "beta": args.beta, "gamma": args.gamma}
+        if all(value is None for value in changes.values()):
+            raise UsageError("formation set: name at least one of --phi --alpha --beta --gamma")
+        for name, value in [("--in", args.in_s), ("--duration", args.duration)]:
+            if not (value >= 0.0 and value < 86_400.0):
+                raise UsageError(f"{name}: must be between 0 and 86400 s (got {value:g})")
+        if not 1 <= args.level <= len(config.levels):
+            raise UsageError(f"--level: fleet {config.fleet.name} has levels 1..{len(config.levels)}, got {args.level}")
+        with open_session(config.zenoh, wait_s=5.0) as session:
+            try:
+                command, previous, holders = set_formation(config, session, args.level, changes, args.in_s, args.duration)
+            except CommandRejected as error:
+                raise UsageError(f"formation set: {error}") from None
+        t = command.target
+        print(
+            f"level {args.level}: phi {previous.phi:.4g} -> {t.phi:.4g}, alpha {previous.alpha:.4g} -> {t.alpha:.4g}, "
+            f"beta {previous.beta:.4g} -> {t.beta:.4g}, gamma {previous.gamma:.4g} -> {t.gamma:.4g}; "
+            f"from {time.strftime('%H:%M:%S', time.localtime(command.start_s))} over {command.duration_s:g} s; "
+            f"held by {holders} agents"
+        )
+        return 0 if holders > 0 else 1
+    with open_session(config.zenoh, wait_s=5.0) as session:
+        book = book_from(config, held_commands(session, Keys(config.fleet.name)))
+    reports = report(book.formation, time.time())
+    if args.json:
+        print(json.dumps([r.as_dict() for r in reports], indent=2))
+        return 0
+    for r in reports:
+        d = r.as_dict()
+        state = "changing" if r.transitioning else "steady"
+        print(
+            f"level {r.level}: phi={r.value.phi:.4f} alpha={r.value.alpha:.4f} beta={r.value.beta:.4f} "
+            f"gamma={r.value.gamma:.4f}  F={d['F']}  ({state}, {r.commands} commands)"
+        )
+    return 0
+
+
+def cmd_graph(args: argparse.Namespace) -> int:
+    from fleet.graph import render_tree
+
+    print(render_tree(_config(args.config)))
+    return 0
+
+
 def cmd_demo(args: argparse.Namespace) -> int:
     from fleet.launch import launch
     from fleet.plot import load_run, plot_run
@@ -330,6 +384,25 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--speed", type=float, default=1.0)
     p.add_argument("--retime", action="store_true", help="rewrite message times to now")
     p.set_defaults(func=cmd_replay)
+
+    p = sub.add_parser("formation", help="read or change each level's formation on a running fleet")
+    fsub = p.add_subparsers(dest="action", required=True, parser_class=_Parser)
+    q = fsub.add_parser("set", help="publish a formation command for one level")
+    q.add_argument("config")
+    q.add_argument("--level", type=int, required=True)
+    for name in ("phi", "alpha", "beta", "gamma"):
+        q.add_argument(f"--{name}", type=float, help="only the parameters named change")
+    q.add_argument("--in", dest="in_s", type=float, default=1.0, metavar="S", help="start in S seconds (default 1)")
+    q.add_argument("--duration", type=float, default=3.0, metavar="S", help="min-jerk transition time (default 3)")
+    q.set_defaults(func=cmd_formation)
+    q = fsub.add_parser("get", help="print every level's current F and parameters")
+    q.add_argument("config")
+    q.add_argument("--json", action="store_true")
+    q.set_defaults(func=cmd_formation)
+
+    p = sub.add_parser("graph", help="print the hierarchy and each robot's keys")
+    p.add_argument("config")
+    p.set_defaults(func=cmd_graph)
 
     p = sub.add_parser("demo", help="Example 1 for about a minute, then its picture")
     p.add_argument("--duration", type=float, default=60.0)

@@ -64,3 +64,9 @@ def reachable(table: ZenohTable, timeout_s: float = 0.5) -> bool:
             return True
     except (OSError, ValueError):
         return False
+
+
+def get_all(session: zenoh.Session, selector: str, timeout_s: float) -> zenoh.handlers.Handler[zenoh.Reply]:
+    """A query that keeps every reply. zenoh's default consolidation keeps one reply per key,
+    which would drop all but one of the commands that agents hold for the same level."""
+    return session.get(selector, consolidation=zenoh.ConsolidationMode.NONE, timeout=timeout_s)
