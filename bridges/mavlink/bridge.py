@@ -76,9 +76,11 @@ class MavlinkBridge(Bridge):
         self._last_position_mono: float | None = None
         self._acks: dict[int, int] = {}
         self._texts: collections.deque[str] = collections.deque(maxlen=100)
+        self._text_count = 0
         self._signed_received = 0
         self._connects = 0
         self._lost_at_mono: float | None = None
+        self._loss_reason = ""
         self.reconnect_times_s: list[float] = []
         """How long each reconnection took, from the loss being noticed to armed in GUIDED."""
         self._boot_mono = time.monotonic()
@@ -134,7 +136,7 @@ class MavlinkBridge(Bridge):
             extra = {
                 "connects": float(self._connects),
                 "signed_received": float(self._signed_received),
-                "unsigned_dropped": float(self._link.unsigned_dropped if self._link is not None else 0),
+                "unsigned_received": float(self._link.unsigned_received if self._link is not None else 0),
             }
             return BridgeHealth(state, armed=self._armed, mode=mode, link_age_s=max(0.0, age_s), detail=detail, extra=extra)
 
@@ -204,6 +206,7 @@ class MavlinkBridge(Bridge):
             elif kind == "STATUSTEXT":
                 text = str(message.text).rstrip("\x00").strip()
                 self._texts.append(text)
+                self._text_count += 1
                 level = logging.WARNING if message.severity <= 4 else logging.INFO
                 log.log(level, "%s says: %s", self.url, text)
 
@@ -247,7 +250,7 @@ class MavlinkBridge(Bridge):
                     self._start_error = error
                     self._started.set()
                     return
-                self._set_state("lost", f"{error}; retrying")
+                self._set_state("lost", f"{self._loss_reason}; reconnecting: {error}")
                 log.warning("%s; retrying", error)
                 self._closing.wait(RECONNECT_PAUSE_S)
                 continue
@@ -266,8 +269,10 @@ class MavlinkBridge(Bridge):
     def _prepare(self) -> None:
         """Open the link and bring the vehicle to armed in GUIDED."""
         self._ready = False
-        state = "connecting" if self._lost_at_mono is None else "lost"
-        self._set_state(state, f"connecting to {self.url}")
+        if self._lost_at_mono is None:
+            self._set_state("connecting", f"connecting to {self.url}")
+        else:
+            self._set_state("lost", f"{self._loss_reason}; reconnecting")
         try:
             link = mav.Link.open(self.url, self.settings.connect_timeout_s, self.signing_key)
         except mav.LinkError as error:
@@ -279,9 +284,7 @@ class MavlinkBridge(Bridge):
             self._acks.clear()
         link.heartbeat()
         if not self._wait(lambda: self._last_heartbeat_mono is not None, self.settings.connect_timeout_s):
-            hint = ""
-            if link.unsigned_dropped:
-                hint = f"; dropped {link.unsigned_dropped} unsigned messages: does the vehicle sign with the same key?"
+            hint = "; is the vehicle signing with another key?" if link.signed else ""
             raise BridgeError(f"{self.url}: no HEARTBEAT from system {self.system_id} within {self.settings.connect_timeout_s:g} s{hint}")
         if self._vehicle_type != mav.MAV_TYPE_GROUND_ROVER:
             raise BridgeError(f"{self.url}: system {self.system_id} is MAV_TYPE {self._vehicle_type}, not a ground rover (10)")
@@ -291,7 +294,9 @@ class MavlinkBridge(Bridge):
         self._arm(link)
         self._ready = True
         self._set_state("ok", "")
-        log.info("%s: armed in GUIDED%s", self.url, ", signing" if link.signed else "")
+        log.info("%s: armed in GUIDED%s", self.url, ", signing what it sends" if link.signed else "")
+        if link.signed and link.unsigned_received:
+            log.warning("%s: the vehicle does not sign its messages (%d unsigned so far)", self.url, link.unsigned_received)
 
     def _request_telemetry(self, link: mav.Link) -> None:
         for message_id in (mav.MSG_LOCAL_POSITION_NED, mav.MSG_ATTITUDE, mav.MSG_GLOBAL_POSITION_INT):
@@ -309,7 +314,8 @@ class MavlinkBridge(Bridge):
             return self._acks.get(command)
 
     def _set_guided(self, link: mav.Link) -> None:
-        deadline = time.monotonic() + MODE_TIMEOUT_S
+        timeout_s = min(MODE_TIMEOUT_S, self.settings.connect_timeout_s)
+        deadline = time.monotonic() + timeout_s
         result: int | None = None
         while True:
             with self._lock:
@@ -322,36 +328,41 @@ class MavlinkBridge(Bridge):
                 return
             if time.monotonic() > deadline:
                 answer = "no COMMAND_ACK" if result is None else f"COMMAND_ACK {mav.result_name(result)}"
-                raise BridgeError(f"{self.url}: the vehicle did not enter GUIDED within {MODE_TIMEOUT_S:g} s ({answer}{self._last_text()})")
+                raise BridgeError(f"{self.url}: the vehicle did not enter GUIDED within {timeout_s:g} s ({answer}{self._last_text()})")
 
     def _last_text(self) -> str:
         with self._lock:
             return f"; it said {self._texts[-1]!r}" if self._texts else ""
 
     def _arm(self, link: mav.Link) -> None:
+        """Arm, retrying every ARM_RETRY_S while the autopilot refuses, for up to arm_timeout_s.
+        The reason (a "PreArm: ..." STATUSTEXT) may come before or after the refusing ack."""
         started = time.monotonic()
         deadline = started + self.settings.arm_timeout_s
+        with self._lock:
+            seen = self._text_count
         reported: set[str] = set()
         while True:
             with self._lock:
                 if self._armed:
                     return
-                seen = len(self._texts)
             result = self._command(link, mav.MAV_CMD_COMPONENT_ARM_DISARM, 1.0)
-            if self._wait(lambda: self._armed, ARM_RETRY_S if result == mav.MAV_RESULT_ACCEPTED else 0.0):
+            if self._wait(lambda: self._armed, ARM_RETRY_S):
                 if time.monotonic() - started > 1.5:
                     log.info("%s: armed after %.1f s of retries", self.url, time.monotonic() - started)
                 return
             with self._lock:
-                reasons = [t for t in list(self._texts)[seen:] if "arm" in t.lower()]
-            reason = reasons[-1] if reasons else ("no COMMAND_ACK" if result is None else f"COMMAND_ACK {mav.result_name(result)}")
+                fresh = min(self._text_count - seen, len(self._texts))
+                recent = list(self._texts)[len(self._texts) - fresh:]
+            reasons = [t for t in recent if "arm" in t.lower()]
+            answer = "no COMMAND_ACK" if result is None else f"COMMAND_ACK {mav.result_name(result)}"
+            reason = reasons[-1] if reasons else answer
             if reason not in reported:
                 reported.add(reason)
                 log.warning("%s: arming refused (%s); retrying for up to %.0f s", self.url, reason, self.settings.arm_timeout_s)
             self._set_state("connecting", f"arming refused: {reason}")
             if time.monotonic() > deadline:
                 raise BridgeError(f"{self.url}: the vehicle refused to arm for {self.settings.arm_timeout_s:g} s: {reason}")
-            self._wait(lambda: self._armed, ARM_RETRY_S)
 
     def _watch(self) -> bool:
         """Read until the vehicle falls silent (True: reconnect) or the bridge halts (False)."""
@@ -375,8 +386,8 @@ class MavlinkBridge(Bridge):
                     return False
                 self._lost_at_mono = now
                 self._ready = False
-                why = closed or f"no HEARTBEAT from {self.url} for {silent_s:.1f} s"
-                detail = f"{why}; reconnecting"
+                self._loss_reason = closed or f"no HEARTBEAT from {self.url} for {silent_s:.1f} s"
+                detail = f"{self._loss_reason}; reconnecting"
                 self._set_state("lost", detail)
                 log.warning("%s", detail)
                 return True

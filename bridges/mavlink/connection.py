@@ -90,14 +90,17 @@ class Link:
         self._conn = connection
         self.url = url
         self._write_lock = threading.Lock()
-        self.unsigned_dropped = 0
+        self.unsigned_received = 0
         self.signed = signing_key is not None
         if signing_key is not None:
-            connection.setup_signing(signing_key, sign_outgoing=True, allow_unsigned_callback=self._refuse_unsigned)
+            connection.setup_signing(signing_key, sign_outgoing=True, allow_unsigned_callback=self._count_unsigned)
 
-    def _refuse_unsigned(self, _mav: Any, _msg_id: int) -> bool:
-        self.unsigned_dropped += 1
-        return False
+    def _count_unsigned(self, _mav: Any, _msg_id: int) -> bool:
+        """Signing protects the vehicle from commands it did not ask for: we sign every command.
+        A vehicle that does not sign its own telemetry (signing not enabled on its side) is still
+        heard, and counted, so health can say so; a badly signed message is still dropped."""
+        self.unsigned_received += 1
+        return True
 
     @classmethod
     def open(cls, url: str, timeout_s: float, signing_key: bytes | None = None, source_system: int = 255) -> Link:
