@@ -10,11 +10,12 @@ import tomllib
 from pathlib import Path
 from typing import Annotated, Literal
 
+import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from fleet.formation.formation import Formation, LevelSpec
 from fleet.formation.hierarchy import Label, LevelShape
-from fleet.formation.paths import Circle, LeaderPath, Line, SpeedProfile
+from fleet.formation.paths import ArcLengthPath, Circle, CubicSpline, LeaderPath, Lemniscate, Line, SpeedProfile
 from fleet.formation.steering import RestPolicy
 from fleet.formation.timeline import FormationCommand
 from fleet.formation.tracking import Gains
@@ -52,17 +53,31 @@ class FleetTable(_Table):
 
 
 class LeaderTable(_Table):
-    path: Literal["line", "circle"] = "circle"
+    path: Literal["line", "circle", "figure8", "waypoints"] = "circle"
     speed_mps: NonNegativeFloat = 1.0
     radius_m: FiniteFloat = 10.0
+    """circle: its radius (negative turns right); figure8: the radius of each lobe."""
     start: tuple[FiniteFloat, FiniteFloat, FiniteFloat] = (0.0, 0.0, 0.0)
     ramp_s: NonNegativeFloat = 0.0
-    """Min-jerk ramp from rest to speed_mps; 0 steps straight to full speed."""
+    """Min-jerk ramp from rest to speed_mps (and back to rest at the end of open waypoints)."""
+    waypoints: list[tuple[FiniteFloat, FiniteFloat]] = []
+    """waypoints: points after the start's (x, y), joined by a C² cubic spline."""
+    loop: bool = False
+    """waypoints: close the spline back to the start and go round for ever."""
 
     @model_validator(mode="after")
-    def _radius_for_circle(self) -> LeaderTable:
-        if self.path == "circle" and abs(self.radius_m) < 1e-3:
-            raise ValueError("radius_m: a circle needs a radius of at least 1 mm in magnitude")
+    def _shape(self) -> LeaderTable:
+        if self.path in ("circle", "figure8") and abs(self.radius_m) < 1e-3:
+            raise ValueError(f"radius_m: a {self.path} needs a radius of at least 1 mm in magnitude")
+        if self.path == "figure8" and self.radius_m < 0:
+            raise ValueError("radius_m: a figure8's lobe radius must be positive")
+        if self.path == "waypoints":
+            if len(self.waypoints) < (2 if self.loop else 1):
+                raise ValueError("waypoints: a waypoints path needs at least one point after the start (two to loop)")
+            points = [self.start[:2], *self.waypoints]
+            for k in range(1, len(points)):
+                if abs(points[k][0] - points[k - 1][0]) + abs(points[k][1] - points[k - 1][1]) < 1e-3:
+                    raise ValueError(f"waypoints[{k - 1}]: repeats the point before it")
         return self
 
     def build(self) -> LeaderPath:
@@ -70,7 +85,12 @@ class LeaderTable(_Table):
         x, y, theta = self.start
         if self.path == "line":
             return Line(x, y, theta, profile)
-        return Circle(x, y, theta, self.radius_m, profile)
+        if self.path == "circle":
+            return Circle(x, y, theta, self.radius_m, profile)
+        if self.path == "figure8":
+            return ArcLengthPath(Lemniscate(x, y, theta, self.radius_m), profile, closed=True)
+        spline = CubicSpline(np.array([(x, y), *self.waypoints]), closed=self.loop)
+        return ArcLengthPath(spline, profile, closed=self.loop)
 
 
 class GainsTable(_Table):
