@@ -489,3 +489,30 @@ def test_fleet_sitl_supervises_one_rover_per_robot(tmp_path: Path) -> None:
         log.close()
         assert_no_processes(str(config_path))
     assert returncode == 0
+
+
+def test_faults_latency_loss_and_position_noise(tmp_path: Path) -> None:
+    faults = {"latency_s": 0.3, "packet_loss": 0.2, "position_noise_m": 0.5, "seed": 3}
+    with rover(tmp_path, sitl=faults) as r, client(r.port) as c:
+        x_east, y_north, _ = r.config.start_pose(r.number)
+        pos = mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED
+        round_trips = []
+        for _ in range(10):  # lost commands or acks are retried, as a bridge must
+            sent = time.monotonic()
+            if c.command(mav.MAV_CMD_SET_MESSAGE_INTERVAL, pos, 50_000, 0, timeout_s=1.0) == mav.MAV_RESULT_ACCEPTED:
+                round_trips.append(time.monotonic() - sent)
+            if len(round_trips) >= 2:
+                break
+        assert round_trips and min(round_trips) >= 0.3, f"acks should come after the 0.3 s latency: {round_trips}"
+        c.pump(0.5)
+        t0 = time.monotonic()
+        c.pump(3.0)
+        t1 = time.monotonic()
+        heard = [m for t, m in c.heard["LOCAL_POSITION_NED"] if t0 <= t < t1]
+        rate_hz = len(heard) / (t1 - t0)
+        print(f"measured with 20% loss: LOCAL_POSITION_NED {rate_hz:.1f} Hz (asked 20)")
+        assert 8.0 <= rate_hz <= 24.0
+        errors = np.array([(m.x - y_north, m.y - x_east) for m in heard])
+        assert 0.3 < float(np.std(errors)) < 0.8, "position noise of 0.5 m"
+        assert abs(float(np.mean(errors))) < 0.3
+        assert c.heard["HEARTBEAT"], "heartbeats still arrive through the loss"
