@@ -277,6 +277,17 @@ def cmd_formation(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_check(args: argparse.Namespace) -> int:
+    import json
+
+    from fleet.preflight import check, render
+
+    config = _config(args.config)
+    report = check(config, _positive("--duration", args.duration))
+    print(json.dumps(report.as_dict(), indent=2) if args.json else render(report, config))
+    return 0 if report.ok else 1
+
+
 def cmd_graph(args: argparse.Namespace) -> int:
     from fleet.graph import render_tree
 
@@ -399,6 +410,12 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("config")
     q.add_argument("--json", action="store_true")
     q.set_defaults(func=cmd_formation)
+
+    p = sub.add_parser("check", help="preflight: can every robot follow its planned reference?")
+    p.add_argument("config")
+    p.add_argument("--duration", type=float, help="seconds of the plan to walk (default: schedule + 20 s, at least 60)")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_check)
 
     p = sub.add_parser("graph", help="print the hierarchy and each robot's keys")
     p.add_argument("config")

@@ -197,6 +197,8 @@ class RobotTable(_Table):
 
     max_speed_mps: PositiveFloat = 2.0
     max_omega_radps: PositiveFloat = 2.0
+    min_separation_m: NonNegativeFloat = 0.5
+    """`fleet check` fails when two slots come closer than this."""
 
 
 class BridgeRobotTable(_Table):

@@ -239,7 +239,7 @@ class CubicSpline:
             b[n] = 6 * ((y[1] - y[0]) / h[0] - (y[n] - y[n - 1]) / h[n - 1])
         else:  # natural ends
             a[0, 0] = a[n, n] = 1.0
-        return np.linalg.solve(a, b)
+        return np.asarray(np.linalg.solve(a, b), dtype=np.float64)
 
     def derivatives(self, u: float) -> tuple[Vector, Vector, Vector, Vector]:
         k = int(np.clip(np.searchsorted(self._knots, u, side="right") - 1, 0, len(self._knots) - 2))
