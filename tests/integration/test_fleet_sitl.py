@@ -1,0 +1,165 @@
+"""Example 1 on SITL rovers: every agent drives its own `fleet sitl` rover over MAVLink.
+
+With kind "sitl" `fleet launch` starts the rovers itself; with kind "mavlink" the agents reach
+rovers someone else started (`fleet sitl CONFIG`), exactly as they would reach real ones.
+"""
+
+from __future__ import annotations
+
+import math
+import random
+import signal
+import socket
+import subprocess
+import time
+from pathlib import Path
+
+import pytest
+
+from fleet.config import FleetConfig, load_config
+from fleet.formation.hierarchy import Label
+from fleet_harness import REPO, Watcher, assert_no_processes, fleet_cmd, launched, processes_mentioning, run_fleet, watching, write_config
+
+pytestmark = pytest.mark.integration
+
+SETTLE_S = 20.0
+# Measured on a 2-core machine (sitl defaults: 2 m/s² accel limit, 0.15 s time constant, 25 Hz
+# telemetry, 50 Hz control): followers start 0.58–0.60 m off their slots; the worst robot is
+# 0.018 m off 5 s after every reference is up and 0.003–0.010 m from 10 s to 35 s, with both
+# kind "sitl" and kind "mavlink". The bound leaves a wide margin for a loaded machine, whose
+# scheduling delays add lag; the ideal `sim` run settles below 1 mm.
+SETTLED_M = 0.15
+
+
+def require_sitl() -> None:
+    result = run_fleet("sitl", "--help", timeout_s=30)
+    assert result.returncode == 0, f"`fleet sitl` is missing (the SITL rover, sim/sitl.py): {result.stderr.strip()[-300:]}"
+
+
+def free_port_block(count: int, step: int = 10) -> int:
+    """A base port with base + step·k free on loopback for k < count."""
+    for _ in range(200):
+        base = random.randrange(20000, 60000 - step * count)
+        sockets = []
+        try:
+            for k in range(count):
+                s = socket.socket()
+                sockets.append(s)
+                s.bind(("127.0.0.1", base + step * k))
+            return base
+        except OSError:
+            continue
+        finally:
+            for s in sockets:
+                s.close()
+    raise AssertionError("no block of free ports on loopback")
+
+
+def slot_distance(pose, reference) -> float:  # type: ignore[no-untyped-def]
+    dt = pose.t - reference.t
+    x = reference.x + reference.vx * dt + 0.5 * reference.ax * dt * dt
+    y = reference.y + reference.vy * dt + 0.5 * reference.ay * dt * dt
+    return math.hypot(pose.x - x, pose.y - y)
+
+
+def run_and_measure(config_path: Path, config: FleetConfig, tmp_path: Path) -> tuple[list[float], dict[Label, float], Watcher]:
+    labels = config.robot_labels()
+    with launched(config_path, "--duration", str(SETTLE_S + 10.0), log_dir=tmp_path / "logs") as launcher:
+        with watching(config_path) as watcher:
+            watcher.wait_for(lambda: all(watcher.latest(label)[0] for label in labels), 60, "a pose from every robot")
+            watcher.wait_for(lambda: all(watcher.latest(label)[1] for label in labels), 30, "a reference from every robot")
+            start_errors = [slot_distance(*watcher.latest(label)) for label in labels[1:]]  # type: ignore[arg-type]
+            processes = processes_mentioning(str(config_path))
+            history = []
+            for _ in range(int(SETTLE_S / 5)):
+                time.sleep(5.0)
+                history.append(max(slot_distance(*watcher.latest(label)) for label in labels))  # type: ignore[arg-type]
+            errors = {label: slot_distance(*watcher.latest(label)) for label in labels}  # type: ignore[arg-type]
+            statuses = {label: watcher.statuses[label][-1] for label in labels}
+        assert launcher.wait(timeout=60) == 0, "fleet launch --duration must end by itself with status 0"
+    assert all(s.bridge == "ok" and s.mode == "GUIDED" and s.armed for s in statuses.values()), statuses
+    agents = {pid for pid, cmd in processes if " agent " in cmd}
+    assert len(agents) == len(labels), f"one agent process per robot: {processes}"
+    print("worst slot distance every 5 s: " + ", ".join(f"{e:.3f}" for e in history))
+    print(f"start errors {max(start_errors):.2f} m; after {SETTLE_S:.0f} s: " + ", ".join(f"{k} {v:.3f}" for k, v in errors.items()))
+    return start_errors, errors, watcher
+
+
+def test_example1_converges_on_sitl_rovers_started_by_launch(tmp_path: Path) -> None:
+    require_sitl()
+    config_path = write_config(tmp_path, bridge={"kind": "sitl", "base_port": free_port_block(9)})
+    config = load_config(config_path)
+    labels = config.robot_labels()
+    seen: list[tuple[int, str]] = []
+
+    def rovers() -> list[tuple[int, str]]:
+        found = [(pid, cmd) for pid, cmd in processes_mentioning(str(config_path)) if " sitl " in cmd]
+        if len(found) > len(seen):
+            seen[:] = found
+        return found
+
+    start_errors, errors, _ = run_and_measure_with(config_path, config, tmp_path, rovers)
+    assert len({pid for pid, _ in seen}) == len(labels), f"one SITL rover process per robot: {seen}"
+    assert min(start_errors) > 0.3, f"followers should start off their slots: {start_errors}"
+    assert max(errors.values()) < SETTLED_M, f"formation error after {SETTLE_S:.0f} s on SITL: {errors}"
+    assert_no_processes(str(config_path))
+
+
+def run_and_measure_with(config_path: Path, config: FleetConfig, tmp_path: Path, probe):  # type: ignore[no-untyped-def]
+    import threading
+
+    stop = threading.Event()
+
+    def watch() -> None:
+        while not stop.is_set():
+            probe()
+            stop.wait(1.0)
+
+    thread = threading.Thread(target=watch, daemon=True)
+    thread.start()
+    try:
+        return run_and_measure(config_path, config, tmp_path)
+    finally:
+        stop.set()
+        thread.join(5)
+
+
+def test_example1_converges_over_mavlink_on_rovers_started_apart(tmp_path: Path) -> None:
+    require_sitl()
+    config_path = write_config(tmp_path, bridge={"kind": "mavlink", "base_port": free_port_block(9)})
+    config = load_config(config_path)
+    # The rovers read a copy of the config, so that `launched` (which checks that nothing started
+    # with the fleet's config outlives it) tells the rovers, which must outlive it, from the fleet.
+    rovers_config = tmp_path / "rovers" / config_path.name
+    rovers_config.parent.mkdir()
+    rovers_config.write_text(config_path.read_text())
+    sitl_log = (tmp_path / "sitl.log").open("wb")
+    rovers = subprocess.Popen(fleet_cmd("sitl", str(rovers_config), "--log-dir", str(tmp_path / "sitl-logs")), cwd=REPO,
+                              stdout=sitl_log, stderr=subprocess.STDOUT, start_new_session=True)
+    try:
+        deadline = time.monotonic() + 30.0
+        for number in range(len(config.robot_labels())):
+            while not _listening(config.bridge.port_for(number)):
+                assert rovers.poll() is None, f"`fleet sitl` exited: {(tmp_path / 'sitl.log').read_text()[-2000:]}"
+                assert time.monotonic() < deadline, f"rover {number} not listening after 30 s"
+                time.sleep(0.1)
+        start_errors, errors, _ = run_and_measure(config_path, config, tmp_path)
+        assert rovers.poll() is None, "the rovers must outlive the fleet that drove them"
+    finally:
+        rovers.send_signal(signal.SIGTERM)
+        try:
+            rovers.wait(timeout=20)
+        except subprocess.TimeoutExpired:
+            rovers.kill()
+            rovers.wait()
+        sitl_log.close()
+    assert max(errors.values()) < SETTLED_M, f"formation error after {SETTLE_S:.0f} s over MAVLink: {errors}"
+    assert_no_processes(str(rovers_config))
+
+
+def _listening(port: int) -> bool:
+    try:
+        with socket.create_connection(("127.0.0.1", port), timeout=0.5):
+            return True
+    except OSError:
+        return False
