@@ -1,0 +1,122 @@
+"""The scene as pure data, its Foxglove encoding, and the recording that carries it."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+from mcap.reader import make_reader
+
+from fleet.config import load_config
+from fleet.formation.hierarchy import Label
+from fleet.record import CONFIG_METADATA, Liveliness, Recording
+from fleet.recording_reader import read_recording
+from fleet.scene import SceneState, formation_error, hierarchy_links
+from fleet.scene_foxglove import ERROR_TOPIC, SCENE_TOPIC, TF_TOPIC, frame_transforms, scene_update
+from fleet.wire import Keys, Pose, Reference
+
+CONFIG = Path(__file__).resolve().parents[2] / "configs" / "example1.toml"
+T0 = 1.8e9
+
+
+def _pose(t: float, x: float, y: float) -> Pose:
+    return Pose(t=t, x=x, y=y, theta=0.0, v=1.0, omega=0.0)
+
+
+def _reference(t: float, x: float, y: float) -> Reference:
+    return Reference(t=t, x=x, y=y, vx=1.0, vy=0.0, ax=0.0, ay=0.0, theta=0.0, v=1.0, omega=0.0)
+
+
+def test_links_follow_reference_robots() -> None:
+    hierarchy = load_config(CONFIG).formation().hierarchy
+    links = hierarchy_links(hierarchy)
+    assert len(links) == len(hierarchy) - 1  # a tree: every robot but the leader has one parent
+    assert (Label(0, 0, 0), Label(1, 0, 1)) in links
+    assert (Label(1, 0, 1), Label(2, 1, 3)) in links  # level 2 hangs under robot number 1
+    assert (Label(1, 0, 2), Label(2, 2, 1)) in links
+
+
+def test_snapshot_holds_robots_slots_links_and_errors() -> None:
+    config = load_config(CONFIG)
+    keys = Keys("example1")
+    state = SceneState(config.formation().hierarchy)
+    assert state.observe(keys.pose(Label(0, 0, 0)), _pose(T0, 0.0, 0.0))
+    assert state.observe(keys.pose(Label(1, 0, 1)), _pose(T0, 0.0, 4.0))
+    assert state.observe(keys.reference(Label(1, 0, 1)), _reference(T0, 0.0, 3.0))
+    assert state.observe(keys.reference(Label(2, 1, 1)), _reference(T0, -2.0, 4.0))
+    assert not state.observe(keys.pose(Label(7, 0, 1)), _pose(T0, 0.0, 0.0))  # no such robot
+    assert not state.observe("fleet/example1/status/0/0/0", _pose(T0, 0.0, 0.0))
+    scene = state.snapshot(T0 + 0.1)
+    assert [m.label for m in scene.robots] == [Label(0, 0, 0), Label(1, 0, 1)]
+    assert [m.label for m in scene.slots] == [Label(1, 0, 1), Label(2, 1, 1)]
+    assert len(scene.links) == 1  # only between robots both heard from
+    link = scene.links[0]
+    assert (link.parent, link.child, link.start_m, link.end_m) == (Label(0, 0, 0), Label(1, 0, 1), (0.0, 0.0), (0.0, 4.0))
+    assert math.isclose(scene.error_m[Label(1, 0, 1)], 1.0)
+    error = formation_error(scene, levels=2)
+    assert error.levels_m == [1.0, 0.0] and error.worst_m == 1.0 and error.t == T0 + 0.1
+
+
+def test_foxglove_messages_encode() -> None:
+    config = load_config(CONFIG)
+    state = SceneState(config.formation().hierarchy)
+    keys = Keys("example1")
+    for n, label in enumerate(config.robot_labels()):
+        state.observe(keys.pose(label), _pose(T0, float(n), 0.0))
+        state.observe(keys.reference(label), _reference(T0, float(n), 0.5))
+    scene = state.snapshot(T0)
+    assert len(scene.links) == 8
+    assert len(scene_update(scene).encode()) > 500
+    assert len(frame_transforms(scene).encode()) > 100
+
+
+def test_recording_writes_scene_liveliness_and_config(tmp_path: Path) -> None:
+    config = load_config(CONFIG)
+    keys = Keys(config.fleet.name)
+    path = tmp_path / "r.mcap"
+    recording = Recording(path, config=config, config_text=CONFIG.read_text())
+    labels = config.robot_labels()
+    for label in labels:
+        recording.write(keys.alive(label), Liveliness(t=T0, alive=True), T0)
+    for k in range(50):  # 1 s at 50 Hz
+        t = T0 + 0.02 * k
+        for label in labels:
+            recording.write(keys.pose(label), _pose(t, t - T0, 0.0), t)
+            recording.write(keys.reference(label), _reference(t, t - T0, 0.1), t)
+    recording.close()
+    with path.open("rb") as stream:
+        reader = make_reader(stream)
+        summary = reader.get_summary()
+        assert summary is not None
+        schemas = {c.topic: summary.schemas[c.schema_id].name for c in summary.channels.values()}
+        metadata = {m.name: m.metadata for m in reader.iter_metadata()}
+    assert schemas[SCENE_TOPIC] == "foxglove.SceneUpdate"
+    assert schemas[TF_TOPIC] == "foxglove.FrameTransforms"
+    assert schemas[ERROR_TOPIC] == "FormationError"
+    assert schemas[keys.alive(labels[0])] == "Liveliness"
+    assert metadata[CONFIG_METADATA]["toml"] == CONFIG.read_text()
+    contents = read_recording(path)
+    scenes = [m for m in contents.messages if m.topic == SCENE_TOPIC]
+    assert 9 <= len(scenes) <= 12  # every 0.1 s of log time, plus one at close
+    assert contents.finished
+
+
+def test_truncated_recording_reads_up_to_its_last_flush(tmp_path: Path) -> None:
+    config = load_config(CONFIG)
+    keys = Keys(config.fleet.name)
+    path = tmp_path / "r.mcap"
+    recording = Recording(path, config=config)
+    for k in range(100):
+        t = T0 + 0.02 * k
+        recording.write(keys.pose(Label(0, 0, 0)), _pose(t, 0.0, 0.0), t)
+    recording.flush()
+    flushed = path.read_bytes()
+    for k in range(100, 130):  # written after the flush: maybe lost, never corrupting
+        t = T0 + 0.02 * k
+        recording.write(keys.pose(Label(0, 0, 0)), _pose(t, 0.0, 0.0), t)
+    recording.close()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(flushed + b"\x05\x00garbage")  # as if killed mid-way through the next record
+    contents = read_recording(cut)
+    assert not contents.finished
+    assert sum(1 for m in contents.messages if m.topic.endswith("/pose/0/0/0")) == 100

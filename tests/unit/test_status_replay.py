@@ -1,0 +1,38 @@
+"""`fleet status`'s summary and `fleet replay`'s retiming, on injected time."""
+
+from __future__ import annotations
+
+from fleet.formation.hierarchy import Label
+from fleet.replay import Retime, retimed
+from fleet.status import Observations
+from fleet.wire import Pose, Status
+
+T0 = 1.8e9
+LEADER, FOLLOWER, SILENT = Label(0, 0, 0), Label(1, 0, 1), Label(1, 0, 2)
+
+
+def test_summary_lists_every_robot_with_rates_ages_and_flags() -> None:
+    observations = Observations([LEADER, FOLLOWER, SILENT], started_s=T0)
+    for k in range(100):  # 50 Hz for 2 s
+        t = T0 + 0.02 * k
+        observations.pose(LEADER, Pose(t=t, x=0.0, y=0.0, theta=0.0, v=0.0, omega=0.0), t)
+    observations.pose(FOLLOWER, Pose(t=T0, x=1.0, y=0.0, theta=0.0, v=0.0, omega=0.0), T0)
+    observations.status(LEADER, Status(t=T0 + 1.9, state="running", tracking_error_m=0.01, armed=True, mode="GUIDED"), T0 + 1.9)
+    observations.status(FOLLOWER, Status(t=T0 + 1.9, state="degraded", bridge="lost"), T0 + 1.9)
+    observations.liveliness(LEADER, True)
+    observations.liveliness(FOLLOWER, True)
+    status = observations.summarise("f", now_s=T0 + 2.0, rate_window_s=2.0, stale_after_s=0.5)
+    assert [r.label for r in status.robots] == ["0/0/0", "1/0/1", "1/0/2"]
+    assert (status.alive, status.total) == (2, 3)
+    leader, follower, silent = status.robots
+    assert 45.0 <= leader.pose_rate_hz <= 51.0 and not leader.stale and not leader.degraded and leader.flags == []
+    assert leader.armed is True and leader.mode == "GUIDED" and leader.tracking_error_m == 0.01
+    assert follower.stale and follower.degraded and "bridge lost" in follower.flags
+    assert silent.stale and not silent.alive and silent.pose_age_s is None and "no pose" in silent.flags
+
+
+def test_retime_maps_the_first_instant_to_the_replay_start() -> None:
+    mapping = Retime(first_s=T0, start_s=T0 + 1000.0, speed=2.0)
+    data = {"t": T0 + 10.0, "x": 3.0, "start": T0 + 4.0}
+    assert retimed(data, mapping) == {"t": T0 + 1005.0, "x": 3.0, "start": T0 + 1002.0}
+    assert retimed(data, None) is data
