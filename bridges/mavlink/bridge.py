@@ -142,6 +142,8 @@ class MavlinkBridge(Bridge):
 
     def stop(self) -> None:
         """Zero speed, then HOLD or disarm as `on_stop` says, then close."""
+        if self._halt.is_set():
+            return  # stopped already (or start failed and shut down)
         self._closing.set()
         link = self._link
         if link is not None and self._ready:
@@ -158,7 +160,7 @@ class MavlinkBridge(Bridge):
             log.warning("%s: vehicle not reachable at stop; it stops by itself 3 s after the last target", self.url)
         self._shutdown()
         with self._lock:
-            self._state, self._detail = "lost", "stopped"
+            self._state, self._detail = "lost", f"stopped (on_stop = {self.settings.on_stop})"
 
     # ----- what the vehicle has said -----------------------------------------------------------
     def status_texts(self) -> list[str]:
