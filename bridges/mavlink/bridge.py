@@ -122,6 +122,9 @@ class MavlinkBridge(Bridge):
             state, detail = self._state, self._detail
             mode = "" if self._custom_mode is None else mav.rover_mode_name(self._custom_mode)
             age_s = now - self._last_message_mono
+            heard = self._last_heartbeat_mono
+            if state in ("ok", "degraded") and heard is not None and now - heard > self.settings.silent_after_s:
+                state, detail = "lost", f"no HEARTBEAT for {now - heard:.1f} s"  # even if the reader thread is stuck
             if state == "ok":
                 problems = []
                 if self._custom_mode != GUIDED:
@@ -223,7 +226,10 @@ class MavlinkBridge(Bridge):
         if link is None:
             raise BridgeError(f"{self.url}: link closed")
         for message in link.receive(timeout_s):
-            self._handle(message)
+            try:
+                self._handle(message)
+            except (AttributeError, TypeError, ValueError) as error:  # a malformed message: skip it
+                log.debug("%s: ignoring %s: %s", self.url, message.get_type(), error)
         if link.peer_closed:
             raise BridgeError(f"{self.url}: the vehicle closed the link")
         if self._closing.is_set():
@@ -240,6 +246,16 @@ class MavlinkBridge(Bridge):
             self._pump(min(PUMP_S, max(0.0, deadline - time.monotonic())))
 
     def _run(self) -> None:
+        try:
+            self._serve()
+        except Exception:  # a bug must not leave the bridge silently dead: health says lost
+            log.exception("%s: the MAVLink reader failed", self.url)
+            self._set_state("lost", "the MAVLink reader failed (see the log)")
+            if not self._started.is_set():
+                self._start_error = BridgeError(f"{self.url}: the MAVLink reader failed")
+                self._started.set()
+
+    def _serve(self) -> None:
         first = True
         while not self._closing.is_set():
             try:
