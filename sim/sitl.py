@@ -373,8 +373,10 @@ class SitlRover:
 
     # ----- what arrives -------------------------------------------------------------------------
     def _for_us(self, message: Any) -> bool:
-        target = getattr(message, "target_system", 0)
-        return target in (0, self.spec.system_id)
+        """Broadcast, or addressed to this autopilot (another component, a camera say, is not us)."""
+        system = getattr(message, "target_system", 0)
+        component = getattr(message, "target_component", 0)
+        return system in (0, self.spec.system_id) and component in (0, COMPONENT_ID)
 
     def _handle(self, link: Link, message: Any, now_s: float) -> None:
         kind = message.get_type()
@@ -387,6 +389,7 @@ class SitlRover:
             else:
                 params += [float(message.x), float(message.y), message.z]
             result, replies = self._command(link, int(message.command), params, now_s)
+            log.debug("client %s: command %d %s -> %s", link.peer, message.command, params[:3], result.name)
             ack = link.mav.command_ack_encode(
                 message.command, int(result), 0, 0, message.get_srcSystem(), message.get_srcComponent()
             )
