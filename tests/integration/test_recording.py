@@ -1,0 +1,122 @@
+"""Recordings of real runs: `fleet sim --record`, `fleet launch --record`, a SIGKILLed `fleet record`,
+and `fleet plot` on them. Files are read back with the `mcap` library itself."""
+
+from __future__ import annotations
+
+import signal
+import subprocess
+import time
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+import pytest
+from mcap.exceptions import EndOfFile
+from mcap.reader import NonSeekingReader, make_reader
+
+from fleet.config import load_config
+from fleet.formation.hierarchy import Label
+from fleet.wire import Keys
+from fleet_harness import REPO, assert_no_processes, fleet_cmd, launched, run_fleet, watching, write_config
+
+pytestmark = pytest.mark.integration
+
+# A formation change of level 1 three seconds in: the leader announces it about 1 s before.
+SCHEDULE = [{"at_s": 3.0, "level": 1, "transform": {"phi": 0.4}, "duration_s": 2.0}]
+FOXGLOVE = {"/scene": "foxglove.SceneUpdate", "/tf": "foxglove.FrameTransforms", "/formation_error": "FormationError"}
+
+
+def _summary(path: Path) -> tuple[dict[str, str], Counter[str], dict[str, dict[str, str]]]:
+    """Schema name and message count of every topic, and the metadata, of a finished file."""
+    with path.open("rb") as stream:
+        reader = make_reader(stream)
+        summary = reader.get_summary()
+        assert summary is not None and summary.statistics is not None, f"{path} has no summary"
+        topics = {c.topic: summary.schemas[c.schema_id].name for c in summary.channels.values()}
+        counts = Counter({summary.channels[cid].topic: n for cid, n in summary.statistics.channel_message_counts.items()})
+        metadata = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
+    return topics, counts, metadata
+
+
+def _assert_fleet_recorded(path: Path, config_path: Path, min_poses: int) -> None:
+    config = load_config(config_path)
+    keys = Keys(config.fleet.name)
+    topics, counts, metadata = _summary(path)
+    for label in config.robot_labels():
+        assert topics.get(keys.pose(label)) == "Pose", f"no poses of {label}"
+        assert counts[keys.pose(label)] >= min_poses, f"{label}: {counts[keys.pose(label)]} poses"
+        assert counts[keys.reference(label)] >= min_poses
+        assert topics.get(keys.alive(label)) == "Liveliness"
+    assert topics.get(keys.formation(1)) == "FormationMsg" and counts[keys.formation(1)] >= 1
+    assert counts[keys.mission] >= 1
+    for topic, schema in FOXGLOVE.items():
+        assert topics.get(topic) == schema, f"{topic}: {topics.get(topic)}"
+        assert counts[topic] >= 10
+    assert metadata["fleet-config"]["toml"] == config_path.read_text()
+
+
+def _assert_picture(path: Path) -> None:
+    import matplotlib.image as mpimg
+
+    assert path.is_file() and path.stat().st_size > 50_000, f"{path}: {path.stat().st_size if path.exists() else 0} B"
+    image = mpimg.imread(path)
+    assert image.shape[0] >= 500 and image.shape[1] >= 1000
+    assert float(np.std(image[..., :3])) > 0.05, "the picture is blank"
+
+
+@pytest.mark.timeout(90)
+def test_sim_record_holds_poses_commands_and_foxglove_scene(tmp_path: Path) -> None:
+    config = write_config(tmp_path, schedule=SCHEDULE)
+    recording, picture = tmp_path / "sim.mcap", tmp_path / "sim.png"
+    result = run_fleet("sim", str(config), "--duration", "8", "--record", str(recording))
+    assert result.returncode == 0, result.stderr
+    _assert_fleet_recorded(recording, config, min_poses=400)  # 8 s at 50 Hz
+    result = run_fleet("plot", str(recording), "-o", str(picture))
+    assert result.returncode == 0, result.stderr
+    _assert_picture(picture)
+
+
+@pytest.mark.timeout(150)
+def test_launch_record_and_a_sigkilled_recorder(tmp_path: Path) -> None:
+    config = write_config(tmp_path, schedule=SCHEDULE)
+    labels = load_config(config).robot_labels()
+    live, killed = tmp_path / "live.mcap", tmp_path / "killed.mcap"
+    with launched(config, "--duration", "9", "--record", str(live), log_dir=tmp_path / "logs") as launch:
+        with watching(config) as watcher:
+            watcher.wait_for(lambda: all(watcher.latest(label)[0] is not None for label in labels), 60, "every robot's pose")
+        recorder = subprocess.Popen(
+            fleet_cmd("record", str(config), "-o", str(killed)), cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+        )
+        try:
+            deadline = time.monotonic() + 30
+            while not (killed.exists() and killed.stat().st_size > 20_000) and time.monotonic() < deadline:
+                time.sleep(0.1)  # the first flush with poses in it
+            time.sleep(1.5)  # and at least one more
+            assert recorder.poll() is None, "the recorder exited by itself"
+            size_at_kill = killed.stat().st_size
+            recorder.send_signal(signal.SIGKILL)
+        finally:
+            if recorder.poll() is None:
+                recorder.kill()
+            recorder.wait(timeout=10)
+        launch.wait(timeout=90)  # --duration ends it
+        assert launch.returncode == 0
+    assert_no_processes(str(config))
+    _assert_fleet_recorded(live, config, min_poses=300)
+
+    # The killed recorder's file: no footer, yet mcap's stream reader yields messages to its last flush.
+    assert size_at_kill > 20_000
+    keys = Keys(load_config(config).fleet.name)
+    poses: Counter[str] = Counter()
+    with killed.open("rb") as stream:
+        try:
+            for _schema, channel, _message in NonSeekingReader(stream).iter_messages(log_time_order=False):
+                poses[channel.topic] += 1
+        except EndOfFile:
+            pass
+    for label in labels:
+        assert poses[keys.pose(label)] >= 25, f"{label}: {poses[keys.pose(label)]} poses survived the kill"
+    picture = tmp_path / "killed.png"
+    result = run_fleet("plot", str(killed), "-o", str(picture))
+    assert result.returncode == 0, result.stderr
+    _assert_picture(picture)
