@@ -16,6 +16,7 @@ from numpy.typing import NDArray
 
 from fleet.commands import to_message
 from fleet.config import FleetConfig
+from fleet.formation.formation import Formation
 from fleet.formation.steering import steer
 from fleet.record import Recording
 from fleet.wire import Keys, Mission, Pose, Reference
@@ -41,6 +42,18 @@ def limits_of(config: FleetConfig) -> VehicleLimits:
     return VehicleLimits(config.robot.max_speed_mps, config.robot.max_omega_radps)
 
 
+def start_poses(config: FleetConfig, formation: Formation) -> Array:
+    """Every robot's `FleetConfig.start_pose` at once, shape (N, 3): one pass of T over the fleet
+    instead of one per robot (which rebuilt the formation each time, quadratic in N).
+
+    `formation` must hold no commands yet, like the fresh one `start_pose` builds.
+    """
+    _, poses = formation.virtual_leaders(config.leader.build().at(0.0), t_s=0.0)
+    starts = np.stack([poses.x_m, poses.y_m, poses.theta_rad], axis=-1).astype(np.float64)
+    starts[1:] += np.asarray(config.sim.start_error, dtype=np.float64)
+    return starts
+
+
 def simulate(
     config: FleetConfig,
     duration_s: float,
@@ -57,7 +70,7 @@ def simulate(
     limits = limits_of(config)
     keys = Keys(config.fleet.name)
     labels = [robot.label for robot in hierarchy.robots]
-    starts = np.array([config.start_pose(robot.number) for robot in hierarchy.robots])
+    starts = start_poses(config, formation)
     state = VehicleState.at(starts[:, 0], starts[:, 1], starts[:, 2])
     commands = config.schedule_commands(t0_s)
     for level, command in commands:

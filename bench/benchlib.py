@@ -1,0 +1,137 @@
+"""What the benchmarks share: the machine they ran on, the load, configs of any size, results.
+
+Benchmarks are scripts, not tests: each prints one summary line and writes
+bench/results/<name>.json; nothing here judges a number.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import statistics
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+BENCH = Path(__file__).resolve().parent
+REPO = BENCH.parent
+RESULTS = BENCH / "results"
+sys.path.insert(0, str(REPO / "tests"))  # the integration harness: configs on free ports, launched()
+sys.path.insert(0, str(REPO))
+
+# A load above this (1-minute average, two cores) means other work shared the machine.
+DISTURBED_LOAD = 1.0
+
+
+def loadavg() -> tuple[float, float, float]:
+    one, five, fifteen = Path("/proc/loadavg").read_text().split()[:3]
+    return float(one), float(five), float(fifteen)
+
+
+def machine() -> dict[str, Any]:
+    """The machine a figure was taken on."""
+    import numpy
+    import zenoh
+
+    model = "unknown"
+    for line in Path("/proc/cpuinfo").read_text().splitlines():
+        if line.startswith("model name"):
+            model = line.split(":", 1)[1].strip()
+            break
+    try:
+        zenoh_version = __import__("importlib.metadata").metadata.version("eclipse-zenoh")
+    except Exception:  # pragma: no cover - metadata missing in odd installs
+        zenoh_version = getattr(zenoh, "__version__", "unknown")
+    return {
+        "nproc": os.cpu_count(),
+        "cpu_model": model,
+        "python": platform.python_version(),
+        "zenoh": zenoh_version,
+        "numpy": numpy.__version__,
+        "kernel": platform.release(),
+    }
+
+
+class Run:
+    """One benchmark run: records the load at its start and end, then writes the JSON."""
+
+    def __init__(self, name: str) -> None:
+        self.name = name
+        self.started = time.time()
+        self.load_start = loadavg()
+
+    def finish(self, results: dict[str, Any], summary: str) -> Path:
+        load_end = loadavg()
+        worst = max(self.load_start[0], load_end[0])
+        disturbed = worst > DISTURBED_LOAD
+        document = {
+            "benchmark": self.name,
+            "when": time.strftime("%Y-%m-%dT%H:%M:%S%z", time.localtime(self.started)),
+            "wall_s": round(time.time() - self.started, 1),
+            "machine": machine(),
+            "load": {"start": self.load_start, "end": load_end, "disturbed": disturbed},
+            "results": results,
+        }
+        RESULTS.mkdir(parents=True, exist_ok=True)
+        path = RESULTS / f"{self.name}.json"
+        path.write_text(json.dumps(document, indent=2) + "\n")
+        note = f" [load {self.load_start[0]:.2f}->{load_end[0]:.2f}{', DISTURBED' if disturbed else ''}]"
+        print(f"{self.name}: {summary}{note}", flush=True)
+        return path
+
+
+def percentiles(values: list[float], scale: float = 1.0) -> dict[str, float | int]:
+    """p50, p99, max and the count, each value multiplied by `scale` (e.g. 1e3 for ms)."""
+    if not values:
+        return {"n": 0}
+    ordered = sorted(values)
+
+    def at(q: float) -> float:
+        return ordered[min(len(ordered) - 1, int(q * (len(ordered) - 1) + 0.5))] * scale
+
+    return {
+        "n": len(ordered),
+        "p50": round(at(0.50), 4),
+        "p99": round(at(0.99), 4),
+        "max": round(ordered[-1] * scale, 4),
+        "mean": round(statistics.fmean(ordered) * scale, 4),
+    }
+
+
+def grid_offsets(count: int, spacing_m: float = 2.0, behind_m: float = -2.0) -> list[list[float]]:
+    """`count` offsets in rows behind their sub-leader, far enough apart for `fleet check`."""
+    columns = max(1, int(count**0.5 + 0.999))
+    offsets = []
+    for k in range(count):
+        row, col = divmod(k, columns)
+        offsets.append([behind_m - spacing_m * row, spacing_m * (col - (columns - 1) / 2.0)])
+    return offsets
+
+
+def fleet_dict(children: list[int], rate_hz: float = 50.0, **tables: Any) -> dict[str, Any]:
+    """A config of levels with the given group sizes (1 + c1 + c1·c2 + ... robots) on a circle."""
+    levels = []
+    spread = 1.0
+    for count in children:
+        levels.append({"children": count, "offsets": grid_offsets(count, spacing_m=2.0 * spread)})
+        spread = 0.5
+    data: dict[str, Any] = {
+        "fleet": {"name": "bench", "rate_hz": rate_hz, "start_timeout_s": 60.0},
+        "leader": {"path": "circle", "speed_mps": 1.0, "radius_m": 30.0},
+        "levels": levels,
+        "sim": {"start_error": [-0.5, 0.3, 0.2]},
+        "bridge": {"kind": "sim"},
+    }
+    for table, values in tables.items():
+        data.setdefault(table, {}).update(values)
+    return data
+
+
+def robots_of(children: list[int]) -> int:
+    total, width = 1, 1
+    for count in children:
+        width *= count
+        total += width
+    return total
