@@ -163,3 +163,39 @@ def _listening(port: int) -> bool:
             return True
     except OSError:
         return False
+
+
+def test_a_rover_that_goes_silent_mid_run_is_reported_and_rejoins(tmp_path: Path) -> None:
+    """SIGSTOP one robot's rover while the fleet runs: its agent keeps running, reports the bridge
+    lost, and once the rover continues the bridge reconnects and the robot returns to its slot."""
+    require_sitl()
+    config_path = write_config(tmp_path, bridge={"kind": "sitl", "base_port": free_port_block(9), "silent_after_s": 1.5})
+    config = load_config(config_path)
+    labels = config.robot_labels()
+    victim = Label(2, 1, 1)
+    with launched(config_path, "--duration", "45", log_dir=tmp_path / "logs") as launcher:
+        with watching(config_path) as watcher:
+            watcher.wait_for(lambda: all(watcher.latest(label)[1] for label in labels), 60, "a reference from every robot")
+            time.sleep(5.0)
+            rover = [pid for pid, cmd in processes_mentioning(str(config_path)) if " sitl " in cmd and str(victim) in cmd]
+            assert len(rover) == 1, rover
+            import os
+
+            os.kill(rover[0], signal.SIGSTOP)
+            stopped = time.monotonic()
+            try:
+                watcher.wait_for(lambda: watcher.statuses[victim][-1].bridge == "lost", 6.0, f"{victim}'s agent to report its bridge lost")
+                lost_s = time.monotonic() - stopped
+                time.sleep(2.0)
+                agents_alive = all(watcher.statuses[label][-1].t > time.time() - 2.0 for label in labels)
+            finally:
+                os.kill(rover[0], signal.SIGCONT)
+            resumed = time.monotonic()
+            watcher.wait_for(lambda: watcher.statuses[victim][-1].bridge == "ok", 20.0, f"{victim}'s bridge to reconnect")
+            back_s = time.monotonic() - resumed
+            time.sleep(15.0)
+            error = slot_distance(*watcher.latest(victim))  # type: ignore[arg-type]
+        assert launcher.wait(timeout=60) == 0
+    assert agents_alive, "every agent keeps publishing its status while one rover is silent"
+    print(f"{victim}: bridge lost {lost_s:.1f} s after SIGSTOP, ok {back_s:.1f} s after SIGCONT, {error:.3f} m off its slot 15 s later")
+    assert error < SETTLED_M, f"{victim} did not return to its slot: {error:.3f} m"
