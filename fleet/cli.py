@@ -57,7 +57,7 @@ def cmd_router(args: argparse.Namespace) -> int:
     config = _config(args.config)
     setup_logging("router", args.verbose)
     die_with_launcher()
-    run_router(config, stop_on_signals())
+    run_router(config, stop_on_signals(), site=args.site)
     return 0
 
 
@@ -65,7 +65,7 @@ def cmd_agent(args: argparse.Namespace) -> int:
     from bridges.factory import make_bridge
     from fleet.agent import Agent
     from fleet.process import die_with_launcher, setup_logging, stop_on_signals
-    from fleet.zenoh_session import open_session
+    from fleet.zenoh_session import open_session, robot_identity
 
     config = _config(args.config)
     label = _label(config, args.robot)
@@ -74,7 +74,8 @@ def cmd_agent(args: argparse.Namespace) -> int:
     stop = stop_on_signals()
     die_with_launcher()
     bridge = make_bridge(config, label, time.time)
-    with open_session(config.zenoh, wait_s=30.0) as session:
+    table = config.zenoh.at_site(args.site)
+    with open_session(table, wait_s=30.0, identity=args.identity or robot_identity(label)) as session:
         bridge.start()
         agent = Agent(config, label, session, bridge)
         log.info("robot %s (number %d) up, %s bridge, %.0f Hz", label, agent.robot.number, config.bridge.kind, config.fleet.rate_hz)
@@ -248,7 +249,7 @@ def cmd_formation(args: argparse.Namespace) -> int:
                 raise UsageError(f"{name}: must be between 0 and 86400 s (got {value:g})")
         if not 1 <= args.level <= len(config.levels):
             raise UsageError(f"--level: fleet {config.fleet.name} has levels 1..{len(config.levels)}, got {args.level}")
-        with open_session(config.zenoh, wait_s=5.0) as session:
+        with open_session(config.zenoh, wait_s=5.0, identity=_identity(args, "operator")) as session:
             try:
                 command, previous, holders = set_formation(config, session, args.level, changes, args.in_s, args.duration)
             except CommandRejected as error:
@@ -274,6 +275,31 @@ def cmd_formation(args: argparse.Namespace) -> int:
             f"level {r.level}: phi={r.value.phi:.4f} alpha={r.value.alpha:.4f} beta={r.value.beta:.4f} "
             f"gamma={r.value.gamma:.4f}  F={d['F']}  ({state}, {r.commands} commands)"
         )
+    return 0
+
+
+def _identity(args: argparse.Namespace, fallback: str) -> str:
+    """--identity, else $FLEET_IDENTITY, else the command's own identity (docs/security.md)."""
+    import os
+
+    from fleet.zenoh_session import IDENTITY_ENV
+
+    return str(args.identity or os.environ.get(IDENTITY_ENV) or fallback)
+
+
+def cmd_keys(args: argparse.Namespace) -> int:
+    from fleet.keys import generate
+
+    config = _config(args.config)
+    out = Path(args.out) if args.out else (Path(config.security.dir) if config.security.dir else None)
+    if out is None:
+        raise UsageError("keys: name --out DIR or set [security] dir in the config")
+    try:
+        written = generate(config, out, extra_router_names=args.router_name or [])
+    except OSError as error:
+        raise UsageError(f"keys: cannot write {out}: {error.strerror or error}") from None
+    count = (len(written) - 4) // 3  # CA pair, users.txt, mavlink.key; a certificate, key and password each
+    print(f"keys: {len(written)} files for fleet {config.fleet.name} in {out}: a CA, {count} identities, a MAVLink signing key")
     return 0
 
 
@@ -335,17 +361,26 @@ def _progress_bar(total_s: float) -> Callable[..., None]:
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="fleet", description=__doc__)
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    parser.add_argument("--identity", help="open zenoh sessions as this identity when [security] is on (router, robot-L-I-J, operator, tools)")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
     p = sub.add_parser("router", help="run a zenoh router for the fleet")
     p.add_argument("config")
+    p.add_argument("--site", help="apply [zenoh.sites.SITE] (one router per host)")
     p.set_defaults(func=cmd_router)
 
     p = sub.add_parser("agent", help="run one robot's agent")
     p.add_argument("config")
     p.add_argument("--robot", required=True, help="LEVEL/I/J, e.g. 0/0/0 for the leader")
     p.add_argument("--duration", type=float, help="stop after S seconds")
+    p.add_argument("--site", help="apply [zenoh.sites.SITE]: connect to that host's router")
     p.set_defaults(func=cmd_agent)
+
+    p = sub.add_parser("keys", help="a fleet's CA, certificates, passwords and MAVLink signing key")
+    p.add_argument("config")
+    p.add_argument("--out", metavar="DIR", help="default: [security] dir")
+    p.add_argument("--router-name", action="append", metavar="HOST", help="another name or address for the router certificate")
+    p.set_defaults(func=cmd_keys)
 
     p = sub.add_parser("launch", help="run the whole fleet, one process per robot")
     p.add_argument("config")
@@ -431,6 +466,10 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     try:
         args = build_parser().parse_args(argv)
+        if args.identity:
+            from fleet.zenoh_session import use_identity
+
+            use_identity(args.identity)
         return int(args.func(args))
     except (ConfigError, UsageError) as error:
         print(f"fleet: error: {error}", file=sys.stderr)

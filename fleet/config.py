@@ -11,7 +11,7 @@ from pathlib import Path
 from typing import Annotated, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, ValidationError, ValidationInfo, field_validator, model_validator
 
 from fleet.formation.formation import Formation, LevelSpec
 from fleet.formation.hierarchy import Label, LevelShape
@@ -265,6 +265,48 @@ class SitlTable(_Table):
     seed: int = 0
 
 
+class ZenohSiteTable(_Table):
+    """One host's overrides of `[zenoh]`; keys left out keep the fleet-wide value."""
+
+    router: str | None = None
+    connect: list[str] | None = None
+    listen: list[str] | None = None
+    routers: list[str] | None = None
+
+
+class SecurityTable(_Table):
+    """Zenoh security for the whole fleet; everything off by default. See docs/security.md."""
+
+    dir: str | None = None
+    """Key material written by `fleet keys`; relative to the config file's directory."""
+    tls: bool = False
+    """TLS with mutual authentication: every endpoint is tls/..., every process shows its certificate."""
+    usrpwd: bool = False
+    """zenoh user/password authentication, one user per identity."""
+    acl: bool = False
+    """Access control on the router: each identity may publish only its own keys."""
+
+    @field_validator("dir")
+    @classmethod
+    def _resolve(cls, value: str | None, info: ValidationInfo) -> str | None:
+        base = (info.context or {}).get("base_dir")
+        if value is None or base is None or Path(value).is_absolute():
+            return value
+        return str(Path(base) / value)
+
+    @model_validator(mode="after")
+    def _coherent(self) -> SecurityTable:
+        if (self.tls or self.usrpwd or self.acl) and not self.dir:
+            raise ValueError("dir: name the directory of the fleet's keys (written by `fleet keys CONFIG --out DIR`)")
+        if self.acl and not (self.tls or self.usrpwd):
+            raise ValueError("acl: access control needs tls or usrpwd to tell who is who")
+        return self
+
+    @property
+    def enabled(self) -> bool:
+        return self.tls or self.usrpwd or self.acl
+
+
 class ZenohTable(_Table):
     router: str = "tcp/127.0.0.1:7447"
     """Where `fleet router` listens, and what agents connect to unless `connect` says otherwise."""
@@ -278,8 +320,51 @@ class ZenohTable(_Table):
             raise ValueError(f"an endpoint is PROTOCOL/HOST:PORT, e.g. tcp/127.0.0.1:7447 (got {value!r})")
         return value
 
+    listen: list[str] | None = None
+    """Where `fleet router` listens; defaults to [router]."""
+    routers: list[str] = []
+    """Other routers `fleet router` connects to: one router per host, routers linked to each other."""
+    sites: dict[str, ZenohSiteTable] = {}
+    """Per-host overrides, chosen with `--site NAME` (e.g. each host's router and its neighbours)."""
+    _security: SecurityTable | None = PrivateAttr(default=None)
+
+    @field_validator("listen", "connect", "routers")
+    @classmethod
+    def _endpoints(cls, value: list[str] | None) -> list[str] | None:
+        for endpoint in value or []:
+            cls._endpoint(endpoint)
+        return value
+
     def endpoints(self) -> list[str]:
         return list(self.connect) if self.connect else [self.router]
+
+    def listen_endpoints(self) -> list[str]:
+        return list(self.listen) if self.listen else [self.router]
+
+    def all_endpoints(self) -> list[str]:
+        """Every endpoint named anywhere in the table (for router certificates' names)."""
+        tables = [self, *(self.at_site(name) for name in self.sites)]
+        seen: list[str] = []
+        for table in tables:
+            for endpoint in [table.router, *table.endpoints(), *table.listen_endpoints(), *table.routers]:
+                if endpoint not in seen:
+                    seen.append(endpoint)
+        return seen
+
+    def at_site(self, site: str | None) -> ZenohTable:
+        """This table with site `site`'s overrides applied (None: unchanged)."""
+        if site is None:
+            return self
+        if site not in self.sites:
+            raise ConfigError(f"--site: no [zenoh.sites.{site}] in the config (sites: {', '.join(self.sites) or 'none'})")
+        overrides = {k: v for k, v in self.sites[site].model_dump().items() if v is not None}
+        return self.model_copy(update=overrides)
+
+    @property
+    def security(self) -> SecurityTable | None:
+        """The fleet's `[security]` table, attached by FleetConfig so that every session opened
+        from `config.zenoh` is secured alike."""
+        return self._security
 
 
 class FleetConfig(_Table):
@@ -294,10 +379,22 @@ class FleetConfig(_Table):
     bridge: BridgeTable = BridgeTable()
     sitl: SitlTable = SitlTable()
     zenoh: ZenohTable = ZenohTable()
+    security: SecurityTable = SecurityTable()
 
     @model_validator(mode="after")
     def _schedule_fits(self) -> FleetConfig:
         self.schedule_commands(0.0)  # raises ValueError naming the entry
+        return self
+
+    @model_validator(mode="after")
+    def _secure_zenoh(self) -> FleetConfig:
+        if self.security.tls:
+            for endpoint in self.zenoh.all_endpoints():
+                if not endpoint.startswith("tls/"):
+                    raise ValueError(f"zenoh: [security] tls = true needs tls/ endpoints, got {endpoint!r}")
+        zenoh_table = self.zenoh.model_copy()  # never the shared default instance
+        zenoh_table._security = self.security if self.security.enabled else None
+        object.__setattr__(self, "zenoh", zenoh_table)
         return self
 
     def formation(self) -> Formation:
@@ -362,14 +459,15 @@ def _describe(error: ValidationError) -> str:
     return f"{where}: {message}" if where else message
 
 
-def parse_config(text: str, source: str = "<config>") -> FleetConfig:
-    """Parse TOML text into a validated config, or raise ConfigError with one readable line."""
+def parse_config(text: str, source: str = "<config>", base_dir: str | Path | None = None) -> FleetConfig:
+    """Parse TOML text into a validated config, or raise ConfigError with one readable line.
+    Relative paths in the config (`[security] dir`) are taken from `base_dir` if given."""
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as error:
         raise ConfigError(f"{source}: not valid TOML: {error}") from None
     try:
-        return FleetConfig.model_validate(data)
+        return FleetConfig.model_validate(data, context={"base_dir": None if base_dir is None else str(base_dir)})
     except ValidationError as error:
         raise ConfigError(f"{source}: {_describe(error)}") from None
 
@@ -380,5 +478,5 @@ def load_config(path: str | Path) -> FleetConfig:
         text = path.read_text(encoding="utf-8")
     except OSError as error:
         raise ConfigError(f"{path}: cannot read config: {error.strerror}") from None
-    return parse_config(text, str(path))
+    return parse_config(text, str(path), base_dir=path.resolve().parent)
 
