@@ -12,7 +12,7 @@ import json
 
 import foxglove.layouts as fl
 
-from fleet.scene_foxglove import ERROR_TOPIC, SCENE_TOPIC, TF_TOPIC, WORLD_FRAME
+from fleet.scene_foxglove import ERROR_TOPIC, SCENE_TOPIC, WORLD_FRAME
 
 LEVELS_PLOTTED = 3
 
@@ -22,10 +22,7 @@ def fleet_layout() -> fl.Layout:
         title="fleet",
         config=fl.ThreeDeeConfig(
             follow_tf=WORLD_FRAME,
-            topics={
-                SCENE_TOPIC: fl.BaseRendererSceneUpdateTopicSettings(visible=True),
-                TF_TOPIC: fl.BaseRendererBaseSettings(visible=True),
-            },
+            topics={SCENE_TOPIC: fl.BaseRendererSceneUpdateTopicSettings(visible=True)},  # `/tf` is read by itself
             layers={"grid": fl.BaseRendererGridLayerSettings(frame_id=WORLD_FRAME, size=60.0, divisions=30.0)},
             camera_state=fl.ThreeDeeCameraState(distance=45.0, perspective=False, phi=0.0, target=(0.0, 0.0, 0.0)),
         ),
