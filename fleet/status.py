@@ -228,7 +228,10 @@ def render_table(status: FleetStatus):  # type: ignore[no-untyped-def]
 
     table = Table(title=f"fleet {status.fleet}: {status.alive}/{status.total} alive (rates over {status.window_s:.1f} s)")
     for column in ("robot", "alive", "pose Hz", "pose age s", "error m", "state", "bridge", "armed", "mode", "link s", "flags"):
-        table.add_column(column, justify="right" if column in ("pose Hz", "pose age s", "error m", "link s") else "left")
+        table.add_column(
+            column, justify="right" if column in ("pose Hz", "pose age s", "error m", "link s") else "left",
+            no_wrap=column in ("robot", "alive"),
+        )
     for robot in status.robots:
         style = "red" if not robot.alive or robot.stale else ("yellow" if robot.degraded else "")
         table.add_row(
