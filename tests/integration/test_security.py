@@ -1,0 +1,190 @@
+"""A secured fleet: mutual TLS, user/password and the router's access rules (docs/security.md).
+
+Example 1 runs with `[security]` on and converges as usual; sessions without the fleet's
+credentials are refused at the handshake, and a session holding a real robot's credentials
+cannot command the formation nor speak for another robot. The operator still can.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import stat
+import time
+from pathlib import Path
+from typing import Any
+
+import msgpack
+import numpy as np
+import pytest
+import zenoh
+
+from fleet.config import FleetConfig, load_config
+from fleet.formation.hierarchy import LEADER, Label
+from fleet.formation.transform import TransformParams, matrix
+from fleet.wire import Keys
+from fleet.zenoh_session import open_session
+from fleet_harness import launched, run_fleet, watching, write_config
+
+pytestmark = pytest.mark.integration
+
+CHILD, PARENT, VICTIM = Label(2, 1, 2), Label(1, 0, 1), Label(2, 1, 3)
+H_CHILD = np.array([-2.0, 1.5])  # example1.toml's offset of child 2 at level 2
+SPOOF_X_M = 1234.5
+# The leader's schedule must still pass the access rules: one command on level 1 that keeps it as is.
+SCHEDULE = [{"at_s": 2.0, "level": 1, "transform": {"beta": 2.0}, "duration_s": 0.0}]
+
+
+def secured_config(tmp_path: Path, tls: bool = True, usrpwd: bool = True, **overrides: Any) -> Path:
+    """Example 1 with `[security]` on and its keys written by `fleet keys` into tmp_path/keys."""
+    path = write_config(tmp_path, security={"dir": "keys", "tls": tls, "usrpwd": usrpwd, "acl": True}, **overrides)
+    if tls:
+        path.write_text(path.read_text().replace('router = "tcp/', 'router = "tls/'))
+    result = run_fleet("keys", str(path))
+    assert result.returncode == 0, result.stderr
+    return path
+
+
+def relative_offset(watcher) -> np.ndarray:  # type: ignore[no-untyped-def]
+    _, child = watcher.latest(CHILD)
+    _, parent = watcher.latest(PARENT)
+    dt = child.t - parent.t
+    return np.array([child.x - (parent.x + parent.vx * dt), child.y - (parent.y + parent.vy * dt)])
+
+
+def slot_distance(pose, reference) -> float:  # type: ignore[no-untyped-def]
+    dt = pose.t - reference.t
+    return math.hypot(pose.x - (reference.x + reference.vx * dt), pose.y - (reference.y + reference.vy * dt))
+
+
+def raw_session(config: FleetConfig, endpoint: str, settings: dict[str, Any]) -> zenoh.Session:
+    """A zenoh client built by hand, as an intruder would, bypassing fleet.zenoh_session."""
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"client"')
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
+    for key, value in settings.items():
+        conf.insert_json5(key, json.dumps(value))
+    return zenoh.open(conf)
+
+
+def refused(config: FleetConfig, endpoint: str, settings: dict[str, Any]) -> float:
+    """Seconds until a hand-built session is refused; fails the test if it opens."""
+    started = time.monotonic()
+    try:
+        session = raw_session(config, endpoint, settings)
+    except zenoh.ZError:
+        return time.monotonic() - started
+    session.close()
+    raise AssertionError(f"a session to {endpoint} with {sorted(settings)} was let in")
+
+
+def formation_get(config_path: Path) -> list[dict]:  # type: ignore[type-arg]
+    result = run_fleet("formation", "get", str(config_path), "--json")
+    assert result.returncode == 0, result.stderr
+    return json.loads(result.stdout)
+
+
+def spoof_command(level: int) -> bytes:
+    return msgpack.packb({"phi": 0.0, "alpha": 1.6, "beta": 1.0, "gamma": 0.0, "start": time.time() + 0.5, "duration": 0.5})
+
+
+def test_secured_fleet_converges_refuses_intruders_and_obeys_the_operator(tmp_path: Path) -> None:
+    config_path = secured_config(tmp_path, schedule=SCHEDULE)
+    other_ca = tmp_path / "other"
+    assert run_fleet("keys", str(config_path), "--out", str(other_ca)).returncode == 0
+    config = load_config(config_path)
+    keys_dir = Path(config.security.dir or "")
+    keys = Keys(config.fleet.name)
+    labels = config.robot_labels()
+    endpoint = config.zenoh.router
+    f2_initial = matrix(TransformParams(math.pi / 6, 1.0, 1.0, 0.0))
+    started = time.monotonic()
+    with launched(config_path, "--duration", "90", log_dir=tmp_path / "logs"):
+        with watching(config_path, wait_s=30.0) as watcher:  # as `tools`: read-only
+            watcher.wait_for(lambda: all(all(watcher.latest(label)) for label in labels), 60, "a pose and a reference from every robot")
+            up_s = time.monotonic() - started
+            time.sleep(20.0)
+            errors = {label: slot_distance(*watcher.latest(label)) for label in labels}
+            assert max(errors.values()) < 0.05, f"the secured fleet did not converge: {errors}"
+            np.testing.assert_allclose(relative_offset(watcher), f2_initial @ H_CHILD, atol=0.01)
+
+            # Without the fleet's credentials nobody gets in.
+            tls = "transport/link/tls/"
+            ca = {f"{tls}root_ca_certificate": str(keys_dir / "ca.pem")}
+            password = {"transport/auth/usrpwd/user": "operator", "transport/auth/usrpwd/password": (keys_dir / "operator.password").read_text().strip()}
+            foreign = {**ca, f"{tls}enable_mtls": True, f"{tls}connect_certificate": str(other_ca / "operator.pem"),
+                       f"{tls}connect_private_key": str(other_ca / "operator.key"), **password}
+            stolen_cert = {**ca, f"{tls}enable_mtls": True, f"{tls}connect_certificate": str(keys_dir / "operator.pem"),
+                           f"{tls}connect_private_key": str(keys_dir / "operator.key")}
+            refusals = {
+                "plain TCP": refused(config, endpoint.replace("tls/", "tcp/"), password),
+                "TLS without a certificate": refused(config, endpoint, {**ca, **password}),
+                "a certificate from another CA": refused(config, endpoint, foreign),
+                "the operator's certificate without its password": refused(config, endpoint, stolen_cert),
+            }
+            assert all(seconds < 5.0 for seconds in refusals.values()), refusals
+
+            # A real robot's credentials (robot 2/1/1, compromised): it may speak only for itself.
+            with open_session(config.zenoh, identity="robot-2-1-1") as intruder:
+                intruder.put(keys.formation(2), spoof_command(2))
+                intruder.put(keys.formation(1), spoof_command(1))
+                intruder.put(keys.mission, msgpack.packb({"t0": time.time() + 100.0}))
+                for _ in range(20):
+                    intruder.put(keys.pose(VICTIM), msgpack.packb({"t": time.time(), "x": SPOOF_X_M, "y": 0.0, "theta": 0.0, "v": 0.0, "omega": 0.0}))
+                    intruder.put(keys.reference(CHILD), msgpack.packb({
+                        "t": time.time(), "x": SPOOF_X_M, "y": 0.0, "vx": 0.0, "vy": 0.0, "ax": 0.0, "ay": 0.0, "theta": 0.0, "v": 0.0, "omega": 0.0,
+                    }))
+                    time.sleep(0.02)
+                # What the access rules cannot stop: a compromised robot lies about its own pose.
+                intruder.put(keys.status(Label(2, 1, 1)), msgpack.packb({"t": time.time(), "state": "lying", "detail": "", "tracking_error_m": 0.0, "rejected": 0}))
+            # The tools identity reads but may not command either.
+            with open_session(config.zenoh, identity="tools") as tools:
+                tools.put(keys.formation(2), spoof_command(2))
+            time.sleep(2.0)
+            with watcher.lock:
+                spoofed_poses = [p for p in watcher.poses[VICTIM] if p.x == SPOOF_X_M]
+                spoofed_refs = [r for r in watcher.references[CHILD] if r.x == SPOOF_X_M]
+                own_lies = [s for s in watcher.statuses[Label(2, 1, 1)] if s.state == "lying"]
+            assert not spoofed_poses and not spoofed_refs, "a robot's credentials let it speak for another robot"
+            assert own_lies, "the positive control: a robot's own keys pass the access rules"
+            [level1, level2] = formation_get(config_path)
+            assert level2["commands"] == 0, f"an unauthorised formation command was applied: {level2}"
+            assert level1["commands"] == 1, f"the leader's scheduled command should be the only one: {level1}"
+            np.testing.assert_allclose(relative_offset(watcher), f2_initial @ H_CHILD, atol=0.01)
+            pose, reference = watcher.latest(CHILD)
+            assert slot_distance(pose, reference) < 0.05, "the robots must keep moving in formation"
+
+            # The operator identity (the default of `fleet formation set`) still reshapes the fleet.
+            result = run_fleet("formation", "set", str(config_path), "--level", "2", "--alpha", "1.6", "--in", "1", "--duration", "2")
+            assert result.returncode == 0, result.stderr
+            assert f"held by {len(labels)} agents" in result.stdout, result.stdout
+            time.sleep(4.5)
+            np.testing.assert_allclose(relative_offset(watcher), matrix(TransformParams(math.pi / 6, 1.6, 1.0, 0.0)) @ H_CHILD, atol=0.01)
+            assert formation_get(config_path)[1]["commands"] == 1
+            assert errors[LEADER] < 0.05
+    print(f"secured fleet up in {up_s:.1f} s; worst slot error {max(errors.values()):.4f} m; refused in "
+          + ", ".join(f"{what} {seconds * 1000:.0f} ms" for what, seconds in refusals.items()))
+
+
+def test_keys_are_private_and_missing_keys_are_one_line_errors(tmp_path: Path) -> None:
+    config_path = secured_config(tmp_path)
+    keys_dir = tmp_path / "keys"
+    secrets = [p for p in keys_dir.iterdir() if p.suffix in (".key", ".password") or p.name == "users.txt"]
+    assert len(secrets) == 2 * (3 + 9) + 2 + 1  # a key and a password per identity, the CA's key, users, MAVLink
+    for path in secrets:
+        assert stat.S_IMODE(path.stat().st_mode) == 0o600, path
+    signing = (keys_dir / "mavlink.key").read_text().strip()
+    assert len(bytes.fromhex(signing)) == 32
+    (keys_dir / "operator.key").unlink()
+    result = run_fleet("formation", "set", str(config_path), "--level", "2", "--alpha", "1.5", timeout_s=30)
+    assert result.returncode == 2
+    [line] = result.stderr.strip().splitlines()
+    assert "operator.key" in line and "missing" in line, line
+    os.chmod(keys_dir / "router.key", 0)
+    if os.geteuid() != 0:  # root reads anything: only a missing file can be shown there
+        result = run_fleet("router", str(config_path), timeout_s=30)
+        assert result.returncode == 2 and "router.key" in result.stderr
+    result = run_fleet("agent", str(config_path), "--robot", "1/0/1", "--site", "nowhere", timeout_s=30)
+    assert result.returncode == 2 and "--site" in result.stderr, result.stderr
