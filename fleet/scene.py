@@ -28,6 +28,7 @@ _LEVEL_RGB: tuple[tuple[float, float, float], ...] = (
     (0.55, 0.34, 0.29),
 )
 SLOT_ALPHA = 0.35
+FORGET_AFTER_S = 2.0
 
 
 def level_colour(level: int, alpha: float = 1.0) -> Colour:
@@ -148,18 +149,25 @@ class SceneState:
             return True
         return False
 
-    def snapshot(self, t_s: float) -> Scene:
-        robots = tuple(Mark(label, p.x, p.y, p.theta) for label, p in self.poses.items())
-        slots = tuple(Mark(label, r.x, r.y, r.theta) for label, r in self.references.items())
+    def snapshot(self, t_s: float, forget_after_s: float | None = FORGET_AFTER_S) -> Scene:
+        """The scene at `t_s`; a robot whose last pose (or slot) is `forget_after_s` older than the
+        newest one heard has gone and is left out (relative to the newest, so replays work too)."""
+        poses, references = self.poses, self.references
+        if forget_after_s is not None and poses:
+            newest = max(p.t for p in poses.values())
+            poses = {label: p for label, p in poses.items() if newest - p.t <= forget_after_s}
+            references = {label: r for label, r in references.items() if newest - r.t <= forget_after_s}
+        robots = tuple(Mark(label, p.x, p.y, p.theta) for label, p in poses.items())
+        slots = tuple(Mark(label, r.x, r.y, r.theta) for label, r in references.items())
         links = []
         for parent, child in self._links:
-            if parent in self.poses and child in self.poses:
-                a, b = self.poses[parent], self.poses[child]
+            if parent in poses and child in poses:
+                a, b = poses[parent], poses[child]
                 links.append(Link(parent, child, (a.x, a.y), (b.x, b.y)))
         error = {
-            label: math.hypot(pose.x - self.references[label].x, pose.y - self.references[label].y)
-            for label, pose in self.poses.items()
-            if label in self.references
+            label: math.hypot(pose.x - references[label].x, pose.y - references[label].y)
+            for label, pose in poses.items()
+            if label in references
         }
         order = _by_label
         return Scene(t_s, tuple(sorted(robots, key=order)), tuple(sorted(slots, key=order)), tuple(links), error)

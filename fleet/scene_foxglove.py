@@ -17,6 +17,7 @@ from foxglove.messages import (
     ArrowPrimitive,
     Color,
     CylinderPrimitive,
+    Duration,
     FrameTransform,
     FrameTransforms,
     LinePrimitive,
@@ -41,6 +42,8 @@ WORLD_FRAME = "world"
 ROBOT_LENGTH_M = 0.8
 SLOT_DIAMETER_M = 0.6
 LINK_COLOUR: Colour = (0.35, 0.35, 0.35, 0.9)
+LIFETIME_S = 1.0
+"""Entities not refreshed for this long vanish: a robot that has gone leaves the picture."""
 
 
 def robot_frame(mark: Mark) -> str:
@@ -80,6 +83,7 @@ def _pose(x_m: float, y_m: float, theta_rad: float, z_m: float = 0.0) -> Pose:
 def scene_update(scene: Scene) -> SceneUpdate:
     """Entities `robot/L/I/J`, `slot/L/I/J` and `links`; each update replaces the last (same ids)."""
     stamp = Timestamp.from_epoch_secs(scene.t_s)
+    lifetime = Duration.from_secs(LIFETIME_S)
     entities = []
     for mark in scene.robots:
         colour = _colour(level_colour(mark.level))
@@ -95,7 +99,7 @@ def scene_update(scene: Scene) -> SceneUpdate:
             pose=_pose(mark.x_m, mark.y_m + 0.5, 0.0, 0.3), billboard=True, font_size=12.0,
             scale_invariant=True, color=colour, text=mark.label.key(),
         )
-        entities.append(SceneEntity(timestamp=stamp, frame_id=WORLD_FRAME, id=f"robot/{mark.label.key()}", arrows=[arrow], texts=[text]))
+        entities.append(SceneEntity(timestamp=stamp, frame_id=WORLD_FRAME, id=f"robot/{mark.label.key()}", lifetime=lifetime, arrows=[arrow], texts=[text]))
     for mark in scene.slots:
         disc = CylinderPrimitive(
             pose=_pose(mark.x_m, mark.y_m, mark.theta_rad, 0.01),
@@ -103,12 +107,12 @@ def scene_update(scene: Scene) -> SceneUpdate:
             bottom_scale=1.0, top_scale=1.0,
             color=_colour(level_colour(mark.level, SLOT_ALPHA)),
         )
-        entities.append(SceneEntity(timestamp=stamp, frame_id=WORLD_FRAME, id=f"slot/{mark.label.key()}", cylinders=[disc]))
+        entities.append(SceneEntity(timestamp=stamp, frame_id=WORLD_FRAME, id=f"slot/{mark.label.key()}", lifetime=lifetime, cylinders=[disc]))
     points = []
     for link in scene.links:
         points += [Point3(x=link.start_m[0], y=link.start_m[1], z=0.05), Point3(x=link.end_m[0], y=link.end_m[1], z=0.05)]
     line = LinePrimitive(type=LinePrimitiveLineType.LineList, thickness=0.05, points=points, color=_colour(LINK_COLOUR))
-    entities.append(SceneEntity(timestamp=stamp, frame_id=WORLD_FRAME, id="links", lines=[line]))
+    entities.append(SceneEntity(timestamp=stamp, frame_id=WORLD_FRAME, id="links", lifetime=lifetime, lines=[line]))
     return SceneUpdate(entities=entities)
 
 

@@ -120,3 +120,16 @@ def test_truncated_recording_reads_up_to_its_last_flush(tmp_path: Path) -> None:
     contents = read_recording(cut)
     assert not contents.finished
     assert sum(1 for m in contents.messages if m.topic.endswith("/pose/0/0/0")) == 100
+
+
+def test_a_robot_that_went_silent_leaves_the_scene() -> None:
+    config = load_config(CONFIG)
+    keys = Keys("example1")
+    state = SceneState(config.formation().hierarchy)
+    state.observe(keys.pose(Label(0, 0, 0)), _pose(T0 + 5.0, 5.0, 0.0))
+    state.observe(keys.pose(Label(1, 0, 1)), _pose(T0, 0.0, 4.0))  # five seconds older: gone
+    state.observe(keys.reference(Label(1, 0, 1)), _reference(T0, 0.0, 3.0))
+    scene = state.snapshot(T0 + 5.0)
+    assert [m.label for m in scene.robots] == [Label(0, 0, 0)]
+    assert scene.slots == () and scene.links == () and scene.error_m == {}
+    assert len(state.snapshot(T0 + 5.0, forget_after_s=None).robots) == 2
