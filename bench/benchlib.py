@@ -135,3 +135,64 @@ def robots_of(children: list[int]) -> int:
         width *= count
         total += width
     return total
+
+
+# ----- processes ----------------------------------------------------------------------------------
+def fleet_argv(*args: str) -> list[str]:
+    return [sys.executable, "-m", "fleet", *args]
+
+
+class Router:
+    """`fleet router CONFIG` as a child process, up before `__enter__` returns, gone after exit."""
+
+    def __init__(self, config_path: Path, log_path: Path) -> None:
+        self.config_path = config_path
+        self.log_path = log_path
+        self.process: Any = None
+
+    def __enter__(self) -> Router:
+        import subprocess
+
+        from fleet.config import load_config
+        from fleet.zenoh_session import reachable
+
+        table = load_config(self.config_path).zenoh
+        with self.log_path.open("wb") as out:
+            self.process = subprocess.Popen(
+                fleet_argv("router", str(self.config_path)), cwd=REPO, stdin=subprocess.DEVNULL,
+                stdout=out, stderr=subprocess.STDOUT,
+            )
+        deadline = time.monotonic() + 20.0
+        while not reachable(table):
+            if self.process.poll() is not None or time.monotonic() > deadline:
+                self.__exit__(None, None, None)
+                raise RuntimeError(f"the router did not come up: {self.log_path.read_text()[-500:]}")
+            time.sleep(0.05)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        stop_process(self.process)
+        assert_gone(str(self.config_path))
+
+
+def stop_process(process: Any, timeout_s: float = 15.0) -> None:
+    """SIGTERM, then SIGKILL after `timeout_s`; always reaped."""
+    import signal
+    import subprocess
+
+    if process is None:
+        return
+    if process.poll() is None:
+        process.send_signal(signal.SIGTERM)
+    try:
+        process.wait(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        process.kill()
+        process.wait()
+
+
+def assert_gone(marker: str, within_s: float = 15.0) -> None:
+    """No process whose command line mentions `marker` is left (see tests/fleet_harness.py)."""
+    from fleet_harness import assert_no_processes
+
+    assert_no_processes(marker, within_s)

@@ -85,6 +85,34 @@ def cmd_agent(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_host(args: argparse.Namespace) -> int:
+    from bridges.factory import make_bridge
+    from fleet.host import Host, parse_robots
+    from fleet.process import die_with_launcher, setup_logging, stop_on_signals
+    from fleet.zenoh_session import open_session, robot_identity
+
+    config = _config(args.config)
+    try:
+        labels = parse_robots(config, args.robots)
+    except ValueError as error:
+        raise UsageError(f"--robots: {error}") from None
+    _positive("--duration", args.duration)
+    log = setup_logging(f"host {labels[0]}+{len(labels) - 1}", args.verbose)
+    stop = stop_on_signals()
+    die_with_launcher()
+    bridges = [make_bridge(config, label, time.time) for label in labels]
+    table = config.zenoh.at_site(args.site)
+    with open_session(table, wait_s=30.0, identity=args.identity or robot_identity(labels[0])) as session:
+        for bridge in bridges:
+            bridge.start()
+        host = Host(config, labels, session, bridges, trace=args.trace)
+        log.info("robots %s up in one process, %s bridges, %.0f Hz", ", ".join(map(str, labels)), config.bridge.kind, config.fleet.rate_hz)
+        host.run(stop, args.duration)
+        missed = max(agent.counters.missed_periods for agent in host.agents)
+        log.info("stopped after %d periods (%d missed)", host.agents[0].counters.periods, missed)
+    return 0
+
+
 def cmd_launch(args: argparse.Namespace) -> int:
     from fleet.launch import launch
     from fleet.process import setup_logging, stop_on_signals
@@ -375,6 +403,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=float, help="stop after S seconds")
     p.add_argument("--site", help="apply [zenoh.sites.SITE]: connect to that host's router")
     p.set_defaults(func=cmd_agent)
+
+    p = sub.add_parser("host", help="run several robots' agents in one process on one zenoh session")
+    p.add_argument("config")
+    p.add_argument("--robots", required=True, help="LEVEL/I/J,LEVEL/I/J,... stepped in this order")
+    p.add_argument("--duration", type=float, help="stop after S seconds")
+    p.add_argument("--site", help="apply [zenoh.sites.SITE]: connect to that host's router")
+    p.add_argument("--trace", action="store_true", help="also publish a Trace per robot and step (bench/latency.py)")
+    p.set_defaults(func=cmd_host)
 
     p = sub.add_parser("keys", help="a fleet's CA, certificates, passwords and MAVLink signing key")
     p.add_argument("config")

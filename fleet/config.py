@@ -43,6 +43,9 @@ class FleetTable(_Table):
     """A reference older than this stops the robot."""
     datum: tuple[FiniteFloat, FiniteFloat] = (-35.363261, 149.165230)
     """The fleet frame's origin [lat_deg, lon_deg] (ArduPilot SITL's default home)."""
+    robots_per_process: Annotated[int, Field(ge=1, le=1000)] = 1
+    """`fleet launch`: robots per process; above 1 it starts `fleet host` processes of that many
+    robots each (one zenoh session and one loop per process) instead of one `fleet agent` each."""
 
     @field_validator("rate_hz")
     @classmethod

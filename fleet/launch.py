@@ -165,8 +165,14 @@ def launch(
                 _wait_for_token(session, f"{keys.prefix}/tools/record", 10.0, stop)
             if config.bridge.kind == "sitl" and not _start_rovers(config, config_path, supervisor, stop):
                 return 0 if stop.is_set() else 1
-            for label in labels:
-                supervisor.start(f"agent-{label}", fleet_command("agent", config_path, "--robot", str(label)))
+            per_process = config.fleet.robots_per_process
+            for first in range(0, len(labels), per_process):
+                group = labels[first:first + per_process]
+                if per_process == 1:
+                    supervisor.start(f"agent-{group[0]}", fleet_command("agent", config_path, "--robot", str(group[0])))
+                else:  # named for its first robot, so the leader's host is still "agent-0/0/0"
+                    robots = ",".join(str(label) for label in group)
+                    supervisor.start(f"agent-{group[0]}", fleet_command("host", config_path, "--robots", robots))
             log.info("started %d agents; logs in %s", len(labels), supervisor.log_dir)
 
             t0 = _wait_for_mission(session, keys, config, labels, alive, alive_lock, stop, supervisor, progress)

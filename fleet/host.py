@@ -1,0 +1,235 @@
+"""`fleet host`: several robots' agents in one process, on one zenoh session, stepped in one loop.
+
+A per-robot process is the real shape of the fleet; a host is for carrying many simulated robots
+on one machine (benchmarks, large demos) without changing the wire: each robot still publishes
+its own pose, reference, status and liveliness token under its own keys, and hears its
+reference robot over zenoh even when both live in the same host. One period of the loop steps
+every agent once, in the order given (breadth-first puts each parent before its children), so a
+period missed by the host is missed by each of its robots and counted in each one's
+`missed_periods`.
+
+With `trace` set the host also publishes, per robot and step, a `Trace` on
+`fleet/<name>/trace/<level>/<i>/<j>`: when the step started (its reference's `t`), when its
+command was issued, which reference it used and when that reference reached this process.
+Nothing else reads these; bench/latency.py does. Off by default, so the wire is unchanged.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections import OrderedDict
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import zenoh
+
+from bridges.base import Bridge
+from fleet.agent import STATUS_PERIOD_S, SYNC_PERIOD_S, Agent
+from fleet.config import FleetConfig
+from fleet.formation.hierarchy import Label
+from fleet.wire import Message, Reference, WireError, decode, encode
+
+log = logging.getLogger("fleet.host")
+
+TRACE_KEEP = 64  # arrival times kept per reference key
+
+
+class Trace(Message):
+    """One control step of one robot, for latency measurement (times are UNIX seconds)."""
+
+    t: float  # the step's start: the `t` of the reference it published
+    cmd: float  # just after the (v, ω) command was handed to the bridge
+    src: int = -1  # robot number whose reference was used (-1: none, or the leader's own path)
+    src_t: float = 0.0  # that reference's `t`
+    src_rx: float = 0.0  # when that reference reached this process (0: not seen by the tracer)
+
+
+class _StepClock:
+    """The agent's clock, remembering the first reading after `arm()` (the step's `now`)."""
+
+    def __init__(self, clock: Callable[[], float]) -> None:
+        self._clock = clock
+        self.armed = False
+        self.first = 0.0
+
+    def arm(self) -> None:
+        self.armed = True
+
+    def __call__(self) -> float:
+        value = self._clock()
+        if self.armed:
+            self.first, self.armed = value, False
+        return value
+
+
+@dataclass
+class _Hosted:
+    agent: Agent
+    clock: _StepClock
+    next_status: float = 0.0
+    next_sync: float = 0.0
+    trace_pub: Any = None
+
+
+class _Arrivals:
+    """When each reference (key, t) reached this process: a callback subscriber per parent."""
+
+    def __init__(self, session: zenoh.Session, keys: list[str], clock: Callable[[], float]) -> None:
+        self._clock = clock
+        self._lock = threading.Lock()
+        self._seen: dict[str, OrderedDict[float, float]] = {key: OrderedDict() for key in keys}
+        self._subs = [session.declare_subscriber(key, self._on_sample) for key in keys]
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        now = self._clock()
+        try:
+            t = decode(Reference, sample.payload.to_bytes()).t
+        except WireError:
+            return
+        seen = self._seen.get(str(sample.key_expr))
+        if seen is None:
+            return
+        with self._lock:
+            seen[t] = now
+            while len(seen) > TRACE_KEEP:
+                seen.popitem(last=False)
+
+    def at(self, key: str, t: float) -> float:
+        with self._lock:
+            return self._seen.get(key, {}).get(t, 0.0)
+
+    def undeclare(self) -> None:
+        for sub in self._subs:
+            sub.undeclare()
+
+
+class Host:
+    """The agents of `labels`, sharing `session`; `bridges[k]` drives robot `labels[k]`."""
+
+    def __init__(
+        self,
+        config: FleetConfig,
+        labels: Sequence[Label],
+        session: zenoh.Session,
+        bridges: Sequence[Bridge],
+        clock: Callable[[], float] = time.time,
+        trace: bool = False,
+    ) -> None:
+        if len(labels) != len(bridges) or not labels:
+            raise ValueError("a host needs one bridge per robot and at least one robot")
+        self.config = config
+        self.session = session
+        self.trace = trace
+        self._clock = clock
+        self.hosted = []
+        for label, bridge in zip(labels, bridges):
+            step_clock = _StepClock(clock)
+            self.hosted.append(_Hosted(Agent(config, label, session, bridge, step_clock), step_clock))
+        self.agents = [h.agent for h in self.hosted]
+        self._arrivals: _Arrivals | None = None
+
+    def _declare(self) -> None:
+        for hosted in self.hosted:
+            hosted.agent._declare()
+        if self.trace:
+            robots = self.agents[0].formation.hierarchy.robots
+            keys = self.agents[0].keys
+            sources = sorted({n for a in self.agents for n in getattr(a.source, "ancestors", [])})
+            self._arrivals = _Arrivals(self.session, [keys.reference(robots[n].label) for n in sources], self._clock)
+            for hosted in self.hosted:
+                label = hosted.agent.label
+                hosted.trace_pub = self.session.declare_publisher(
+                    f"{keys.prefix}/trace/{label.key()}", congestion_control=zenoh.CongestionControl.DROP
+                )
+
+    def _publish_trace(self, hosted: _Hosted, command_s: float) -> None:
+        agent = hosted.agent
+        src, src_t, src_rx = -1, 0.0, 0.0
+        number = getattr(agent, "_source_number", None)
+        latest = getattr(getattr(agent, "source", None), "latest", {})
+        if number is not None and number in latest:
+            src, src_t = int(number), float(latest[number].t)
+            if self._arrivals is not None:
+                robots = agent.formation.hierarchy.robots
+                src_rx = self._arrivals.at(agent.keys.reference(robots[number].label), src_t)
+        hosted.trace_pub.put(encode(Trace(t=hosted.clock.first, cmd=command_s, src=src, src_t=src_t, src_rx=src_rx)))
+
+    def _tick(self, hosted: _Hosted, started_wall: float, tick: float) -> None:
+        """One period of one agent: what `Agent.run` does in its loop, for a shared loop."""
+        agent = hosted.agent
+        now = self._clock()
+        if agent.is_leader:
+            if agent.mission_t0 is None:
+                agent._maybe_set_off(now, started_wall)
+            agent._publish_due_commands(now)
+        hosted.clock.arm()
+        agent.step()
+        if self.trace:
+            self._publish_trace(hosted, self._clock())
+        agent.counters.periods += 1
+        if tick >= hosted.next_status:
+            agent._publish_status(self._clock())
+            hosted.next_status = tick + STATUS_PERIOD_S
+        if tick >= hosted.next_sync:
+            agent._query_formation()
+            if agent.mission_t0 is None and not agent.is_leader:
+                agent._query_mission()
+            hosted.next_sync = tick + SYNC_PERIOD_S
+
+    def run(self, stop: threading.Event, duration_s: float | None = None) -> None:
+        """Run every agent until `stop` (or for `duration_s`), then stop each vehicle and undeclare."""
+        self._declare()
+        period = self.config.period_s
+        started = time.monotonic()
+        started_wall = self._clock()
+        count = len(self.hosted)
+        for k, hosted in enumerate(self.hosted):  # spread statuses and syncs over their periods
+            hosted.next_status = started + STATUS_PERIOD_S * k / count
+            hosted.next_sync = started + SYNC_PERIOD_S * (1.0 + k / count)
+        next_tick = started
+        try:
+            while not stop.is_set():
+                if duration_s is not None and time.monotonic() - started >= duration_s:
+                    break
+                for hosted in self.hosted:
+                    self._tick(hosted, started_wall, time.monotonic())
+                next_tick += period
+                delay = next_tick - time.monotonic()
+                if delay < 0.0:
+                    missed = int(-delay / period) + 1
+                    for agent in self.agents:
+                        agent.counters.missed_periods += missed
+                    next_tick += missed * period
+                    delay += missed * period
+                stop.wait(delay)
+        finally:
+            if self._arrivals is not None:
+                self._arrivals.undeclare()
+            for agent in self.agents:
+                agent.state = "stopped"
+                try:
+                    agent.bridge.stop()
+                except Exception as error:  # one robot's failing bridge must not keep the others going
+                    log.error("robot %s: stopping its bridge failed: %s", agent.label, error)
+                finally:
+                    agent._publish_status(self._clock())
+                    agent.token.undeclare()
+
+
+def parse_robots(config: FleetConfig, text: str) -> list[Label]:
+    """`L/I/J,L/I/J,...` as labels of this fleet, in the order given; ValueError naming a bad one."""
+    known = set(config.robot_labels())
+    labels = []
+    for part in (p for p in text.split(",") if p.strip()):
+        label = Label.parse(part)
+        if label not in known:
+            raise ValueError(f"no robot {label} in fleet {config.fleet.name}")
+        if label in labels:
+            raise ValueError(f"robot {label} given twice")
+        labels.append(label)
+    if not labels:
+        raise ValueError("name at least one robot")
+    return labels
