@@ -32,6 +32,7 @@ from fleet.formation.steering import at_rest, steer
 from fleet.formation.virtual_leader import Kinematics, UnicyclePose
 from fleet.process import RateLimitedLog
 from fleet.zenoh_session import get_all
+from fleet.references import ReferenceSource
 from fleet.wire import FormationMsg, Keys, Mission, Pose, Reference, Status, WireError, decode, encode
 from sim.vehicle import arc
 
@@ -59,23 +60,6 @@ def reference_message(t_s: float, point: Kinematics, pose: UnicyclePose, heading
         leader_theta=heading.theta_rad,
         leader_omega=heading.omega_radps,
         leader_domega=heading.domega_radps2,
-    )
-
-
-def heading_of(reference: Reference, dt_s: float) -> Heading:
-    """The leader's heading carried by a reference message, extrapolated by dt."""
-    return Heading(
-        reference.leader_theta + reference.leader_omega * dt_s + 0.5 * reference.leader_domega * dt_s * dt_s,
-        reference.leader_omega + reference.leader_domega * dt_s,
-        reference.leader_domega,
-    )
-
-
-def kinematics_of(reference: Reference) -> Kinematics:
-    return Kinematics(
-        np.array([reference.x, reference.y]),
-        np.array([reference.vx, reference.vy]),
-        np.array([reference.ax, reference.ay]),
     )
 
 
@@ -128,13 +112,17 @@ class Agent:
         self.mission_t0: float | None = None
         self.state = "starting"
         self.detail = ""
-        self._last_reference: Reference | None = None
-        self._last_parent_pose: Pose | None = None
+        self.source = ReferenceSource(self.formation, self.robot.number, config.fleet.stale_after_s)
+        self._reference_subs: dict[int, zenoh.Subscriber[zenoh.handlers.Handler[zenoh.Sample]]] = {}
         self.parent_pose_sub: zenoh.Subscriber[zenoh.handlers.Handler[zenoh.Sample]] | None = None
+        self._source_number: int | None = None
+        self._last_seen_reference_t: float | None = None
         self._last_error_m = 0.0
         self._pending_replies: list[tuple[float, zenoh.handlers.Handler[zenoh.Reply]]] = []
         self._alive: set[str] = set()
         self._alive_lock = threading.Lock()
+        self._alive_changed = False
+        self._ever_alive: set[int] = set()
         self._schedule: list[tuple[int, FormationMsg]] = []
 
     # ----- set-up -------------------------------------------------------------------------
@@ -146,15 +134,19 @@ class Agent:
         self.status_pub = s.declare_publisher(k.status(self.label), congestion_control=drop)
         self.formation_sub = s.declare_subscriber(f"{k.prefix}/formation/*", zenoh.handlers.FifoChannel(256))
         self.formation_queryable = s.declare_queryable(f"{k.prefix}/formation/*", zenoh.handlers.FifoChannel(64))
-        self.mission_sub = s.declare_subscriber(k.mission, zenoh.handlers.RingChannel(4))
+        self.alive_sub = s.liveliness().declare_subscriber(f"{k.prefix}/alive/**", self._on_alive, history=True)
         if self.is_leader:
             self.mission_queryable = s.declare_queryable(k.mission, zenoh.handlers.FifoChannel(64))
-            self.alive_sub = s.liveliness().declare_subscriber(f"{k.prefix}/alive/**", self._on_alive, history=True)
         else:
-            parent = self.formation.hierarchy.robots[self.robot.reference]  # type: ignore[index]
-            self.reference_sub = s.declare_subscriber(k.reference(parent.label), zenoh.handlers.RingChannel(8))
+            self.mission_sub = s.declare_subscriber(k.mission, zenoh.handlers.RingChannel(4))
+            robots = self.formation.hierarchy.robots
+            for ancestor in self.source.ancestors:  # nearest first; any of them can stand in
+                self._reference_subs[ancestor] = s.declare_subscriber(
+                    k.reference(robots[ancestor].label), zenoh.handlers.RingChannel(4)
+                )
             if self.formation.level_of(self.robot.number).reference == "actual":
-                self.parent_pose_sub = s.declare_subscriber(k.pose(parent.label), zenoh.handlers.RingChannel(8))
+                parent = robots[self.source.parent]  # type: ignore[index]
+                self.parent_pose_sub = s.declare_subscriber(k.pose(parent.label), zenoh.handlers.RingChannel(4))
         self._query_formation()
         if not self.is_leader:
             self._query_mission()
@@ -166,12 +158,29 @@ class Agent:
         self._pending_replies.append((self.clock() + QUERY_TIMEOUT_S, handler))
 
     def _on_alive(self, sample: zenoh.Sample) -> None:
+        """Liveliness (a zenoh callback thread): a SIGKILLed robot is seen leaving in milliseconds,
+        a frozen one after about the lease."""
         key = str(sample.key_expr)
         with self._alive_lock:
             if sample.kind == zenoh.SampleKind.PUT:
                 self._alive.add(key)
             else:
                 self._alive.discard(key)
+            self._alive_changed = True
+
+    def _update_departed(self) -> None:
+        with self._alive_lock:
+            alive, self._alive_changed = set(self._alive), False
+        robots = self.formation.hierarchy.robots
+        present = {a for a in self.source.ancestors if self.keys.alive(robots[a].label) in alive}
+        self._ever_alive |= present
+        # Only a robot seen alive can leave; one never seen has no fresh reference anyway.
+        departed = self._ever_alive - present
+        for number in departed - self.source.departed:
+            log.warning("robot %s left the fleet", robots[number].label)
+        for number in self.source.departed - departed:
+            log.info("robot %s is back", robots[number].label)
+        self.source.departed = departed
 
     def _query_formation(self) -> None:
         handler = get_all(self.session, f"{self.keys.prefix}/formation/*", QUERY_TIMEOUT_S)
@@ -207,8 +216,9 @@ class Agent:
     def _drain(self, now: float) -> None:
         while (sample := self.formation_sub.try_recv()) is not None:
             self._accept_formation(str(sample.key_expr), sample.payload.to_bytes(), now)
-        while (sample := self.mission_sub.try_recv()) is not None:
-            self._accept_mission(sample.payload.to_bytes(), now)
+        if not self.is_leader:  # the leader owns the mission; nobody else may restart its clock
+            while (sample := self.mission_sub.try_recv()) is not None:
+                self._accept_mission(sample.payload.to_bytes(), now)
         while (query := self.formation_queryable.try_recv()) is not None:
             with query:
                 for level in range(1, len(self.formation.levels) + 1):
@@ -221,17 +231,21 @@ class Agent:
                 with query:
                     if self.mission_t0 is not None:
                         query.reply(self.keys.mission, encode(Mission(t0=self.mission_t0)))
-        else:
-            while (sample := self.reference_sub.try_recv()) is not None:
+        for ancestor, subscriber in self._reference_subs.items():
+            while (sample := subscriber.try_recv()) is not None:
                 try:
-                    self._last_reference = decode(Reference, sample.payload.to_bytes())
+                    if not self.source.offer(ancestor, decode(Reference, sample.payload.to_bytes()), now):
+                        raise WireError("timestamp in the future")
                 except WireError as error:
                     self._reject("reference", error, now)
-            while self.parent_pose_sub is not None and (sample := self.parent_pose_sub.try_recv()) is not None:
-                try:
-                    self._last_parent_pose = decode(Pose, sample.payload.to_bytes())
-                except WireError as error:
-                    self._reject("parent pose", error, now)
+        while self.parent_pose_sub is not None and (sample := self.parent_pose_sub.try_recv()) is not None:
+            try:
+                if not self.source.offer_parent_pose(decode(Pose, sample.payload.to_bytes()), now):
+                    raise WireError("timestamp in the future")
+            except WireError as error:
+                self._reject("parent pose", error, now)
+        if self._alive_changed:
+            self._update_departed()
         self._pending_replies = [
             (deadline, handler) for deadline, handler in self._pending_replies
             if self._drain_replies(handler, now) and now < deadline
@@ -292,27 +306,32 @@ class Agent:
         return point, pose, Heading(state.theta_rad, state.omega_radps, state.domega_radps2)
 
     # ----- one control period -------------------------------------------------------------
-    def _fresh(self, t_s: float, now: float) -> bool:
-        return -1.0 < now - t_s <= self.config.fleet.stale_after_s
-
     def _reference(self, now: float) -> tuple[Kinematics, UnicyclePose, Heading] | None:
         if self.is_leader:
             return self._leader_reference(now)
-        parent = self._last_reference
-        if parent is None or not self._fresh(parent.t, now):
-            return None
-        dt = now - parent.t
-        centre = kinematics_of(parent).extrapolated(dt)
-        heading = heading_of(parent, dt)
         actual = None
-        parent_pose = self._last_parent_pose
-        if parent_pose is not None and self._fresh(parent_pose.t, now):
+        parent_pose = self.source.parent_pose
+        if parent_pose is not None and self.source.fresh(parent_pose.t, now):
             x, y, _ = extrapolated_pose(
                 MeasuredPose(parent_pose.t, parent_pose.x, parent_pose.y, parent_pose.theta, parent_pose.v, parent_pose.omega), now
             )
             actual = np.array([x, y])
-        point, pose = self.formation.slot(self.robot.number, centre, parent.theta, now, heading, actual)
-        return point, pose, heading
+        chosen = self.source.choose(now, actual)
+        source = None if chosen is None else chosen.source
+        if source != self._source_number and source is not None:
+            robots = self.formation.hierarchy.robots
+            if source != self.source.parent:
+                parent = robots[self.source.parent]  # type: ignore[index]
+                heard = self.source.parent in self.source.latest
+                (log.warning if heard else log.info)(
+                    "reference from %s, standing in for %s%s", robots[source].label, parent.label, "" if heard else " (not heard yet)"
+                )
+            elif self._source_number is not None:
+                log.info("reference from %s again", robots[source].label)
+        self._source_number = source
+        if chosen is None:
+            return None
+        return chosen.point, chosen.pose, chosen.heading
 
     def _hold(self, state: str, detail: str, message: str) -> None:
         self.bridge.send(0.0, 0.0)
@@ -329,8 +348,11 @@ class Agent:
         reference = self._reference(now)
         if reference is None:
             self.counters.stale_periods += 1
-            age = "none yet" if self._last_reference is None else f"{now - self._last_reference.t:.2f} s old"
-            self._hold("stale", "reference stale", f"stopping the robot (reference {age})")
+            newest = max((r.t for r in self.source.latest.values()), default=None)
+            if newest is None:
+                self._hold("waiting", "no reference yet", "holding still until a reference arrives")
+            else:
+                self._hold("stale", "reference stale", f"stopping the robot (newest reference {now - newest:.2f} s old)")
             return
         point, target, heading = reference
         self.reference_pub.put(encode(reference_message(now, point, target, heading)))

@@ -37,7 +37,7 @@ def test_example1_converges_with_every_robot_in_its_own_process(tmp_path: Path) 
     labels = config.robot_labels()
     with launched(config_path, "--duration", "40", log_dir=tmp_path / "logs") as launcher:
         with watching(config_path) as watcher:
-            watcher.wait_for(lambda: all(watcher.latest(label)[0] for label in labels), 60, "a pose from every robot")
+            watcher.wait_for(lambda: all(all(watcher.latest(label)) for label in labels), 60, "a pose and a reference from every robot")
             # Every robot is its own process: nine agents besides the router.
             start_errors = [slot_distance(*watcher.latest(label)) for label in labels[1:]]
             time.sleep(25.0)
@@ -70,7 +70,7 @@ def test_three_levels_track_a_scheduled_change_at_two_levels(tmp_path: Path) -> 
     record = tmp_path / "run.mcap"
     with launched(config_path, "--duration", "20", "--record", str(record), log_dir=tmp_path / "logs") as launcher:
         with watching(config_path) as watcher:
-            watcher.wait_for(lambda: all(watcher.latest(label)[0] for label in labels), 60, "a pose from every robot")
+            watcher.wait_for(lambda: all(all(watcher.latest(label)) for label in labels), 60, "a pose and a reference from every robot")
             watcher.wait_for(lambda: launcher.poll() is not None, 80, "the launch to finish")
     assert launcher.returncode == 0
     # Through both transitions (8–14 s after the start) every robot stays close to its slot:
@@ -78,8 +78,11 @@ def test_three_levels_track_a_scheduled_change_at_two_levels(tmp_path: Path) -> 
     t0 = _mission_start(record)
     worst = 0.0
     for label in labels:
-        pairs = list(zip(watcher.poses[label], watcher.references[label]))
-        during = [slot_distance(p, r) for p, r in pairs if t0 + 7.0 <= p.t <= t0 + 16.0]
+        references = watcher.references[label]
+        ref_times = np.array([r.t for r in references])
+        # Pair each pose with the reference nearest in time: under load some samples drop.
+        window = [p for p in watcher.poses[label] if t0 + 7.0 <= p.t <= t0 + 16.0]
+        during = [slot_distance(p, references[int(np.argmin(np.abs(ref_times - p.t)))]) for p in window]
         assert len(during) > 100, f"{label}: too few samples during the transitions ({len(during)})"
         worst = max(worst, max(during))
     assert worst < 0.1, f"worst slot distance through the formation changes: {worst:.3f} m"
