@@ -1,0 +1,64 @@
+"""A watcher to run inside a network namespace: prints what it hears of a fleet as JSON lines.
+
+`python tests/netns_probe.py CONFIG` prints, every 0.2 s, each robot's latest pose, reference
+and status as heard from where it runs (its namespace's router), until SIGTERM.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import threading
+import time
+
+import zenoh
+
+from fleet.config import load_config
+from fleet.process import stop_on_signals
+from fleet.wire import Pose, Reference, Status, WireError, decode
+
+PERIOD_S = 0.2
+
+
+def main(config_path: str) -> int:
+    config = load_config(config_path)
+    prefix = f"fleet/{config.fleet.name}"
+    stop = stop_on_signals()
+    lock = threading.Lock()
+    latest: dict[str, dict[str, object]] = {}
+
+    def on_sample(sample: zenoh.Sample) -> None:
+        parts = str(sample.key_expr).split("/")
+        if len(parts) != 6:
+            return
+        label = "/".join(parts[3:])
+        try:
+            if parts[2] == "pose":
+                p = decode(Pose, sample.payload.to_bytes())
+                entry: object = [p.t, p.x, p.y, p.v]
+            elif parts[2] == "reference":
+                r = decode(Reference, sample.payload.to_bytes())
+                entry = [r.t, r.x, r.y, r.vx, r.vy, r.ax, r.ay]
+            elif parts[2] == "status":
+                entry = decode(Status, sample.payload.to_bytes()).state
+            else:
+                return
+        except WireError:
+            return
+        with lock:
+            latest.setdefault(label, {})[parts[2]] = entry
+
+    from fleet.zenoh_session import open_session
+
+    with open_session(config.zenoh, wait_s=30.0) as session:
+        session.declare_subscriber(f"{prefix}/**", on_sample)
+        while not stop.is_set():
+            with lock:
+                line = json.dumps({"t": time.time(), "robots": latest})
+            print(line, flush=True)
+            stop.wait(PERIOD_S)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1]))
