@@ -125,6 +125,7 @@ class SceneState:
     def __post_init__(self) -> None:
         self._links = hierarchy_links(self.hierarchy)
         self._labels = {robot.label for robot in self.hierarchy.robots}
+        self._keys: dict[str, tuple[str, Label | None]] = {}
 
     @property
     def levels(self) -> int:
@@ -132,19 +133,15 @@ class SceneState:
 
     def observe(self, key: str, message: object) -> bool:
         """Take a pose or reference published on `key` (`fleet/<name>/<kind>/L/I/J`); True if used."""
-        parts = key.split("/")
-        if len(parts) != 6 or parts[2] not in ("pose", "reference"):
+        if key not in self._keys:
+            self._keys[key] = _kind_and_label(key, self._labels)
+        kind, label = self._keys[key]
+        if label is None:
             return False
-        try:
-            label = Label.parse("/".join(parts[3:]))
-        except ValueError:
-            return False
-        if label not in self._labels:
-            return False
-        if parts[2] == "pose" and isinstance(message, Pose):
+        if kind == "pose" and isinstance(message, Pose):
             self.poses[label] = message
             return True
-        if parts[2] == "reference" and isinstance(message, Reference):
+        if kind == "reference" and isinstance(message, Reference):
             self.references[label] = message
             return True
         return False
@@ -171,6 +168,18 @@ class SceneState:
         }
         order = _by_label
         return Scene(t_s, tuple(sorted(robots, key=order)), tuple(sorted(slots, key=order)), tuple(links), error)
+
+
+def _kind_and_label(key: str, labels: set[Label]) -> tuple[str, Label | None]:
+    """("pose" or "reference", the robot) of a key, or a None label for any other key."""
+    parts = key.split("/")
+    if len(parts) != 6 or parts[2] not in ("pose", "reference"):
+        return ("", None)
+    try:
+        label = Label.parse("/".join(parts[3:]))
+    except ValueError:
+        return ("", None)
+    return (parts[2], label if label in labels else None)
 
 
 def _by_label(mark: Mark) -> tuple[int, int, int]:

@@ -9,6 +9,7 @@ Topics (fixed, so one layout serves every fleet):
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 from typing import Any
@@ -129,6 +130,7 @@ def frame_transforms(scene: Scene) -> FrameTransforms:
     return FrameTransforms(transforms=transforms)
 
 
+@functools.cache
 def error_json_schema() -> dict[str, Any]:
     return FormationError.model_json_schema()
 
