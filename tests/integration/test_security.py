@@ -127,22 +127,26 @@ def test_secured_fleet_converges_refuses_intruders_and_obeys_the_operator(tmp_pa
             assert all(seconds < 5.0 for seconds in refusals.values()), refusals
 
             # A real robot's credentials (robot 2/1/1, compromised): it may speak only for itself.
-            with open_session(config.zenoh, identity="robot-2-1-1") as intruder:
-                intruder.put(keys.formation(2), spoof_command(2))
-                intruder.put(keys.formation(1), spoof_command(1))
-                intruder.put(keys.mission, msgpack.packb({"t0": time.time() + 100.0}))
-                for _ in range(20):
-                    intruder.put(keys.pose(VICTIM), msgpack.packb({"t": time.time(), "x": SPOOF_X_M, "y": 0.0, "theta": 0.0, "v": 0.0, "omega": 0.0}))
-                    intruder.put(keys.reference(CHILD), msgpack.packb({
-                        "t": time.time(), "x": SPOOF_X_M, "y": 0.0, "vx": 0.0, "vy": 0.0, "ax": 0.0, "ay": 0.0, "theta": 0.0, "v": 0.0, "omega": 0.0,
-                    }))
-                    time.sleep(0.02)
-                # What the access rules cannot stop: a compromised robot lies about its own pose.
-                intruder.put(keys.status(Label(2, 1, 1)), msgpack.packb({"t": time.time(), "state": "lying", "detail": "", "tracking_error_m": 0.0, "rejected": 0}))
-            # The tools identity reads but may not command either.
-            with open_session(config.zenoh, identity="tools") as tools:
-                tools.put(keys.formation(2), spoof_command(2))
-            time.sleep(2.0)
+            missions: list[bytes] = []
+            with open_session(config.zenoh, identity="tools") as mission_watch:
+                mission_watch.declare_subscriber(keys.mission, lambda sample: missions.append(sample.payload.to_bytes()))
+                with open_session(config.zenoh, identity="robot-2-1-1") as intruder:
+                    intruder.put(keys.formation(2), spoof_command(2))
+                    intruder.put(keys.formation(1), spoof_command(1))
+                    intruder.put(keys.mission, msgpack.packb({"t0": time.time() + 100.0}))
+                    for _ in range(20):
+                        intruder.put(keys.pose(VICTIM), msgpack.packb({"t": time.time(), "x": SPOOF_X_M, "y": 0.0, "theta": 0.0, "v": 0.0, "omega": 0.0}))
+                        intruder.put(keys.reference(CHILD), msgpack.packb({
+                            "t": time.time(), "x": SPOOF_X_M, "y": 0.0, "vx": 0.0, "vy": 0.0, "ax": 0.0, "ay": 0.0, "theta": 0.0, "v": 0.0, "omega": 0.0,
+                        }))
+                        time.sleep(0.02)
+                    # What the access rules cannot stop: a compromised robot lies about its own pose.
+                    intruder.put(keys.status(Label(2, 1, 1)), msgpack.packb({"t": time.time(), "state": "lying", "detail": "", "tracking_error_m": 0.0, "rejected": 0}))
+                # The tools identity reads but may not command either.
+                with open_session(config.zenoh, identity="tools") as tools:
+                    tools.put(keys.formation(2), spoof_command(2))
+                time.sleep(2.0)
+            assert not missions, "a follower's credentials let it announce a mission"
             with watcher.lock:
                 spoofed_poses = [p for p in watcher.poses[VICTIM] if p.x == SPOOF_X_M]
                 spoofed_refs = [r for r in watcher.references[CHILD] if r.x == SPOOF_X_M]
