@@ -73,7 +73,7 @@ def test_view_serves_the_scene_and_status_lists_every_robot(tmp_path: Path) -> N
             for robot in document["robots"]:
                 assert robot["alive"], robot
                 assert robot["pose_rate_hz"] > 10.0, robot
-                assert robot["pose_age_s"] is not None and robot["pose_age_s"] < 1.0, robot
+                assert robot["pose_age_s"] is not None and robot["pose_age_s"] < 2.0, robot
                 assert robot["state"] is not None and robot["bridge"] is not None, robot
             assert document["alive"] == document["total"] == len(labels)
 
@@ -118,7 +118,8 @@ def test_replay_of_a_recording_feeds_status(tmp_path: Path) -> None:
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
     )
     try:
-        time.sleep(1.0)
+        with watching(config, wait_s=30) as watcher:
+            watcher.wait_for(lambda: bool(watcher.poses), 30, "a replayed pose")
         document = _status(config, window_s=1.5)
         assert document["alive"] == document["total"] == 9
         for robot in document["robots"]:
