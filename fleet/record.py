@@ -4,6 +4,9 @@
 simulated clock and `fleet record` feeds it from a live fleet. Chunks are finished every
 `FLUSH_PERIOD_S`, so a recorder that is killed leaves a file readable up to its last flush.
 
+A key this module has no model for (a newer sender's) is still recorded: its msgpack map as
+JSON on a channel with no schema.
+
 Given the fleet's config, a recording also holds what Foxglove shows with no set-up: the scene
 of `fleet.scene_foxglove` (`/scene`, `/tf`, `/formation_error`) every `SCENE_PERIOD_S` of log
 time, and the config's TOML text as metadata `fleet-config` (key `toml`). Liveliness changes go
@@ -19,6 +22,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+import msgpack
 import zenoh
 from mcap.writer import CompressionType, Writer
 
@@ -159,20 +163,33 @@ class Recording:
                 self._writer.flush()
                 self._last_flush = time.monotonic()
 
+    def write_schemaless(self, topic: str, data: dict[str, Any], log_time_s: float) -> None:
+        """A key with no model here (a newer sender's): its map as JSON on a channel with no schema."""
+        payload = json.dumps(data, default=repr).encode()
+        with self._lock:
+            if self._closed:
+                return
+            if topic not in self._channels:
+                self._channels[topic] = self._writer.register_channel(topic, "json", 0)
+            self._add(self._channels[topic], payload, log_time_s, None)
+
     def write_json(
         self, topic: str, model: type[Message], data: bytes, log_time_s: float, publish_time_s: float | None = None
     ) -> None:
         with self._lock:
             if self._closed:
                 return
-            channel = self._channel(topic, model)
-            log_ns = int(log_time_s * 1e9)
-            publish_ns = log_ns if publish_time_s is None else int(publish_time_s * 1e9)
-            self._writer.add_message(channel, log_time=log_ns, data=data, publish_time=publish_ns)
-            self.messages += 1
-            if time.monotonic() - self._last_flush >= FLUSH_PERIOD_S:
-                self._writer.flush()
-                self._last_flush = time.monotonic()
+            self._add(self._channel(topic, model), data, log_time_s, publish_time_s)
+
+    def _add(self, channel: int, data: bytes, log_time_s: float, publish_time_s: float | None) -> None:
+        """Under the lock: one message, and a flush if one is due."""
+        log_ns = int(log_time_s * 1e9)
+        publish_ns = log_ns if publish_time_s is None else int(publish_time_s * 1e9)
+        self._writer.add_message(channel, log_time=log_ns, data=data, publish_time=publish_ns)
+        self.messages += 1
+        if time.monotonic() - self._last_flush >= FLUSH_PERIOD_S:
+            self._writer.flush()
+            self._last_flush = time.monotonic()
 
     def close(self) -> None:
         with self._lock:
@@ -194,6 +211,14 @@ def message_time(message: Message, fallback_s: float) -> float:
     return fallback_s
 
 
+def _map_or_none(payload: bytes) -> dict[str, Any] | None:
+    try:
+        data = msgpack.unpackb(payload, raw=False, strict_map_key=True)
+    except Exception:  # msgpack raises several unrelated types for garbage
+        return None
+    return data if isinstance(data, dict) else None
+
+
 def record_fleet(config: FleetConfig, path: str | Path, stop: threading.Event, config_text: str | None = None) -> int:
     """`fleet record`: every key of the fleet into `path` until `stop`; returns messages written.
 
@@ -209,6 +234,11 @@ def record_fleet(config: FleetConfig, path: str | Path, stop: threading.Event, c
         key = str(sample.key_expr)
         model = model_for_key(key)
         if model is None:
+            data = _map_or_none(sample.payload.to_bytes())
+            if data is None:
+                rejected += 1
+            else:
+                recording.write_schemaless(key, data, time.time())
             return
         try:
             message = decode(model, sample.payload.to_bytes())

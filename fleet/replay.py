@@ -17,6 +17,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import msgpack
 import zenoh
 from pydantic import ValidationError
 
@@ -94,13 +95,14 @@ def replay(
                     published += 1
                     continue
                 model = model_for_key(message.topic)
-                if model is None:
-                    continue
-                try:
-                    payload = encode(model.model_validate(retimed(data, mapping)))
-                except ValidationError as error:
-                    log.debug("skipping %s: %s", message.topic, error)
-                    continue
+                if model is None:  # recorded schemaless: sent back as the map it was
+                    payload = msgpack.packb(retimed(data, mapping), use_bin_type=True)
+                else:
+                    try:
+                        payload = encode(model.model_validate(retimed(data, mapping)))
+                    except ValidationError as error:
+                        log.debug("skipping %s: %s", message.topic, error)
+                        continue
                 publisher = publishers.get(message.topic)
                 if publisher is None:
                     publisher = publishers[message.topic] = session.declare_publisher(message.topic)
