@@ -155,16 +155,24 @@ def travelled_m(snapshots: list[dict[str, Any]], label: str) -> float:
     return max(math.hypot(p[1] - poses[0][1], p[2] - poses[0][2]) for p in poses)
 
 
-def test_robots_beyond_a_cut_link_go_stale_stop_and_rejoin(tmp_path: Path) -> None:
+@pytest.mark.parametrize("protocol", ["tcp", "tls"])
+def test_robots_beyond_a_cut_link_go_stale_stop_and_rejoin(tmp_path: Path, protocol: str) -> None:
+    """With tls, the whole [security] is on: mutual TLS between routers and clients, access rules."""
     config_path = write_config(tmp_path, fleet={"start_timeout_s": 60.0})
     data = tomllib.loads(config_path.read_text())
-    local = data["zenoh"]["router"]  # tcp/127.0.0.1:PORT: each namespace has its own loopback
-    port = local.rpartition(":")[2]
+    port = data["zenoh"]["router"].rpartition(":")[2]
+    local = f"{protocol}/127.0.0.1:{port}"  # each namespace has its own loopback
+    data["zenoh"]["router"] = local
     data["zenoh"]["sites"] = {
-        "a": {"listen": [local, f"tcp/{ADDRESS_A}:{port}"], "routers": [f"tcp/{ADDRESS_B}:{port}"]},
-        "b": {"listen": [local, f"tcp/{ADDRESS_B}:{port}"]},
+        "a": {"listen": [local, f"{protocol}/{ADDRESS_A}:{port}"], "routers": [f"{protocol}/{ADDRESS_B}:{port}"]},
+        "b": {"listen": [local, f"{protocol}/{ADDRESS_B}:{port}"]},
     }
+    if protocol == "tls":
+        data["security"] = {"dir": "keys", "tls": True, "acl": True}
     config_path.write_text(tomli_w.dumps(data))
+    if protocol == "tls":
+        keys = subprocess.run([sys.executable, "-m", "fleet", "keys", str(config_path)], cwd=REPO, capture_output=True, text=True, timeout=60)
+        assert keys.returncode == 0, keys.stderr
     logs = tmp_path / "logs"
     logs.mkdir()
     processes: list[subprocess.Popen[str]] = []
@@ -214,5 +222,5 @@ def test_robots_beyond_a_cut_link_go_stale_stop_and_rejoin(tmp_path: Path) -> No
             stop_all(processes)
         exits = [(" ".join(map(str, process.args[3:])), process.returncode) for process in processes]
         assert_no_processes(str(config_path))
-    print("netns figures: " + ", ".join(f"{name} {value:.1f} s" for name, value in figures.items()))
+    print(f"netns figures ({protocol}): " + ", ".join(f"{name} {value:.1f} s" for name, value in figures.items()))
     assert all(code == 0 for _, code in exits), f"exit statuses: {exits}; logs in {logs}"
