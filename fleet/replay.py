@@ -3,6 +3,9 @@
 Messages go out at the pace they were logged (divided by `speed`), msgpack-encoded as the
 agents send them, so `fleet view`, `fleet status` and `fleet record` see the past as they see
 the present. Recorded liveliness changes become liveliness tokens held by the replay.
+A replay refuses to start while any robot of the recorded fleet is alive on the router: old
+poses and references must never reach live robots. Under `[security]` the router's access
+rules refuse a tool's puts anyway.
 With `retime`, every time a message speaks of (`t`, a mission's `t0`, a command's `start`) is
 moved so that the recording's first instant is the replay's start: staleness checks then pass.
 """
@@ -77,6 +80,7 @@ def replay(
     first_s = messages[0].log_time_ns * 1e-9
     published = 0
     with open_session(config.zenoh) as session:
+        _refuse_live_fleets(session, names)
         publishers: dict[str, zenoh.Publisher] = {}
         tokens: dict[str, zenoh.LivelinessToken] = {}
         started_wall = clock()
@@ -115,6 +119,20 @@ def replay(
                 publisher.undeclare()
     log.info("replayed %d messages in %.1f s", published, time.monotonic() - started)
     return published
+
+
+class LiveFleet(RuntimeError):
+    """The recording's fleet is running: replaying its keys would feed old poses to live robots."""
+
+
+def _refuse_live_fleets(session: zenoh.Session, names: set[str], timeout_s: float = 1.0) -> None:
+    for name in sorted(names):
+        alive = [str(r.ok.key_expr) for r in session.liveliness().get(f"fleet/{name}/alive/**", timeout=timeout_s) if r.ok is not None]
+        if alive:
+            raise LiveFleet(
+                f"fleet {name} is running ({len(alive)} robots alive): replay it on a router of its own, "
+                "e.g. a copy of the config with another [zenoh] router"
+            )
 
 
 def _liveliness(session: zenoh.Session, tokens: dict[str, zenoh.LivelinessToken], key: str, alive: bool) -> None:

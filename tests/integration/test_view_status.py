@@ -1,4 +1,5 @@
-"""`fleet view` speaks the Foxglove WebSocket protocol; `fleet status` and `fleet replay` on real fleets."""
+"""`fleet view` speaks the Foxglove WebSocket protocol; `fleet status` and `fleet replay` on real fleets
+(and `fleet replay` refuses to feed a running fleet its past)."""
 
 from __future__ import annotations
 
@@ -57,6 +58,8 @@ def test_view_serves_the_scene_and_status_lists_every_robot(tmp_path: Path) -> N
     config = write_config(tmp_path)
     labels = [str(label) for label in load_config(config).robot_labels()]
     port = free_tcp_port()
+    past = tmp_path / "past.mcap"
+    assert run_fleet("sim", str(config), "--duration", "1", "--record", str(past)).returncode == 0
     with launched(config, log_dir=tmp_path / "logs"):
         with watching(config) as watcher:
             watcher.wait_for(
@@ -76,6 +79,9 @@ def test_view_serves_the_scene_and_status_lists_every_robot(tmp_path: Path) -> N
                 assert robot["pose_age_s"] is not None and robot["pose_age_s"] < 2.0, robot
                 assert robot["state"] is not None and robot["bridge"] is not None, robot
             assert document["alive"] == document["total"] == len(labels)
+
+            refused = run_fleet("replay", str(config), str(past), timeout_s=40)  # old poses must not reach live robots
+            assert refused.returncode == 1 and "is running" in refused.stderr, refused.stderr
 
             with _connect(port, timeout_s=30) as client:
                 assert client.subprotocol in SUBPROTOCOLS
