@@ -9,7 +9,8 @@ JSON on a channel with no schema.
 
 Given the fleet's config, a recording also holds what Foxglove shows with no set-up: the scene
 of `fleet.scene_foxglove` (`/scene`, `/tf`, `/formation_error`) every `SCENE_PERIOD_S` of log
-time, and the config's TOML text as metadata `fleet-config` (key `toml`). Liveliness changes go
+time, and the config's TOML text as metadata `fleet-config` (key `toml`; secrets blanked, named in
+key `redacted`). Liveliness changes go
 on the `alive/<level>/<i>/<j>` topics as JSON `Liveliness`.
 """
 
@@ -17,6 +18,7 @@ from __future__ import annotations
 
 import json
 import logging
+import re
 import threading
 import time
 from pathlib import Path
@@ -46,6 +48,16 @@ log = logging.getLogger("fleet.record")
 FLUSH_PERIOD_S = 1.0
 SCENE_PERIOD_S = 0.1
 CONFIG_METADATA = "fleet-config"
+
+
+_SIGNING_KEY = re.compile(r'(signing_key\s*=\s*["\'])([0-9a-fA-F]{64})(["\'])')
+
+
+def redacted_config(text: str) -> tuple[str, list[str]]:
+    """The config's text with its secrets blanked (the MAVLink signing key becomes 64 zeros, so
+    the text still parses), and the names of what was blanked."""
+    blanked, count = _SIGNING_KEY.subn(lambda m: m.group(1) + "0" * 64 + m.group(3), text)
+    return blanked, (["bridge.signing_key"] if count else [])
 
 
 class Liveliness(Message):
@@ -96,7 +108,8 @@ class Recording:
         self._last_log_s: float | None = None
         if config_text is not None:
             name = config.fleet.name if config is not None else ""
-            self._writer.add_metadata(CONFIG_METADATA, {"toml": config_text, "fleet": name})
+            text, redacted = redacted_config(config_text)
+            self._writer.add_metadata(CONFIG_METADATA, {"toml": text, "fleet": name, "redacted": ",".join(redacted)})
 
     def _schema(self, model: type[Message]) -> int:
         name = model.__name__

@@ -7,7 +7,7 @@ from pathlib import Path
 
 from mcap.reader import make_reader
 
-from fleet.config import load_config
+from fleet.config import load_config, parse_config
 from fleet.formation.hierarchy import Label
 from fleet.record import CONFIG_METADATA, Liveliness, Recording
 from fleet.recording_reader import read_recording
@@ -144,3 +144,16 @@ def test_a_key_with_no_model_is_recorded_schemaless(tmp_path: Path) -> None:
         [(schema, channel, message)] = list(make_reader(stream).iter_messages())
     assert schema is None and channel.message_encoding == "json"
     assert channel.topic == "fleet/example1/newthing/0/0/0" and b'"level": 3' in message.data
+
+
+def test_the_recorded_config_never_holds_the_signing_key(tmp_path: Path) -> None:
+    secret = "ab" * 32
+    text = CONFIG.read_text().replace('kind = "sim"', f'kind = "sim"\nsigning_key = "{secret}"')
+    config = parse_config(text)
+    assert config.bridge.signing_key == secret
+    path = tmp_path / "r.mcap"
+    Recording(path, config=config, config_text=text).close()
+    assert secret.encode() not in path.read_bytes()
+    metadata = read_recording(path).metadata[CONFIG_METADATA]
+    assert metadata["redacted"] == "bridge.signing_key"
+    assert parse_config(metadata["toml"]).bridge.signing_key == "0" * 64  # still a valid config
