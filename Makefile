@@ -18,5 +18,16 @@ test: $(VENV)/.installed
 	$(PY) -m pytest -q
 	$(PY) -m mypy
 
+# Benchmarks report, they do not judge: each writes bench/results/<name>.json and one line;
+# report.py turns them into the table of docs/benchmarks.md. About 15 minutes on 2 cores.
+bench: $(VENV)/.installed
+	cat /proc/loadavg
+	$(PY) bench/sim_throughput.py
+	$(PY) bench/wire_cost.py
+	$(PY) bench/latency.py
+	$(PY) bench/accuracy.py
+	$(PY) bench/scale.py
+	$(PY) bench/report.py
+
 clean:
 	rm -rf $(VENV) out build *.egg-info

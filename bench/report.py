@@ -1,0 +1,81 @@
+"""The results table of docs/benchmarks.md from bench/results/*.json (markdown on stdout and in
+bench/results/summary.md)."""
+
+from __future__ import annotations
+
+import json
+from typing import Any
+
+import benchlib
+
+
+def load(name: str) -> dict[str, Any] | None:
+    path = benchlib.RESULTS / f"{name}.json"
+    return json.loads(path.read_text()) if path.is_file() else None
+
+
+def load_note(doc: dict[str, Any]) -> str:
+    load = doc["load"]
+    text = f"{load['start'][0]:.2f} -> {load['end'][0]:.2f}"
+    return text + (" (disturbed)" if load["disturbed"] else "")
+
+
+def main() -> None:
+    lines = ["| benchmark | figure | value | load 1-min (start -> end) |", "|---|---|---|---|"]
+    machine = None
+    if doc := load("latency"):
+        machine = doc["machine"]
+        r = doc["results"]
+        for level in ("1", "2", "3"):
+            c, e, a = r["chain_transport_ms"].get(level, {}), r["end_to_end_ms"].get(level, {}), r["hop_age_at_command_ms"].get(level, {})
+            if c.get("n"):
+                lines.append(f"| latency | level {level}: transport leader -> level {level} p50 / p99 / max | {c['p50']:.2f} / {c['p99']:.2f} / {c['max']:.2f} ms | {load_note(doc)} |")
+                lines.append(f"| latency | level {level}: end to end (incl. tick waits) p50 / p99 / max | {e['p50']:.1f} / {e['p99']:.1f} / {e['max']:.1f} ms | {load_note(doc)} |")
+                lines.append(f"| latency | level {level}: age of the parent reference at command p50 / p99 | {a['p50']:.1f} / {a['p99']:.1f} ms | {load_note(doc)} |")
+    if doc := load("accuracy"):
+        machine = machine or doc["machine"]
+        for r in doc["results"]["rates"]:
+            lines.append(
+                f"| accuracy | {r['rate_hz']:g} Hz: live / ideal mean error, convergence; transition; steady excess | "
+                f"{r['convergence']['ratio_mean']:.2f}x; {r['transition']['ratio_mean']:.2f}x; "
+                f"+{r['steady']['excess_mean_mm']:.1f} mm (ideal {1e3 * r['steady']['ideal']['mean_m']:.1f} mm) | {load_note(doc)} |"
+            )
+    if doc := load("scale"):
+        machine = machine or doc["machine"]
+        for r in doc["results"]["cases"]:
+            if "error" in r:
+                lines.append(f"| scale | {r['robots']} robots, {r['robots_per_process']}/process | {r['error']} | {load_note(doc)} |")
+                continue
+            lines.append(
+                f"| scale | {r['robots']} robots, {r['robots_per_process']}/process: missed periods mean / worst; CPU; Pss/robot; start-up | "
+                f"{100 * r['missed_fraction_mean']:.2f} % / {100 * r['missed_fraction_worst']:.2f} %; {r['cpu_cores']:.2f} cores "
+                f"({r['cpu_percent_of_core_per_robot']:.1f} %/robot); {r['pss_mb_per_robot']:.1f} MB; {r['startup_s']:.1f} s | {load_note(doc)} |"
+            )
+    if doc := load("sim_throughput"):
+        machine = machine or doc["machine"]
+        for r in doc["results"]["sizes"]:
+            lines.append(
+                f"| sim throughput | {r['robots']} robots at {r['rate_hz']:g} Hz | {r['robot_steps_per_s'] / 1e6:.3f} M robot-steps/s, "
+                f"{r['real_time_factor']:g}x real time (set-up {r['setup_s']:.2f} s) | {load_note(doc)} |"
+            )
+    if doc := load("wire_cost"):
+        machine = machine or doc["machine"]
+        r = doc["results"]
+        for name, c in r["codec"].items():
+            lines.append(f"| wire | {name}: bytes; encode; decode | {c['bytes']} B; {c['encode_us']:.1f} us; {c['decode_us']:.1f} us | {load_note(doc)} |")
+        z, t = r["zenoh_via_router_us"], r["raw_tcp_us"]
+        lines.append(f"| wire | pose publish -> deliver, zenoh via router, p50 / p99 / max | {z['p50']:.0f} / {z['p99']:.0f} / {z['max']:.0f} us | {load_note(doc)} |")
+        lines.append(f"| wire | same payload over raw TCP loopback, p50 / p99 / max | {t['p50']:.0f} / {t['p99']:.0f} / {t['max']:.0f} us | {load_note(doc)} |")
+    if machine:
+        lines.append("")
+        lines.append(
+            f"Machine: {machine['nproc']} CPUs, {machine['cpu_model']}, Python {machine['python']}, "
+            f"eclipse-zenoh {machine['zenoh']}, numpy {machine['numpy']}, Linux {machine['kernel']}."
+        )
+    text = "\n".join(lines) + "\n"
+    (benchlib.RESULTS / "summary.md").write_text(text)
+    print(text, end="")
+
+
+if __name__ == "__main__":
+    main()
