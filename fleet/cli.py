@@ -135,6 +135,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
     duration = _positive("--duration", args.duration) or 60.0
     recording = Recording(args.record, config=config, config_text=Path(args.config).read_text()) if args.record else None
     bar = _progress_bar(duration)
+    _interrupt_on_sigterm()  # so that the recording is finished, as on Ctrl-C
     try:
         t0 = time.time()
         if recording is not None:
@@ -152,6 +153,15 @@ def cmd_sim(args: argparse.Namespace) -> int:
     if args.record:
         print(f"recording: {args.record}")
     return 0
+
+
+def _interrupt_on_sigterm() -> None:
+    import signal
+
+    def interrupt(signum: int, _frame: object) -> None:
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, interrupt)
 
 
 def cmd_record(args: argparse.Namespace) -> int:
