@@ -110,6 +110,9 @@ class Agent:
         self.gains = config.gains.build()
         self.rest = config.rest.build()
         self.mission_t0: float | None = None
+        self._path_time_s = 0.0
+        self._last_tick_s: float | None = None
+        self._paused = False
         self.state = "starting"
         self.detail = ""
         self.source = ReferenceSource(self.formation, self.robot.number, config.fleet.stale_after_s)
@@ -295,9 +298,30 @@ class Agent:
             self._accept_formation(self.keys.formation(level), encode(message), now)
         self._schedule = [item for item in self._schedule if item not in due]
 
+    def _fleet_in_sight(self) -> bool:
+        """Whether the leader still sees any other robot alive (or leads no one)."""
+        if len(self.formation.hierarchy) == 1:
+            return True
+        with self._alive_lock:
+            return any(key != self.keys.alive(self.label) for key in self._alive)
+
     def _leader_reference(self, now: float) -> tuple[Kinematics, UnicyclePose, Heading]:
-        t = now - self.mission_t0 if self.mission_t0 is not None else 0.0
-        state: LeaderState = self.path.at(t)
+        """The path at the leader's own mission time, which only runs while the leader sees
+        its fleet: cut off from every robot (its router gone, say), the leader stops too, and
+        it carries on from there when they return."""
+        if self.mission_t0 is not None and self._last_tick_s is not None:
+            in_sight = self._fleet_in_sight()
+            if in_sight and self._paused:
+                log.info("the fleet is back in sight; carrying on")
+            elif not in_sight and not self._paused:
+                log.warning("no robot of the fleet in sight; the leader stops")
+            self._paused = not in_sight
+            if in_sight:
+                self._path_time_s += now - self._last_tick_s
+        self._last_tick_s = now
+        state: LeaderState = self.path.at(self._path_time_s)
+        if self._paused:
+            state = LeaderState(state.x_m, state.y_m, state.theta_rad, 0.0, 0.0, 0.0, 0.0)
         point = state.kinematics()
         pose = UnicyclePose(
             np.asarray(state.x_m), np.asarray(state.y_m), np.asarray(state.theta_rad),
@@ -367,7 +391,7 @@ class Agent:
         self.bridge.send(float(v), float(omega))
         self._last_error_m = float(error_m)
         health = self.bridge.health()
-        state = "running" if health.ok else "degraded"
+        state = "paused" if self._paused else "running" if health.ok else "degraded"
         if state != self.state:
             log.info("%s: tracking %s", state, "the leader's path" if self.is_leader else "its virtual leader")
         self.state, self.detail = state, "" if health.ok else health.detail
@@ -378,6 +402,7 @@ class Agent:
             t=now, state=self.state, detail=self.detail[:200], tracking_error_m=self._last_error_m,
             rejected=self.counters.rejected, bridge=health.state, armed=health.armed, mode=health.mode[:32],
             link_age_s=max(0.0, health.link_age_s), missed_periods=self.counters.missed_periods,
+            reference_from="" if self._source_number is None else str(self.formation.hierarchy.robots[self._source_number].label),
         )
         self.status_pub.put(encode(status))
 

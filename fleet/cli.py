@@ -51,31 +51,31 @@ def _positive(name: str, value: float | None) -> float | None:
 
 # ----- commands ---------------------------------------------------------------------------------
 def cmd_router(args: argparse.Namespace) -> int:
-    from fleet.process import die_with_launcher, setup_logging, stop_on_signals
+    from fleet.process import CHILD_SHUTDOWN_S, die_with_launcher, setup_logging, stop_on_signals
     from fleet.router import run_router
 
     config = _config(args.config)
     setup_logging("router", args.verbose)
     die_with_launcher()
-    run_router(config, stop_on_signals(), site=args.site)
+    run_router(config, stop_on_signals(exit_after_s=CHILD_SHUTDOWN_S), site=args.site)
     return 0
 
 
 def cmd_agent(args: argparse.Namespace) -> int:
     from bridges.factory import make_bridge
     from fleet.agent import Agent
-    from fleet.process import die_with_launcher, setup_logging, stop_on_signals
+    from fleet.process import CHILD_SHUTDOWN_S, die_with_launcher, setup_logging, stop_on_signals
     from fleet.zenoh_session import open_session, robot_identity
 
     config = _config(args.config)
     label = _label(config, args.robot)
     _positive("--duration", args.duration)
     log = setup_logging(f"agent {label}", args.verbose)
-    stop = stop_on_signals()
+    stop = stop_on_signals(exit_after_s=CHILD_SHUTDOWN_S)
     die_with_launcher()
     bridge = make_bridge(config, label, time.time)
     table = config.zenoh.at_site(args.site)
-    with open_session(table, wait_s=30.0, identity=args.identity or robot_identity(label)) as session:
+    with open_session(table, wait_s=30.0, stop=stop, identity=args.identity or robot_identity(label)) as session:
         bridge.start()
         agent = Agent(config, label, session, bridge)
         log.info("robot %s (number %d) up, %s bridge, %.0f Hz", label, agent.robot.number, config.bridge.kind, config.fleet.rate_hz)
@@ -88,7 +88,7 @@ def cmd_agent(args: argparse.Namespace) -> int:
 def cmd_host(args: argparse.Namespace) -> int:
     from bridges.factory import make_bridge
     from fleet.host import Host, parse_robots
-    from fleet.process import die_with_launcher, setup_logging, stop_on_signals
+    from fleet.process import CHILD_SHUTDOWN_S, die_with_launcher, setup_logging, stop_on_signals
     from fleet.zenoh_session import open_session, robot_identity
 
     config = _config(args.config)
@@ -98,11 +98,11 @@ def cmd_host(args: argparse.Namespace) -> int:
         raise UsageError(f"--robots: {error}") from None
     _positive("--duration", args.duration)
     log = setup_logging(f"host {labels[0]}+{len(labels) - 1}", args.verbose)
-    stop = stop_on_signals()
+    stop = stop_on_signals(exit_after_s=CHILD_SHUTDOWN_S)
     die_with_launcher()
     bridges = [make_bridge(config, label, time.time) for label in labels]
     table = config.zenoh.at_site(args.site)
-    with open_session(table, wait_s=30.0, identity=args.identity or robot_identity(labels[0])) as session:
+    with open_session(table, wait_s=30.0, stop=stop, identity=args.identity or robot_identity(labels[0])) as session:
         for bridge in bridges:
             bridge.start()
         host = Host(config, labels, session, bridges, trace=args.trace)
@@ -165,12 +165,12 @@ def _interrupt_on_sigterm() -> None:
 
 
 def cmd_record(args: argparse.Namespace) -> int:
-    from fleet.process import die_with_launcher, setup_logging, stop_on_signals
+    from fleet.process import CHILD_SHUTDOWN_S, die_with_launcher, setup_logging, stop_on_signals
     from fleet.record import record_fleet
 
     config = _config(args.config)
     setup_logging("record", args.verbose)
-    stop = stop_on_signals()
+    stop = stop_on_signals(exit_after_s=CHILD_SHUTDOWN_S)
     die_with_launcher()
     record_fleet(config, args.output, stop, config_text=Path(args.config).read_text())
     return 0
@@ -188,7 +188,7 @@ def _record_alive(recording: object, config: FleetConfig, t_s: float) -> None:
 
 
 def cmd_sitl(args: argparse.Namespace) -> int:
-    from fleet.process import die_with_launcher, setup_logging, stop_on_signals
+    from fleet.process import CHILD_SHUTDOWN_S, die_with_launcher, setup_logging, stop_on_signals
 
     config = _config(args.config)
     if args.robot is not None:
@@ -196,7 +196,7 @@ def cmd_sitl(args: argparse.Namespace) -> int:
 
         label = _label(config, args.robot)
         setup_logging(f"sitl {label}", args.verbose)
-        stop = stop_on_signals()
+        stop = stop_on_signals(exit_after_s=CHILD_SHUTDOWN_S)
         die_with_launcher()
         run_rover(config, label, stop)
         return 0
@@ -219,7 +219,7 @@ def cmd_plot(args: argparse.Namespace) -> int:
 
 
 def cmd_view(args: argparse.Namespace) -> int:
-    from fleet.process import die_with_launcher, setup_logging, stop_on_signals
+    from fleet.process import CHILD_SHUTDOWN_S, die_with_launcher, setup_logging, stop_on_signals
     from fleet.view import serve_view
 
     config = _config(args.config)

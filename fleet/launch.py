@@ -64,7 +64,7 @@ class Supervisor:
     def start(self, name: str, args: list[str]) -> Child:
         self.log_dir.mkdir(parents=True, exist_ok=True)
         log_path = self.log_dir / f"{name.replace('/', '-')}.log"
-        out: IO[bytes] = log_path.open("wb")
+        out: IO[bytes] = log_path.open("ab")  # a restarted child appends to its log
         env = dict(os.environ, **{LAUNCHER_PID_ENV: str(os.getpid())})
         process = subprocess.Popen(
             args, stdin=subprocess.DEVNULL, stdout=out, stderr=subprocess.STDOUT, env=env, start_new_session=True
@@ -73,6 +73,11 @@ class Supervisor:
         child = Child(name, process, log_path)
         self.children.append(child)
         return child
+
+    def restart(self, child: Child) -> Child:
+        """Start a child again with the same command, in place of the one that exited."""
+        self.children.remove(child)
+        return self.start(child.name, list(child.process.args))  # type: ignore[arg-type]
 
     def exited(self) -> list[Child]:
         return [c for c in self.children if c.process.poll() is not None]
@@ -184,7 +189,10 @@ def launch(
                 if duration_s is not None and elapsed >= duration_s:
                     break
                 for child in supervisor.exited():
-                    if child.name not in reported_exits:
+                    if child.name == "router":  # infrastructure: bring it back, agents reconnect
+                        log.error("the router exited with %s; restarting it", child.process.returncode)
+                        supervisor.restart(child)
+                    elif child.name not in reported_exits:
                         reported_exits.add(child.name)
                         log.error("%s exited with %s:\n%s", child.name, child.process.returncode, child.tail())
                 with alive_lock:

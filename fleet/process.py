@@ -14,16 +14,36 @@ LAUNCHER_PID_ENV = "FLEET_LAUNCHER_PID"
 _PR_SET_PDEATHSIG = 1
 
 
-def stop_on_signals() -> threading.Event:
-    """An event set by SIGTERM or SIGINT, so the main loop can reach its `finally` and close."""
+def stop_on_signals(exit_after_s: float | None = None) -> threading.Event:
+    """An event set by SIGTERM or SIGINT, so the main loop can reach its `finally` and close.
+
+    With `exit_after_s`, a process whose orderly shutdown hangs (a zenoh close that never
+    returns, a vehicle that never answers) ends itself that long after the signal, so that
+    nothing outlives the command that started it.
+    """
     stop = threading.Event()
 
     def handler(signum: int, _frame: object) -> None:
+        if exit_after_s is not None and not stop.is_set():
+            watchdog = threading.Timer(exit_after_s, _exit_now, args=(exit_after_s,))
+            watchdog.daemon = True
+            watchdog.start()
         stop.set()
 
     signal.signal(signal.SIGTERM, handler)
     signal.signal(signal.SIGINT, handler)
     return stop
+
+
+def _exit_now(after_s: float) -> None:
+    sys.stderr.write(f"shutdown did not finish within {after_s:g} s of the signal; exiting now\n")
+    sys.stderr.flush()
+    os._exit(1)
+
+
+# What a supervised child allows itself between SIGTERM and its forced exit; the launcher
+# waits a little longer before it resorts to SIGKILL.
+CHILD_SHUTDOWN_S = 4.0
 
 
 def die_with_launcher() -> None:

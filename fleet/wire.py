@@ -110,6 +110,8 @@ class Status(Message):
     mode: str = Field(default="", max_length=32)
     link_age_s: Annotated[float, Field(ge=0.0, allow_inf_nan=False)] = 0.0
     missed_periods: Annotated[int, Field(ge=0)] = 0
+    reference_from: str = Field(default="", max_length=16)
+    """The ancestor whose virtual leader this robot's is built on ("" for the leader or none)."""
 
 
 M = TypeVar("M", bound=Message)

@@ -15,6 +15,7 @@ import json
 import logging
 import os
 import socket
+import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -193,16 +194,18 @@ def build_config(
 
 
 def open_session(
-    table: ZenohTable, wait_s: float = 10.0, mode: str = "client", identity: str | None = None, **acl: Any
+    table: ZenohTable, wait_s: float = 10.0, mode: str = "client", identity: str | None = None,
+    stop: threading.Event | None = None, **acl: Any,
 ) -> zenoh.Session:
-    """Open a session, retrying while no router answers, for at most `wait_s` seconds."""
+    """Open a session, retrying while no router answers, for at most `wait_s` seconds (or until
+    `stop` is set, which raises RouterUnreachable at once)."""
     deadline = time.monotonic() + wait_s
     build_config(table, mode, identity, **acl)  # a missing key file is a usage error, not a retry
     while True:
         try:
             return zenoh.open(build_config(table, mode, identity, **acl))
         except zenoh.ZError as error:
-            if time.monotonic() >= deadline:
+            if time.monotonic() >= deadline or (stop is not None and stop.is_set()):
                 raise RouterUnreachable(
                     f"no zenoh router at {', '.join(table.endpoints())} after {wait_s:g} s "
                     f"(start one with `fleet router CONFIG`): {str(error).split(' at ')[0]}"

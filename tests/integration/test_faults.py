@@ -1,0 +1,147 @@
+"""Robots, leaders and routers killed mid-run; what the fleet notices, how fast, and what it does."""
+
+from __future__ import annotations
+
+import math
+import os
+import signal
+import subprocess
+import time
+from pathlib import Path
+
+import pytest
+
+from fleet.config import load_config
+from fleet.formation.hierarchy import LEADER, Label
+from fleet_harness import REPO, assert_no_processes, fleet_cmd, launched, processes_mentioning, watching, write_config
+
+pytestmark = pytest.mark.integration
+
+SUB_LEADER = Label(1, 0, 1)
+CHILDREN = [Label(2, 1, 1), Label(2, 1, 2), Label(2, 1, 3)]
+
+
+def slot_distance(watcher, label: Label) -> float:  # type: ignore[no-untyped-def]
+    pose, reference = watcher.latest(label)
+    dt = pose.t - reference.t
+    return math.hypot(pose.x - (reference.x + reference.vx * dt), pose.y - (reference.y + reference.vy * dt))
+
+
+def kill(config_path: Path, label: Label | str) -> None:
+    marker = f"{config_path} --robot {label}" if isinstance(label, Label) else label
+    found = processes_mentioning(marker)
+    assert len(found) == 1, f"expected one process for {marker}, found {found}"
+    os.kill(found[0][0], signal.SIGKILL)
+
+
+def settled_fleet(tmp_path: Path, **overrides):  # type: ignore[no-untyped-def]
+    return write_config(tmp_path, sim={"start_error": [0.0, 0.0, 0.0]}, **overrides)
+
+
+def test_a_dead_sub_leaders_children_keep_their_slots_and_it_takes_its_place_again(tmp_path: Path) -> None:
+    config_path = settled_fleet(tmp_path)
+    labels = load_config(config_path).robot_labels()
+    with launched(config_path, "--duration", "120", log_dir=tmp_path / "logs"):
+        with watching(config_path) as w:
+            w.wait_for(lambda: all(all(w.latest(label)) for label in labels), 60, "every robot")
+            w.wait_for(lambda: all(w.statuses[c] and w.statuses[c][-1].reference_from == str(SUB_LEADER) for c in CHILDREN), 20, "children on their sub-leader")
+            time.sleep(2.0)
+            killed_at = time.time()
+            kill(config_path, SUB_LEADER)
+            w.wait_for(
+                lambda: all(w.statuses[c][-1].reference_from == "0/0/0" and w.statuses[c][-1].t > killed_at for c in CHILDREN),
+                5, "children to build on the leader instead",
+            )
+            noticed_s = max(next(s.t for s in w.statuses[c] if s.t > killed_at and s.reference_from == "0/0/0") for c in CHILDREN) - killed_at
+            # Liveliness sees a killed process leave in milliseconds; status comes at 2 Hz.
+            assert noticed_s < 1.5, f"children noticed after {noticed_s:.2f} s"
+            worst = 0.0
+            for _ in range(25):
+                time.sleep(0.2)
+                worst = max(worst, *(slot_distance(w, c) for c in CHILDREN))
+            assert worst < 0.05, f"children drifted {worst:.3f} m from their slots without their sub-leader"
+            assert all(w.statuses[c][-1].state == "running" for c in CHILDREN)
+
+            back = subprocess.Popen(fleet_cmd("agent", str(config_path), "--robot", str(SUB_LEADER)), cwd=REPO,
+                                    stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+            try:
+                back_at = time.time()
+                w.wait_for(
+                    lambda: all(w.statuses[c][-1].reference_from == str(SUB_LEADER) and w.statuses[c][-1].t > back_at for c in CHILDREN),
+                    20, "children to return to their sub-leader",
+                )
+                time.sleep(1.0)
+                assert max(slot_distance(w, c) for c in CHILDREN) < 0.05
+            finally:
+                back.send_signal(signal.SIGTERM)
+                assert back.wait(timeout=20) == 0
+
+
+def test_when_the_leader_dies_every_robot_stops(tmp_path: Path) -> None:
+    config_path = settled_fleet(tmp_path)
+    config = load_config(config_path)
+    followers = config.robot_labels()[1:]
+    with launched(config_path, "--duration", "120", log_dir=tmp_path / "logs"):
+        with watching(config_path) as w:
+            w.wait_for(lambda: all(all(w.latest(label)) for label in followers), 60, "every robot")
+            time.sleep(3.0)
+            assert all(w.latest(label)[0].v > 0.5 for label in followers), "robots should be moving"
+            killed_at = time.time()
+            kill(config_path, LEADER)
+            w.wait_for(lambda: all(w.latest(l)[0].v == 0.0 and w.latest(l)[0].t > killed_at for l in followers), 5, "every robot to stop")
+            stopped_s = max(next(p.t for p in w.poses[l] if p.t > killed_at and p.v == 0.0) for l in followers) - killed_at
+            # The references go stale after stale_after_s; a killed leader's token goes at once.
+            assert stopped_s < config.fleet.stale_after_s + 0.5, f"robots stopped {stopped_s:.2f} s after the leader died"
+            time.sleep(2.0)
+            assert all(w.latest(l)[0].v == 0.0 for l in followers), "robots must stay stopped"
+            assert {w.statuses[l][-1].state for l in followers} == {"stale"}
+
+
+def test_losing_the_router_stops_the_robots_and_they_resume_when_it_returns(tmp_path: Path) -> None:
+    config_path = settled_fleet(tmp_path)
+    config = load_config(config_path)
+    labels = config.robot_labels()
+    with launched(config_path, "--duration", "120", log_dir=tmp_path / "logs"):
+        with watching(config_path) as w:
+            w.wait_for(lambda: all(all(w.latest(label)) for label in labels), 60, "every robot")
+            time.sleep(2.0)
+            before = {label: w.latest(label)[0] for label in labels}
+            kill(config_path, f"fleet router {config_path}")
+            cut_at = time.time()
+            # The launcher brings the router back; every client reconnects by itself.
+            w.wait_for(lambda: all(w.latest(l)[0].t > cut_at + 1.0 for l in labels), 30, "poses after the router's return")
+            after = {label: next(p for p in w.poses[label] if p.t > cut_at) for label in labels}
+            gap_s = min(a.t for a in after.values()) - cut_at
+            for label in labels:
+                travelled = math.hypot(after[label].x - before[label].x, after[label].y - before[label].y)
+                # At 1 m/s a robot that kept going would have covered the whole gap; stopping
+                # within stale_after_s (the leader: as soon as it sees nobody) bounds the travel.
+                assert travelled < 0.5 * (after[label].t - before[label].t), (label, travelled, gap_s)
+            # Measured: a gap of about 1 s (the launcher restarts the router, clients reconnect),
+            # over which robots moved 4-6 cm: losing the router's links drops every liveliness
+            # token at once, so the robots stop without waiting for stale references.
+            assert gap_s > 0.3, f"the router came back after only {gap_s:.2f} s; too short to tell stopped from moving"
+            w.wait_for(lambda: all(w.statuses[l] and w.statuses[l][-1].state == "running" and w.statuses[l][-1].t > cut_at for l in labels), 20, "every robot running again")
+            time.sleep(10.0)
+            worst = max(slot_distance(w, label) for label in labels)
+            assert worst < 0.1, f"formation error 10 s after the router returned: {worst:.3f} m"
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT, signal.SIGKILL])
+def test_killing_the_launcher_leaves_no_process(tmp_path: Path, sig: signal.Signals) -> None:
+    config_path = settled_fleet(tmp_path)
+    labels = load_config(config_path).robot_labels()
+    launcher = subprocess.Popen(fleet_cmd("launch", str(config_path), "--log-dir", str(tmp_path / "logs")), cwd=REPO,
+                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        with watching(config_path) as w:
+            w.wait_for(lambda: all(w.latest(label)[0] for label in labels), 60, "every robot")
+        assert len(processes_mentioning(str(config_path))) >= len(labels) + 1
+        launcher.send_signal(sig)
+        launcher.wait(timeout=30)
+        if sig != signal.SIGKILL:
+            assert launcher.returncode == 0
+        assert_no_processes(str(config_path), within_s=10.0)
+    finally:
+        if launcher.poll() is None:
+            launcher.kill()
