@@ -39,4 +39,7 @@ def make_mavlink_bridge(config: FleetConfig, label: Label, clock: Clock) -> Brid
     except SigningKeyError as error:
         raise BridgeError(str(error)) from None
     datum = Datum(*config.fleet.datum)
-    return MavlinkBridge(table.url_for(number, label), system_id, table, datum, signing_key=key, clock=clock)
+    external_leader = number == 0 and config.leader.path == "external"
+    return MavlinkBridge(
+        table.url_for(number, label), system_id, table, datum, signing_key=key, clock=clock, drive=not external_leader
+    )

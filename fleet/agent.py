@@ -25,6 +25,7 @@ import zenoh
 from bridges.base import Bridge, MeasuredPose
 from fleet.commands import CommandRejected, FormationBook, to_message
 from fleet.config import FleetConfig
+from fleet.formation.estimation import RateEstimator
 from fleet.formation.formation import Heading
 from fleet.formation.hierarchy import Label
 from fleet.formation.paths import LeaderState
@@ -33,7 +34,7 @@ from fleet.formation.virtual_leader import Kinematics, UnicyclePose
 from fleet.process import RateLimitedLog
 from fleet.zenoh_session import get_all
 from fleet.references import ReferenceSource
-from fleet.wire import FormationMsg, Keys, Mission, Pose, Reference, Status, WireError, decode, encode
+from fleet.wire import FormationMsg, Keys, Mission, Pose, Reference, Status, Teleop, WireError, decode, encode
 from sim.vehicle import arc
 
 log = logging.getLogger("fleet.agent")
@@ -113,6 +114,11 @@ class Agent:
         self._path_time_s = 0.0
         self._last_tick_s: float | None = None
         self._paused = False
+        self.external = self.is_leader and config.leader.path == "external"
+        self._dv = RateEstimator()
+        self._domega = RateEstimator()
+        self._teleop: Teleop | None = None
+        self.teleop_sub: zenoh.Subscriber[zenoh.handlers.Handler[zenoh.Sample]] | None = None
         self.state = "starting"
         self.detail = ""
         self.source = ReferenceSource(self.formation, self.robot.number, config.fleet.stale_after_s)
@@ -140,6 +146,8 @@ class Agent:
         self.alive_sub = s.liveliness().declare_subscriber(f"{k.prefix}/alive/**", self._on_alive, history=True)
         if self.is_leader:
             self.mission_queryable = s.declare_queryable(k.mission, zenoh.handlers.FifoChannel(64))
+            if self.external:
+                self.teleop_sub = s.declare_subscriber(k.teleop(self.label), zenoh.handlers.RingChannel(4))
         else:
             self.mission_sub = s.declare_subscriber(k.mission, zenoh.handlers.RingChannel(4))
             robots = self.formation.hierarchy.robots
@@ -247,6 +255,11 @@ class Agent:
                     raise WireError("timestamp in the future")
             except WireError as error:
                 self._reject("parent pose", error, now)
+        while self.teleop_sub is not None and (sample := self.teleop_sub.try_recv()) is not None:
+            try:
+                self._teleop = decode(Teleop, sample.payload.to_bytes())
+            except WireError as error:
+                self._reject("teleop", error, now)
         if self._alive_changed:
             self._update_departed()
         self._pending_replies = [
@@ -330,7 +343,31 @@ class Agent:
         return point, pose, Heading(state.theta_rad, state.omega_radps, state.domega_radps2)
 
     # ----- one control period -------------------------------------------------------------
-    def _reference(self, now: float) -> tuple[Kinematics, UnicyclePose, Heading] | None:
+    def _external_reference(self, now: float, pose: MeasuredPose | None) -> tuple[Kinematics, UnicyclePose, Heading] | None:
+        """An external leader's reference is its own measured motion, v̇ and ω̇ estimated."""
+        if pose is None or now - pose.t_s > self.config.fleet.stale_after_s:
+            return None
+        dv, domega = self._dv.update(pose.t_s, pose.v_mps), self._domega.update(pose.t_s, pose.omega_radps)
+        x, y, theta = extrapolated_pose(pose, now)
+        state = LeaderState(x, y, theta, pose.v_mps, pose.omega_radps, dv, domega)
+        unicycle = UnicyclePose(*(np.asarray(v) for v in (x, y, theta, pose.v_mps, pose.omega_radps)))
+        return state.kinematics(), unicycle, Heading(theta, pose.omega_radps, domega)
+
+    def _drive_external(self, now: float) -> None:
+        """Pass a driver's teleop on to the vehicle (a sim bridge; an observing MAVLink bridge ignores it)."""
+        teleop = self._teleop
+        fresh = teleop is not None and -1.0 < now - teleop.t <= self.config.fleet.stale_after_s
+        if fresh and teleop is not None:
+            self.bridge.send(teleop.v, teleop.omega)
+        else:
+            self.bridge.send(0.0, 0.0)
+        if self.state != "external":
+            log.info("external: the leader is driven by someone else; its motion is the fleet's reference")
+        self.state, self.detail = "external", "" if fresh else "no driver"
+
+    def _reference(self, now: float, pose: MeasuredPose | None = None) -> tuple[Kinematics, UnicyclePose, Heading] | None:
+        if self.external:
+            return self._external_reference(now, pose)
         if self.is_leader:
             return self._leader_reference(now)
         actual = None
@@ -369,7 +406,13 @@ class Agent:
         pose = self.bridge.latest_pose()
         if pose is not None:
             self.pose_pub.put(encode(Pose(t=pose.t_s, x=pose.x_m, y=pose.y_m, theta=pose.theta_rad, v=pose.v_mps, omega=pose.omega_radps)))
-        reference = self._reference(now)
+        reference = self._reference(now, pose)
+        if self.external:
+            self._drive_external(now)
+            if reference is not None:
+                point, target, heading = reference
+                self.reference_pub.put(encode(reference_message(now, point, target, heading)))
+            return
         if reference is None:
             self.counters.stale_periods += 1
             newest = max((r.t for r in self.source.latest.values()), default=None)

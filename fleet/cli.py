@@ -352,6 +352,31 @@ def cmd_check(args: argparse.Namespace) -> int:
     return 0 if report.ok else 1
 
 
+def cmd_drive(args: argparse.Namespace) -> int:
+    from fleet.process import stop_on_signals
+    from fleet.wire import Keys, Teleop, encode
+    from fleet.zenoh_session import open_session
+
+    config = _config(args.config)
+    label = _label(config, args.robot)
+    _positive("--duration", args.duration)
+    speed = args.v if args.v is not None else config.leader.speed_mps
+    omega = args.omega if args.omega is not None else speed / config.leader.radius_m
+    for name, value in (("--v", speed), ("--omega", omega)):
+        if not abs(value) < 1e3:
+            raise UsageError(f"{name}: must be finite and below 1000 (got {value:g})")
+    stop = stop_on_signals()
+    key = Keys(config.fleet.name).teleop(label)
+    started = time.monotonic()
+    with open_session(config.zenoh, wait_s=5.0) as session:
+        print(f"driving {label} at v = {speed:g} m/s, omega = {omega:g} rad/s (Ctrl-C stops)")
+        while not stop.is_set() and (args.duration is None or time.monotonic() - started < args.duration):
+            session.put(key, encode(Teleop(t=time.time(), v=speed, omega=omega)))
+            stop.wait(0.1)
+        session.put(key, encode(Teleop(t=time.time(), v=0.0, omega=0.0)))
+    return 0
+
+
 def cmd_graph(args: argparse.Namespace) -> int:
     from fleet.graph import render_tree
 
@@ -497,6 +522,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=float, help="seconds of the plan to walk (default: schedule + 20 s, at least 60)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_check)
+
+    p = sub.add_parser("drive", help="drive an external leader on a sim bridge: teleop (v, omega) at 10 Hz")
+    p.add_argument("config")
+    p.add_argument("--robot", default="0/0/0")
+    p.add_argument("--v", type=float, help="m/s (default [leader] speed_mps)")
+    p.add_argument("--omega", type=float, help="rad/s (default speed_mps / radius_m)")
+    p.add_argument("--duration", type=float)
+    p.set_defaults(func=cmd_drive)
 
     p = sub.add_parser("graph", help="print the hierarchy and each robot's keys")
     p.add_argument("config")

@@ -56,7 +56,8 @@ class FleetTable(_Table):
 
 
 class LeaderTable(_Table):
-    path: Literal["line", "circle", "figure8", "waypoints"] = "circle"
+    path: Literal["line", "circle", "figure8", "waypoints", "external"] = "circle"
+    """external: the leader is driven by someone else; its reference is its measured motion."""
     speed_mps: NonNegativeFloat = 1.0
     radius_m: FiniteFloat = 10.0
     """circle: its radius (negative turns right); figure8: the radius of each lobe."""
@@ -70,7 +71,7 @@ class LeaderTable(_Table):
 
     @model_validator(mode="after")
     def _shape(self) -> LeaderTable:
-        if self.path in ("circle", "figure8") and abs(self.radius_m) < 1e-3:
+        if self.path in ("circle", "figure8", "external") and abs(self.radius_m) < 1e-3:
             raise ValueError(f"radius_m: a {self.path} needs a radius of at least 1 mm in magnitude")
         if self.path == "figure8" and self.radius_m < 0:
             raise ValueError("radius_m: a figure8's lobe radius must be positive")
@@ -92,6 +93,10 @@ class LeaderTable(_Table):
             return Circle(x, y, theta, self.radius_m, profile)
         if self.path == "figure8":
             return ArcLengthPath(Lemniscate(x, y, theta, self.radius_m), profile, closed=True)
+        if self.path == "external":
+            # Nobody drives an external leader in the one-process simulator or the preflight:
+            # they stand in with a circle of radius_m at speed_mps, what `fleet drive` sends by default.
+            return Circle(x, y, theta, self.radius_m, profile)
         spline = CubicSpline(np.array([(x, y), *self.waypoints]), closed=self.loop)
         return ArcLengthPath(spline, profile, closed=self.loop)
 

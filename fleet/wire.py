@@ -12,6 +12,7 @@ Keys, under `fleet/<name>/`:
 - `formation/<level>`          FormationMsg, full target of a formation change (also queryable)
 - `mission`                    Mission, the fleet's start time, published by the leader (queryable)
 - `status/<level>/<i>/<j>`     Status, the agent's health at about 2 Hz
+- `teleop/<level>/<i>/<j>`     Teleop, a driver's (v, ω) for an external leader on a sim bridge
 """
 
 from __future__ import annotations
@@ -92,6 +93,14 @@ class FormationMsg(Message):
     duration: Annotated[float, Field(ge=0.0, le=86_400.0, allow_inf_nan=False)]
 
 
+class Teleop(Message):
+    """A driver's (v, ω) for a robot someone else drives (`[leader] path = "external"` in a sim)."""
+
+    t: Time
+    v: Speed
+    omega: Rate
+
+
 class Mission(Message):
     """The fleet's start: t0 is when the leader set off (UNIX seconds)."""
 
@@ -154,6 +163,9 @@ class Keys:
 
     def status(self, label: Label) -> str:
         return f"{self.prefix}/status/{label.key()}"
+
+    def teleop(self, label: Label) -> str:
+        return f"{self.prefix}/teleop/{label.key()}"
 
     def formation(self, level: int) -> str:
         return f"{self.prefix}/formation/{level}"

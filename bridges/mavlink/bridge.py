@@ -56,7 +56,11 @@ class MavlinkBridge(Bridge):
         datum: Datum,
         signing_key: bytes | None = None,
         clock: Clock = time.time,
+        drive: bool = True,
     ) -> None:
+        """`drive` = False makes an observer: it never sets a mode, arms or sends a target, for a
+        vehicle someone else drives (an external leader)."""
+        self.drive = drive
         self.url = url
         self.system_id = system_id
         self.settings = settings
@@ -106,6 +110,8 @@ class MavlinkBridge(Bridge):
             raise self._start_error
 
     def send(self, v_mps: float, omega_radps: float) -> None:
+        if not self.drive:
+            return
         if not (math.isfinite(v_mps) and math.isfinite(omega_radps)):
             v_mps, omega_radps = 0.0, 0.0
         link = self._link
@@ -127,9 +133,11 @@ class MavlinkBridge(Bridge):
                 state, detail = "lost", f"no HEARTBEAT for {now - heard:.1f} s"  # even if the reader thread is stuck
             if state == "ok":
                 problems = []
-                if self._custom_mode != GUIDED:
+                if not self.drive:
+                    pass  # an observer does not care how someone else drives
+                elif self._custom_mode != GUIDED:
                     problems.append(f"mode {mode}, not GUIDED")
-                if not self._armed:
+                if self.drive and not self._armed:
                     problems.append("disarmed")
                 stale_s = max(1.0, 5.0 / self.settings.telemetry_hz)
                 if self._last_position_mono is None or now - self._last_position_mono > stale_s:
@@ -149,7 +157,9 @@ class MavlinkBridge(Bridge):
             return  # stopped already (or start failed and shut down)
         self._closing.set()
         link = self._link
-        if link is not None and self._ready:
+        if not self.drive:
+            pass  # never ours to stop
+        elif link is not None and self._ready:
             for _ in range(3):
                 self.send(0.0, 0.0)
                 time.sleep(0.05)
@@ -308,11 +318,13 @@ class MavlinkBridge(Bridge):
             raise BridgeError(f"{self.url}: system {self.system_id} is MAV_TYPE {self._vehicle_type}, not a ground rover (10)")
         self._set_state("connecting", "asking for telemetry, GUIDED and arming")
         self._request_telemetry(link)
-        self._set_guided(link)
-        self._arm(link)
+        if self.drive:
+            self._set_guided(link)
+            self._arm(link)
         self._ready = True
         self._set_state("ok", "")
-        log.info("%s: armed in GUIDED%s", self.url, ", signing what it sends" if link.signed else "")
+        log.info("%s: %s%s", self.url, "armed in GUIDED" if self.drive else "observing (driven by someone else)",
+                 ", signing what it sends" if link.signed else "")
         if link.signed and link.unsigned_received:
             log.warning("%s: the vehicle does not sign its messages (%d unsigned so far)", self.url, link.unsigned_received)
 

@@ -49,3 +49,13 @@ def test_invalid_targets_cannot_become_commands() -> None:
         FormationCommand(0.0, TransformParams(0.0, 1.0, 1.0, 2.0), 1.0)
     with pytest.raises(ValueError, match="duration"):
         FormationCommand(0.0, BASE, -1.0)
+
+
+def test_rate_estimator_follows_a_ramp_and_ignores_repeats() -> None:
+    from fleet.formation.estimation import RateEstimator
+
+    estimator = RateEstimator(0.2)
+    for k in range(200):
+        rate = estimator.update(0.02 * k, 0.5 * 0.02 * k)  # a signal rising at 0.5 per second
+    assert rate == pytest.approx(0.5, rel=1e-3)
+    assert estimator.update(0.02 * 199, 99.0) == rate  # the same instant again changes nothing
