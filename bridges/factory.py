@@ -28,14 +28,14 @@ def make_mavlink_bridge(config: FleetConfig, label: Label, clock: Clock) -> Brid
     """The MAVLink bridge for one robot: its url, system id and signing key from `[bridge]`."""
     from bridges.mavlink import MavlinkBridge
     from bridges.mavlink.frames import Datum
-    from bridges.mavlink.signing import SigningKeyError, resolve_key
+    from bridges.mavlink.signing import SigningKeyError, fleet_key
 
     table = config.bridge
     number = config.formation().hierarchy.by_label(label).number
     override = table.robots.get(label.key())
     system_id = override.system_id if override is not None and override.system_id is not None else table.system_id
     try:
-        key = resolve_key(table.signing_key)
+        key = fleet_key(config)
     except SigningKeyError as error:
         raise BridgeError(str(error)) from None
     datum = Datum(*config.fleet.datum)

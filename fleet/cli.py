@@ -219,7 +219,7 @@ def cmd_plot(args: argparse.Namespace) -> int:
 
 
 def cmd_view(args: argparse.Namespace) -> int:
-    from fleet.process import CHILD_SHUTDOWN_S, die_with_launcher, setup_logging, stop_on_signals
+    from fleet.process import die_with_launcher, setup_logging, stop_on_signals
     from fleet.view import serve_view
 
     config = _config(args.config)

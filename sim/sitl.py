@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import logging
 import math
-import os
 import selectors
 import socket
 import threading
@@ -22,6 +21,7 @@ from typing import Any
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
+from bridges.mavlink.signing import SigningKeyError, fleet_key
 from fleet.config import SIGNING_KEY_ENV, ConfigError, FleetConfig
 from fleet.formation.hierarchy import Label
 from sim.autopilot import FORCE_MAGIC, Mode, Result, RoverAutopilot, RoverSettings, Severity, wrap_pi
@@ -118,17 +118,11 @@ class SitlSpec:
 
 
 def signing_key(config: FleetConfig) -> bytes | None:
-    """The fleet's 32-byte MAVLink signing key: `[bridge] signing_key`, else $FLEET_MAVLINK_SIGNING_KEY."""
-    text = config.bridge.signing_key or os.environ.get(SIGNING_KEY_ENV)
-    if not text:
-        return None
+    """The fleet's 32-byte MAVLink signing key, found as the bridge finds it."""
     try:
-        key = bytes.fromhex(text.strip())
-    except ValueError:
-        key = b""
-    if len(key) != 32:
-        raise ConfigError(f"${SIGNING_KEY_ENV}: a signing key is 64 hex digits")
-    return key
+        return fleet_key(config)
+    except SigningKeyError as error:
+        raise ConfigError(str(error)) from None
 
 
 def signing_timestamp(unix_s: float) -> int:

@@ -1,12 +1,17 @@
-"""Where the MAVLink 2 signing key comes from: `[bridge] signing_key`, else the environment."""
+"""Where the MAVLink 2 signing key comes from, for the bridge and the SITL rover alike:
+`[bridge] signing_key`, else $FLEET_MAVLINK_SIGNING_KEY, else the `mavlink.key` that
+`fleet keys` wrote into `[security] dir`."""
 
 from __future__ import annotations
 
 import os
 import re
 from collections.abc import Mapping
+from pathlib import Path
 
-from fleet.config import SIGNING_KEY_ENV
+from fleet.config import SIGNING_KEY_ENV, FleetConfig
+
+KEY_FILE = "mavlink.key"
 
 _HEX64 = re.compile(r"^[0-9a-fA-F]{64}$")
 
@@ -23,12 +28,25 @@ def parse_key(text: str, source: str) -> bytes:
     return bytes.fromhex(text)
 
 
-def resolve_key(configured: str | None, environ: Mapping[str, str] = os.environ) -> bytes | None:
-    """The key the bridge signs with, or None for an unsigned link. The config wins over
-    $FLEET_MAVLINK_SIGNING_KEY; an empty variable counts as unset."""
+def resolve_key(
+    configured: str | None, environ: Mapping[str, str] = os.environ, key_file: Path | None = None
+) -> bytes | None:
+    """The key the link signs with, or None for an unsigned link. The config wins over
+    $FLEET_MAVLINK_SIGNING_KEY (an empty variable counts as unset), which wins over `key_file`."""
     if configured:
         return parse_key(configured, "[bridge] signing_key")
     from_env = environ.get(SIGNING_KEY_ENV, "").strip()
     if from_env:
         return parse_key(from_env, f"${SIGNING_KEY_ENV}")
+    if key_file is not None and key_file.is_file():
+        try:
+            return parse_key(key_file.read_text(), str(key_file))
+        except OSError as error:
+            raise SigningKeyError(f"{key_file}: cannot read the signing key: {error.strerror}") from None
     return None
+
+
+def fleet_key(config: FleetConfig, environ: Mapping[str, str] = os.environ) -> bytes | None:
+    """The fleet's signing key, from wherever its config says."""
+    key_dir = config.security.dir
+    return resolve_key(config.bridge.signing_key, environ, Path(key_dir) / KEY_FILE if key_dir else None)
