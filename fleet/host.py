@@ -99,7 +99,8 @@ class _Arrivals:
 
     def at(self, key: str, t: float) -> float:
         with self._lock:
-            return self._seen.get(key, {}).get(t, 0.0)
+            seen = self._seen.get(key)
+            return 0.0 if seen is None else seen.get(t, 0.0)
 
     def undeclare(self) -> None:
         for sub in self._subs:
