@@ -111,9 +111,9 @@ class Agent:
         self.gains = config.gains.build()
         self.rest = config.rest.build()
         self.mission_t0: float | None = None
-        self._path_time_s = 0.0
-        self._last_tick_s: float | None = None
         self._paused = False
+        self._paused_since = 0.0
+        self._paused_total_s = 0.0
         self.external = self.is_leader and config.leader.path == "external"
         self._dv = RateEstimator()
         self._domega = RateEstimator()
@@ -322,17 +322,18 @@ class Agent:
         """The path at the leader's own mission time, which only runs while the leader sees
         its fleet: cut off from every robot (its router gone, say), the leader stops too, and
         it carries on from there when they return."""
-        if self.mission_t0 is not None and self._last_tick_s is not None:
+        path_time = 0.0
+        if self.mission_t0 is not None:
             in_sight = self._fleet_in_sight()
-            if in_sight and self._paused:
-                log.info("the fleet is back in sight; carrying on")
-            elif not in_sight and not self._paused:
+            if not in_sight and not self._paused:
                 log.warning("no robot of the fleet in sight; the leader stops")
+                self._paused_since = now
+            elif in_sight and self._paused:
+                log.info("the fleet is back in sight; carrying on")
+                self._paused_total_s += now - self._paused_since
             self._paused = not in_sight
-            if in_sight:
-                self._path_time_s += now - self._last_tick_s
-        self._last_tick_s = now
-        state: LeaderState = self.path.at(self._path_time_s)
+            path_time = (self._paused_since if self._paused else now) - self.mission_t0 - self._paused_total_s
+        state: LeaderState = self.path.at(path_time)
         if self._paused:
             state = LeaderState(state.x_m, state.y_m, state.theta_rad, 0.0, 0.0, 0.0, 0.0)
         point = state.kinematics()

@@ -27,18 +27,22 @@ def slot_distance(watcher, label: Label) -> float:  # type: ignore[no-untyped-de
     return math.hypot(pose.x - (reference.x + reference.vx * dt), pose.y - (reference.y + reference.vy * dt))
 
 
-def kill(config_path: Path, label: Label | str) -> None:
+def kill(config_path: Path, label: Label | str, sig: signal.Signals = signal.SIGKILL) -> int:
     marker = f"{config_path} --robot {label}" if isinstance(label, Label) else label
     found = processes_mentioning(marker)
     assert len(found) == 1, f"expected one process for {marker}, found {found}"
-    os.kill(found[0][0], signal.SIGKILL)
+    os.kill(found[0][0], sig)
+    return found[0][0]
 
 
 def settled_fleet(tmp_path: Path, **overrides):  # type: ignore[no-untyped-def]
     return write_config(tmp_path, sim={"start_error": [0.0, 0.0, 0.0]}, **overrides)
 
 
-def test_a_dead_sub_leaders_children_keep_their_slots_and_it_takes_its_place_again(tmp_path: Path) -> None:
+@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGSTOP], ids=["killed", "frozen"])
+def test_a_lost_sub_leaders_children_keep_their_slots_and_it_takes_its_place_again(tmp_path: Path, sig: signal.Signals) -> None:
+    """Killed: its liveliness token goes at once. Frozen: its references go stale (and its token
+    after the lease). Either way its children build on the leader, and return when it does."""
     config_path = settled_fleet(tmp_path)
     labels = load_config(config_path).robot_labels()
     with launched(config_path, "--duration", "120", log_dir=tmp_path / "logs"):
@@ -47,23 +51,29 @@ def test_a_dead_sub_leaders_children_keep_their_slots_and_it_takes_its_place_aga
             w.wait_for(lambda: all(w.statuses[c] and w.statuses[c][-1].reference_from == str(SUB_LEADER) for c in CHILDREN), 20, "children on their sub-leader")
             time.sleep(2.0)
             killed_at = time.time()
-            kill(config_path, SUB_LEADER)
+            pid = kill(config_path, SUB_LEADER, sig)
             w.wait_for(
                 lambda: all(w.statuses[c][-1].reference_from == "0/0/0" and w.statuses[c][-1].t > killed_at for c in CHILDREN),
                 5, "children to build on the leader instead",
             )
             noticed_s = max(next(s.t for s in w.statuses[c] if s.t > killed_at and s.reference_from == "0/0/0") for c in CHILDREN) - killed_at
             # Liveliness sees a killed process leave in milliseconds; status comes at 2 Hz.
+            print(f"\nmeasured: children noticed their sub-leader's loss ({sig.name}) after {noticed_s:.3f} s")
             assert noticed_s < 1.5, f"children noticed after {noticed_s:.2f} s"
             worst = 0.0
             for _ in range(25):
                 time.sleep(0.2)
                 worst = max(worst, *(slot_distance(w, c) for c in CHILDREN))
+            print(f"measured: worst slot distance without the sub-leader {worst:.4f} m")
             assert worst < 0.05, f"children drifted {worst:.3f} m from their slots without their sub-leader"
             assert all(w.statuses[c][-1].state == "running" for c in CHILDREN)
 
-            back = subprocess.Popen(fleet_cmd("agent", str(config_path), "--robot", str(SUB_LEADER)), cwd=REPO,
-                                    stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+            if sig == signal.SIGSTOP:
+                os.kill(pid, signal.SIGCONT)
+                back = None
+            else:
+                back = subprocess.Popen(fleet_cmd("agent", str(config_path), "--robot", str(SUB_LEADER)), cwd=REPO,
+                                        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
             try:
                 back_at = time.time()
                 w.wait_for(
@@ -73,8 +83,9 @@ def test_a_dead_sub_leaders_children_keep_their_slots_and_it_takes_its_place_aga
                 time.sleep(1.0)
                 assert max(slot_distance(w, c) for c in CHILDREN) < 0.05
             finally:
-                back.send_signal(signal.SIGTERM)
-                assert back.wait(timeout=20) == 0
+                if back is not None:
+                    back.send_signal(signal.SIGTERM)
+                    assert back.wait(timeout=20) == 0
 
 
 def test_when_the_leader_dies_every_robot_stops(tmp_path: Path) -> None:
@@ -91,6 +102,7 @@ def test_when_the_leader_dies_every_robot_stops(tmp_path: Path) -> None:
             w.wait_for(lambda: all(w.latest(l)[0].v == 0.0 and w.latest(l)[0].t > killed_at for l in followers), 5, "every robot to stop")
             stopped_s = max(next(p.t for p in w.poses[l] if p.t > killed_at and p.v == 0.0) for l in followers) - killed_at
             # The references go stale after stale_after_s; a killed leader's token goes at once.
+            print(f"\nmeasured: every robot stopped {stopped_s:.3f} s after the leader died")
             assert stopped_s < config.fleet.stale_after_s + 0.5, f"robots stopped {stopped_s:.2f} s after the leader died"
             time.sleep(2.0)
             assert all(w.latest(l)[0].v == 0.0 for l in followers), "robots must stay stopped"
@@ -120,10 +132,12 @@ def test_losing_the_router_stops_the_robots_and_they_resume_when_it_returns(tmp_
             # Measured: a gap of about 1 s (the launcher restarts the router, clients reconnect),
             # over which robots moved 4-6 cm: losing the router's links drops every liveliness
             # token at once, so the robots stop without waiting for stale references.
+            print(f"\nmeasured: router gap {gap_s:.2f} s, worst travel {max(math.hypot(after[l].x - before[l].x, after[l].y - before[l].y) for l in labels):.3f} m")
             assert gap_s > 0.3, f"the router came back after only {gap_s:.2f} s; too short to tell stopped from moving"
             w.wait_for(lambda: all(w.statuses[l] and w.statuses[l][-1].state == "running" and w.statuses[l][-1].t > cut_at for l in labels), 20, "every robot running again")
             time.sleep(10.0)
             worst = max(slot_distance(w, label) for label in labels)
+            print(f"measured: formation error 10 s after the router returned {worst:.4f} m")
             assert worst < 0.1, f"formation error 10 s after the router returned: {worst:.3f} m"
 
 
