@@ -28,7 +28,8 @@ class SimBridge(Bridge):
         return now
 
     def send(self, v_mps: float, omega_radps: float) -> None:
-        self._advance()
+        """The command holds from the last pose reading on: an agent reads, then commands, so the
+        vehicle moves exactly as in the one-process simulator (and integrates once a period)."""
         self._command = (v_mps, omega_radps)
 
     def latest_pose(self) -> MeasuredPose:

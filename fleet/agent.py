@@ -67,7 +67,7 @@ def reference_message(t_s: float, point: Kinematics, pose: UnicyclePose, heading
 def extrapolated_pose(pose: MeasuredPose, now_s: float) -> tuple[float, float, float]:
     """The measured pose carried to now along its own arc (measurements arrive a little late)."""
     dt = min(max(now_s - pose.t_s, 0.0), MAX_POSE_EXTRAPOLATION_S)
-    if dt == 0.0:
+    if dt < 1e-4:  # under 0.1 mm at the speeds of a ground robot
         return pose.x_m, pose.y_m, pose.theta_rad
     x, y, theta = arc(
         np.array([pose.x_m]), np.array([pose.y_m]), np.array([pose.theta_rad]),
