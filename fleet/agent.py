@@ -31,6 +31,7 @@ from fleet.formation.hierarchy import Label
 from fleet.formation.paths import LeaderState
 from fleet.formation.steering import at_rest, steer
 from fleet.formation.virtual_leader import Kinematics, UnicyclePose
+from fleet.pacing import Pacer
 from fleet.process import RateLimitedLog
 from fleet.zenoh_session import get_all
 from fleet.references import ReferenceSource
@@ -113,6 +114,11 @@ class Agent:
         self.mission_t0: float | None = None
         self._paused = False
         self._paused_since = 0.0
+        self.status_phase_s = 0.0
+        """Delay of this agent's status and sync times, so that many agents in one host spread them."""
+        self._started_wall = 0.0
+        self._next_status = 0.0
+        self._next_sync = 0.0
         self._paused_total_s = 0.0
         self.external = self.is_leader and config.leader.path == "external"
         self._dv = RateEstimator()
@@ -401,8 +407,9 @@ class Agent:
             (log.info if state == "waiting" else log.warning)("%s: %s", state, message)
         self.state, self.detail = state, detail
 
-    def step(self) -> None:
-        now = self.clock()
+    def step(self, now: float | None = None) -> None:
+        """One control step at `now` (the clock's reading if not given)."""
+        now = self.clock() if now is None else now
         self._drain(now)
         pose = self.bridge.latest_pose()
         if pose is not None:
@@ -450,47 +457,57 @@ class Agent:
         )
         self.status_pub.put(encode(status))
 
+    @property
+    def reference_source(self) -> int | None:
+        """The robot whose virtual leader this one's was built on in the last period."""
+        return self._source_number
+
+    def declare(self) -> None:
+        """Declare publishers, subscribers, queryables and, last, the liveliness token."""
+        self._declare()
+        self._started_wall = self.clock()
+        tick = time.monotonic()
+        self._next_status = tick + self.status_phase_s
+        self._next_sync = tick + SYNC_PERIOD_S + self.status_phase_s
+
+    def tick(self) -> None:
+        """One control period: the leader's duties, the control step, status and sync when due."""
+        now = self.clock()
+        if self.is_leader:
+            if self.mission_t0 is None:
+                self._maybe_set_off(now, self._started_wall)
+            self._publish_due_commands(now)
+        self.step(now)
+        self.counters.periods += 1
+        tick = time.monotonic()
+        if tick >= self._next_status:
+            self._publish_status(self.clock())
+            self._next_status = tick + STATUS_PERIOD_S
+        if tick >= self._next_sync:
+            self._query_formation()
+            if self.mission_t0 is None and not self.is_leader:
+                self._query_mission()
+            self._next_sync = tick + SYNC_PERIOD_S
+
+    def close(self) -> None:
+        """Stop the vehicle, say so, and undeclare the liveliness token."""
+        self.state = "stopped"
+        try:
+            self.bridge.stop()
+        finally:
+            self._publish_status(self.clock())
+            self.token.undeclare()
+
     def run(self, stop: threading.Event, duration_s: float | None = None) -> None:
         """Run until `stop` is set (or for `duration_s`), then stop the vehicle and undeclare."""
-        self._declare()
-        period = self.config.period_s
+        self.declare()
+        pacer = Pacer(self.config.period_s)
         started = time.monotonic()
-        started_wall = self.clock()
-        next_tick = started
-        next_status = started
-        next_sync = started + SYNC_PERIOD_S
         try:
             while not stop.is_set():
                 if duration_s is not None and time.monotonic() - started >= duration_s:
                     break
-                now = self.clock()
-                if self.is_leader:
-                    if self.mission_t0 is None:
-                        self._maybe_set_off(now, started_wall)
-                    self._publish_due_commands(now)
-                self.step()
-                self.counters.periods += 1
-                tick = time.monotonic()
-                if tick >= next_status:
-                    self._publish_status(self.clock())
-                    next_status = tick + STATUS_PERIOD_S
-                if tick >= next_sync:
-                    self._query_formation()
-                    if self.mission_t0 is None and not self.is_leader:
-                        self._query_mission()
-                    next_sync = tick + SYNC_PERIOD_S
-                next_tick += period
-                delay = next_tick - time.monotonic()
-                if delay < 0.0:
-                    missed = int(-delay / period) + 1
-                    self.counters.missed_periods += missed
-                    next_tick += missed * period
-                    delay += missed * period
-                stop.wait(delay)
+                self.tick()
+                self.counters.missed_periods += pacer.wait(stop)
         finally:
-            self.state = "stopped"
-            try:
-                self.bridge.stop()
-            finally:
-                self._publish_status(self.clock())
-                self.token.undeclare()
+            self.close()

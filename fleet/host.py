@@ -27,9 +27,10 @@ from typing import Any
 import zenoh
 
 from bridges.base import Bridge
-from fleet.agent import STATUS_PERIOD_S, SYNC_PERIOD_S, Agent
+from fleet.agent import STATUS_PERIOD_S, Agent
 from fleet.config import FleetConfig
 from fleet.formation.hierarchy import Label
+from fleet.pacing import Pacer
 from fleet.wire import Message, Reference, WireError, decode, encode
 
 log = logging.getLogger("fleet.host")
@@ -69,8 +70,6 @@ class _StepClock:
 class _Hosted:
     agent: Agent
     clock: _StepClock
-    next_status: float = 0.0
-    next_sync: float = 0.0
     trace_pub: Any = None
 
 
@@ -134,11 +133,11 @@ class Host:
 
     def _declare(self) -> None:
         for hosted in self.hosted:
-            hosted.agent._declare()
+            hosted.agent.declare()
         if self.trace:
             robots = self.agents[0].formation.hierarchy.robots
             keys = self.agents[0].keys
-            sources = sorted({n for a in self.agents for n in getattr(a.source, "ancestors", [])})
+            sources = sorted({n for a in self.agents for n in a.source.ancestors})
             self._arrivals = _Arrivals(self.session, [keys.reference(robots[n].label) for n in sources], self._clock)
             for hosted in self.hosted:
                 label = hosted.agent.label
@@ -149,8 +148,8 @@ class Host:
     def _publish_trace(self, hosted: _Hosted, command_s: float) -> None:
         agent = hosted.agent
         src, src_t, src_rx = -1, 0.0, 0.0
-        number = getattr(agent, "_source_number", None)
-        latest = getattr(getattr(agent, "source", None), "latest", {})
+        number = agent.reference_source
+        latest = agent.source.latest
         if number is not None and number in latest:
             src, src_t = int(number), float(latest[number].t)
             if self._arrivals is not None:
@@ -158,66 +157,34 @@ class Host:
                 src_rx = self._arrivals.at(agent.keys.reference(robots[number].label), src_t)
         hosted.trace_pub.put(encode(Trace(t=hosted.clock.first, cmd=command_s, src=src, src_t=src_t, src_rx=src_rx)))
 
-    def _tick(self, hosted: _Hosted, started_wall: float, tick: float) -> None:
-        """One period of one agent: what `Agent.run` does in its loop, for a shared loop."""
-        agent = hosted.agent
-        now = self._clock()
-        if agent.is_leader:
-            if agent.mission_t0 is None:
-                agent._maybe_set_off(now, started_wall)
-            agent._publish_due_commands(now)
-        hosted.clock.arm()
-        agent.step()
-        if self.trace:
-            self._publish_trace(hosted, self._clock())
-        agent.counters.periods += 1
-        if tick >= hosted.next_status:
-            agent._publish_status(self._clock())
-            hosted.next_status = tick + STATUS_PERIOD_S
-        if tick >= hosted.next_sync:
-            agent._query_formation()
-            if agent.mission_t0 is None and not agent.is_leader:
-                agent._query_mission()
-            hosted.next_sync = tick + SYNC_PERIOD_S
-
     def run(self, stop: threading.Event, duration_s: float | None = None) -> None:
         """Run every agent until `stop` (or for `duration_s`), then stop each vehicle and undeclare."""
-        self._declare()
-        period = self.config.period_s
-        started = time.monotonic()
-        started_wall = self._clock()
         count = len(self.hosted)
         for k, hosted in enumerate(self.hosted):  # spread statuses and syncs over their periods
-            hosted.next_status = started + STATUS_PERIOD_S * k / count
-            hosted.next_sync = started + SYNC_PERIOD_S * (1.0 + k / count)
-        next_tick = started
+            hosted.agent.status_phase_s = STATUS_PERIOD_S * k / count
+        self._declare()
+        pacer = Pacer(self.config.period_s)
+        started = time.monotonic()
         try:
             while not stop.is_set():
                 if duration_s is not None and time.monotonic() - started >= duration_s:
                     break
                 for hosted in self.hosted:
-                    self._tick(hosted, started_wall, time.monotonic())
-                next_tick += period
-                delay = next_tick - time.monotonic()
-                if delay < 0.0:
-                    missed = int(-delay / period) + 1
-                    for agent in self.agents:
-                        agent.counters.missed_periods += missed
-                    next_tick += missed * period
-                    delay += missed * period
-                stop.wait(delay)
+                    hosted.clock.arm()
+                    hosted.agent.tick()
+                    if self.trace:
+                        self._publish_trace(hosted, self._clock())
+                missed = pacer.wait(stop)
+                for agent in self.agents:
+                    agent.counters.missed_periods += missed
         finally:
             if self._arrivals is not None:
                 self._arrivals.undeclare()
             for agent in self.agents:
-                agent.state = "stopped"
                 try:
-                    agent.bridge.stop()
+                    agent.close()
                 except Exception as error:  # one robot's failing bridge must not keep the others going
-                    log.error("robot %s: stopping its bridge failed: %s", agent.label, error)
-                finally:
-                    agent._publish_status(self._clock())
-                    agent.token.undeclare()
+                    log.error("robot %s: stopping it failed: %s", agent.label, error)
 
 
 def parse_robots(config: FleetConfig, text: str) -> list[Label]:

@@ -8,6 +8,7 @@ import os
 import signal
 import sys
 import threading
+import time
 
 # Set by `fleet launch` in the environment of every process it starts.
 LAUNCHER_PID_ENV = "FLEET_LAUNCHER_PID"
@@ -47,14 +48,25 @@ CHILD_SHUTDOWN_S = 4.0
 
 
 def die_with_launcher() -> None:
-    """If started by `fleet launch`, receive SIGTERM when the launcher dies, even by SIGKILL."""
+    """If started by `fleet launch`, receive SIGTERM when the launcher dies, even by SIGKILL.
+
+    The kernel's parent-death signal does it at once; a watcher thread that sees this process
+    re-parented does it within half a second, should the kernel's signal ever be missed (it was,
+    rarely, under heavy load, for a child that had lived for seconds).
+    """
     launcher = os.environ.get(LAUNCHER_PID_ENV)
     if not launcher or not sys.platform.startswith("linux"):
         return
+    launcher_pid = int(launcher)
     libc = ctypes.CDLL(None, use_errno=True)
     libc.prctl(_PR_SET_PDEATHSIG, signal.SIGTERM, 0, 0, 0)
-    if os.getppid() != int(launcher):  # the launcher died before prctl took effect
+
+    def watch() -> None:
+        while os.getppid() == launcher_pid:
+            time.sleep(0.5)
         os.kill(os.getpid(), signal.SIGTERM)
+
+    threading.Thread(target=watch, name="launcher watch", daemon=True).start()
 
 
 def setup_logging(name: str, verbose: bool = False) -> logging.Logger:
