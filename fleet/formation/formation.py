@@ -18,7 +18,7 @@ from fleet.formation.hierarchy import Hierarchy, LevelShape
 from fleet.formation.paths import LeaderState
 from fleet.formation.timeline import Timeline
 from fleet.formation.transform import TransformParams, derivatives
-from fleet.formation.virtual_leader import Kinematics, UnicyclePose, leader_frame, place, pose_of
+from fleet.formation.virtual_leader import REST_SPEED_MPS, Kinematics, UnicyclePose, leader_frame, place, pose_of
 
 Array = NDArray[np.float64]
 
@@ -114,28 +114,33 @@ class Formation:
         `actual_positions_m` (N, 2) are the robots' measured positions, for "actual" levels.
         """
         n = len(self.hierarchy)
-        position = np.zeros((n, 2))
-        velocity = np.zeros((n, 2))
-        acceleration = np.zeros((n, 2))
-        theta = np.zeros(n)
+        # One row per robot: position, velocity, acceleration (x, y each), so each batch of a
+        # level is one gather, one product with the stacked F, Ḟ, F̈ and one scatter.
+        state = np.zeros((n, 6))
         root = leader.kinematics()
-        position[0], velocity[0], acceleration[0] = root.position_m, root.velocity_mps, root.acceleration_mps2
-        theta[0] = leader.theta_rad
+        state[0] = np.concatenate([root.position_m, root.velocity_mps, root.acceleration_mps2])
         heading = Heading(leader.theta_rad, leader.omega_radps, leader.domega_radps2)
         references = self._references
         for level, batches in enumerate(self._level_batches, start=1):
-            f, f_dot, f_ddot = self.transform_at(level, t_s, heading)
+            stacked = np.concatenate(self.transform_at(level, t_s, heading))  # (6, 2): F; Ḟ; F̈
             actual = self.levels[level - 1].reference == "actual" and actual_positions_m is not None
-            for depth_members in batches:
-                refs = references[depth_members]
-                centre_position = actual_positions_m[refs] if actual else position[refs]  # type: ignore[index]
-                centre = Kinematics(centre_position, velocity[refs], acceleration[refs])
-                point = place(centre, f, f_dot, f_ddot, self.offsets_m[depth_members])
-                pose = pose_of(point, theta[refs])
-                position[depth_members] = point.position_m
-                velocity[depth_members] = point.velocity_mps
-                acceleration[depth_members] = point.acceleration_mps2
-                theta[depth_members] = pose.theta_rad
+            for members in batches:
+                refs = references[members]
+                centre = state[refs]
+                if actual:
+                    centre[:, 0:2] = actual_positions_m[refs]  # type: ignore[index]
+                state[members] = centre + self.offsets_m[members] @ stacked.T
+        position, velocity, acceleration = state[:, 0:2], state[:, 2:4], state[:, 4:6]
+        # Headings: the direction of motion; a slot at rest keeps its reference's heading,
+        # handed down level by level (only then is the loop over batches needed again).
+        theta = np.arctan2(velocity[:, 1], velocity[:, 0])
+        theta[0] = leader.theta_rad
+        resting = np.hypot(velocity[:, 0], velocity[:, 1]) <= REST_SPEED_MPS
+        if resting[1:].any():
+            for batches in self._level_batches:
+                for members in batches:
+                    still = members[resting[members]]
+                    theta[still] = theta[references[still]]
         points = Kinematics(position, velocity, acceleration)
         poses = pose_of(points, theta)
         poses = UnicyclePose(
