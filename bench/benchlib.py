@@ -64,8 +64,9 @@ class Run:
 
     def finish(self, results: dict[str, Any], summary: str) -> Path:
         load_end = loadavg()
-        worst = max(self.load_start[0], load_end[0])
-        disturbed = worst > DISTURBED_LOAD
+        # The load at the start says whether something else was running; the load at the end
+        # mostly measures the benchmark itself (a 100-process fleet loads two cores by design).
+        disturbed = self.load_start[0] > DISTURBED_LOAD
         document = {
             "benchmark": self.name,
             "when": time.strftime("%Y-%m-%dT%H:%M:%S%z", time.localtime(self.started)),
