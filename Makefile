@@ -3,7 +3,7 @@ PYTHON ?= python3
 VENV   ?= .venv
 PY     := $(VENV)/bin/python
 
-.PHONY: demo test typecheck bench clean
+.PHONY: demo test bench clean
 
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -19,7 +19,7 @@ test: $(VENV)/.installed
 	$(PY) -m mypy
 
 # Benchmarks report, they do not judge: each writes bench/results/<name>.json and one line;
-# report.py turns them into the table of docs/benchmarks.md. About 15 minutes on 2 cores.
+# report.py turns them into the table of docs/benchmarks.md. About 6 minutes on 2 cores.
 bench: $(VENV)/.installed
 	cat /proc/loadavg
 	$(PY) bench/sim_throughput.py

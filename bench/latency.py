@@ -28,8 +28,7 @@ import zenoh
 
 import benchlib
 from fleet.config import load_config
-from fleet.host import Trace
-from fleet.wire import decode
+from fleet.wire import Trace, decode
 from fleet.zenoh_session import open_session
 from fleet_harness import write_config
 

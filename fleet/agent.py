@@ -111,34 +111,38 @@ class Agent:
         self.path = config.leader.build()
         self.gains = config.gains.build()
         self.rest = config.rest.build()
+        self.state = "starting"
+        self.detail = ""
+        # The mission: when the leader set off, and (the leader's own) time spent paused.
         self.mission_t0: float | None = None
+        self._schedule: list[tuple[int, FormationMsg]] = []
         self._paused = False
         self._paused_since = 0.0
-        self.status_phase_s = 0.0
-        """Delay of this agent's status and sync times, so that many agents in one host spread them."""
-        self._started_wall = 0.0
-        self._next_status = 0.0
-        self._next_sync = 0.0
         self._paused_total_s = 0.0
+        # An external leader: its own motion is the reference, driven by teleop on a sim bridge.
         self.external = self.is_leader and config.leader.path == "external"
         self._dv = RateEstimator()
         self._domega = RateEstimator()
         self._teleop: Teleop | None = None
         self.teleop_sub: zenoh.Subscriber[zenoh.handlers.Handler[zenoh.Sample]] | None = None
-        self.state = "starting"
-        self.detail = ""
+        # Followers: the ancestors' references and which one was used last.
         self.source = ReferenceSource(self.formation, self.robot.number, config.fleet.stale_after_s)
         self._reference_subs: dict[int, zenoh.Subscriber[zenoh.handlers.Handler[zenoh.Sample]]] = {}
         self.parent_pose_sub: zenoh.Subscriber[zenoh.handlers.Handler[zenoh.Sample]] | None = None
         self._source_number: int | None = None
-        self._last_seen_reference_t: float | None = None
         self._last_error_m = 0.0
-        self._pending_replies: list[tuple[float, zenoh.handlers.Handler[zenoh.Reply]]] = []
+        # Liveliness of the fleet, written by zenoh's callback thread.
         self._alive: set[str] = set()
         self._alive_lock = threading.Lock()
         self._alive_changed = False
         self._ever_alive: set[int] = set()
-        self._schedule: list[tuple[int, FormationMsg]] = []
+        self._pending_replies: list[tuple[float, zenoh.handlers.Handler[zenoh.Reply]]] = []
+        # The loop's timing (see `declare` and `tick`).
+        self.status_phase_s = 0.0
+        """Delay of this agent's status and sync times, so that many agents in one host spread them."""
+        self._started_wall = 0.0
+        self._next_status = 0.0
+        self._next_sync = 0.0
 
     # ----- set-up -------------------------------------------------------------------------
     def _declare(self) -> None:

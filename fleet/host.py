@@ -31,21 +31,11 @@ from fleet.agent import STATUS_PERIOD_S, Agent
 from fleet.config import FleetConfig
 from fleet.formation.hierarchy import Label
 from fleet.pacing import Pacer
-from fleet.wire import Message, Reference, WireError, decode, encode
+from fleet.wire import Reference, Trace, WireError, decode, encode
 
 log = logging.getLogger("fleet.host")
 
 TRACE_KEEP = 64  # arrival times kept per reference key
-
-
-class Trace(Message):
-    """One control step of one robot, for latency measurement (times are UNIX seconds)."""
-
-    t: float  # the step's start: the `t` of the reference it published
-    cmd: float  # just after the (v, ω) command was handed to the bridge
-    src: int = -1  # robot number whose reference was used (-1: none, or the leader's own path)
-    src_t: float = 0.0  # that reference's `t`
-    src_rx: float = 0.0  # when that reference reached this process (0: not seen by the tracer)
 
 
 class _StepClock:

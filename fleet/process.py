@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import ctypes
+import math
 import logging
 import os
 import signal
@@ -29,6 +30,10 @@ def stop_on_signals(exit_after_s: float | None = None) -> threading.Event:
             watchdog = threading.Timer(exit_after_s, _exit_now, args=(exit_after_s,))
             watchdog.daemon = True
             watchdog.start()
+            # Should a native call hold the interpreter so that not even the timer runs, the
+            # kernel ends the process a second later (SIGALRM's default action).
+            signal.signal(signal.SIGALRM, signal.SIG_DFL)
+            signal.alarm(int(math.ceil(exit_after_s)) + 1)
         stop.set()
 
     signal.signal(signal.SIGTERM, handler)

@@ -13,6 +13,7 @@ Keys, under `fleet/<name>/`:
 - `mission`                    Mission, the fleet's start time, published by the leader (queryable)
 - `status/<level>/<i>/<j>`     Status, the agent's health at about 2 Hz
 - `teleop/<level>/<i>/<j>`     Teleop, a driver's (v, ω) for an external leader on a sim bridge
+- `trace/<level>/<i>/<j>`      Trace, per-step timing, only from `fleet host --trace` (benchmarks)
 """
 
 from __future__ import annotations
@@ -99,6 +100,16 @@ class Teleop(Message):
     t: Time
     v: Speed
     omega: Rate
+
+
+class Trace(Message):
+    """One control step of one robot, for latency measurement (times are UNIX seconds)."""
+
+    t: float  # the step's start: the `t` of the reference it published
+    cmd: float  # just after the (v, ω) command was handed to the bridge
+    src: int = -1  # robot number whose reference was used (-1: none, or the leader's own path)
+    src_t: float = 0.0  # that reference's `t`
+    src_rx: float = 0.0  # when that reference reached this process (0: not seen by the tracer)
 
 
 class Mission(Message):

@@ -7,13 +7,23 @@ import os
 import signal
 import subprocess
 import time
+import tomllib
 from pathlib import Path
 
 import pytest
+import tomli_w
+from fleet_harness import (
+    REPO,
+    assert_no_processes,
+    fleet_cmd,
+    launched,
+    processes_mentioning,
+    watching,
+    write_config,
+)
 
 from fleet.config import load_config
 from fleet.formation.hierarchy import LEADER, Label
-from fleet_harness import REPO, assert_no_processes, fleet_cmd, launched, processes_mentioning, watching, write_config
 
 pytestmark = pytest.mark.integration
 
@@ -159,3 +169,46 @@ def test_killing_the_launcher_leaves_no_process(tmp_path: Path, sig: signal.Sign
     finally:
         if launcher.poll() is None:
             launcher.kill()
+
+
+def test_with_two_routers_listed_the_fleet_fails_over_when_one_dies(tmp_path: Path) -> None:
+    from fleet_harness import free_tcp_port
+
+    a, b = f"tcp/127.0.0.1:{free_tcp_port()}", f"tcp/127.0.0.1:{free_tcp_port()}"
+    zenoh_table = {"router": a, "connect": [a, b], "sites": {"b": {"router": b, "listen": [b], "routers": [a]}}}
+    config_path = settled_fleet(tmp_path)
+    data = tomllib.loads(config_path.read_text())
+    data["zenoh"] = zenoh_table
+    config_path.write_text(tomli_w.dumps(data))
+    # The routers run from a copy of the config: they are the test's, not the launcher's, and
+    # `launched` checks that nothing started with the launcher's config outlives it.
+    routers_path = tmp_path / "routers.toml"
+    routers_path.write_text(config_path.read_text())
+    labels = load_config(config_path).robot_labels()
+    routers = [
+        subprocess.Popen(fleet_cmd("router", str(routers_path), *site), cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        for site in ([], ["--site", "b"])
+    ]
+    try:
+        time.sleep(2.0)
+        with launched(config_path, "--duration", "120", log_dir=tmp_path / "logs"):  # finds router a answering
+            with watching(config_path) as w:
+                w.wait_for(lambda: all(all(w.latest(label)) for label in labels), 60, "every robot")
+                time.sleep(2.0)
+                routers[0].kill()  # router a is gone for good; nobody restarts it
+                routers[0].wait()
+                cut_at = time.time()
+                w.wait_for(
+                    lambda: all(w.statuses[l] and w.statuses[l][-1].t > cut_at + 2.0 and w.statuses[l][-1].state == "running" for l in labels),
+                    30, "every robot running again through router b",
+                )
+                print(f"\nmeasured: every robot running through the second router {max(w.statuses[l][-1].t for l in labels) - cut_at:.1f} s after the first died")
+                time.sleep(8.0)
+                worst = max(slot_distance(w, label) for label in labels)
+                assert worst < 0.1, f"formation error 8 s after failing over: {worst:.3f} m"
+    finally:
+        for router in routers:
+            if router.poll() is None:
+                router.terminate()
+                router.wait(timeout=20)
+        assert_no_processes(str(routers_path))
