@@ -18,7 +18,7 @@ import pytest
 
 from fleet.config import FleetConfig, load_config
 from fleet.formation.hierarchy import Label
-from fleet_harness import REPO, Watcher, assert_no_processes, fleet_cmd, launched, processes_mentioning, run_fleet, watching, write_config
+from fleet_harness import REPO, Watcher, assert_no_processes, fleet_cmd, launched, listening, processes_mentioning, run_fleet, watching, write_config
 
 pytestmark = pytest.mark.integration
 
@@ -139,7 +139,7 @@ def test_example1_converges_over_mavlink_on_rovers_started_apart(tmp_path: Path)
     try:
         deadline = time.monotonic() + 30.0
         for number in range(len(config.robot_labels())):
-            while not _listening(config.bridge.port_for(number)):
+            while not listening(config.bridge.port_for(number)):
                 assert rovers.poll() is None, f"`fleet sitl` exited: {(tmp_path / 'sitl.log').read_text()[-2000:]}"
                 assert time.monotonic() < deadline, f"rover {number} not listening after 30 s"
                 time.sleep(0.1)
@@ -157,12 +157,6 @@ def test_example1_converges_over_mavlink_on_rovers_started_apart(tmp_path: Path)
     assert_no_processes(str(rovers_config))
 
 
-def _listening(port: int) -> bool:
-    try:
-        with socket.create_connection(("127.0.0.1", port), timeout=0.5):
-            return True
-    except OSError:
-        return False
 
 
 def test_a_rover_that_goes_silent_mid_run_is_reported_and_rejoins(tmp_path: Path) -> None:

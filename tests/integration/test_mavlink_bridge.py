@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import math
 import signal
-import socket
 import subprocess
 import time
 from collections.abc import Iterator
@@ -26,7 +25,7 @@ from bridges.mavlink import MavlinkBridge
 from bridges.mavlink.connection import Link
 from fleet.config import FleetConfig, load_config
 from fleet.formation.hierarchy import Label
-from fleet_harness import REPO, assert_no_processes, fleet_cmd, free_tcp_port, run_fleet, write_config
+from fleet_harness import REPO, assert_no_processes, fleet_cmd, free_tcp_port, listening, run_fleet, write_config
 
 pytestmark = pytest.mark.integration
 
@@ -45,19 +44,13 @@ def config_for(tmp_path: Path, bridge: dict[str, Any] | None = None, sitl: dict[
     return path, load_config(path)
 
 
-def _listening(port: int) -> bool:
-    try:
-        with socket.create_connection(("127.0.0.1", port), timeout=0.5):
-            return True
-    except OSError:
-        return False
 
 
 def start_rover(path: Path, config: FleetConfig, log_path: Path) -> subprocess.Popen[bytes]:
     with log_path.open("ab") as out:
         process = subprocess.Popen(fleet_cmd("sitl", str(path), "--robot", "0/0/0"), cwd=REPO, stdout=out, stderr=subprocess.STDOUT)
     deadline = time.monotonic() + 20.0
-    while not _listening(config.bridge.port_for(0)):
+    while not listening(config.bridge.port_for(0)):
         if process.poll() is not None or time.monotonic() > deadline:
             process.kill()
             raise AssertionError(f"`fleet sitl` did not listen on {config.bridge.port_for(0)}:\n{log_path.read_text()[-2000:]}")

@@ -29,7 +29,7 @@ from pymavlink import mavutil  # noqa: E402
 
 from fleet.config import FleetConfig, load_config  # noqa: E402
 from fleet.formation.hierarchy import Label  # noqa: E402
-from fleet_harness import REPO, assert_no_processes, fleet_cmd, processes_mentioning, write_config  # noqa: E402
+from fleet_harness import REPO, assert_no_processes, fleet_cmd, listening, processes_mentioning, write_config  # noqa: E402
 from sim.geo import offset_to_latlon  # noqa: E402
 
 mavutil.set_dialect("ardupilotmega")
@@ -63,12 +63,6 @@ def free_base_port(numbers: list[int]) -> int:
     raise AssertionError("no free port range found for the SITL rovers")
 
 
-def _listening(port: int) -> bool:
-    try:
-        with socket.create_connection(("127.0.0.1", port), timeout=0.5):
-            return True
-    except OSError:
-        return False
 
 
 @dataclass
@@ -106,7 +100,7 @@ def rover(tmp_path: Path, robot: str = "0/0/0", env: dict[str, str] | None = Non
     handle = Rover(config_path, config, label, number, port, started, process, log_path)
     try:
         deadline = time.monotonic() + 20.0
-        while not _listening(port):
+        while not listening(port):
             if process.poll() is not None or time.monotonic() > deadline:
                 raise AssertionError(f"`fleet sitl --robot {robot}` did not listen on {port}:\n{handle.log()}")
             time.sleep(0.05)
@@ -468,7 +462,7 @@ def test_fleet_sitl_supervises_one_rover_per_robot(tmp_path: Path) -> None:
     try:
         ports = [config.bridge.port_for(n) for n in numbers]
         deadline = time.monotonic() + 30.0
-        while not all(_listening(p) for p in ports):
+        while not all(listening(p) for p in ports):
             assert process.poll() is None and time.monotonic() < deadline, (tmp_path / "sitl-fleet.log").read_text()[-2000:]
             time.sleep(0.1)
         children = [pid for pid, cmd in processes_mentioning(str(config_path)) if "--robot" in cmd]
