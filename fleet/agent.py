@@ -505,13 +505,9 @@ class Agent:
     def run(self, stop: threading.Event, duration_s: float | None = None) -> None:
         """Run until `stop` is set (or for `duration_s`), then stop the vehicle and undeclare."""
         self.declare()
-        pacer = Pacer(self.config.period_s)
-        started = time.monotonic()
         try:
-            while not stop.is_set():
-                if duration_s is not None and time.monotonic() - started >= duration_s:
-                    break
+            for missed in Pacer(self.config.period_s).periods(stop, duration_s):
+                self.counters.missed_periods += missed
                 self.tick()
-                self.counters.missed_periods += pacer.wait(stop)
         finally:
             self.close()

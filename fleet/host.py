@@ -153,20 +153,14 @@ class Host:
         for k, hosted in enumerate(self.hosted):  # spread statuses and syncs over their periods
             hosted.agent.status_phase_s = STATUS_PERIOD_S * k / count
         self._declare()
-        pacer = Pacer(self.config.period_s)
-        started = time.monotonic()
         try:
-            while not stop.is_set():
-                if duration_s is not None and time.monotonic() - started >= duration_s:
-                    break
+            for missed in Pacer(self.config.period_s).periods(stop, duration_s):
                 for hosted in self.hosted:
+                    hosted.agent.counters.missed_periods += missed
                     hosted.clock.arm()
                     hosted.agent.tick()
                     if self.trace:
                         self._publish_trace(hosted, self._clock())
-                missed = pacer.wait(stop)
-                for agent in self.agents:
-                    agent.counters.missed_periods += missed
         finally:
             if self._arrivals is not None:
                 self._arrivals.undeclare()

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import threading
 import time
+from collections.abc import Iterator
 
 
 class Pacer:
@@ -24,3 +25,14 @@ class Pacer:
             delay += missed * self.period_s
         stop.wait(delay)
         return missed
+
+    def periods(self, stop: threading.Event, duration_s: float | None = None) -> Iterator[int]:
+        """Yield once per period, with how many periods were missed before it, until `stop` is
+        set or `duration_s` has passed."""
+        started = time.monotonic()
+        missed = 0
+        while not stop.is_set():
+            if duration_s is not None and time.monotonic() - started >= duration_s:
+                return
+            yield missed
+            missed = self.wait(stop)
