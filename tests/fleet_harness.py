@@ -103,6 +103,19 @@ def assert_no_processes(marker: str, within_s: float = 10.0) -> None:
     assert not left, f"processes left behind: {left}"
 
 
+def terminate(process: subprocess.Popen, timeout_s: float) -> int | None:  # type: ignore[type-arg]
+    """SIGTERM (if still running) and wait; SIGKILL after `timeout_s`. The exit status, or None
+    if the process had to be killed."""
+    if process.poll() is None:
+        process.send_signal(signal.SIGTERM)
+    try:
+        return process.wait(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        process.kill()
+        process.wait()
+        return None
+
+
 @contextmanager
 def launched(config_path: Path, *extra: str, log_dir: Path | None = None) -> Iterator[subprocess.Popen[str]]:
     """`fleet launch CONFIG` as a real child process; stopped with SIGTERM and checked clean."""
@@ -115,13 +128,7 @@ def launched(config_path: Path, *extra: str, log_dir: Path | None = None) -> Ite
     try:
         yield process
     finally:
-        if process.poll() is None:
-            process.send_signal(signal.SIGTERM)
-        try:
-            process.wait(timeout=30)
-        except subprocess.TimeoutExpired:
-            process.kill()
-            process.wait()
+        terminate(process, 30.0)
         if process.stdout is not None:
             process.stdout.close()
         assert_no_processes(str(config_path))

@@ -18,7 +18,7 @@ import pytest
 
 from fleet.config import FleetConfig, load_config
 from fleet.formation.hierarchy import Label
-from fleet_harness import REPO, Watcher, assert_no_processes, fleet_cmd, launched, listening, processes_mentioning, run_fleet, watching, write_config
+from fleet_harness import REPO, Watcher, assert_no_processes, fleet_cmd, launched, listening, processes_mentioning, run_fleet, terminate, watching, write_config
 
 pytestmark = pytest.mark.integration
 
@@ -146,12 +146,7 @@ def test_example1_converges_over_mavlink_on_rovers_started_apart(tmp_path: Path)
         start_errors, errors, _ = run_and_measure(config_path, config, tmp_path)
         assert rovers.poll() is None, "the rovers must outlive the fleet that drove them"
     finally:
-        rovers.send_signal(signal.SIGTERM)
-        try:
-            rovers.wait(timeout=20)
-        except subprocess.TimeoutExpired:
-            rovers.kill()
-            rovers.wait()
+        terminate(rovers, 20.0)
         sitl_log.close()
     assert max(errors.values()) < SETTLED_M, f"formation error after {SETTLE_S:.0f} s over MAVLink: {errors}"
     assert_no_processes(str(rovers_config))

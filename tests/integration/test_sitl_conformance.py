@@ -10,7 +10,6 @@ from __future__ import annotations
 import math
 import os
 import random
-import signal
 import socket
 import subprocess
 import time
@@ -29,7 +28,7 @@ from pymavlink import mavutil  # noqa: E402
 
 from fleet.config import FleetConfig, load_config  # noqa: E402
 from fleet.formation.hierarchy import Label  # noqa: E402
-from fleet_harness import REPO, assert_no_processes, fleet_cmd, listening, processes_mentioning, write_config  # noqa: E402
+from fleet_harness import REPO, assert_no_processes, fleet_cmd, listening, processes_mentioning, terminate, write_config  # noqa: E402
 from sim.geo import offset_to_latlon  # noqa: E402
 
 mavutil.set_dialect("ardupilotmega")
@@ -106,14 +105,9 @@ def rover(tmp_path: Path, robot: str = "0/0/0", env: dict[str, str] | None = Non
             time.sleep(0.05)
         yield handle
     finally:
-        if process.poll() is None:
-            process.send_signal(signal.SIGTERM)
-        try:
-            returncode = process.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            process.kill()
-            process.wait()
-            raise AssertionError(f"the rover did not stop on SIGTERM:\n{handle.log()}") from None
+        returncode = terminate(process, 10.0)
+        if returncode is None:
+            raise AssertionError(f"the rover did not stop on SIGTERM:\n{handle.log()}")
         assert_no_processes(str(config_path))
         assert returncode == 0, f"the rover exited with {returncode}:\n{handle.log()}"
 
@@ -472,14 +466,7 @@ def test_fleet_sitl_supervises_one_rover_per_robot(tmp_path: Path) -> None:
             local = c.wait("LOCAL_POSITION_NED")
             assert local is not None and (local.x, local.y) == pytest.approx((y_north, x_east), abs=1e-3)
     finally:
-        if process.poll() is None:
-            process.send_signal(signal.SIGTERM)
-        try:
-            returncode = process.wait(timeout=20)
-        except subprocess.TimeoutExpired:
-            process.kill()
-            process.wait()
-            returncode = None
+        returncode = terminate(process, 20.0)
         log.close()
         assert_no_processes(str(config_path))
     assert returncode == 0
