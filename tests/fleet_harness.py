@@ -127,11 +127,23 @@ def launched(config_path: Path, *extra: str, log_dir: Path | None = None) -> Ite
     )
     try:
         yield process
+    except BaseException:
+        if log_dir is not None:
+            print_log_tails(log_dir)  # pytest shows it with the failure
+        raise
     finally:
         terminate(process, 30.0)
         if process.stdout is not None:
             process.stdout.close()
         assert_no_processes(str(config_path))
+
+
+def print_log_tails(log_dir: Path, lines: int = 8) -> None:
+    """The last lines of every process log in `log_dir`, for a failing test's report."""
+    for log in sorted(log_dir.glob("*.log")):
+        tail = log.read_text(errors="replace").splitlines()[-lines:]
+        print(f"--- {log.name} (last {len(tail)} lines)")
+        print("\n".join(tail))
 
 
 @dataclass
@@ -170,7 +182,20 @@ class Watcher:
             if predicate():
                 return
             time.sleep(0.1)
-        raise AssertionError(f"timed out after {timeout_s:.0f} s waiting for {what}")
+        raise AssertionError(f"timed out after {timeout_s:.0f} s waiting for {what}; heard so far:\n{self.summary()}")
+
+    def summary(self) -> str:
+        """One line per robot of the config: what was heard from it, its last status."""
+        lines = []
+        with self.lock:
+            for label in self.config.robot_labels():
+                poses, refs, statuses = self.poses.get(label, []), self.references.get(label, []), self.statuses.get(label, [])
+                line = f"  {label}: {len(poses)} poses, {len(refs)} references, {len(statuses)} statuses"
+                if statuses:
+                    s = statuses[-1]
+                    line += f"; last status {s.state!r} {s.detail!r} bridge {s.bridge!r} mode {s.mode!r} armed {s.armed}"
+                lines.append(line)
+        return "\n".join(lines)
 
 
 @contextmanager
