@@ -125,16 +125,20 @@ def launched(config_path: Path, *extra: str, log_dir: Path | None = None) -> Ite
     process = subprocess.Popen(
         fleet_cmd(*args), cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
     )
+    failed = False
     try:
         yield process
     except BaseException:
-        if log_dir is not None:
-            print_log_tails(log_dir)  # pytest shows it with the failure
+        failed = True
         raise
     finally:
         terminate(process, 30.0)
         if process.stdout is not None:
+            if failed:  # pytest shows what was printed with the failure
+                print(f"--- fleet launch (exit {process.returncode})\n{process.stdout.read()[-4000:]}")
             process.stdout.close()
+        if failed and log_dir is not None:
+            print_log_tails(log_dir)
         assert_no_processes(str(config_path))
 
 
