@@ -13,6 +13,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from fleet.formation.tracking import wrap_angle
+
 Array = NDArray[np.float64]
 
 
@@ -54,17 +56,16 @@ def saturate(v_mps: Array, omega_radps: Array, limits: VehicleLimits) -> tuple[A
 
 
 def arc(x: Array, y: Array, theta: Array, v: Array, omega: Array, dt_s: float) -> tuple[Array, Array, Array]:
-    """Exact unicycle motion over dt at constant v and ω."""
+    """Exact unicycle motion over dt at constant v and ω.
+
+    Along the arc the chord has length v·dt·sinc(ωdt/2) and the direction of the mid-way
+    heading θ + ωdt/2 (v/ω·(sin θ₁ − sin θ₀) = v·dt·cos θ_mid·sin(ωdt/2)/(ωdt/2)), which
+    also holds for a straight line, where sinc(0) = 1.
+    """
     dtheta = omega * dt_s
-    small = np.abs(dtheta) < 1e-9
-    safe_omega = np.where(small, 1.0, omega)
-    theta_end = theta + dtheta
-    x_arc = x + v / safe_omega * (np.sin(theta_end) - np.sin(theta))
-    y_arc = y - v / safe_omega * (np.cos(theta_end) - np.cos(theta))
     mid = theta + 0.5 * dtheta
-    x_line = x + v * dt_s * np.cos(mid)
-    y_line = y + v * dt_s * np.sin(mid)
-    return np.where(small, x_line, x_arc), np.where(small, y_line, y_arc), theta_end
+    chord = v * dt_s * np.sinc(dtheta / (2.0 * np.pi))  # numpy's sinc(x) is sin(πx)/(πx)
+    return x + chord * np.cos(mid), y + chord * np.sin(mid), theta + dtheta
 
 
 def step(state: VehicleState, v_cmd_mps: Array, omega_cmd_radps: Array, dt_s: float, limits: VehicleLimits) -> None:
@@ -82,5 +83,5 @@ def step(state: VehicleState, v_cmd_mps: Array, omega_cmd_radps: Array, dt_s: fl
     state.x_m, state.y_m, state.theta_rad = arc(
         state.x_m, state.y_m, state.theta_rad, v_target, omega_target, dt_s
     )
-    state.theta_rad = (state.theta_rad + np.pi) % (2.0 * np.pi) - np.pi
+    state.theta_rad = wrap_angle(state.theta_rad)
     state.v_mps, state.omega_radps = v_target, omega_target

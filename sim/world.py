@@ -89,10 +89,10 @@ def simulate(
     for k in range(steps + 1):
         elapsed = k * period
         t = t0_s + elapsed
-        points, targets = formation.virtual_leaders(path.at(elapsed), t, np.stack([state.x_m, state.y_m], axis=-1))
-        v, omega, _ = steer(state.x_m, state.y_m, state.theta_rad, targets, gains, rest)
         times[k] = t
-        poses[k] = np.stack([state.x_m, state.y_m, state.theta_rad], axis=-1)
+        poses[k, :, 0], poses[k, :, 1], poses[k, :, 2] = state.x_m, state.y_m, state.theta_rad
+        points, targets = formation.virtual_leaders(path.at(elapsed), t, poses[k, :, 0:2])
+        v, omega, _ = steer(state.x_m, state.y_m, state.theta_rad, targets, gains, rest)
         slots[k] = points.position_m
         if recording is not None:
             _record_step(recording, keys, labels, t, state, points, targets)

@@ -18,7 +18,7 @@ from fleet.formation.hierarchy import Hierarchy, LevelShape
 from fleet.formation.paths import LeaderState
 from fleet.formation.timeline import Timeline
 from fleet.formation.transform import TransformParams, derivatives
-from fleet.formation.virtual_leader import REST_SPEED_MPS, Kinematics, UnicyclePose, leader_frame, place, pose_of
+from fleet.formation.virtual_leader import Kinematics, UnicyclePose, leader_frame, place, pose_of
 
 Array = NDArray[np.float64]
 
@@ -65,9 +65,12 @@ class Formation:
         # Inside a level a child may hang under an earlier sibling (a tree), so each level is
         # placed in batches whose references are already placed.
         self._level_batches = [
-            _by_depth(np.array([r.number for r in self.hierarchy.at_level(k)]), self._references)
+            [_Batch.of(members, self._references[members], self.offsets_m[members])
+             for members in _by_depth(np.array([r.number for r in self.hierarchy.at_level(k)]), self._references)]
             for k in range(1, len(self.levels) + 1)
         ]
+        # F, Ḟ, F̈ change only while a command runs; between commands the last ones are reused.
+        self._transform_cache: list[tuple[object, tuple[Array, Array, Array]] | None] = [None] * len(self.levels)
 
     def timeline(self, level: int) -> Timeline:
         if not 1 <= level <= len(self.levels):
@@ -78,11 +81,22 @@ class Formation:
         return self.levels[self.hierarchy.robots[number].label.level - 1]
 
     def transform_at(self, level: int, t_s: float, heading: Heading = Heading()) -> tuple[Array, Array, Array]:
-        """F, Ḟ, F̈ of `level` at time t, in the world frame (turned with `heading` if the level asks)."""
+        """F, Ḟ, F̈ of `level` at time t, in the world frame (turned with `heading` if the level asks).
+
+        The arrays are read-only: they are handed out again while the level's F stays the same.
+        """
         state = self.timeline(level).at(t_s)
+        turned = self.levels[level - 1].frame == "leader"
+        key = (state, heading) if turned else state
+        cached = self._transform_cache[level - 1]
+        if cached is not None and cached[0] == key:
+            return cached[1]
         f, f_dot, f_ddot = derivatives(state.value, state.rate, state.acceleration)
-        if self.levels[level - 1].frame == "leader":
-            return leader_frame(f, f_dot, f_ddot, heading.theta_rad, heading.omega_radps, heading.domega_radps2)
+        if turned:
+            f, f_dot, f_ddot = leader_frame(f, f_dot, f_ddot, heading.theta_rad, heading.omega_radps, heading.domega_radps2)
+        for m in (f, f_dot, f_ddot):
+            m.flags.writeable = False
+        self._transform_cache[level - 1] = (key, (f, f_dot, f_ddot))
         return f, f_dot, f_ddot
 
     def slot(
@@ -116,41 +130,50 @@ class Formation:
         n = len(self.hierarchy)
         # One row per robot: position, velocity, acceleration (x, y each), so each batch of a
         # level is one gather, one product with the stacked F, Ḟ, F̈ and one scatter.
-        state = np.zeros((n, 6))
-        root = leader.kinematics()
-        state[0] = np.concatenate([root.position_m, root.velocity_mps, root.acceleration_mps2])
+        state = np.empty((n, 6))
+        state[0] = leader.kinematics_row()
         heading = Heading(leader.theta_rad, leader.omega_radps, leader.domega_radps2)
-        references = self._references
         for level, batches in enumerate(self._level_batches, start=1):
-            stacked = np.concatenate(self.transform_at(level, t_s, heading))  # (6, 2): F; Ḟ; F̈
+            stacked_t = np.concatenate(self.transform_at(level, t_s, heading)).T.copy()  # (2, 6): [F; Ḟ; F̈]ᵀ
             actual = self.levels[level - 1].reference == "actual" and actual_positions_m is not None
-            for members in batches:
-                refs = references[members]
-                centre = state[refs]
+            for batch in batches:
+                centre = np.take(state, batch.references, axis=0)
                 if actual:
-                    centre[:, 0:2] = actual_positions_m[refs]  # type: ignore[index]
-                state[members] = centre + self.offsets_m[members] @ stacked.T
-        position, velocity, acceleration = state[:, 0:2], state[:, 2:4], state[:, 4:6]
+                    centre[:, 0:2] = np.take(actual_positions_m, batch.references, axis=0)  # type: ignore[arg-type]
+                state[batch.rows] = centre + batch.offsets_m @ stacked_t
+        points = Kinematics(state[:, 0:2], state[:, 2:4], state[:, 4:6])
         # Headings: the direction of motion; a slot at rest keeps its reference's heading,
         # handed down level by level (only then is the loop over batches needed again).
-        theta = np.arctan2(velocity[:, 1], velocity[:, 0])
-        theta[0] = leader.theta_rad
-        resting = np.hypot(velocity[:, 0], velocity[:, 1]) <= REST_SPEED_MPS
-        if resting[1:].any():
+        poses = pose_of(points, leader.theta_rad)
+        resting = poses.v_mps <= 0.0
+        resting[0] = False
+        if resting.any():
+            theta = poses.theta_rad
             for batches in self._level_batches:
-                for members in batches:
-                    still = members[resting[members]]
-                    theta[still] = theta[references[still]]
-        points = Kinematics(position, velocity, acceleration)
-        poses = pose_of(points, theta)
-        poses = UnicyclePose(
-            poses.x_m,
-            poses.y_m,
-            poses.theta_rad,
-            np.where(np.arange(n) == 0, leader.v_mps, poses.v_mps),
-            np.where(np.arange(n) == 0, leader.omega_radps, poses.omega_radps),
-        )
+                for batch in batches:
+                    still = batch.members[resting[batch.members]]
+                    theta[still] = theta[self._references[still]]
+        poses.theta_rad[0], poses.v_mps[0], poses.omega_radps[0] = leader.theta_rad, leader.v_mps, leader.omega_radps
         return points, poses
+
+
+@dataclass(frozen=True)
+class _Batch:
+    """Robots of one level placed together: their numbers, their references' and their offsets.
+    `rows` is a slice when the numbers run consecutively (breadth-first numbering makes a star
+    level one run), which numpy writes many times faster than an index array."""
+
+    members: NDArray[np.intp]
+    references: NDArray[np.intp]
+    offsets_m: Array
+    rows: slice | NDArray[np.intp]
+
+    @classmethod
+    def of(cls, members: Array, references: Array, offsets_m: Array) -> _Batch:
+        numbers = np.asarray(members, dtype=np.intp)
+        consecutive = bool(np.all(np.diff(numbers) == 1))
+        rows = slice(int(numbers[0]), int(numbers[-1]) + 1) if consecutive else numbers
+        return cls(numbers, np.asarray(references, dtype=np.intp), np.ascontiguousarray(offsets_m), rows)
 
 
 def _by_depth(members: Array, references: Array) -> list[Array]:

@@ -35,6 +35,13 @@ class LeaderState:
     def kinematics(self) -> Kinematics:
         return unicycle_kinematics(self.x_m, self.y_m, self.theta_rad, self.v_mps, self.omega_radps, self.dv_mps2)
 
+    def kinematics_row(self) -> NDArray[np.float64]:
+        """`kinematics()` as one row (x, y, ẋ, ẏ, ẍ, ÿ), in scalar arithmetic: the simulator asks
+        for it every step, where numpy's per-call cost would outweigh the work."""
+        c, s = math.cos(self.theta_rad), math.sin(self.theta_rad)
+        v, turn = self.v_mps, self.v_mps * self.omega_radps
+        return np.array([self.x_m, self.y_m, v * c, v * s, self.dv_mps2 * c - turn * s, self.dv_mps2 * s + turn * c])
+
 
 class LeaderPath(Protocol):
     def at(self, t_s: float) -> LeaderState: ...

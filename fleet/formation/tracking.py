@@ -18,6 +18,8 @@ from fleet.formation.virtual_leader import UnicyclePose
 
 Array = NDArray[np.float64]
 
+TWO_PI = 2.0 * np.pi
+
 
 @dataclass(frozen=True)
 class Gains:
@@ -33,8 +35,10 @@ class Gains:
 
 
 def wrap_angle(angle_rad: Array | float) -> Array:
-    """Angle folded into [−π, π)."""
-    return (np.asarray(angle_rad, dtype=np.float64) + np.pi) % (2.0 * np.pi) - np.pi
+    """Angle folded into [−π, π). (With floor rather than %, which numpy computes several times
+    slower for floats.)"""
+    angle = np.asarray(angle_rad, dtype=np.float64)
+    return angle - TWO_PI * np.floor((angle + np.pi) / TWO_PI)
 
 
 @dataclass(frozen=True)

@@ -6,9 +6,9 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from fleet.formation.formation import Formation, LevelSpec
+from fleet.formation.formation import Formation, Heading, LevelSpec
 from fleet.formation.hierarchy import LevelShape
-from fleet.formation.paths import Circle, Line, SpeedProfile
+from fleet.formation.paths import Circle, LeaderState, Line, SpeedProfile
 from fleet.formation.timeline import FormationCommand
 from fleet.formation.tracking import (
     Gains,
@@ -22,7 +22,7 @@ from fleet.formation.tracking import (
     tracking_error,
 )
 from fleet.formation.transform import TransformParams, decompose, derivatives, matrix
-from fleet.formation.virtual_leader import UnicyclePose
+from fleet.formation.virtual_leader import Kinematics, UnicyclePose
 
 finite = st.floats(-3.0, 3.0, allow_nan=False)
 positive = st.floats(0.2, 3.0)
@@ -159,3 +159,46 @@ def test_eigenvalues_agree_with_routh_hurwitz(v: float, omega: float, kx: float,
     if v == 0.0 and omega == 0.0:
         assert not verdict  # Theorem 2 needs a moving reference
         assert eigenvalues.real.max() == 0.0
+
+
+@settings(max_examples=40, deadline=None)
+@given(moving_formations())
+def test_the_fleet_at_once_equals_each_robot_from_its_reference(case: tuple[Formation, object, float]) -> None:
+    """`virtual_leaders` (batched, for the simulator) against `slot` (one robot, for an agent)."""
+    formation, path, t = case
+    leader = path.at(t)  # type: ignore[attr-defined]
+    points, poses = formation.virtual_leaders(leader, t)
+    heading = Heading(leader.theta_rad, leader.omega_radps, leader.domega_radps2)
+    for robot in formation.hierarchy.robots[1:]:
+        ref = robot.reference
+        reference = Kinematics(points.position_m[ref], points.velocity_mps[ref], points.acceleration_mps2[ref])
+        point, pose = formation.slot(robot.number, reference, float(poses.theta_rad[ref]), t, heading)
+        np.testing.assert_allclose(point.position_m, points.position_m[robot.number], atol=1e-12)
+        np.testing.assert_allclose(point.velocity_mps, points.velocity_mps[robot.number], atol=1e-12)
+        np.testing.assert_allclose(point.acceleration_mps2, points.acceleration_mps2[robot.number], atol=1e-12)
+        np.testing.assert_allclose([pose.theta_rad, pose.v_mps, pose.omega_radps],
+                                   [poses.theta_rad[robot.number], poses.v_mps[robot.number], poses.omega_radps[robot.number]], atol=1e-9)
+    np.testing.assert_allclose([poses.theta_rad[0], poses.v_mps[0], poses.omega_radps[0]],
+                               [leader.theta_rad, leader.v_mps, leader.omega_radps])
+
+
+@given(st.floats(-5, 5), st.floats(-5, 5), st.floats(-4, 4), st.floats(-2, 2), st.floats(-2, 2), st.floats(-1, 1))
+def test_the_leaders_row_is_its_kinematics(x: float, y: float, theta: float, v: float, omega: float, dv: float) -> None:
+    state = LeaderState(x, y, theta, v, omega, dv, 0.0)
+    k = state.kinematics()
+    np.testing.assert_allclose(state.kinematics_row(), np.concatenate([k.position_m, k.velocity_mps, k.acceleration_mps2]), atol=1e-12)
+
+
+def test_a_settled_level_hands_out_its_last_transform_read_only() -> None:
+    formation = Formation([LevelSpec(LevelShape(2), ((1.0, 0.0), (0.0, 1.0)), TransformParams())])
+    target = TransformParams(0.3, 1.5, 0.8, 0.1)
+    formation.timeline(1).add(FormationCommand(1.0, target, 2.0))
+    moving = formation.transform_at(1, 2.0)
+    assert np.abs(moving[1]).max() > 0.0, "mid-command F must be changing"
+    settled = formation.transform_at(1, 5.0)
+    again = formation.transform_at(1, 9.0)
+    assert all(a is b for a, b in zip(settled, again)), "an unchanged F is computed once"
+    np.testing.assert_allclose(settled[0], matrix(target), atol=1e-12)
+    assert not np.any(settled[1]) and not np.any(settled[2])
+    assert not settled[0].flags.writeable
+    np.testing.assert_allclose(formation.transform_at(1, 2.0)[0], moving[0])
