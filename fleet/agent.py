@@ -33,7 +33,7 @@ from fleet.formation.steering import at_rest, steer
 from fleet.formation.virtual_leader import Kinematics, UnicyclePose
 from fleet.pacing import Pacer
 from fleet.process import RateLimitedLog
-from fleet.zenoh_session import get_all
+from fleet.zenoh_session import Replies, get_all
 from fleet.references import ReferenceSource
 from fleet.wire import FormationMsg, Keys, Mission, Pose, Reference, Status, Teleop, WireError, decode, encode
 from sim.vehicle import arc
@@ -136,7 +136,7 @@ class Agent:
         self._alive_lock = threading.Lock()
         self._alive_changed = False
         self._ever_alive: set[int] = set()
-        self._pending_replies: list[tuple[float, zenoh.handlers.Handler[zenoh.Reply]]] = []
+        self._pending_replies: list[tuple[float, Replies]] = []
         # The loop's timing (see `declare` and `tick`).
         self.status_phase_s = 0.0
         """Delay of this agent's status and sync times, so that many agents in one host spread them."""
@@ -152,10 +152,13 @@ class Agent:
         self.reference_pub = s.declare_publisher(k.reference(self.label), congestion_control=drop, express=True)
         self.status_pub = s.declare_publisher(k.status(self.label), congestion_control=drop)
         self.formation_sub = s.declare_subscriber(f"{k.prefix}/formation/*", zenoh.handlers.FifoChannel(256))
-        self.formation_queryable = s.declare_queryable(f"{k.prefix}/formation/*", zenoh.handlers.FifoChannel(64))
+        # Queries wait in rings: a full FifoChannel would block whoever delivers, which can be
+        # this loop itself in a host (see `Replies`); a dropped query ends unanswered by this
+        # robot, and the asker has every other robot's answer and asks again.
+        self.formation_queryable = s.declare_queryable(f"{k.prefix}/formation/*", zenoh.handlers.RingChannel(64))
         self.alive_sub = s.liveliness().declare_subscriber(f"{k.prefix}/alive/**", self._on_alive, history=True)
         if self.is_leader:
-            self.mission_queryable = s.declare_queryable(k.mission, zenoh.handlers.FifoChannel(64))
+            self.mission_queryable = s.declare_queryable(k.mission, zenoh.handlers.RingChannel(64))
             if self.external:
                 self.teleop_sub = s.declare_subscriber(k.teleop(self.label), zenoh.handlers.RingChannel(4))
         else:
@@ -175,8 +178,8 @@ class Agent:
         self.token = s.liveliness().declare_token(k.alive(self.label))
 
     def _query_mission(self) -> None:
-        handler = self.session.get(self.keys.mission, timeout=QUERY_TIMEOUT_S)
-        self._pending_replies.append((self.clock() + QUERY_TIMEOUT_S, handler))
+        replies = get_all(self.session, self.keys.mission, QUERY_TIMEOUT_S)
+        self._pending_replies.append((self.clock() + QUERY_TIMEOUT_S, replies))
 
     def _on_alive(self, sample: zenoh.Sample) -> None:
         """Liveliness (a zenoh callback thread): a SIGKILLed robot is seen leaving in milliseconds,
@@ -204,8 +207,8 @@ class Agent:
         self.source.departed = departed
 
     def _query_formation(self) -> None:
-        handler = get_all(self.session, f"{self.keys.prefix}/formation/*", QUERY_TIMEOUT_S)
-        self._pending_replies.append((self.clock() + QUERY_TIMEOUT_S, handler))
+        replies = get_all(self.session, f"{self.keys.prefix}/formation/*", QUERY_TIMEOUT_S)
+        self._pending_replies.append((self.clock() + QUERY_TIMEOUT_S, replies))
 
     # ----- inputs -------------------------------------------------------------------------
     def _reject(self, what: str, error: Exception, now: float) -> None:
@@ -273,24 +276,22 @@ class Agent:
         if self._alive_changed:
             self._update_departed()
         self._pending_replies = [
-            (deadline, handler) for deadline, handler in self._pending_replies
-            if self._drain_replies(handler, now) and now < deadline
+            (deadline, replies) for deadline, replies in self._pending_replies
+            if self._drain_replies(replies, now) and now < deadline
         ]
 
-    def _drain_replies(self, handler: zenoh.handlers.Handler[zenoh.Reply], now: float) -> bool:
+    def _drain_replies(self, replies: Replies, now: float) -> bool:
         """Take the replies that have arrived; False once the query is complete."""
-        try:
-            while (reply := handler.try_recv()) is not None:
-                if reply.ok is None:
-                    continue
-                key = str(reply.ok.key_expr)
-                if key == self.keys.mission:
-                    self._accept_mission(reply.ok.payload.to_bytes(), now)
-                else:
-                    self._accept_formation(key, reply.ok.payload.to_bytes(), now)
-        except zenoh.ZError:  # the channel is closed: every reply is in
-            return False
-        return True
+        complete = replies.complete  # read first: replies that land meanwhile are taken next time
+        for reply in replies.take():
+            if reply.ok is None:
+                continue
+            key = str(reply.ok.key_expr)
+            if key == self.keys.mission:
+                self._accept_mission(reply.ok.payload.to_bytes(), now)
+            else:
+                self._accept_formation(key, reply.ok.payload.to_bytes(), now)
+        return not complete
 
     # ----- the leader's mission -----------------------------------------------------------
     def _missing_robots(self) -> list[str]:

@@ -51,7 +51,7 @@ class LevelReport:
 def held_commands(session: zenoh.Session, keys: Keys, timeout_s: float = QUERY_TIMEOUT_S) -> dict[int, dict[FormationMsg, int]]:
     """Every formation command the living agents hold, per level, with how many hold it."""
     held: dict[int, dict[FormationMsg, int]] = defaultdict(lambda: defaultdict(int))
-    for reply in get_all(session, f"{keys.prefix}/formation/*", timeout_s):
+    for reply in get_all(session, f"{keys.prefix}/formation/*", timeout_s).wait(timeout_s + 1.0):
         if reply.ok is None:
             continue
         try:

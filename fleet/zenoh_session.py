@@ -225,7 +225,48 @@ def reachable(table: ZenohTable, timeout_s: float = 0.5) -> bool:
         return False
 
 
-def get_all(session: zenoh.Session, selector: str, timeout_s: float) -> zenoh.handlers.Handler[zenoh.Reply]:
+class Replies:
+    """Every reply to one query, gathered into a list as zenoh delivers them.
+
+    Not a channel: a bounded FifoChannel blocks whoever delivers into it when full, and the
+    one delivering can be this very process's loop, answering the query of another robot it
+    hosts from the same session; it would wait for itself, forever (seen with 100 robots in
+    hosts of 10, where 100 agents each answer with their commands). The callback only appends,
+    on zenoh's thread or the answerer's (`indirect=False`: no thread per query).
+    """
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._replies: list[zenoh.Reply] = []
+        self._done = threading.Event()
+
+    def _add(self, reply: zenoh.Reply) -> None:
+        with self._lock:
+            self._replies.append(reply)
+
+    def handler(self) -> zenoh.handlers.Callback[zenoh.Reply]:
+        return zenoh.handlers.Callback(self._add, self._done.set, indirect=False)
+
+    @property
+    def complete(self) -> bool:
+        """Whether every reply is in (all answered, or the query timed out)."""
+        return self._done.is_set()
+
+    def take(self) -> list[zenoh.Reply]:
+        """The replies that arrived since the last call."""
+        with self._lock:
+            replies, self._replies = self._replies, []
+        return replies
+
+    def wait(self, timeout_s: float) -> list[zenoh.Reply]:
+        """Block until the query is complete (at most `timeout_s`); the replies not yet taken."""
+        self._done.wait(timeout_s)
+        return self.take()
+
+
+def get_all(session: zenoh.Session, selector: str, timeout_s: float) -> Replies:
     """A query that keeps every reply. zenoh's default consolidation keeps one reply per key,
     which would drop all but one of the commands that agents hold for the same level."""
-    return session.get(selector, consolidation=zenoh.ConsolidationMode.NONE, timeout=timeout_s)
+    replies = Replies()
+    session.get(selector, replies.handler(), consolidation=zenoh.ConsolidationMode.NONE, timeout=timeout_s)
+    return replies
