@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 import os
 import platform
+import signal
 import statistics
 import sys
 import time
@@ -61,6 +62,9 @@ class Run:
         self.name = name
         self.started = time.time()
         self.load_start = loadavg()
+        # SIGTERM (a stopped `make bench`) unwinds like Ctrl-C, so that the `with` blocks stop
+        # the routers and fleets this benchmark started instead of leaving them running.
+        signal.signal(signal.SIGTERM, lambda signum, frame: sys.exit(128 + signum))
 
     def finish(self, results: dict[str, Any], summary: str) -> Path:
         load_end = loadavg()
