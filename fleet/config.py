@@ -334,6 +334,10 @@ class ZenohTable(_Table):
     """Other routers `fleet router` connects to: one router per host, routers linked to each other."""
     sites: dict[str, ZenohSiteTable] = {}
     """Per-host overrides, chosen with `--site NAME` (e.g. each host's router and its neighbours)."""
+    lease_ms: Annotated[int, Field(ge=100, le=600_000)] = 1000
+    """zenoh's transport lease: a frozen process or a cut link is noticed after about 0.8 × this
+    (a killed one at once). Short finds faults fast; on a machine loaded past its cores, missed
+    keep-alives then drop healthy sessions, and a longer lease rides it out."""
     _security: SecurityTable | None = PrivateAttr(default=None)
 
     @field_validator("listen", "connect", "routers")

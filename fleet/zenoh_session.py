@@ -25,7 +25,6 @@ import zenoh
 from fleet.config import ConfigError, FleetConfig, SecurityTable, ZenohTable
 from fleet.formation.hierarchy import Label
 
-LEASE_MS = 1000
 log = logging.getLogger(__name__)
 
 
@@ -173,7 +172,7 @@ def build_config(
     config.insert_json5("mode", json.dumps(mode))
     config.insert_json5("scouting/multicast/enabled", "false")
     config.insert_json5("scouting/gossip/enabled", "false")
-    config.insert_json5("transport/link/tx/lease", str(LEASE_MS))
+    config.insert_json5("transport/link/tx/lease", str(table.lease_ms))
     if mode == "router":
         listen = table.listen_endpoints()
         config.insert_json5("listen/endpoints", json.dumps(listen))

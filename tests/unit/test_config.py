@@ -80,3 +80,14 @@ def test_cli_errors_exit_2_with_one_line(tmp_path: Path, args: list[str], expect
     lines = result.stderr.strip().splitlines()
     assert len(lines) == 1, result.stderr
     assert expect in lines[0] and "Traceback" not in result.stderr
+
+
+def test_the_zenoh_lease_is_bounded_and_reaches_the_session_config() -> None:
+    from fleet.zenoh_session import build_config
+
+    with pytest.raises(ConfigError, match=r"zenoh.lease_ms"):
+        parse_config(GOOD + "\n[zenoh]\nlease_ms = 5\n")
+    default = parse_config(GOOD)
+    assert build_config(default.zenoh).get_json("transport/link/tx/lease") == "1000"
+    patient = parse_config(GOOD + "\n[zenoh]\nlease_ms = 4000\n")
+    assert build_config(patient.zenoh).get_json("transport/link/tx/lease") == "4000"
