@@ -146,6 +146,7 @@ class Formation:
         # handed down level by level (only then is the loop over batches needed again).
         poses = pose_of(points, leader.theta_rad)
         resting = poses.v_mps <= 0.0
+        poses.theta_rad[0], poses.v_mps[0], poses.omega_radps[0] = leader.theta_rad, leader.v_mps, leader.omega_radps
         resting[0] = False
         if resting.any():
             theta = poses.theta_rad
@@ -153,7 +154,6 @@ class Formation:
                 for batch in batches:
                     still = batch.members[resting[batch.members]]
                     theta[still] = theta[self._references[still]]
-        poses.theta_rad[0], poses.v_mps[0], poses.omega_radps[0] = leader.theta_rad, leader.v_mps, leader.omega_radps
         return points, poses
 
 
