@@ -92,7 +92,9 @@ def test_operator_reshapes_a_running_fleet_and_bad_commands_change_nothing(tmp_p
             assert math.hypot(pose.x - reference.x, pose.y - reference.y) < 0.1
 
             # A robot that restarts learns the current formation from the others.
-            [(pid, _)] = processes_mentioning(f"--robot {CHILD}")
+            agents = processes_mentioning(f"{config_path} --robot {CHILD}")  # this fleet's, no other's
+            assert len(agents) == 1, agents
+            [(pid, _)] = agents
             subprocess.run(["kill", "-KILL", str(pid)], check=True)
             time.sleep(1.0)
             restarted = subprocess.Popen(
