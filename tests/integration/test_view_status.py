@@ -4,7 +4,6 @@
 from __future__ import annotations
 
 import json
-import signal
 import struct
 import subprocess
 import time
@@ -16,7 +15,7 @@ from websockets.exceptions import InvalidStatus
 from websockets.sync.client import ClientConnection, connect
 
 from fleet.config import load_config
-from fleet_harness import REPO, assert_no_processes, fleet_cmd, free_tcp_port, launched, run_fleet, watching, write_config
+from fleet_harness import REPO, assert_no_processes, fleet_cmd, free_tcp_port, launched, run_fleet, terminate, watching, write_config
 
 pytestmark = pytest.mark.integration
 
@@ -37,14 +36,10 @@ def _connect(port: int, timeout_s: float) -> ClientConnection:
 
 
 def _stop(process: subprocess.Popen[Any], timeout_s: float = 15.0) -> int:
-    if process.poll() is None:
-        process.send_signal(signal.SIGTERM)
-    try:
-        return process.wait(timeout=timeout_s)
-    except subprocess.TimeoutExpired:
-        process.kill()
-        process.wait()
-        raise AssertionError(f"{process.args} did not stop on SIGTERM within {timeout_s:.0f} s") from None
+    status = terminate(process, timeout_s)
+    if status is None:
+        raise AssertionError(f"{process.args} did not stop on SIGTERM within {timeout_s:.0f} s")
+    return status
 
 
 def _status(config: Path, window_s: float = 2.0) -> dict[str, Any]:
