@@ -27,9 +27,9 @@ import zenoh
 
 import benchlib
 from fleet.config import FleetConfig, load_config
-from fleet.formation.hierarchy import Label
-from fleet.wire import Mission, Pose, WireError, decode
-from fleet.zenoh_session import open_session
+from fleet.core.hierarchy import Label
+from fleet.contract.wire import Mission, Pose, WireError, decode
+from fleet.runtime.zenoh_session import open_session
 from fleet_harness import CONFIGS, launched, write_config
 from sim.world import simulate
 

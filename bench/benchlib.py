@@ -159,7 +159,7 @@ class Router:
         import subprocess
 
         from fleet.config import load_config
-        from fleet.zenoh_session import reachable
+        from fleet.runtime.zenoh_session import reachable
 
         table = load_config(self.config_path).zenoh
         with self.log_path.open("wb") as out:

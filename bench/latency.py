@@ -28,8 +28,8 @@ import zenoh
 
 import benchlib
 from fleet.config import load_config
-from fleet.wire import Trace, decode
-from fleet.zenoh_session import open_session
+from fleet.contract.wire import Trace, decode
+from fleet.runtime.zenoh_session import open_session
 from fleet_harness import write_config
 
 

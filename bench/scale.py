@@ -26,8 +26,8 @@ import zenoh
 
 import benchlib
 from fleet.config import load_config
-from fleet.wire import Mission, Status, WireError, decode
-from fleet.zenoh_session import open_session
+from fleet.contract.wire import Mission, Status, WireError, decode
+from fleet.runtime.zenoh_session import open_session
 from fleet_harness import launched, processes_mentioning, write_config
 
 TICKS = os.sysconf("SC_CLK_TCK")

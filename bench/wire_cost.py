@@ -1,4 +1,4 @@
-"""Wire cost: bytes per message, fleet.wire encode/decode time, and publish-to-deliver time of a
+"""Wire cost: bytes per message, fleet.contract.wire encode/decode time, and publish-to-deliver time of a
 pose over zenoh (client -> router -> client, as the fleet runs) against a raw TCP socket on
 127.0.0.1, both between two processes in the same run.
 
@@ -23,7 +23,7 @@ import timeit
 from pathlib import Path
 
 import benchlib
-from fleet.wire import Pose, Reference, Status, decode, encode
+from fleet.contract.wire import Pose, Reference, Status, decode, encode
 
 POSE = Pose(t=time.time(), x=12.345678, y=-3.21, theta=1.234, v=0.98, omega=0.1)
 REFERENCE = Reference(
@@ -48,7 +48,7 @@ def codec() -> dict[str, object]:
 # ----- the receiving child ---------------------------------------------------------------------
 def child_zenoh(config_path: str, count: int) -> None:
     from fleet.config import load_config
-    from fleet.zenoh_session import open_session
+    from fleet.runtime.zenoh_session import open_session
 
     config = load_config(config_path)
     arrivals: list[tuple[float, bytes]] = []
@@ -130,7 +130,7 @@ def over_zenoh(count: int, warmup: int, interval_s: float) -> list[float]:
     import zenoh
 
     from fleet.config import load_config
-    from fleet.zenoh_session import open_session
+    from fleet.runtime.zenoh_session import open_session
     from fleet_harness import write_config
 
     with tempfile.TemporaryDirectory(prefix="bench-wire-") as tmp:

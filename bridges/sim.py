@@ -1,11 +1,11 @@
-"""The in-process simulated vehicle: the ideal unicycle of `sim.vehicle`, on the agent's clock."""
+"""The in-process simulated vehicle: the ideal unicycle of `fleet.core.unicycle`, on the agent's clock."""
 
 from __future__ import annotations
 
 import numpy as np
 
-from bridges.base import Bridge, BridgeHealth, Clock, MeasuredPose
-from sim.vehicle import VehicleLimits, VehicleState, step
+from fleet.contract.bridge import Bridge, BridgeHealth, Clock, MeasuredPose
+from fleet.core.unicycle import VehicleLimits, VehicleState, step
 
 
 class SimBridge(Bridge):

@@ -11,7 +11,7 @@ from pathlib import Path
 from typing import NoReturn
 
 from fleet.config import ConfigError, FleetConfig, load_config
-from fleet.formation.hierarchy import Label
+from fleet.core.hierarchy import Label
 
 EXIT_USAGE = 2
 REPO_ROOT = Path(__file__).resolve().parents[1]
@@ -51,8 +51,8 @@ def _positive(name: str, value: float | None) -> float | None:
 
 # ----- commands ---------------------------------------------------------------------------------
 def cmd_router(args: argparse.Namespace) -> int:
-    from fleet.process import CHILD_SHUTDOWN_S, die_with_launcher, setup_logging, stop_on_signals
-    from fleet.router import run_router
+    from fleet.ops.process import CHILD_SHUTDOWN_S, die_with_launcher, setup_logging, stop_on_signals
+    from fleet.ops.router import run_router
 
     config = _config(args.config)
     setup_logging("router", args.verbose)
@@ -62,10 +62,10 @@ def cmd_router(args: argparse.Namespace) -> int:
 
 
 def cmd_agent(args: argparse.Namespace) -> int:
-    from bridges.factory import make_bridge
-    from fleet.agent import Agent
-    from fleet.process import CHILD_SHUTDOWN_S, die_with_launcher, setup_logging, stop_on_signals
-    from fleet.zenoh_session import open_session, robot_identity
+    from fleet.runtime.bridge_factory import make_bridge
+    from fleet.runtime.agent import Agent
+    from fleet.ops.process import CHILD_SHUTDOWN_S, die_with_launcher, setup_logging, stop_on_signals
+    from fleet.runtime.zenoh_session import open_session, robot_identity
 
     config = _config(args.config)
     label = _label(config, args.robot)
@@ -86,10 +86,10 @@ def cmd_agent(args: argparse.Namespace) -> int:
 
 
 def cmd_host(args: argparse.Namespace) -> int:
-    from bridges.factory import make_bridge
-    from fleet.host import Host, parse_robots
-    from fleet.process import CHILD_SHUTDOWN_S, die_with_launcher, setup_logging, stop_on_signals
-    from fleet.zenoh_session import open_session, robot_identity
+    from fleet.runtime.bridge_factory import make_bridge
+    from fleet.runtime.host import Host, parse_robots
+    from fleet.ops.process import CHILD_SHUTDOWN_S, die_with_launcher, setup_logging, stop_on_signals
+    from fleet.runtime.zenoh_session import open_session, robot_identity
 
     config = _config(args.config)
     try:
@@ -114,8 +114,8 @@ def cmd_host(args: argparse.Namespace) -> int:
 
 
 def cmd_launch(args: argparse.Namespace) -> int:
-    from fleet.launch import launch
-    from fleet.process import setup_logging, stop_on_signals
+    from fleet.ops.launch import launch
+    from fleet.ops.process import setup_logging, stop_on_signals
 
     config = _config(args.config)
     _positive("--duration", args.duration)
@@ -128,7 +128,7 @@ def cmd_launch(args: argparse.Namespace) -> int:
 
 
 def cmd_sim(args: argparse.Namespace) -> int:
-    from fleet.record import Recording
+    from fleet.observe.record import Recording
     from sim.world import simulate
 
     config = _config(args.config)
@@ -165,8 +165,8 @@ def _interrupt_on_sigterm() -> None:
 
 
 def cmd_record(args: argparse.Namespace) -> int:
-    from fleet.process import CHILD_SHUTDOWN_S, die_with_launcher, setup_logging, stop_on_signals
-    from fleet.record import record_fleet
+    from fleet.ops.process import CHILD_SHUTDOWN_S, die_with_launcher, setup_logging, stop_on_signals
+    from fleet.observe.record import record_fleet
 
     config = _config(args.config)
     setup_logging("record", args.verbose)
@@ -178,8 +178,8 @@ def cmd_record(args: argparse.Namespace) -> int:
 
 def _record_alive(recording: object, config: FleetConfig, t_s: float) -> None:
     """In a sim every robot is alive from the start: say so as a live recorder would."""
-    from fleet.record import Liveliness, Recording
-    from fleet.wire import Keys
+    from fleet.observe.record import Liveliness, Recording
+    from fleet.contract.wire import Keys
 
     assert isinstance(recording, Recording)
     keys = Keys(config.fleet.name)
@@ -188,7 +188,7 @@ def _record_alive(recording: object, config: FleetConfig, t_s: float) -> None:
 
 
 def cmd_sitl(args: argparse.Namespace) -> int:
-    from fleet.process import CHILD_SHUTDOWN_S, die_with_launcher, setup_logging, stop_on_signals
+    from fleet.ops.process import CHILD_SHUTDOWN_S, die_with_launcher, setup_logging, stop_on_signals
 
     config = _config(args.config)
     if args.robot is not None:
@@ -200,7 +200,7 @@ def cmd_sitl(args: argparse.Namespace) -> int:
         die_with_launcher()
         run_rover(config, label, stop)
         return 0
-    from sim.sitl_fleet import run_sitl_fleet
+    from fleet.ops.sitl_fleet import run_sitl_fleet
 
     setup_logging("sitl", args.verbose)
     stop = stop_on_signals()
@@ -209,7 +209,7 @@ def cmd_sitl(args: argparse.Namespace) -> int:
 
 
 def cmd_plot(args: argparse.Namespace) -> int:
-    from fleet.plot import load_run, plot_run
+    from fleet.observe.plot import load_run, plot_run
 
     if not Path(args.recording).is_file():
         raise UsageError(f"{args.recording}: no such recording")
@@ -219,8 +219,8 @@ def cmd_plot(args: argparse.Namespace) -> int:
 
 
 def cmd_view(args: argparse.Namespace) -> int:
-    from fleet.process import die_with_launcher, setup_logging, stop_on_signals
-    from fleet.view import serve_view
+    from fleet.ops.process import die_with_launcher, setup_logging, stop_on_signals
+    from fleet.observe.view import serve_view
 
     config = _config(args.config)
     if not 0 <= args.port <= 65535:
@@ -233,8 +233,8 @@ def cmd_view(args: argparse.Namespace) -> int:
 
 
 def cmd_status(args: argparse.Namespace) -> int:
-    from fleet.process import stop_on_signals
-    from fleet.status import observe_once, render_table, to_json, watch
+    from fleet.ops.process import stop_on_signals
+    from fleet.ops.status import observe_once, render_table, to_json, watch
 
     config = _config(args.config)
     window = _positive("--window", args.window) or 2.0
@@ -255,8 +255,8 @@ def cmd_status(args: argparse.Namespace) -> int:
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
-    from fleet.process import setup_logging, stop_on_signals
-    from fleet.replay import replay
+    from fleet.ops.process import setup_logging, stop_on_signals
+    from fleet.observe.replay import replay
 
     config = _config(args.config)
     speed = _positive("--speed", args.speed) or 1.0
@@ -272,10 +272,10 @@ def cmd_replay(args: argparse.Namespace) -> int:
 def cmd_formation(args: argparse.Namespace) -> int:
     import json
 
-    from fleet.commands import CommandRejected
-    from fleet.operator import book_from, held_commands, report, set_formation
-    from fleet.wire import Keys
-    from fleet.zenoh_session import open_session
+    from fleet.runtime.commands import CommandRejected
+    from fleet.ops.operator import book_from, held_commands, report, set_formation
+    from fleet.contract.wire import Keys
+    from fleet.runtime.zenoh_session import open_session
 
     config = _config(args.config)
     if args.action == "set":
@@ -320,13 +320,13 @@ def _identity(args: argparse.Namespace, fallback: str) -> str:
     """--identity, else $FLEET_IDENTITY, else the command's own identity (docs/security.md)."""
     import os
 
-    from fleet.zenoh_session import IDENTITY_ENV
+    from fleet.runtime.zenoh_session import IDENTITY_ENV
 
     return str(args.identity or os.environ.get(IDENTITY_ENV) or fallback)
 
 
 def cmd_keys(args: argparse.Namespace) -> int:
-    from fleet.keys import generate
+    from fleet.ops.credentials import generate
 
     config = _config(args.config)
     out = Path(args.out) if args.out else (Path(config.security.dir) if config.security.dir else None)
@@ -344,7 +344,7 @@ def cmd_keys(args: argparse.Namespace) -> int:
 def cmd_check(args: argparse.Namespace) -> int:
     import json
 
-    from fleet.preflight import check, render
+    from fleet.ops.preflight import check, render
 
     config = _config(args.config)
     report = check(config, _positive("--duration", args.duration))
@@ -353,9 +353,9 @@ def cmd_check(args: argparse.Namespace) -> int:
 
 
 def cmd_drive(args: argparse.Namespace) -> int:
-    from fleet.process import stop_on_signals
-    from fleet.wire import Keys, Teleop, encode
-    from fleet.zenoh_session import open_session
+    from fleet.ops.process import stop_on_signals
+    from fleet.contract.wire import Keys, Teleop, encode
+    from fleet.runtime.zenoh_session import open_session
 
     config = _config(args.config)
     label = _label(config, args.robot)
@@ -378,16 +378,16 @@ def cmd_drive(args: argparse.Namespace) -> int:
 
 
 def cmd_graph(args: argparse.Namespace) -> int:
-    from fleet.graph import render_tree
+    from fleet.ops.graph import render_tree
 
     print(render_tree(_config(args.config)))
     return 0
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
-    from fleet.launch import launch
-    from fleet.plot import load_run, plot_run
-    from fleet.process import setup_logging, stop_on_signals
+    from fleet.ops.launch import launch
+    from fleet.observe.plot import load_run, plot_run
+    from fleet.ops.process import setup_logging, stop_on_signals
 
     if not DEMO_CONFIG.is_file():
         raise UsageError(f"the demo needs {DEMO_CONFIG} (run it from a clone of the repository)")
@@ -546,7 +546,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         args = build_parser().parse_args(argv)
         if args.identity:
-            from fleet.zenoh_session import use_identity
+            from fleet.runtime.zenoh_session import use_identity
 
             use_identity(args.identity)
         return int(args.func(args))

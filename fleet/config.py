@@ -13,13 +13,13 @@ from typing import Annotated, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, ValidationError, ValidationInfo, field_validator, model_validator
 
-from fleet.formation.formation import Formation, LevelSpec
-from fleet.formation.hierarchy import Label, LevelShape
-from fleet.formation.paths import ArcLengthPath, Circle, CubicSpline, LeaderPath, Lemniscate, Line, SpeedProfile
-from fleet.formation.steering import RestPolicy
-from fleet.formation.timeline import FormationCommand
-from fleet.formation.tracking import Gains
-from fleet.formation.transform import TransformParams, validation_error
+from fleet.core.formation import Formation, LevelSpec
+from fleet.core.hierarchy import Label, LevelShape
+from fleet.core.paths import ArcLengthPath, Circle, CubicSpline, LeaderPath, Lemniscate, Line, SpeedProfile
+from fleet.core.steering import RestPolicy
+from fleet.core.timeline import FormationCommand
+from fleet.core.tracking import Gains
+from fleet.core.transform import TransformParams, validation_error
 
 FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
 PositiveFloat = Annotated[float, Field(gt=0.0, allow_inf_nan=False)]

@@ -5,7 +5,7 @@ encodes this state into telemetry. Numbers that the wire shares (custom modes, M
 MAV_SEVERITY, POSITION_TARGET_TYPEMASK bits, MAV_FRAME) keep their MAVLink values so the shell
 passes them through unchanged. The semantics follow /work/shared/notes/mavlink-rover.md:
 targets count only armed in GUIDED, a target older than 3 s stops the rover once with a warning,
-and the vehicle itself is `sim.vehicle`'s unicycle (ENU, fleet frame) stepped at a fixed rate.
+and the vehicle itself is `fleet.core.unicycle`'s unicycle (ENU, fleet frame) stepped at a fixed rate.
 """
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ from enum import IntEnum
 
 import numpy as np
 
-from sim.vehicle import VehicleLimits, VehicleState, step
+from fleet.core.unicycle import VehicleLimits, VehicleState, step
 
 TARGET_TIMEOUT_S = 3.0
 """Rover/mode_guided.cpp: no target for this long and GUIDED stops the vehicle."""

@@ -23,7 +23,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from bridges.mavlink.signing import SigningKeyError, fleet_key
 from fleet.config import SIGNING_KEY_ENV, ConfigError, FleetConfig
-from fleet.formation.hierarchy import Label
+from fleet.core.hierarchy import Label
 from sim.autopilot import FORCE_MAGIC, Mode, Result, RoverAutopilot, RoverSettings, Severity, wrap_pi
 from sim.faults import DelayLine, FaultSettings, Faults
 from sim.geo import offset_to_latlon

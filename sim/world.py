@@ -14,13 +14,13 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from fleet.commands import to_message
+from fleet.runtime.commands import to_message
 from fleet.config import FleetConfig
-from fleet.formation.formation import Formation
-from fleet.formation.steering import steer
-from fleet.record import Recording
-from fleet.wire import Keys, Mission, Pose, Reference
-from sim.vehicle import VehicleLimits, VehicleState, step
+from fleet.core.formation import Formation
+from fleet.core.steering import steer
+from fleet.observe.record import Recording
+from fleet.contract.wire import Keys, Mission, Pose, Reference
+from fleet.core.unicycle import VehicleLimits, VehicleState, step
 
 Array = NDArray[np.float64]
 

@@ -27,9 +27,9 @@ import tomli_w
 import zenoh
 
 from fleet.config import FleetConfig, load_config
-from fleet.formation.hierarchy import Label
-from fleet.wire import Pose, Reference, Status, WireError, decode
-from fleet.zenoh_session import open_session
+from fleet.core.hierarchy import Label
+from fleet.contract.wire import Pose, Reference, Status, WireError, decode
+from fleet.runtime.zenoh_session import open_session
 
 REPO = Path(__file__).resolve().parents[1]
 CONFIGS = REPO / "configs"

@@ -14,8 +14,8 @@ import time
 import zenoh
 
 from fleet.config import load_config
-from fleet.process import stop_on_signals
-from fleet.wire import Pose, Reference, Status, WireError, decode
+from fleet.ops.process import stop_on_signals
+from fleet.contract.wire import Pose, Reference, Status, WireError, decode
 
 PERIOD_S = 0.2
 
@@ -48,7 +48,7 @@ def main(config_path: str) -> int:
         with lock:
             latest.setdefault(label, {})[parts[2]] = entry
 
-    from fleet.zenoh_session import open_session
+    from fleet.runtime.zenoh_session import open_session
 
     with open_session(config.zenoh, wait_s=30.0) as session:
         session.declare_subscriber(f"{prefix}/**", on_sample)

@@ -21,7 +21,7 @@ import threading
 import time
 from typing import Any
 
-from bridges.base import Bridge, BridgeError, BridgeHealth, Clock, MeasuredPose
+from fleet.contract.bridge import Bridge, BridgeError, BridgeHealth, Clock, MeasuredPose
 from bridges.mavlink import connection as mav
 from bridges.mavlink.frames import DEGE7, Datum, omega_to_yaw_rate
 from bridges.mavlink.telemetry import PoseTracker

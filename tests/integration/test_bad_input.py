@@ -12,9 +12,9 @@ import msgpack
 import pytest
 
 from fleet.config import load_config
-from fleet.formation.hierarchy import Label
-from fleet.wire import Keys
-from fleet.zenoh_session import open_session
+from fleet.core.hierarchy import Label
+from fleet.contract.wire import Keys
+from fleet.runtime.zenoh_session import open_session
 from fleet_harness import launched, processes_mentioning, run_fleet, watching, write_config
 
 pytestmark = pytest.mark.integration

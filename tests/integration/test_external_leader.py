@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from fleet.config import load_config
-from fleet.formation.hierarchy import LEADER
+from fleet.core.hierarchy import LEADER
 from fleet_harness import REPO, fleet_cmd, launched, watching, write_config
 
 pytestmark = pytest.mark.integration

@@ -23,7 +23,7 @@ from fleet_harness import (
 )
 
 from fleet.config import load_config
-from fleet.formation.hierarchy import LEADER, Label
+from fleet.core.hierarchy import LEADER, Label
 
 pytestmark = pytest.mark.integration
 

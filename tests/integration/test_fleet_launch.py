@@ -11,7 +11,7 @@ import pytest
 from mcap.reader import make_reader
 
 from fleet.config import load_config
-from fleet.formation.hierarchy import LEADER
+from fleet.core.hierarchy import LEADER
 from fleet_harness import launched, run_fleet, watching, write_config
 
 pytestmark = pytest.mark.integration
@@ -110,7 +110,7 @@ def test_sim_and_launch_agree(tmp_path: Path) -> None:
     assert result.returncode == 0, result.stderr
     with launched(config_path, "--duration", "20", "--record", str(launch_record), log_dir=tmp_path / "logs") as launcher:
         assert launcher.wait(timeout=120) == 0
-    from fleet.plot import load_run
+    from fleet.observe.plot import load_run
 
     sim, live = load_run(sim_record), load_run(launch_record)
     assert set(sim.poses) == set(live.poses)

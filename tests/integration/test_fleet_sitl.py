@@ -17,7 +17,7 @@ from pathlib import Path
 import pytest
 
 from fleet.config import FleetConfig, load_config
-from fleet.formation.hierarchy import Label
+from fleet.core.hierarchy import Label
 from fleet_harness import REPO, Watcher, assert_no_processes, fleet_cmd, launched, listening, processes_mentioning, run_fleet, terminate, watching, write_config
 
 pytestmark = pytest.mark.integration

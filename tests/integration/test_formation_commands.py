@@ -14,10 +14,10 @@ import numpy as np
 import pytest
 
 from fleet.config import load_config
-from fleet.formation.hierarchy import Label
-from fleet.formation.transform import TransformParams, matrix
-from fleet.wire import Keys
-from fleet.zenoh_session import open_session
+from fleet.core.hierarchy import Label
+from fleet.core.transform import TransformParams, matrix
+from fleet.contract.wire import Keys
+from fleet.runtime.zenoh_session import open_session
 from fleet_harness import REPO, fleet_cmd, launched, processes_mentioning, run_fleet, watching, write_config
 
 pytestmark = pytest.mark.integration

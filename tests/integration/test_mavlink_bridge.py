@@ -19,12 +19,12 @@ from typing import Any
 import numpy as np
 import pytest
 
-from bridges.base import BridgeError, MeasuredPose
-from bridges.factory import make_bridge
+from fleet.contract.bridge import BridgeError, MeasuredPose
+from fleet.runtime.bridge_factory import make_bridge
 from bridges.mavlink import MavlinkBridge
 from bridges.mavlink.connection import Link
 from fleet.config import FleetConfig, load_config
-from fleet.formation.hierarchy import Label
+from fleet.core.hierarchy import Label
 from fleet_harness import REPO, assert_no_processes, fleet_cmd, free_tcp_port, listening, run_fleet, write_config
 
 pytestmark = pytest.mark.integration

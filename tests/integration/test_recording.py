@@ -15,7 +15,7 @@ from mcap.exceptions import EndOfFile
 from mcap.reader import NonSeekingReader, make_reader
 
 from fleet.config import load_config
-from fleet.wire import Keys
+from fleet.contract.wire import Keys
 from fleet_harness import REPO, assert_no_processes, fleet_cmd, launched, run_fleet, watching, write_config
 
 pytestmark = pytest.mark.integration

@@ -21,10 +21,10 @@ import pytest
 import zenoh
 
 from fleet.config import FleetConfig, load_config
-from fleet.formation.hierarchy import LEADER, Label
-from fleet.formation.transform import TransformParams, matrix
-from fleet.wire import Keys
-from fleet.zenoh_session import open_session
+from fleet.core.hierarchy import LEADER, Label
+from fleet.core.transform import TransformParams, matrix
+from fleet.contract.wire import Keys
+from fleet.runtime.zenoh_session import open_session
 from fleet_harness import launched, run_fleet, watching, write_config
 
 pytestmark = pytest.mark.integration
@@ -59,7 +59,7 @@ def slot_distance(pose, reference) -> float:  # type: ignore[no-untyped-def]
 
 
 def raw_session(config: FleetConfig, endpoint: str, settings: dict[str, Any]) -> zenoh.Session:
-    """A zenoh client built by hand, as an intruder would, bypassing fleet.zenoh_session."""
+    """A zenoh client built by hand, as an intruder would, bypassing fleet.runtime.zenoh_session."""
     conf = zenoh.Config()
     conf.insert_json5("mode", '"client"')
     conf.insert_json5("scouting/multicast/enabled", "false")

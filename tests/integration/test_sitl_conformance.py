@@ -27,7 +27,7 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil  # noqa: E402
 
 from fleet.config import FleetConfig, load_config  # noqa: E402
-from fleet.formation.hierarchy import Label  # noqa: E402
+from fleet.core.hierarchy import Label  # noqa: E402
 from fleet_harness import REPO, assert_no_processes, fleet_cmd, listening, processes_mentioning, terminate, write_config  # noqa: E402
 from sim.geo import offset_to_latlon  # noqa: E402
 

@@ -6,11 +6,11 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from fleet.formation.formation import Formation, Heading, LevelSpec
-from fleet.formation.hierarchy import LevelShape
-from fleet.formation.paths import Circle, LeaderState, Line, SpeedProfile
-from fleet.formation.timeline import FormationCommand
-from fleet.formation.tracking import (
+from fleet.core.formation import Formation, Heading, LevelSpec
+from fleet.core.hierarchy import LevelShape
+from fleet.core.paths import Circle, LeaderState, Line, SpeedProfile
+from fleet.core.timeline import FormationCommand
+from fleet.core.tracking import (
     Gains,
     control,
     error_dynamics,
@@ -21,8 +21,8 @@ from fleet.formation.tracking import (
     characteristic_coefficients,
     tracking_error,
 )
-from fleet.formation.transform import TransformParams, decompose, derivatives, matrix
-from fleet.formation.virtual_leader import Kinematics, UnicyclePose
+from fleet.core.transform import TransformParams, decompose, derivatives, matrix
+from fleet.core.virtual_leader import Kinematics, UnicyclePose
 
 finite = st.floats(-3.0, 3.0, allow_nan=False)
 positive = st.floats(0.2, 3.0)

@@ -6,7 +6,7 @@ import msgpack
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from fleet.wire import FormationMsg, Mission, Pose, Reference, Status, WireError, decode, encode
+from fleet.contract.wire import FormationMsg, Mission, Pose, Reference, Status, WireError, decode, encode
 
 MODELS = [Pose, Reference, FormationMsg, Mission, Status]
 NOW = 1_800_000_000.0

@@ -83,7 +83,7 @@ def test_cli_errors_exit_2_with_one_line(tmp_path: Path, args: list[str], expect
 
 
 def test_the_zenoh_lease_is_bounded_and_reaches_the_session_config() -> None:
-    from fleet.zenoh_session import build_config
+    from fleet.runtime.zenoh_session import build_config
 
     with pytest.raises(ConfigError, match=r"zenoh.lease_ms"):
         parse_config(GOOD + "\n[zenoh]\nlease_ms = 5\n")

@@ -1,6 +1,6 @@
 import pytest
 
-from fleet.formation.hierarchy import Hierarchy, Label, LevelShape
+from fleet.core.hierarchy import Hierarchy, Label, LevelShape
 
 
 def test_example1_is_nine_robots_with_the_papers_labels() -> None:

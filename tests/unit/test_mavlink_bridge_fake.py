@@ -7,7 +7,7 @@ import time
 
 import pytest
 
-from bridges.base import BridgeError
+from fleet.contract.bridge import BridgeError
 from bridges.mavlink import MavlinkBridge
 from bridges.mavlink.frames import Datum
 from fake_rover import FakeRover

@@ -1,7 +1,7 @@
 import threading
 import time
 
-from fleet.pacing import Pacer
+from fleet.runtime.pacing import Pacer
 
 
 def test_periods_end_after_the_duration_and_count_what_an_overrun_missed() -> None:

@@ -8,12 +8,12 @@ from pathlib import Path
 from mcap.reader import make_reader
 
 from fleet.config import load_config, parse_config
-from fleet.formation.hierarchy import Label
-from fleet.record import CONFIG_METADATA, Liveliness, Recording
-from fleet.recording_reader import read_recording
-from fleet.scene import SceneState, formation_error, hierarchy_links
-from fleet.scene_foxglove import ERROR_TOPIC, SCENE_TOPIC, TF_TOPIC, frame_transforms, scene_update
-from fleet.wire import Keys, Pose, Reference
+from fleet.core.hierarchy import Label
+from fleet.observe.record import CONFIG_METADATA, Liveliness, Recording
+from fleet.observe.recording_reader import read_recording
+from fleet.observe.scene import SceneState, formation_error, hierarchy_links
+from fleet.observe.scene_foxglove import ERROR_TOPIC, SCENE_TOPIC, TF_TOPIC, frame_transforms, scene_update
+from fleet.contract.wire import Keys, Pose, Reference
 
 CONFIG = Path(__file__).resolve().parents[2] / "configs" / "example1.toml"
 T0 = 1.8e9

@@ -10,8 +10,8 @@ from cryptography import x509
 from cryptography.x509.oid import NameOID
 
 from fleet.config import ConfigError, parse_config
-from fleet.keys import generate
-from fleet.zenoh_session import KeyMaterialError, build_config
+from fleet.ops.credentials import generate
+from fleet.runtime.zenoh_session import KeyMaterialError, build_config
 
 BASE = (Path(__file__).resolve().parents[2] / "configs" / "example1.toml").read_text()
 SECURED = BASE + """

@@ -2,10 +2,10 @@
 
 from __future__ import annotations
 
-from fleet.formation.hierarchy import Label
-from fleet.replay import Retime, retimed
-from fleet.status import Observations
-from fleet.wire import Pose, Status
+from fleet.core.hierarchy import Label
+from fleet.observe.replay import Retime, retimed
+from fleet.ops.status import Observations
+from fleet.contract.wire import Pose, Status
 
 T0 = 1.8e9
 LEADER, FOLLOWER, SILENT = Label(0, 0, 0), Label(1, 0, 1), Label(1, 0, 2)

@@ -1,8 +1,8 @@
 import numpy as np
 import pytest
 
-from fleet.formation.timeline import FormationCommand, Timeline, min_jerk
-from fleet.formation.transform import InvalidTransform, TransformParams
+from fleet.core.timeline import FormationCommand, Timeline, min_jerk
+from fleet.core.transform import InvalidTransform, TransformParams
 
 BASE = TransformParams(0.0, 1.0, 2.0, 0.0)
 
@@ -52,7 +52,7 @@ def test_invalid_targets_cannot_become_commands() -> None:
 
 
 def test_rate_estimator_follows_a_ramp_and_ignores_repeats() -> None:
-    from fleet.formation.estimation import RateEstimator
+    from fleet.core.estimation import RateEstimator
 
     estimator = RateEstimator(0.2)
     for k in range(200):

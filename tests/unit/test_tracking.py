@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from fleet.formation.tracking import (
+from fleet.core.tracking import (
     Gains,
     characteristic_coefficients,
     control,
@@ -9,7 +9,7 @@ from fleet.formation.tracking import (
     linearisation,
     tracking_error,
 )
-from fleet.formation.virtual_leader import UnicyclePose
+from fleet.core.virtual_leader import UnicyclePose
 
 
 def ref(x: float, y: float, theta: float, v: float, omega: float) -> UnicyclePose:

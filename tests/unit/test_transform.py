@@ -3,7 +3,7 @@ import math
 import numpy as np
 import pytest
 
-from fleet.formation.transform import (
+from fleet.core.transform import (
     InvalidTransform,
     TransformParams,
     decompose,

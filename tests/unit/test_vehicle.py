@@ -6,7 +6,7 @@ import numpy as np
 from hypothesis import given
 from hypothesis import strategies as st
 
-from sim.vehicle import VehicleLimits, VehicleState, arc, step
+from fleet.core.unicycle import VehicleLimits, VehicleState, arc, step
 
 
 @given(st.floats(-3, 3), st.floats(-3, 3), st.floats(-3.1, 3.1), st.floats(-2, 2), st.floats(-3, 3), st.floats(0.001, 2.0))

@@ -3,8 +3,8 @@ import math
 import numpy as np
 import pytest
 
-from fleet.formation.paths import Circle, Line, SpeedProfile
-from fleet.formation.virtual_leader import Kinematics, leader_frame, place, pose_of, unicycle_kinematics
+from fleet.core.paths import Circle, Line, SpeedProfile
+from fleet.core.virtual_leader import Kinematics, leader_frame, place, pose_of, unicycle_kinematics
 
 
 def test_a_point_at_rest_keeps_the_fallback_heading_and_does_not_turn() -> None:

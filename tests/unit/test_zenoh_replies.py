@@ -13,7 +13,7 @@ import threading
 
 import zenoh
 
-from fleet.zenoh_session import get_all
+from fleet.runtime.zenoh_session import get_all
 
 REPLIES = 1000  # well past the default channel's 256
 

@@ -1,0 +1,140 @@
+"""A level's transform over time: an initial value and formation commands with min-jerk transitions.
+
+A command names the full target (φ, α, β, γ), a start time and a duration. From its start the
+parameters move from wherever the earlier commands had put them at that instant to the target
+along s(u) = 10u³ − 15u⁴ + 6u⁵, u = (t − start)/duration, which starts and ends at rest in
+velocity and acceleration. A later command takes over from the value at its own start, so the
+parameters stay continuous; their rates jump only when a command interrupts a transition.
+
+U moves on a straight segment between two symmetric positive-definite matrices, and that set
+is convex, so every intermediate transform is valid.
+
+Every robot that holds the same set of commands computes the same parameters at the same time:
+the order is (start, target), never arrival.
+"""
+
+from __future__ import annotations
+
+import bisect
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from fleet.core.transform import TransformParams, validate
+
+
+def min_jerk(u: float) -> tuple[float, float, float]:
+    """s(u) and its first two derivatives with respect to u, with u clipped to [0, 1]."""
+    if u <= 0.0:
+        return 0.0, 0.0, 0.0
+    if u >= 1.0:
+        return 1.0, 0.0, 0.0
+    u2 = u * u
+    s = u2 * u * (10.0 - 15.0 * u + 6.0 * u2)
+    ds = 30.0 * u2 * (1.0 - 2.0 * u + u2)
+    dds = 60.0 * u * (1.0 - 3.0 * u + 2.0 * u2)
+    return s, ds, dds
+
+
+@dataclass(frozen=True, order=True)
+class FormationCommand:
+    """Move one level's transform to `target`, starting at `start_s` over `duration_s` seconds."""
+
+    start_s: float
+    target: TransformParams
+    duration_s: float = 0.0
+
+    def __post_init__(self) -> None:
+        validate(self.target)
+        if not (self.duration_s >= 0.0 and np.isfinite(self.duration_s)):
+            raise ValueError(f"duration must be finite and >= 0 (got {self.duration_s})")
+        if not np.isfinite(self.start_s):
+            raise ValueError("start must be finite")
+
+
+@dataclass(frozen=True)
+class ParamsState:
+    """The parameters at one instant with their first and second time derivatives."""
+
+    value: TransformParams
+    rate: TransformParams
+    acceleration: TransformParams
+
+
+_ZERO = TransformParams(0.0, 0.0, 0.0, 0.0)
+
+
+@dataclass
+class Timeline:
+    """One level's transform as a function of time."""
+
+    initial: TransformParams
+    _commands: list[FormationCommand] = field(default_factory=list)
+    _origins: list[NDArray[np.float64]] = field(default_factory=list)
+    _starts: list[float] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        validate(self.initial)
+
+    @property
+    def commands(self) -> tuple[FormationCommand, ...]:
+        return tuple(self._commands)
+
+    def add(self, command: FormationCommand) -> bool:
+        """Insert a command; False when the same command is already held."""
+        index = bisect.bisect_left(self._commands, command)
+        if index < len(self._commands) and self._commands[index] == command:
+            return False
+        self._commands.insert(index, command)
+        self._starts.insert(index, command.start_s)
+        self._recompute_origins(index)
+        return True
+
+    def _recompute_origins(self, first: int) -> None:
+        del self._origins[first:]
+        for k in range(first, len(self._commands)):
+            start = self._commands[k].start_s
+            self._origins.append(self._value_with(k, start))
+
+    def _value_with(self, count: int, t: float) -> NDArray[np.float64]:
+        """Parameters at t using only the first `count` commands."""
+        k = bisect.bisect_right(self._starts, t, hi=count) - 1
+        if k < 0:
+            return self.initial.as_array()
+        value, _, _ = self._evaluate(k, t)
+        return value
+
+    def _evaluate(
+        self, k: int, t: float
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+        command = self._commands[k]
+        origin = self._origins[k]
+        delta = command.target.as_array() - origin
+        if command.duration_s <= 0.0:
+            zero = np.zeros(4)
+            return command.target.as_array(), zero, zero
+        u = (t - command.start_s) / command.duration_s
+        s, ds, dds = min_jerk(u)
+        return (
+            origin + delta * s,
+            delta * ds / command.duration_s,
+            delta * dds / command.duration_s**2,
+        )
+
+    def at(self, t: float) -> ParamsState:
+        """The parameters, rates and accelerations at time t."""
+        k = bisect.bisect_right(self._starts, t) - 1
+        if k < 0:
+            return ParamsState(self.initial, _ZERO, _ZERO)
+        value, rate, acceleration = self._evaluate(k, t)
+        return ParamsState(
+            TransformParams.from_array(value),
+            TransformParams.from_array(rate),
+            TransformParams.from_array(acceleration),
+        )
+
+    def target_at(self, t: float) -> TransformParams:
+        """Where the level is heading at time t: the latest started command's target."""
+        k = bisect.bisect_right(self._starts, t) - 1
+        return self.initial if k < 0 else self._commands[k].target

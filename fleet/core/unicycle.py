@@ -1,0 +1,87 @@
+"""The simulated vehicle: a unicycle with speed and turn-rate limits, vectorised over robots.
+
+Commands are held constant over a step (zero-order hold) and the unicycle is integrated
+exactly along its arc, so the result does not depend on how finely time is cut. An optional
+first-order response (`time_constant_s`) and acceleration limit make a vehicle that lags its
+commands the way a real rover does; the ideal model has neither.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from fleet.core.tracking import wrap_angle
+
+Array = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class VehicleLimits:
+    max_speed_mps: float = 2.0
+    max_omega_radps: float = 2.0
+    max_accel_mps2: float = float("inf")
+    time_constant_s: float = 0.0
+
+
+@dataclass
+class VehicleState:
+    """Poses and actual velocities of N vehicles, each an array of shape (N,)."""
+
+    x_m: Array
+    y_m: Array
+    theta_rad: Array
+    v_mps: Array
+    omega_radps: Array
+
+    @classmethod
+    def at(cls, x_m: Array, y_m: Array, theta_rad: Array) -> VehicleState:
+        x = np.atleast_1d(np.asarray(x_m, dtype=np.float64)).copy()
+        return cls(
+            x,
+            np.atleast_1d(np.asarray(y_m, dtype=np.float64)).copy(),
+            np.atleast_1d(np.asarray(theta_rad, dtype=np.float64)).copy(),
+            np.zeros_like(x),
+            np.zeros_like(x),
+        )
+
+
+def saturate(v_mps: Array, omega_radps: Array, limits: VehicleLimits) -> tuple[Array, Array]:
+    return (
+        np.clip(v_mps, -limits.max_speed_mps, limits.max_speed_mps),
+        np.clip(omega_radps, -limits.max_omega_radps, limits.max_omega_radps),
+    )
+
+
+def arc(x: Array, y: Array, theta: Array, v: Array, omega: Array, dt_s: float) -> tuple[Array, Array, Array]:
+    """Exact unicycle motion over dt at constant v and ω.
+
+    Along the arc the chord has length v·dt·sinc(ωdt/2) and the direction of the mid-way
+    heading θ + ωdt/2 (v/ω·(sin θ₁ − sin θ₀) = v·dt·cos θ_mid·sin(ωdt/2)/(ωdt/2)), which
+    also holds for a straight line, where sinc(0) = 1.
+    """
+    dtheta = omega * dt_s
+    mid = theta + 0.5 * dtheta
+    chord = v * dt_s * np.sinc(dtheta / (2.0 * np.pi))  # numpy's sinc(x) is sin(πx)/(πx)
+    return x + chord * np.cos(mid), y + chord * np.sin(mid), theta + dtheta
+
+
+def step(state: VehicleState, v_cmd_mps: Array, omega_cmd_radps: Array, dt_s: float, limits: VehicleLimits) -> None:
+    """Advance `state` in place by dt under the given commands."""
+    if dt_s <= 0.0:
+        return
+    v_target, omega_target = saturate(np.asarray(v_cmd_mps, float), np.asarray(omega_cmd_radps, float), limits)
+    if limits.time_constant_s > 0.0:
+        blend = 1.0 - np.exp(-dt_s / limits.time_constant_s)
+        v_target = state.v_mps + (v_target - state.v_mps) * blend
+        omega_target = state.omega_radps + (omega_target - state.omega_radps) * blend
+    if np.isfinite(limits.max_accel_mps2):
+        dv_max = limits.max_accel_mps2 * dt_s
+        v_target = state.v_mps + np.clip(v_target - state.v_mps, -dv_max, dv_max)
+    state.x_m, state.y_m, state.theta_rad = arc(
+        state.x_m, state.y_m, state.theta_rad, v_target, omega_target, dt_s
+    )
+    state.theta_rad = wrap_angle(state.theta_rad)
+    state.v_mps, state.omega_radps = v_target, omega_target

@@ -1,1 +1,0 @@
-"""The formation mathematics of the paper, in pure numpy: no processes, sockets, clocks or logs."""

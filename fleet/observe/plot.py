@@ -1,0 +1,181 @@
+"""`fleet plot`: a picture of a recorded run (trajectories, slots, links, formation error).
+
+The hierarchy's links come from the config the recording carries (metadata `fleet-config`);
+an older recording without it falls back to linking each robot to its group's sub-leader.
+"""
+
+from __future__ import annotations
+
+import json
+from collections import defaultdict
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import NDArray
+
+from fleet.core.hierarchy import Label
+from fleet.observe.recording_reader import read_recording
+
+Array = NDArray[np.float64]
+
+
+@dataclass
+class Run:
+    """What a recording holds, per robot label: poses (t, x, y, θ) and slots (t, x, y)."""
+
+    poses: dict[Label, Array] = field(default_factory=dict)
+    slots: dict[Label, Array] = field(default_factory=dict)
+    commands: list[tuple[int, dict[str, float]]] = field(default_factory=list)
+    t0_s: float | None = None
+    parents: dict[Label, Label] | None = None
+    """Each robot's reference robot, from the recorded config; None if the recording has none."""
+    config_toml: str | None = None
+    finished: bool = True
+
+    def error_series(self, label: Label) -> tuple[Array, Array]:
+        """Distance from slot against time, on the slot's timestamps."""
+        pose, slot = self.poses[label], self.slots[label]
+        x = np.interp(slot[:, 0], pose[:, 0], pose[:, 1])
+        y = np.interp(slot[:, 0], pose[:, 0], pose[:, 2])
+        return slot[:, 0], np.hypot(x - slot[:, 1], y - slot[:, 2])
+
+
+def load_run(path: str | Path) -> Run:
+    """The run in a recording (a finished file, or a killed recorder's up to its last flush)."""
+    poses: dict[Label, list[tuple[float, ...]]] = defaultdict(list)
+    slots: dict[Label, list[tuple[float, ...]]] = defaultdict(list)
+    contents = read_recording(path)
+    run = Run(finished=contents.finished)
+    for message in contents.messages:
+        parts = message.topic.split("/")
+        if len(parts) < 3 or parts[0] != "fleet" or message.message_encoding != "json":
+            continue
+        data = json.loads(message.data)
+        kind = parts[2]
+        if kind == "pose":
+            poses[Label.parse("/".join(parts[3:6]))].append((data["t"], data["x"], data["y"], data["theta"]))
+        elif kind == "reference":
+            slots[Label.parse("/".join(parts[3:6]))].append((data["t"], data["x"], data["y"], data["theta"]))
+        elif kind == "formation":
+            command = (int(parts[3]), data)
+            if command not in run.commands:  # agents answer queries too: a command may be heard twice
+                run.commands.append(command)
+        elif kind == "mission":
+            run.t0_s = data["t0"]
+    run.poses = {label: np.array(rows) for label, rows in poses.items()}
+    run.slots = {label: np.array(rows) for label, rows in slots.items()}
+    config = contents.metadata.get("fleet-config", {}).get("toml")
+    if config:
+        run.config_toml = config
+        run.parents = _parents_from_config(config)
+    return run
+
+
+def _parents_from_config(text: str) -> dict[Label, Label] | None:
+    from fleet.config import ConfigError, parse_config
+    from fleet.observe.scene import hierarchy_links
+
+    try:
+        hierarchy = parse_config(text, "recorded fleet-config").formation().hierarchy
+    except ConfigError:
+        return None
+    return {child: parent for parent, child in hierarchy_links(hierarchy)}
+
+
+SNAPSHOTS = (0.0, 0.33, 0.66, 1.0)
+
+
+def plot_run(run: Run, output: str | Path, title: str = "") -> Path:
+    """Trajectories with slots and links at a few instants (left), error per level (right)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.lines import Line2D
+
+    from fleet.observe.scene import level_colour
+
+    if not run.poses:
+        raise ValueError("the recording holds no poses")
+    t0 = run.t0_s if run.t0_s is not None else min(p[0, 0] for p in run.poses.values())
+    fig, (ax_xy, ax_err) = plt.subplots(1, 2, figsize=(14, 6.5), gridspec_kw={"width_ratios": [1.2, 1]})
+    levels = sorted({label.level for label in run.poses})
+    colours = {level: level_colour(level) for level in levels}
+    ordered = sorted(run.poses.items(), key=lambda item: (item[0].level, item[0].i, item[0].j))
+    for label, pose in ordered:
+        ax_xy.plot(pose[:, 1], pose[:, 2], color=colours[label.level], lw=1.2)
+        if label in run.slots:
+            slot = run.slots[label]
+            ax_xy.plot(slot[:, 1], slot[:, 2], color=colours[label.level], lw=0.8, ls="--", alpha=0.6)
+    parents = run.parents if run.parents is not None else _group_roots(list(run.poses))
+    start = max(t0, min(p[0, 0] for p in run.poses.values()))
+    end = min(p[-1, 0] for p in run.poses.values())
+    for fraction in SNAPSHOTS:
+        instant = start + fraction * (end - start)
+        points = {label: _at(p, instant) for label, p in run.poses.items()}
+        for label, (x, y, theta) in points.items():
+            colour = colours[label.level]
+            ax_xy.plot(x, y, marker=(3, 0, np.degrees(theta) - 90.0), color=colour, ms=8, ls="none")
+            if label in run.slots:
+                sx, sy, _ = _at(run.slots[label], instant)
+                ax_xy.plot(sx, sy, "o", mfc="none", mec=colour, ms=9, alpha=0.7)
+            parent = parents.get(label)
+            if parent is not None and parent in points:
+                px, py, _ = points[parent]
+                ax_xy.plot([px, x], [py, y], color="0.35", lw=0.8)
+        lx, ly, _ = points.get(Label(0, 0, 0), next(iter(points.values())))
+        ax_xy.annotate(f"t={instant - t0:.0f} s", (lx, ly), xytext=(6, 6), textcoords="offset points", fontsize=8, color="0.3")
+    ax_xy.set_aspect("equal", adjustable="datalim")
+    ax_xy.set_xlabel("x east [m]")
+    ax_xy.set_ylabel("y north [m]")
+    ax_xy.set_title(title or "trajectories (solid), slots (dashed, circles), links (grey)")
+    handles = [Line2D([], [], color=colours[level], lw=2, label=f"level {level}") for level in levels]
+    handles.append(Line2D([], [], color="0.35", lw=0.8, label="hierarchy link" + ("" if run.parents is not None else " (group roots)")))
+    ax_xy.legend(handles=handles, fontsize=8, loc="best")
+    for level in levels:
+        series = [run.error_series(label) for label in run.poses if label.level == level and label in run.slots]
+        if not series:
+            continue
+        t = series[0][0]
+        errors = np.array([np.interp(t, s_t, s_e) for s_t, s_e in series])
+        ax_err.plot(t - t0, errors.max(axis=0), color=colours[level], label=f"level {level} worst")
+        if len(series) > 1:
+            ax_err.plot(t - t0, errors.mean(axis=0), color=colours[level], ls=":", label=f"level {level} mean")
+    for level, command in run.commands:
+        begin = command["start"] - t0
+        ax_err.axvspan(begin, begin + command["duration"], color=colours.get(level, "0.5"), alpha=0.12)
+        ax_err.axvline(begin, color=colours.get(level, "0.5"), lw=0.8, ls="--")
+        text = f"L{level}: φ={command['phi']:.2f} α={command['alpha']:.2f} β={command['beta']:.2f}"
+        ax_err.annotate(text, (begin, 1.0), xycoords=("data", "axes fraction"), xytext=(3, -12), textcoords="offset points", fontsize=7, rotation=0)
+    ax_err.set_yscale("symlog", linthresh=0.01)
+    ax_err.set_ylim(bottom=0.0)
+    ax_err.set_xlabel("time since start [s]")
+    ax_err.set_ylabel("distance from slot [m]")
+    ax_err.set_title("formation error per level (dashed: formation commands)")
+    ax_err.legend(fontsize=8)
+    if not run.finished:
+        fig.text(0.01, 0.01, "recording not finished (recorder killed?): shown up to its last flush", fontsize=8, color="firebrick")
+    fig.tight_layout()
+    output = Path(output)
+    output.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(output, dpi=110)
+    plt.close(fig)
+    return output
+
+
+def _at(series: Array, instant: float) -> tuple[float, float, float]:
+    """(x, y, θ) of a (t, x, y, θ) series at `instant`, θ interpolated without wrapping jumps."""
+    t = series[:, 0]
+    theta = np.unwrap(series[:, 3])
+    return (float(np.interp(instant, t, series[:, 1])), float(np.interp(instant, t, series[:, 2])), float(np.interp(instant, t, theta)))
+
+
+def _group_roots(labels: list[Label]) -> dict[Label, Label]:
+    """Each label's group root (the label's i is its breadth-first number; the leader for level 1).
+
+    Sorting labels by (level, i, j) reproduces the breadth-first numbering when every robot is
+    present, which a recording of a whole fleet has.
+    """
+    by_number = dict(enumerate(sorted(labels, key=lambda lab: (lab.level, lab.i, lab.j))))
+    return {label: by_number[label.i] for label in labels if label.level > 0 and label.i in by_number}

@@ -1,0 +1,186 @@
+"""The fleet as a scene, in pure data: robots, their desired slots, the hierarchy's links, errors.
+
+`SceneState` keeps the newest pose and reference of every robot it is told about; `snapshot`
+turns that into a `Scene` at one instant. Nothing here knows Foxglove, zenoh or a file, so the
+recorder (on the sim's clock or the wall clock) and the live view build the same scene.
+`fleet.observe.scene_foxglove` turns a `Scene` into Foxglove's well-known messages.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+from pydantic import BaseModel, ConfigDict
+
+from fleet.core.hierarchy import Hierarchy, Label
+from fleet.contract.wire import Pose, Reference
+
+Colour = tuple[float, float, float, float]
+
+# One colour a level (tab10's first colours), robots opaque, slots translucent.
+_LEVEL_RGB: tuple[tuple[float, float, float], ...] = (
+    (0.12, 0.47, 0.71),
+    (1.00, 0.50, 0.05),
+    (0.17, 0.63, 0.17),
+    (0.84, 0.15, 0.16),
+    (0.58, 0.40, 0.74),
+    (0.55, 0.34, 0.29),
+)
+SLOT_ALPHA = 0.35
+FORGET_AFTER_S = 2.0
+
+
+def level_colour(level: int, alpha: float = 1.0) -> Colour:
+    r, g, b = _LEVEL_RGB[level % len(_LEVEL_RGB)]
+    return (r, g, b, alpha)
+
+
+def hierarchy_links(hierarchy: Hierarchy) -> list[tuple[Label, Label]]:
+    """(parent, child) for every robot with a reference robot, in the hierarchy's numbering."""
+    links = []
+    for robot in hierarchy.robots:
+        parent = hierarchy.parent(robot.number)
+        if parent is not None:
+            links.append((parent.label, robot.label))
+    return links
+
+
+@dataclass(frozen=True)
+class Mark:
+    """A robot's measured pose, or its slot (desired pose), at one instant."""
+
+    label: Label
+    x_m: float
+    y_m: float
+    theta_rad: float
+
+    @property
+    def level(self) -> int:
+        return self.label.level
+
+
+@dataclass(frozen=True)
+class Link:
+    """A line of the hierarchy from a robot's reference robot to the robot itself."""
+
+    parent: Label
+    child: Label
+    start_m: tuple[float, float]
+    end_m: tuple[float, float]
+
+
+@dataclass(frozen=True)
+class Scene:
+    """Everything drawn at instant `t_s`: only robots heard from appear."""
+
+    t_s: float
+    robots: tuple[Mark, ...]
+    slots: tuple[Mark, ...]
+    links: tuple[Link, ...]
+    error_m: dict[Label, float]
+
+    def worst_error_by_level_m(self) -> dict[int, float]:
+        worst: dict[int, float] = {}
+        for label, error in self.error_m.items():
+            worst[label.level] = max(error, worst.get(label.level, 0.0))
+        return worst
+
+
+class FormationError(BaseModel):
+    """Recorded and served on `/formation_error`: distance of robots from their slots.
+
+    `levels_m[k]` is the worst robot of level k+1 (the leader, level 0, is left out: its slot is
+    the path itself); NaN-free, a level with no robot heard yet is 0.
+    """
+
+    model_config = ConfigDict(frozen=True)
+
+    t: float
+    worst_m: float
+    mean_m: float
+    levels_m: list[float]
+
+
+def formation_error(scene: Scene, levels: int) -> FormationError:
+    """The scene's error summary for a hierarchy of `levels` levels below the leader."""
+    followers = [e for label, e in scene.error_m.items() if label.level > 0]
+    by_level = scene.worst_error_by_level_m()
+    return FormationError(
+        t=scene.t_s,
+        worst_m=max(followers, default=0.0),
+        mean_m=sum(followers) / len(followers) if followers else 0.0,
+        levels_m=[by_level.get(level, 0.0) for level in range(1, levels + 1)],
+    )
+
+
+@dataclass
+class SceneState:
+    """The newest pose and reference of every robot of one hierarchy."""
+
+    hierarchy: Hierarchy
+    poses: dict[Label, Pose] = field(default_factory=dict)
+    references: dict[Label, Reference] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        self._links = hierarchy_links(self.hierarchy)
+        self._labels = {robot.label for robot in self.hierarchy.robots}
+        self._keys: dict[str, tuple[str, Label | None]] = {}
+
+    @property
+    def levels(self) -> int:
+        return len(self.hierarchy.levels)
+
+    def observe(self, key: str, message: object) -> bool:
+        """Take a pose or reference published on `key` (`fleet/<name>/<kind>/L/I/J`); True if used."""
+        if key not in self._keys:
+            self._keys[key] = _kind_and_label(key, self._labels)
+        kind, label = self._keys[key]
+        if label is None:
+            return False
+        if kind == "pose" and isinstance(message, Pose):
+            self.poses[label] = message
+            return True
+        if kind == "reference" and isinstance(message, Reference):
+            self.references[label] = message
+            return True
+        return False
+
+    def snapshot(self, t_s: float, forget_after_s: float | None = FORGET_AFTER_S) -> Scene:
+        """The scene at `t_s`; a robot whose last pose (or slot) is `forget_after_s` older than the
+        newest one heard has gone and is left out (relative to the newest, so replays work too)."""
+        poses, references = self.poses, self.references
+        if forget_after_s is not None and poses:
+            newest = max(p.t for p in poses.values())
+            poses = {label: p for label, p in poses.items() if newest - p.t <= forget_after_s}
+            references = {label: r for label, r in references.items() if newest - r.t <= forget_after_s}
+        robots = tuple(Mark(label, p.x, p.y, p.theta) for label, p in poses.items())
+        slots = tuple(Mark(label, r.x, r.y, r.theta) for label, r in references.items())
+        links = []
+        for parent, child in self._links:
+            if parent in poses and child in poses:
+                a, b = poses[parent], poses[child]
+                links.append(Link(parent, child, (a.x, a.y), (b.x, b.y)))
+        error = {
+            label: math.hypot(pose.x - references[label].x, pose.y - references[label].y)
+            for label, pose in poses.items()
+            if label in references
+        }
+        order = _by_label
+        return Scene(t_s, tuple(sorted(robots, key=order)), tuple(sorted(slots, key=order)), tuple(links), error)
+
+
+def _kind_and_label(key: str, labels: set[Label]) -> tuple[str, Label | None]:
+    """("pose" or "reference", the robot) of a key, or a None label for any other key."""
+    parts = key.split("/")
+    if len(parts) != 6 or parts[2] not in ("pose", "reference"):
+        return ("", None)
+    try:
+        label = Label.parse("/".join(parts[3:]))
+    except ValueError:
+        return ("", None)
+    return (parts[2], label if label in labels else None)
+
+
+def _by_label(mark: Mark) -> tuple[int, int, int]:
+    return (mark.label.level, mark.label.i, mark.label.j)

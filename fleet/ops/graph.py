@@ -1,0 +1,37 @@
+"""`fleet graph`: the hierarchy as a tree, with each robot's offset and keys."""
+
+from __future__ import annotations
+
+from fleet.config import FleetConfig
+from fleet.core.hierarchy import Hierarchy
+from fleet.contract.wire import Keys
+
+
+def render_tree(config: FleetConfig) -> str:
+    formation = config.formation()
+    hierarchy: Hierarchy = formation.hierarchy
+    keys = Keys(config.fleet.name)
+    lines = [
+        f"fleet {config.fleet.name}: {len(hierarchy)} robots in {len(formation.levels)} levels "
+        f"(keys under {keys.prefix}/<pose|reference|alive|status>/<level>/<i>/<j>)"
+    ]
+
+    def describe(number: int) -> str:
+        robot = hierarchy.robots[number]
+        if robot.reference is None:
+            return f"{robot.label}  leader ({config.leader.path})  #{number}  {keys.pose(robot.label)}"
+        spec = formation.level_of(number)
+        hx, hy = formation.offsets_m[number]
+        options = "" if (spec.frame, spec.reference) == ("world", "virtual") else f" [{spec.frame} frame, {spec.reference}]"
+        return f"{robot.label}  #{number}  h=({hx:g}, {hy:g}) under F{robot.label.level}{options}  {keys.pose(robot.label)}"
+
+    def walk(number: int, prefix: str) -> None:
+        children = hierarchy.children(number)
+        for k, child in enumerate(children):
+            last = k == len(children) - 1
+            lines.append(prefix + ("└── " if last else "├── ") + describe(child.number))
+            walk(child.number, prefix + ("    " if last else "│   "))
+
+    lines.append(describe(0))
+    walk(0, "")
+    return "\n".join(lines)

@@ -1,0 +1,312 @@
+"""`fleet launch`: the router (unless one answers), one `fleet agent` process per robot, a recorder,
+and with `[bridge] kind = "sitl"` one `fleet sitl` rover per robot, up before the agents.
+
+Every child runs in its own session (so a terminal's Ctrl-C reaches only the launcher, which
+then stops them in order) and asks the kernel for SIGTERM should the launcher die, even by
+SIGKILL. On the way out agents are stopped first, so their vehicles get a last zero command,
+then the SITL rovers, then the recorder, then the router; whatever has not left after a grace period is killed.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import IO
+
+import zenoh
+
+from fleet.config import FleetConfig
+from fleet.core.hierarchy import Label
+from fleet.ops.process import LAUNCHER_PID_ENV
+from fleet.contract.wire import Keys, Mission, WireError, decode
+from fleet.runtime.zenoh_session import open_session, reachable
+
+log = logging.getLogger("fleet.ops.launch")
+
+GRACE_S = 5.0
+ROUTER_WAIT_S = 10.0
+SITL_WAIT_S = 20.0
+
+
+@dataclass
+class Child:
+    name: str
+    process: subprocess.Popen[bytes]
+    log_path: Path
+
+    def tail(self, lines: int = 5) -> str:
+        try:
+            return "\n".join(self.log_path.read_text(errors="replace").splitlines()[-lines:])
+        except OSError:
+            return ""
+
+
+def fleet_command(*args: str) -> list[str]:
+    """`fleet ARGS...` as this interpreter runs it."""
+    return [sys.executable, "-m", "fleet", *args]
+
+
+@dataclass
+class Supervisor:
+    """Starts children and makes sure none outlives it."""
+
+    log_dir: Path
+    children: list[Child] = field(default_factory=list)
+
+    def start(self, name: str, args: list[str]) -> Child:
+        self.log_dir.mkdir(parents=True, exist_ok=True)
+        log_path = self.log_dir / f"{name.replace('/', '-')}.log"
+        out: IO[bytes] = log_path.open("ab")  # a restarted child appends to its log
+        env = dict(os.environ, **{LAUNCHER_PID_ENV: str(os.getpid())})
+        process = subprocess.Popen(
+            args, stdin=subprocess.DEVNULL, stdout=out, stderr=subprocess.STDOUT, env=env, start_new_session=True
+        )
+        out.close()
+        child = Child(name, process, log_path)
+        self.children.append(child)
+        return child
+
+    def restart(self, child: Child) -> Child:
+        """Start a child again with the same command, in place of the one that exited."""
+        self.children.remove(child)
+        return self.start(child.name, list(child.process.args))  # type: ignore[arg-type]
+
+    def exited(self) -> list[Child]:
+        return [c for c in self.children if c.process.poll() is not None]
+
+    def stop(self, children: list[Child], grace_s: float = GRACE_S) -> None:
+        for child in children:
+            if child.process.poll() is None:
+                child.process.send_signal(signal.SIGTERM)
+        deadline = time.monotonic() + grace_s
+        for child in children:
+            remaining = max(0.0, deadline - time.monotonic())
+            try:
+                child.process.wait(timeout=remaining)
+            except subprocess.TimeoutExpired:
+                log.warning("%s did not stop within %.0f s; killing it", child.name, grace_s)
+                os.killpg(child.process.pid, signal.SIGKILL)
+                child.process.wait()
+
+    def stop_all(self) -> None:
+        agents = [c for c in self.children if c.name.startswith("agent")]
+        rovers = [c for c in self.children if c.name.startswith("sitl")]
+        others = [c for c in self.children if c not in agents and c not in rovers]
+        self.stop(agents)  # first, so every bridge sends its zero speed and HOLD to a live rover
+        self.stop(rovers)
+        self.stop(list(reversed(others)))  # recorder before router
+
+
+class Progress:
+    """One line of progress: rewritten in place on a terminal, a line every few seconds elsewhere."""
+
+    def __init__(self, stream: IO[str] = sys.stderr, period_s: float = 5.0) -> None:
+        self.stream = stream
+        self.tty = stream.isatty()
+        self.period_s = period_s if not self.tty else 0.25
+        self._last = 0.0
+
+    def show(self, text: str, force: bool = False) -> None:
+        now = time.monotonic()
+        if not force and now - self._last < self.period_s:
+            return
+        self._last = now
+        if self.tty:
+            self.stream.write("\r\033[K" + text)
+        else:
+            self.stream.write(text + "\n")
+        self.stream.flush()
+
+    def done(self) -> None:
+        if self.tty:
+            self.stream.write("\n")
+            self.stream.flush()
+
+
+def launch(
+    config: FleetConfig,
+    config_path: str,
+    stop: threading.Event,
+    duration_s: float | None = None,
+    record_path: str | None = None,
+    log_dir: Path | None = None,
+) -> int:
+    """Run the fleet as separate processes; returns the exit status."""
+    keys = Keys(config.fleet.name)
+    supervisor = Supervisor(log_dir or Path("out") / f"{config.fleet.name}-logs")
+    labels = config.robot_labels()
+    progress = Progress()
+    try:
+        if reachable(config.zenoh):
+            log.info("using the zenoh router that answers at %s", config.zenoh.router)
+        else:
+            supervisor.start("router", fleet_command("router", config_path))
+            deadline = time.monotonic() + ROUTER_WAIT_S
+            while not reachable(config.zenoh):
+                if supervisor.exited() or time.monotonic() > deadline:
+                    tail = supervisor.children[0].tail()
+                    log.error("the router did not come up at %s:\n%s", config.zenoh.router, tail)
+                    return 1
+                time.sleep(0.05)
+        with open_session(config.zenoh) as session:
+            alive: set[str] = set()
+            alive_lock = threading.Lock()
+
+            def on_alive(sample: zenoh.Sample) -> None:
+                with alive_lock:
+                    (alive.add if sample.kind == zenoh.SampleKind.PUT else alive.discard)(str(sample.key_expr))
+
+            session.liveliness().declare_subscriber(f"{keys.prefix}/alive/**", on_alive, history=True)
+            if record_path:
+                supervisor.start("recorder", fleet_command("record", config_path, "-o", record_path))
+                _wait_for_token(session, f"{keys.prefix}/tools/record", 10.0, stop)
+            if config.bridge.kind == "sitl" and not _start_rovers(config, config_path, supervisor, stop):
+                return 0 if stop.is_set() else 1
+            per_process = config.fleet.robots_per_process
+            for first in range(0, len(labels), per_process):
+                group = labels[first:first + per_process]
+                if per_process == 1:
+                    supervisor.start(f"agent-{group[0]}", fleet_command("agent", config_path, "--robot", str(group[0])))
+                else:  # named for its first robot, so the leader's host is still "agent-0/0/0"
+                    robots = ",".join(str(label) for label in group)
+                    supervisor.start(f"agent-{group[0]}", fleet_command("host", config_path, "--robots", robots))
+            log.info("started %d agents; logs in %s", len(labels), supervisor.log_dir)
+
+            t0 = _wait_for_mission(session, keys, config, labels, alive, alive_lock, stop, supervisor, progress)
+            if t0 is None:
+                return 0 if stop.is_set() else 1
+            reported_exits: set[str] = set()
+            while not stop.is_set():
+                elapsed = time.time() - t0
+                if duration_s is not None and elapsed >= duration_s:
+                    break
+                for child in supervisor.exited():
+                    if child.name == "router":  # infrastructure: bring it back, agents reconnect
+                        log.error("the router exited with %s; restarting it", child.process.returncode)
+                        supervisor.restart(child)
+                    elif child.name not in reported_exits:
+                        reported_exits.add(child.name)
+                        log.error("%s exited with %s:\n%s", child.name, child.process.returncode, child.tail())
+                with alive_lock:
+                    count = sum(1 for label in labels if keys.alive(label) in alive)
+                total = f"/{duration_s:.0f}" if duration_s is not None else ""
+                progress.show(f"fleet {config.fleet.name}: t = {elapsed:5.1f}{total} s, {count}/{len(labels)} robots alive")
+                stop.wait(0.1)
+            progress.show(f"fleet {config.fleet.name}: stopping", force=True)
+            progress.done()
+    finally:
+        supervisor.stop_all()
+    log.info("fleet stopped; every process it started has exited")
+    return 0
+
+
+def rover_address(config: FleetConfig, number: int, label: Label) -> tuple[str, int]:
+    """Where robot `number`'s SITL rover listens: its `tcp:HOST:PORT` url, else 127.0.0.1 and
+    its port (base_port + 10 × number)."""
+    url = config.bridge.url_for(number, label)
+    if url.startswith("tcp:"):
+        host, _, port = url[4:].rpartition(":")
+        if host and port.isdigit():
+            return host, int(port)
+    return "127.0.0.1", config.bridge.port_for(number)
+
+
+def _accepts(address: tuple[str, int]) -> bool:
+    try:
+        with socket.create_connection(address, timeout=0.5):
+            return True
+    except OSError:
+        return False
+
+
+def _start_rovers(config: FleetConfig, config_path: str, supervisor: Supervisor, stop: threading.Event) -> bool:
+    """One `fleet sitl` per robot, then wait (bounded) until each one's port accepts connections."""
+    robots = config.formation().hierarchy.robots
+    rovers = [
+        (supervisor.start(f"sitl-{robot.label}", fleet_command("sitl", config_path, "--robot", str(robot.label))),
+         rover_address(config, robot.number, robot.label))
+        for robot in robots
+    ]
+    deadline = time.monotonic() + SITL_WAIT_S
+    waiting = list(rovers)
+    while waiting and not stop.is_set():
+        waiting = [(child, address) for child, address in waiting if not _accepts(address)]
+        for child, _ in waiting:
+            if child.process.poll() is not None:
+                log.error("%s exited with %s before listening:\n%s", child.name, child.process.returncode, child.tail())
+                return False
+        if waiting and time.monotonic() > deadline:
+            names = ", ".join(f"{child.name} ({host}:{port})" for child, (host, port) in waiting)
+            log.error("SITL rovers not listening after %.0f s: %s", SITL_WAIT_S, names)
+            return False
+        if waiting:
+            stop.wait(0.1)
+    log.info("started %d SITL rovers", len(rovers))
+    return not stop.is_set()
+
+
+def _wait_for_token(session: zenoh.Session, key: str, timeout_s: float, stop: threading.Event) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline and not stop.is_set():
+        if any(reply.ok is not None for reply in session.liveliness().get(key, timeout=0.5)):
+            return True
+        stop.wait(0.1)
+    log.warning("no answer from %s after %.0f s", key, timeout_s)
+    return False
+
+
+def _wait_for_mission(
+    session: zenoh.Session,
+    keys: Keys,
+    config: FleetConfig,
+    labels: list,  # type: ignore[type-arg]
+    alive: set[str],
+    alive_lock: threading.Lock,
+    stop: threading.Event,
+    supervisor: Supervisor,
+    progress: Progress,
+) -> float | None:
+    """Wait for the leader to announce the start; report who is missing while we wait."""
+    started = time.monotonic()
+    limit_s = config.fleet.start_timeout_s + 30.0
+    reported = False
+    next_query = started
+    mission = session.declare_subscriber(keys.mission, zenoh.handlers.RingChannel(4))
+    try:
+        while not stop.is_set():
+            sample = mission.try_recv()
+            payloads = [sample.payload.to_bytes()] if sample is not None else []
+            if not payloads and time.monotonic() >= next_query:  # in case the announcement was missed
+                next_query = time.monotonic() + 1.0
+                payloads = [r.ok.payload.to_bytes() for r in session.get(keys.mission, timeout=0.3) if r.ok is not None]
+            for payload in payloads:
+                try:
+                    return decode(Mission, payload).t0
+                except WireError as error:
+                    log.warning("ignoring a malformed mission message: %s", error)
+            waited = time.monotonic() - started
+            with alive_lock:
+                missing = [str(label) for label in labels if keys.alive(label) not in alive]
+            progress.show(f"fleet {config.fleet.name}: waiting for robots, {len(labels) - len(missing)}/{len(labels)} up")
+            if waited > config.fleet.start_timeout_s and missing and not reported:
+                log.warning("still missing after %.0f s: %s", waited, ", ".join(missing))
+                reported = True
+            leader = next((c for c in supervisor.children if c.name == "agent-0/0/0"), None)
+            if leader is not None and leader.process.poll() is not None:
+                log.error("the leader exited with %s:\n%s", leader.process.returncode, leader.tail())
+                return None
+            if waited > limit_s:
+                log.error("the leader did not start the fleet within %.0f s; missing: %s", limit_s, ", ".join(missing))
+                return None
+            stop.wait(0.1)
+        return None
+    finally:
+        mission.undeclare()

@@ -1,0 +1,126 @@
+"""What an operator does to a running fleet: read each level's formation, change one.
+
+`fleet formation set` validates the command before anything is sent (the merged target must be
+a pseudo-rigid transform), publishes it reliably on `formation/<level>`, and then asks the
+agents which commands they hold, so the operator sees how many robots took it.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import defaultdict
+from dataclasses import dataclass
+
+import numpy as np
+import zenoh
+
+from fleet.runtime.commands import CommandRejected, FormationBook, to_command, to_message
+from fleet.config import FleetConfig
+from fleet.core.formation import Formation
+from fleet.core.timeline import FormationCommand
+from fleet.core.transform import TransformParams, derivatives, validation_error
+from fleet.contract.wire import FormationMsg, Keys, WireError, decode, encode
+from fleet.runtime.zenoh_session import get_all
+
+QUERY_TIMEOUT_S = 2.0
+
+
+@dataclass(frozen=True)
+class LevelReport:
+    level: int
+    value: TransformParams
+    target: TransformParams
+    transitioning: bool
+    commands: int
+
+    def as_dict(self) -> dict[str, object]:
+        f = derivatives(self.value, TransformParams(0, 0, 0, 0), TransformParams(0, 0, 0, 0))[0]
+        return {
+            "level": self.level,
+            "phi": self.value.phi,
+            "alpha": self.value.alpha,
+            "beta": self.value.beta,
+            "gamma": self.value.gamma,
+            "F": np.round(f, 6).tolist(),
+            "target": {"phi": self.target.phi, "alpha": self.target.alpha, "beta": self.target.beta, "gamma": self.target.gamma},
+            "transitioning": self.transitioning,
+            "commands": self.commands,
+        }
+
+
+def held_commands(session: zenoh.Session, keys: Keys, timeout_s: float = QUERY_TIMEOUT_S) -> dict[int, dict[FormationMsg, int]]:
+    """Every formation command the living agents hold, per level, with how many hold it."""
+    held: dict[int, dict[FormationMsg, int]] = defaultdict(lambda: defaultdict(int))
+    for reply in get_all(session, f"{keys.prefix}/formation/*", timeout_s).wait(timeout_s + 1.0):
+        if reply.ok is None:
+            continue
+        try:
+            level = int(str(reply.ok.key_expr).rsplit("/", 1)[1])
+            message = decode(FormationMsg, reply.ok.payload.to_bytes())
+        except (ValueError, WireError):
+            continue
+        held[level][message] += 1
+    return held
+
+
+def book_from(config: FleetConfig, held: dict[int, dict[FormationMsg, int]]) -> FormationBook:
+    book = FormationBook(config.formation())
+    for level, messages in held.items():
+        for message in messages:
+            try:
+                book.accept(level, message)
+            except CommandRejected:
+                pass  # an agent should never hold one, but the operator's view must not break
+    return book
+
+
+def report(formation: Formation, now_s: float) -> list[LevelReport]:
+    reports = []
+    for level in range(1, len(formation.levels) + 1):
+        timeline = formation.timeline(level)
+        state = timeline.at(now_s)
+        moving = bool(np.any(state.rate.as_array() != 0.0))
+        reports.append(LevelReport(level, state.value, timeline.target_at(now_s), moving, len(timeline.commands)))
+    return reports
+
+
+def merged_target(base: TransformParams, changes: dict[str, float | None]) -> TransformParams:
+    values = {name: getattr(base, name) for name in ("phi", "alpha", "beta", "gamma")}
+    values.update({name: value for name, value in changes.items() if value is not None})
+    target = TransformParams(**values)
+    error = validation_error(target)
+    if error is not None:
+        raise CommandRejected(f"the resulting transform is invalid: {error}")
+    return target
+
+
+def set_formation(
+    config: FleetConfig,
+    session: zenoh.Session,
+    level: int,
+    changes: dict[str, float | None],
+    in_s: float,
+    duration_s: float,
+) -> tuple[FormationCommand, TransformParams, int]:
+    """Publish one command; returns it, the target it replaced and how many agents now hold it."""
+    keys = Keys(config.fleet.name)
+    if not 1 <= level <= len(config.levels):
+        raise CommandRejected(f"--level: the fleet has levels 1..{len(config.levels)}, got {level}")
+    book = book_from(config, held_commands(session, keys))
+    start = time.time() + in_s
+    previous = book.formation.timeline(level).target_at(start)
+    target = merged_target(previous, changes)
+    command = to_command(
+        FormationMsg(phi=target.phi, alpha=target.alpha, beta=target.beta, gamma=target.gamma, start=start, duration=duration_s)
+    )
+    session.put(keys.formation(level), encode(to_message(command)), congestion_control=zenoh.CongestionControl.BLOCK)
+    alive = sum(1 for reply in session.liveliness().get(f"{keys.prefix}/alive/**", timeout=1.0) if reply.ok is not None)
+    message = to_message(command)
+    holders = 0
+    deadline = time.monotonic() + QUERY_TIMEOUT_S + 3.0
+    while time.monotonic() < deadline:
+        holders = held_commands(session, keys, timeout_s=1.0).get(level, {}).get(message, 0)
+        if holders >= alive:
+            break
+        time.sleep(0.2)
+    return command, previous, holders

@@ -1,0 +1,32 @@
+"""`fleet router`: a zenoh router in a Python session, listening where the config says."""
+
+from __future__ import annotations
+
+import logging
+import os
+import threading
+
+from fleet.config import FleetConfig
+from fleet.runtime.zenoh_session import open_router
+
+log = logging.getLogger("fleet.ops.router")
+
+
+def run_router(config: FleetConfig, stop: threading.Event, site: str | None = None) -> None:
+    """Run until `stop`; `site` picks a `[zenoh.sites.NAME]` (one router per host).
+
+    On the way out the router does not close its session: a router holds nothing to flush, its
+    clients see the sockets close exactly as they would after a close, and zenoh's close was
+    seen to hang (rarely) in a router linked to another router across hosts. So the process
+    ends here, once its logs are out.
+    """
+    table = config.zenoh.at_site(site)
+    session = open_router(config, site)
+    secured = "" if table.security is None else " (secured)"
+    log.info("zenoh router %s listening on %s%s", session.zid(), ", ".join(table.listen_endpoints()), secured)
+    if table.routers:
+        log.info("connecting to routers %s", ", ".join(table.routers))
+    stop.wait()
+    log.info("router stopped")
+    logging.shutdown()
+    os._exit(0)

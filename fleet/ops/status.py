@@ -1,0 +1,255 @@
+"""`fleet status`: every robot of the config, as heard on zenoh right now.
+
+`Observations` takes poses, status messages and liveliness changes with the time they were
+heard (injected, so tests run on any clock); `summarise` turns them into a `FleetStatus`, one
+pydantic model that is both the `--json` document and the rows of the live table. A robot that
+is not heard from at all is listed too: not alive, no pose, flagged.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+
+import zenoh
+from pydantic import BaseModel
+
+from fleet.config import FleetConfig
+from fleet.core.hierarchy import Label
+from fleet.contract.wire import Keys, Pose, Status, WireError, decode
+from fleet.runtime.zenoh_session import open_session
+
+log = logging.getLogger("fleet.ops.status")
+
+STATUS_STALE_S = 2.0
+"""Agents publish status at 2 Hz: none for this long means the agent is not reporting."""
+DEGRADED_STATES = frozenset({"degraded", "stale", "no-pose"})
+DEGRADED_BRIDGE = frozenset({"degraded", "lost", "connecting"})
+
+
+class RobotStatus(BaseModel):
+    label: str
+    alive: bool
+    pose_rate_hz: float
+    pose_age_s: float | None
+    """Now minus the last pose's own time `t`; None if no pose was heard."""
+    x_m: float | None
+    y_m: float | None
+    tracking_error_m: float | None
+    state: str | None
+    bridge: str | None
+    armed: bool | None
+    mode: str | None
+    link_age_s: float | None
+    status_age_s: float | None
+    stale: bool
+    degraded: bool
+    flags: list[str]
+
+
+class FleetStatus(BaseModel):
+    fleet: str
+    t: float
+    window_s: float
+    alive: int
+    total: int
+    robots: list[RobotStatus]
+
+
+@dataclass
+class _Heard:
+    pose_times_s: deque[float] = field(default_factory=lambda: deque(maxlen=4096))
+    pose: Pose | None = None
+    status: Status | None = None
+    status_heard_s: float | None = None
+    alive: bool = False
+
+
+class Observations:
+    """What was heard of each robot, thread-safe (zenoh callbacks write, the shell reads)."""
+
+    def __init__(self, labels: list[Label], started_s: float) -> None:
+        self.labels = list(labels)
+        self.started_s = started_s
+        self._heard: dict[Label, _Heard] = {label: _Heard() for label in labels}
+        self._lock = threading.Lock()
+
+    def _of(self, label: Label) -> _Heard | None:
+        return self._heard.get(label)
+
+    def pose(self, label: Label, pose: Pose, heard_s: float) -> None:
+        with self._lock:
+            heard = self._of(label)
+            if heard is not None:
+                heard.pose = pose
+                heard.pose_times_s.append(heard_s)
+
+    def status(self, label: Label, status: Status, heard_s: float) -> None:
+        with self._lock:
+            heard = self._of(label)
+            if heard is not None:
+                heard.status, heard.status_heard_s = status, heard_s
+
+    def liveliness(self, label: Label, alive: bool) -> None:
+        with self._lock:
+            heard = self._of(label)
+            if heard is not None:
+                heard.alive = alive
+
+    def summarise(self, fleet: str, now_s: float, rate_window_s: float, stale_after_s: float) -> FleetStatus:
+        """The fleet at `now_s`; pose rates over the last `rate_window_s` (or since start)."""
+        window = max(1e-3, min(rate_window_s, now_s - self.started_s))
+        rows = []
+        with self._lock:
+            for label in self.labels:
+                rows.append(_row(label, self._heard[label], now_s, window, stale_after_s))
+        return FleetStatus(
+            fleet=fleet, t=now_s, window_s=window, alive=sum(r.alive for r in rows), total=len(rows), robots=rows
+        )
+
+
+def _row(label: Label, heard: _Heard, now_s: float, window_s: float, stale_after_s: float) -> RobotStatus:
+    recent = sum(1 for t in heard.pose_times_s if now_s - t <= window_s)
+    pose, status = heard.pose, heard.status
+    pose_age = None if pose is None else now_s - pose.t
+    status_age = None if heard.status_heard_s is None else now_s - heard.status_heard_s
+    flags = []
+    if not heard.alive:
+        flags.append("not alive")
+    if pose_age is None:
+        flags.append("no pose")
+    elif pose_age > stale_after_s:
+        flags.append(f"pose {pose_age:.1f} s old")
+    if status_age is None:
+        flags.append("no status")
+    elif status_age > STATUS_STALE_S:
+        flags.append("status silent")
+    if status is not None and status.state in DEGRADED_STATES:
+        flags.append(f"state {status.state}")
+    if status is not None and status.bridge in DEGRADED_BRIDGE:
+        flags.append(f"bridge {status.bridge}")
+    stale = pose_age is None or pose_age > stale_after_s
+    degraded = status is not None and (status.state in DEGRADED_STATES or status.bridge in DEGRADED_BRIDGE)
+    return RobotStatus(
+        label=label.key(),
+        alive=heard.alive,
+        pose_rate_hz=recent / window_s,
+        pose_age_s=pose_age,
+        x_m=None if pose is None else pose.x,
+        y_m=None if pose is None else pose.y,
+        tracking_error_m=None if status is None else status.tracking_error_m,
+        state=None if status is None else status.state,
+        bridge=None if status is None else status.bridge,
+        armed=None if status is None else status.armed,
+        mode=None if status is None else status.mode,
+        link_age_s=None if status is None else status.link_age_s,
+        status_age_s=status_age,
+        stale=stale,
+        degraded=degraded,
+        flags=flags,
+    )
+
+
+# ----- the shell -------------------------------------------------------------------------------
+def _subscribe(session: zenoh.Session, config: FleetConfig, observations: Observations) -> None:
+    keys = Keys(config.fleet.name)
+
+    def label_of(key: str) -> Label | None:
+        try:
+            return keys.label_of(key)
+        except ValueError:
+            return None
+
+    def on_pose(sample: zenoh.Sample) -> None:
+        label = label_of(str(sample.key_expr))
+        try:
+            pose = decode(Pose, sample.payload.to_bytes())
+        except WireError:
+            return
+        if label is not None:
+            observations.pose(label, pose, time.time())
+
+    def on_status(sample: zenoh.Sample) -> None:
+        label = label_of(str(sample.key_expr))
+        try:
+            status = decode(Status, sample.payload.to_bytes())
+        except WireError:
+            return
+        if label is not None:
+            observations.status(label, status, time.time())
+
+    def on_alive(sample: zenoh.Sample) -> None:
+        label = label_of(str(sample.key_expr))
+        if label is not None:
+            observations.liveliness(label, sample.kind == zenoh.SampleKind.PUT)
+
+    session.declare_subscriber(f"{keys.prefix}/pose/**", on_pose)
+    session.declare_subscriber(f"{keys.prefix}/status/**", on_status)
+    session.liveliness().declare_subscriber(f"{keys.prefix}/alive/**", on_alive, history=True)
+
+
+def observe_once(config: FleetConfig, window_s: float, stop: threading.Event) -> FleetStatus:
+    """Listen for `window_s` seconds, then the fleet as it was heard."""
+    with open_session(config.zenoh) as session:
+        observations = Observations(config.robot_labels(), time.time())
+        _subscribe(session, config, observations)
+        stop.wait(window_s)
+        return observations.summarise(config.fleet.name, time.time(), window_s, config.fleet.stale_after_s)
+
+
+def watch(config: FleetConfig, stop: threading.Event, window_s: float = 2.0, refresh_hz: float = 2.0) -> None:
+    """A live rich table until `stop`."""
+    from rich.console import Console
+    from rich.live import Live
+
+    with open_session(config.zenoh) as session:
+        observations = Observations(config.robot_labels(), time.time())
+        _subscribe(session, config, observations)
+        console = Console()
+
+        def current() -> FleetStatus:
+            return observations.summarise(config.fleet.name, time.time(), window_s, config.fleet.stale_after_s)
+
+        with Live(render_table(current()), console=console, refresh_per_second=refresh_hz, transient=False) as live:
+            while not stop.wait(1.0 / refresh_hz):
+                live.update(render_table(current()))
+
+
+def render_table(status: FleetStatus):  # type: ignore[no-untyped-def]
+    """The fleet as a rich Table."""
+    from rich.table import Table
+
+    def number(value: float | None, digits: int = 2) -> str:
+        return "-" if value is None else f"{value:.{digits}f}"
+
+    table = Table(title=f"fleet {status.fleet}: {status.alive}/{status.total} alive (rates over {status.window_s:.1f} s)")
+    for column in ("robot", "alive", "pose Hz", "pose age s", "error m", "state", "bridge", "armed", "mode", "link s", "flags"):
+        table.add_column(
+            column, justify="right" if column in ("pose Hz", "pose age s", "error m", "link s") else "left",
+            no_wrap=column in ("robot", "alive"),
+        )
+    for robot in status.robots:
+        style = "red" if not robot.alive or robot.stale else ("yellow" if robot.degraded else "")
+        table.add_row(
+            robot.label,
+            "yes" if robot.alive else "no",
+            number(robot.pose_rate_hz, 1),
+            number(robot.pose_age_s),
+            number(robot.tracking_error_m, 3),
+            robot.state or "-",
+            robot.bridge or "-",
+            "-" if robot.armed is None else ("yes" if robot.armed else "no"),
+            robot.mode or "-",
+            number(robot.link_age_s),
+            ", ".join(robot.flags) or "ok",
+            style=style,
+        )
+    return table
+
+
+def to_json(status: FleetStatus) -> str:
+    return json.dumps(status.model_dump(), indent=2)

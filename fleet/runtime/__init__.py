@@ -1,0 +1,1 @@
+"""The robot's runtime: its agent (or a host of agents), where references come from, the formation book, pacing, the zenoh session."""

@@ -1,0 +1,187 @@
+"""`fleet host`: several robots' agents in one process, on one zenoh session, stepped in one loop.
+
+A per-robot process is the real shape of the fleet; a host is for carrying many simulated robots
+on one machine (benchmarks, large demos) without changing the wire: each robot still publishes
+its own pose, reference, status and liveliness token under its own keys, and hears its
+reference robot over zenoh even when both live in the same host. One period of the loop steps
+every agent once, in the order given (breadth-first puts each parent before its children), so a
+period missed by the host is missed by each of its robots and counted in each one's
+`missed_periods`.
+
+With `trace` set the host also publishes, per robot and step, a `Trace` on
+`fleet/<name>/trace/<level>/<i>/<j>`: when the step started (its reference's `t`), when its
+command was issued, which reference it used and when that reference reached this process.
+Nothing else reads these; bench/latency.py does. Off by default, so the wire is unchanged.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections import OrderedDict
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import zenoh
+
+from fleet.contract.bridge import Bridge
+from fleet.runtime.agent import STATUS_PERIOD_S, Agent
+from fleet.config import FleetConfig
+from fleet.core.hierarchy import Label
+from fleet.runtime.pacing import Pacer
+from fleet.contract.wire import Reference, Trace, WireError, decode, encode
+
+log = logging.getLogger("fleet.runtime.host")
+
+TRACE_KEEP = 64  # arrival times kept per reference key
+
+
+class _StepClock:
+    """The agent's clock, remembering the first reading after `arm()` (the step's `now`)."""
+
+    def __init__(self, clock: Callable[[], float]) -> None:
+        self._clock = clock
+        self.armed = False
+        self.first = 0.0
+
+    def arm(self) -> None:
+        self.armed = True
+
+    def __call__(self) -> float:
+        value = self._clock()
+        if self.armed:
+            self.first, self.armed = value, False
+        return value
+
+
+@dataclass
+class _Hosted:
+    agent: Agent
+    clock: _StepClock
+    trace_pub: Any = None
+
+
+class _Arrivals:
+    """When each reference (key, t) reached this process: a callback subscriber per parent."""
+
+    def __init__(self, session: zenoh.Session, keys: list[str], clock: Callable[[], float]) -> None:
+        self._clock = clock
+        self._lock = threading.Lock()
+        self._seen: dict[str, OrderedDict[float, float]] = {key: OrderedDict() for key in keys}
+        self._subs = [session.declare_subscriber(key, self._on_sample) for key in keys]
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        now = self._clock()
+        try:
+            t = decode(Reference, sample.payload.to_bytes()).t
+        except WireError:
+            return
+        seen = self._seen.get(str(sample.key_expr))
+        if seen is None:
+            return
+        with self._lock:
+            seen[t] = now
+            while len(seen) > TRACE_KEEP:
+                seen.popitem(last=False)
+
+    def at(self, key: str, t: float) -> float:
+        with self._lock:
+            seen = self._seen.get(key)
+            return 0.0 if seen is None else seen.get(t, 0.0)
+
+    def undeclare(self) -> None:
+        for sub in self._subs:
+            sub.undeclare()
+
+
+class Host:
+    """The agents of `labels`, sharing `session`; `bridges[k]` drives robot `labels[k]`."""
+
+    def __init__(
+        self,
+        config: FleetConfig,
+        labels: Sequence[Label],
+        session: zenoh.Session,
+        bridges: Sequence[Bridge],
+        clock: Callable[[], float] = time.time,
+        trace: bool = False,
+    ) -> None:
+        if len(labels) != len(bridges) or not labels:
+            raise ValueError("a host needs one bridge per robot and at least one robot")
+        self.config = config
+        self.session = session
+        self.trace = trace
+        self._clock = clock
+        self.hosted = []
+        for label, bridge in zip(labels, bridges):
+            step_clock = _StepClock(clock)
+            self.hosted.append(_Hosted(Agent(config, label, session, bridge, step_clock), step_clock))
+        self.agents = [h.agent for h in self.hosted]
+        self._arrivals: _Arrivals | None = None
+
+    def _declare(self) -> None:
+        for hosted in self.hosted:
+            hosted.agent.declare()
+        if self.trace:
+            robots = self.agents[0].formation.hierarchy.robots
+            keys = self.agents[0].keys
+            sources = sorted({n for a in self.agents for n in a.source.ancestors})
+            self._arrivals = _Arrivals(self.session, [keys.reference(robots[n].label) for n in sources], self._clock)
+            for hosted in self.hosted:
+                label = hosted.agent.label
+                hosted.trace_pub = self.session.declare_publisher(
+                    f"{keys.prefix}/trace/{label.key()}", congestion_control=zenoh.CongestionControl.DROP
+                )
+
+    def _publish_trace(self, hosted: _Hosted, command_s: float) -> None:
+        agent = hosted.agent
+        src, src_t, src_rx = -1, 0.0, 0.0
+        number = agent.reference_source
+        latest = agent.source.latest
+        if number is not None and number in latest:
+            src, src_t = int(number), float(latest[number].t)
+            if self._arrivals is not None:
+                robots = agent.formation.hierarchy.robots
+                src_rx = self._arrivals.at(agent.keys.reference(robots[number].label), src_t)
+        hosted.trace_pub.put(encode(Trace(t=hosted.clock.first, cmd=command_s, src=src, src_t=src_t, src_rx=src_rx)))
+
+    def run(self, stop: threading.Event, duration_s: float | None = None) -> None:
+        """Run every agent until `stop` (or for `duration_s`), then stop each vehicle and undeclare."""
+        count = len(self.hosted)
+        for k, hosted in enumerate(self.hosted):  # spread statuses and syncs over their periods
+            hosted.agent.status_phase_s = STATUS_PERIOD_S * k / count
+        self._declare()
+        try:
+            for missed in Pacer(self.config.period_s).periods(stop, duration_s):
+                for hosted in self.hosted:
+                    hosted.agent.counters.missed_periods += missed
+                    hosted.clock.arm()
+                    hosted.agent.tick()
+                    if self.trace:
+                        self._publish_trace(hosted, self._clock())
+        finally:
+            if self._arrivals is not None:
+                self._arrivals.undeclare()
+            for agent in self.agents:
+                try:
+                    agent.close()
+                except Exception as error:  # one robot's failing bridge must not keep the others going
+                    log.error("robot %s: stopping it failed: %s", agent.label, error)
+
+
+def parse_robots(config: FleetConfig, text: str) -> list[Label]:
+    """`L/I/J,L/I/J,...` as labels of this fleet, in the order given; ValueError naming a bad one."""
+    known = set(config.robot_labels())
+    labels = []
+    for part in (p for p in text.split(",") if p.strip()):
+        label = Label.parse(part)
+        if label not in known:
+            raise ValueError(f"no robot {label} in fleet {config.fleet.name}")
+        if label in labels:
+            raise ValueError(f"robot {label} given twice")
+        labels.append(label)
+    if not labels:
+        raise ValueError("name at least one robot")
+    return labels

@@ -1,0 +1,105 @@
+"""Where a follower's virtual leader comes from: its nearest living ancestor's published one.
+
+Virtual leaders compose, so a robot can build its own from any ancestor's by applying T once
+per level on the way down (the offsets and transforms of every level are in the config and the
+formation book). Normally that ancestor is the reference robot itself; when it dies (its
+liveliness token goes) or freezes (its reference goes stale), the next one up stands in, and
+when it returns it takes its place again. Without any fresh ancestor the robot has no
+reference and must stop.
+
+No zenoh here: the agent feeds in what it hears and asks for the reference at its tick.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from fleet.core.formation import Formation, Heading
+from fleet.core.virtual_leader import Kinematics, UnicyclePose
+from fleet.contract.wire import Pose, Reference
+
+FUTURE_TOLERANCE_S = 1.0
+
+
+def kinematics_of(reference: Reference) -> Kinematics:
+    return Kinematics(
+        np.array([reference.x, reference.y]),
+        np.array([reference.vx, reference.vy]),
+        np.array([reference.ax, reference.ay]),
+    )
+
+
+def heading_of(reference: Reference, dt_s: float) -> Heading:
+    """The fleet leader's heading carried by a reference message, extrapolated by dt."""
+    return Heading(
+        reference.leader_theta + reference.leader_omega * dt_s + 0.5 * reference.leader_domega * dt_s * dt_s,
+        reference.leader_omega + reference.leader_domega * dt_s,
+        reference.leader_domega,
+    )
+
+
+@dataclass(frozen=True)
+class Chosen:
+    point: Kinematics
+    pose: UnicyclePose
+    heading: Heading
+    source: int  # the ancestor whose reference was used
+    age_s: float
+
+
+class ReferenceSource:
+    """The latest reference of each ancestor of one robot, and the choice among them."""
+
+    def __init__(self, formation: Formation, number: int, stale_after_s: float) -> None:
+        self.formation = formation
+        self.number = number
+        self.stale_after_s = stale_after_s
+        self.ancestors = [robot.number for robot in formation.hierarchy.ancestors(number)]
+        self.parent = self.ancestors[0] if self.ancestors else None
+        self.latest: dict[int, Reference] = {}
+        self.parent_pose: Pose | None = None
+        self.departed: set[int] = set()
+        # The robots between each ancestor and this one, top-down, ending with this robot.
+        chain = [number] + self.ancestors
+        self._paths = {a: list(reversed(chain[: k + 2])) for k, a in enumerate(self.ancestors)}
+
+    def offer(self, ancestor: int, reference: Reference, now_s: float) -> bool:
+        """Keep a reference; False (and ignored) if its timestamp lies in the future."""
+        if reference.t - now_s > FUTURE_TOLERANCE_S:
+            return False
+        previous = self.latest.get(ancestor)
+        if previous is None or reference.t >= previous.t:
+            self.latest[ancestor] = reference
+        return True
+
+    def offer_parent_pose(self, pose: Pose, now_s: float) -> bool:
+        if pose.t - now_s > FUTURE_TOLERANCE_S:
+            return False
+        self.parent_pose = pose
+        return True
+
+    def fresh(self, t_s: float, now_s: float) -> bool:
+        return now_s - t_s <= self.stale_after_s
+
+    def choose(self, now_s: float, actual_position_m: np.ndarray | None = None) -> Chosen | None:
+        """The virtual leader at now from the nearest ancestor that is alive and fresh."""
+        for ancestor in self.ancestors:
+            reference = self.latest.get(ancestor)
+            if reference is None or ancestor in self.departed or not self.fresh(reference.t, now_s):
+                continue
+            dt = now_s - reference.t
+            point = kinematics_of(reference).extrapolated(dt)
+            heading = heading_of(reference, dt)
+            theta: float = reference.theta
+            pose: UnicyclePose | None = None
+            for node in self._paths[ancestor][1:]:
+                # Only the robot's own step may use the parent's measured position.
+                actual = actual_position_m if node == self.number and ancestor == self.parent else None
+                point, pose = self.formation.slot(node, point, theta, now_s, heading, actual)
+                theta = float(pose.theta_rad)
+            if pose is None:  # cannot happen: every path ends with this robot
+                raise RuntimeError(f"no path from robot {ancestor} to robot {self.number}")
+            return Chosen(point, pose, heading, ancestor, dt)
+        return None

@@ -1,0 +1,271 @@
+"""The one place that builds zenoh configuration and opens sessions.
+
+Agents and tools are clients of a router (see `../shared/notes/zenoh.md`: peers behind a router
+do not hear each other, clients do). Multicast scouting is always off; the link lease is short
+so that a frozen process or a cut link is noticed within about a second.
+
+With `[security]` on, every process opens its session as one identity (see docs/security.md):
+`router`, `robot-L-I-J`, `operator` or `tools`. Its certificate and password come from the
+fleet's key directory; the router also gets the access-control rules built here.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import socket
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import zenoh
+
+from fleet.config import ConfigError, FleetConfig, SecurityTable, ZenohTable
+from fleet.core.hierarchy import Label
+
+log = logging.getLogger(__name__)
+
+
+class RouterUnreachable(RuntimeError):
+    """No router answered at any of the configured endpoints in time."""
+
+
+IDENTITY_ENV = "FLEET_IDENTITY"
+ROUTER, OPERATOR, TOOLS = "router", "operator", "tools"
+_process_identity: str | None = None
+
+
+class KeyMaterialError(ConfigError):
+    """A key file that `[security]` needs is missing or unreadable; one line for the user."""
+
+
+def use_identity(identity: str | None) -> None:
+    """The identity this process's sessions open as unless told otherwise (set by the CLI)."""
+    global _process_identity
+    _process_identity = identity
+
+
+def robot_identity(label: Label) -> str:
+    return f"robot-{label.level}-{label.i}-{label.j}"
+
+
+def fleet_identities(config: FleetConfig) -> list[str]:
+    """Every identity of a fleet: its router, operator, tools and one per robot of the config."""
+    return [ROUTER, OPERATOR, TOOLS, *(robot_identity(label) for label in config.robot_labels())]
+
+
+def open_router(config: FleetConfig, site: str | None = None) -> zenoh.Session:
+    """The fleet's router session (for `fleet router`), with its access rules when `[security] acl`."""
+    table = config.zenoh.at_site(site)
+    return open_session(table, wait_s=0.0, mode="router", prefix=f"fleet/{config.fleet.name}", acl_identities=fleet_identities(config))
+
+
+def default_identity(mode: str) -> str:
+    """`--identity`/use_identity, else $FLEET_IDENTITY, else router for a router and tools
+    (read-only) for anything else."""
+    if mode == "router":
+        return ROUTER
+    return _process_identity or os.environ.get(IDENTITY_ENV) or TOOLS
+
+
+def _key_file(security: SecurityTable, name: str) -> str:
+    path = Path(security.dir or ".") / name
+    try:
+        with path.open("rb") as f:
+            f.read(1)
+    except OSError as error:
+        reason = "missing" if isinstance(error, FileNotFoundError) else (error.strerror or str(error)).lower()
+        raise KeyMaterialError(
+            f"[security] {name} in {security.dir}: {reason} (generate the fleet's keys with `fleet keys CONFIG`)"
+        ) from None
+    return str(path)
+
+
+def _password(security: SecurityTable, identity: str) -> str:
+    return Path(_key_file(security, f"{identity}.password")).read_text().strip()
+
+
+def _insert(config: zenoh.Config, key: str, value: Any) -> None:
+    config.insert_json5(key, json.dumps(value))
+
+
+def access_rules(prefix: str, identities: list[str], use_tls: bool, use_usrpwd: bool) -> dict[str, Any]:
+    """The router's access control: deny by default; every identity may read the fleet and
+    receive anything under it; each may publish only what it owns (docs/security.md)."""
+    read = ["declare_subscriber", "query", "declare_liveliness_subscriber", "liveliness_query"]
+    everything = [*read, "put", "delete", "declare_queryable", "reply", "liveliness_token"]
+    rules: list[dict[str, Any]] = [
+        {"id": "deliver", "messages": everything, "flows": ["egress"], "permission": "allow", "key_exprs": [f"{prefix}/**"]},
+        {"id": "read", "messages": read, "flows": ["ingress"], "permission": "allow", "key_exprs": [f"{prefix}/**"]},
+        {"id": "relay", "messages": everything, "flows": ["ingress"], "permission": "allow", "key_exprs": [f"{prefix}/**"]},
+        {"id": "command", "messages": ["put"], "flows": ["ingress"], "permission": "allow", "key_exprs": [f"{prefix}/formation/*"]},
+        {"id": "answer", "messages": ["declare_queryable", "reply"], "flows": ["ingress"], "permission": "allow",
+         "key_exprs": [f"{prefix}/formation/*"]},
+        {"id": "mission", "messages": ["put", "declare_queryable", "reply"], "flows": ["ingress"], "permission": "allow",
+         "key_exprs": [f"{prefix}/mission"]},
+        {"id": "tools", "messages": ["liveliness_token"], "flows": ["ingress"], "permission": "allow", "key_exprs": [f"{prefix}/tools/**"]},
+    ]
+    subjects: list[dict[str, Any]] = []
+    policies: list[dict[str, Any]] = []
+    for identity in identities:
+        subject: dict[str, Any] = {"id": identity}
+        if use_tls:
+            subject["cert_common_names"] = [identity]
+        if use_usrpwd:
+            subject["usernames"] = [identity]
+        subjects.append(subject)
+        granted = ["deliver", "read"]
+        if identity == ROUTER:
+            granted = ["deliver", "relay"]  # another router enforces its own clients' rules
+        elif identity == OPERATOR:
+            granted += ["command", "tools"]
+        elif identity == TOOLS:
+            granted += ["tools"]
+        else:
+            own = identity.removeprefix("robot-").replace("-", "/")
+            rule = f"own-{identity}"
+            rules.append({
+                "id": rule, "messages": ["put"], "flows": ["ingress"], "permission": "allow",
+                "key_exprs": [f"{prefix}/{kind}/{own}" for kind in ("pose", "reference", "status")],
+            })
+            rules.append({
+                "id": f"alive-{identity}", "messages": ["liveliness_token"], "flows": ["ingress"], "permission": "allow",
+                "key_exprs": [f"{prefix}/alive/{own}"],
+            })
+            granted += [rule, f"alive-{identity}", "answer"]
+            if own == "0/0/0":  # the leader starts the mission and publishes the config's schedule
+                granted += ["mission", "command"]
+        policies.append({"id": f"policy-{identity}", "rules": granted, "subjects": [identity]})
+    return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}
+
+
+def _secure(config: zenoh.Config, security: SecurityTable, mode: str, identity: str, acl: dict[str, Any] | None) -> None:
+    if security.tls:
+        _insert(config, "transport/link/tls/root_ca_certificate", _key_file(security, "ca.pem"))
+        _insert(config, "transport/link/tls/enable_mtls", True)
+        _insert(config, "transport/link/tls/verify_name_on_connect", True)
+        cert, key = _key_file(security, f"{identity}.pem"), _key_file(security, f"{identity}.key")
+        _insert(config, "transport/link/tls/connect_certificate", cert)
+        _insert(config, "transport/link/tls/connect_private_key", key)
+        if mode == "router":
+            _insert(config, "transport/link/tls/listen_certificate", cert)
+            _insert(config, "transport/link/tls/listen_private_key", key)
+    if security.usrpwd:
+        _insert(config, "transport/auth/usrpwd/user", identity)
+        _insert(config, "transport/auth/usrpwd/password", _password(security, identity))
+        if mode == "router":
+            _insert(config, "transport/auth/usrpwd/dictionary_file", _key_file(security, "users.txt"))
+    if security.acl and mode == "router" and acl is not None:
+        _insert(config, "access_control", acl)
+
+
+def build_config(
+    table: ZenohTable, mode: str = "client", identity: str | None = None, acl_identities: list[str] | None = None,
+    prefix: str | None = None,
+) -> zenoh.Config:
+    """The zenoh configuration of one process. `identity` picks its certificate and password when
+    `[security]` is on (default: see `default_identity`); a router also gets the access rules for
+    `prefix` (fleet/<name>) and `acl_identities`."""
+    config = zenoh.Config()
+    config.insert_json5("mode", json.dumps(mode))
+    config.insert_json5("scouting/multicast/enabled", "false")
+    config.insert_json5("scouting/gossip/enabled", "false")
+    config.insert_json5("transport/link/tx/lease", str(table.lease_ms))
+    if mode == "router":
+        listen = table.listen_endpoints()
+        config.insert_json5("listen/endpoints", json.dumps(listen))
+        config.insert_json5("connect/endpoints", json.dumps([e for e in [*table.routers, *table.endpoints()] if e not in listen]))
+    else:
+        config.insert_json5("connect/endpoints", json.dumps(table.endpoints()))
+        config.insert_json5("listen/endpoints", "[]")
+    security = table.security
+    if security is not None:
+        who = identity or default_identity(mode)
+        acl = None
+        if security.acl and mode == "router":
+            if prefix is None or acl_identities is None:
+                raise ValueError("a secured router needs the fleet's prefix and identities for its access rules")
+            acl = access_rules(prefix, acl_identities, security.tls, security.usrpwd)
+        _secure(config, security, mode, who, acl)
+    return config
+
+
+def open_session(
+    table: ZenohTable, wait_s: float = 10.0, mode: str = "client", identity: str | None = None,
+    stop: threading.Event | None = None, **acl: Any,
+) -> zenoh.Session:
+    """Open a session, retrying while no router answers, for at most `wait_s` seconds (or until
+    `stop` is set, which raises RouterUnreachable at once)."""
+    deadline = time.monotonic() + wait_s
+    build_config(table, mode, identity, **acl)  # a missing key file is a usage error, not a retry
+    while True:
+        try:
+            return zenoh.open(build_config(table, mode, identity, **acl))
+        except zenoh.ZError as error:
+            if time.monotonic() >= deadline or (stop is not None and stop.is_set()):
+                raise RouterUnreachable(
+                    f"no zenoh router at {', '.join(table.endpoints())} after {wait_s:g} s "
+                    f"(start one with `fleet router CONFIG`): {str(error).split(' at ')[0]}"
+                ) from None
+            time.sleep(0.2)
+
+
+def reachable(table: ZenohTable, timeout_s: float = 0.5) -> bool:
+    """Whether a router answers at the configured endpoint (a plain TCP connect, no session)."""
+    endpoint = table.router
+    _, _, address = endpoint.partition("/")
+    host, _, port = address.rpartition(":")
+    try:
+        with socket.create_connection((host.strip("[]"), int(port.split("#")[0])), timeout=timeout_s):
+            return True
+    except (OSError, ValueError):
+        return False
+
+
+class Replies:
+    """Every reply to one query, gathered into a list as zenoh delivers them.
+
+    Not a channel: a bounded FifoChannel blocks whoever delivers into it when full, and the
+    one delivering can be this very process's loop, answering the query of another robot it
+    hosts from the same session; it would wait for itself, forever (seen with 100 robots in
+    hosts of 10, where 100 agents each answer with their commands). The callback only appends,
+    on zenoh's thread or the answerer's (`indirect=False`: no thread per query).
+    """
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._replies: list[zenoh.Reply] = []
+        self._done = threading.Event()
+
+    def _add(self, reply: zenoh.Reply) -> None:
+        with self._lock:
+            self._replies.append(reply)
+
+    def handler(self) -> zenoh.handlers.Callback[zenoh.Reply]:
+        return zenoh.handlers.Callback(self._add, self._done.set, indirect=False)
+
+    @property
+    def complete(self) -> bool:
+        """Whether every reply is in (all answered, or the query timed out)."""
+        return self._done.is_set()
+
+    def take(self) -> list[zenoh.Reply]:
+        """The replies that arrived since the last call."""
+        with self._lock:
+            replies, self._replies = self._replies, []
+        return replies
+
+    def wait(self, timeout_s: float) -> list[zenoh.Reply]:
+        """Block until the query is complete (at most `timeout_s`); the replies not yet taken."""
+        self._done.wait(timeout_s)
+        return self.take()
+
+
+def get_all(session: zenoh.Session, selector: str, timeout_s: float) -> Replies:
+    """A query that keeps every reply. zenoh's default consolidation keeps one reply per key,
+    which would drop all but one of the commands that agents hold for the same level."""
+    replies = Replies()
+    session.get(selector, replies.handler(), consolidation=zenoh.ConsolidationMode.NONE, timeout=timeout_s)
+    return replies
