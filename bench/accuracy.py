@@ -22,15 +22,15 @@ from collections import defaultdict
 from pathlib import Path
 from typing import Any
 
+import benchlib
 import numpy as np
 import zenoh
-
-import benchlib
-from fleet.config import FleetConfig, load_config
-from fleet.core.hierarchy import Label
-from fleet.contract.wire import Mission, Pose, WireError, decode
-from fleet.runtime.zenoh_session import open_session
 from fleet_harness import CONFIGS, launched, write_config
+
+from fleet.config import FleetConfig, load_config
+from fleet.contract.wire import Mission, Pose, WireError, decode
+from fleet.core.hierarchy import Label
+from fleet.runtime.zenoh_session import open_session
 from sim.world import simulate
 
 GRID_S = 0.02
@@ -99,7 +99,13 @@ def measure(rate_hz: float, duration_s: float, directory: Path) -> dict[str, Any
     t0_sim = time.time()
     sim = simulate(config, duration_s, t0_sim)
     slots_sim = ideal_slots(config, t0_sim, grid)
-    sim_xy = np.stack([np.stack([np.interp(t0_sim + grid, sim.t_s, sim.poses[:, n, k]) for k in (0, 1)], -1) for n in range(len(labels))], 1)
+    sim_xy = np.stack(
+        [
+            np.stack([np.interp(t0_sim + grid, sim.t_s, sim.poses[:, n, k]) for k in (0, 1)], -1)
+            for n in range(len(labels))
+        ],
+        1,
+    )
     error_sim = np.linalg.norm(sim_xy - slots_sim, axis=-1)
     # The live run.
     t0, poses = live_run(config_path, duration_s, directory / f"logs-{rate_hz:g}")
@@ -107,13 +113,20 @@ def measure(rate_hz: float, duration_s: float, directory: Path) -> dict[str, Any
     missing = [str(label) for label in labels if label not in poses or len(poses[label]) < 10]
     if missing:
         raise RuntimeError(f"no poses from {missing}")
-    live_xy = np.stack([np.stack([np.interp(t0 + grid, poses[label][:, 0], poses[label][:, k]) for k in (1, 2)], -1) for label in labels], 1)
+    live_xy = np.stack(
+        [
+            np.stack([np.interp(t0 + grid, poses[label][:, 0], poses[label][:, k]) for k in (1, 2)], -1)
+            for label in labels
+        ],
+        1,
+    )
     error_live = np.linalg.norm(live_xy - slots_live, axis=-1)
     row: dict[str, Any] = {"rate_hz": rate_hz, "duration_s": duration_s}
     for name, (start, end) in WINDOWS.items():
         ideal, live = window_stats(error_sim, grid, start, end), window_stats(error_live, grid, start, end)
         row[name] = {
-            "ideal": ideal, "live": live,
+            "ideal": ideal,
+            "live": live,
             "ratio_mean": live["mean_m"] / ideal["mean_m"] if ideal["mean_m"] > 0 else None,
             "excess_mean_mm": 1e3 * (live["mean_m"] - ideal["mean_m"]),
         }

@@ -164,8 +164,11 @@ class Router:
         table = load_config(self.config_path).zenoh
         with self.log_path.open("wb") as out:
             self.process = subprocess.Popen(
-                fleet_argv("router", str(self.config_path)), cwd=REPO, stdin=subprocess.DEVNULL,
-                stdout=out, stderr=subprocess.STDOUT,
+                fleet_argv("router", str(self.config_path)),
+                cwd=REPO,
+                stdin=subprocess.DEVNULL,
+                stdout=out,
+                stderr=subprocess.STDOUT,
             )
         deadline = time.monotonic() + 20.0
         while not reachable(table):

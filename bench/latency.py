@@ -24,13 +24,13 @@ import time
 from collections import defaultdict
 from pathlib import Path
 
-import zenoh
-
 import benchlib
+import zenoh
+from fleet_harness import write_config
+
 from fleet.config import load_config
 from fleet.contract.wire import Trace, decode
 from fleet.runtime.zenoh_session import open_session
-from fleet_harness import write_config
 
 
 def chain_config(directory: Path, rate_hz: float) -> Path:
@@ -63,11 +63,23 @@ def run(rate_hz: float, duration_s: float, warmup_s: float) -> dict[str, object]
                     session.declare_subscriber(f"fleet/{config.fleet.name}/trace/**", on_trace)
                     for label in labels:
                         with (directory / f"{label.key().replace('/', '-')}.log").open("wb") as out:
-                            processes.append(subprocess.Popen(
-                                benchlib.fleet_argv("host", str(config_path), "--robots", str(label), "--trace",
-                                                    "--duration", str(duration_s + warmup_s + 30.0)),
-                                cwd=benchlib.REPO, stdin=subprocess.DEVNULL, stdout=out, stderr=subprocess.STDOUT,
-                            ))
+                            processes.append(
+                                subprocess.Popen(
+                                    benchlib.fleet_argv(
+                                        "host",
+                                        str(config_path),
+                                        "--robots",
+                                        str(label),
+                                        "--trace",
+                                        "--duration",
+                                        str(duration_s + warmup_s + 30.0),
+                                    ),
+                                    cwd=benchlib.REPO,
+                                    stdin=subprocess.DEVNULL,
+                                    stdout=out,
+                                    stderr=subprocess.STDOUT,
+                                )
+                            )
                     deadline = time.monotonic() + 60.0
                     while time.monotonic() < deadline:
                         with lock:
@@ -145,7 +157,8 @@ def main() -> None:
     summary = "; ".join(
         f"level {k}: transport p50/p99 {chain[k]['p50']:.2f}/{chain[k]['p99']:.2f} ms, "  # type: ignore[index]
         f"end-to-end p50/p99 {e2e[k]['p50']:.1f}/{e2e[k]['p99']:.1f} ms"  # type: ignore[index]
-        for k in sorted(chain) if chain[k].get("n")  # type: ignore[union-attr]
+        for k in sorted(chain)
+        if chain[k].get("n")  # type: ignore[union-attr]
     )
     bench.finish(results, summary)
 

@@ -27,11 +27,21 @@ def main() -> None:
         machine = doc["machine"]
         r = doc["results"]
         for level in ("1", "2", "3"):
-            c, e, a = r["chain_transport_ms"].get(level, {}), r["end_to_end_ms"].get(level, {}), r["hop_age_at_command_ms"].get(level, {})
+            c, e, a = (
+                r["chain_transport_ms"].get(level, {}),
+                r["end_to_end_ms"].get(level, {}),
+                r["hop_age_at_command_ms"].get(level, {}),
+            )
             if c.get("n"):
-                lines.append(f"| latency | level {level}: transport leader -> level {level} p50 / p99 / max | {c['p50']:.2f} / {c['p99']:.2f} / {c['max']:.2f} ms | {load_note(doc)} |")
-                lines.append(f"| latency | level {level}: end to end (incl. tick waits) p50 / p99 / max | {e['p50']:.1f} / {e['p99']:.1f} / {e['max']:.1f} ms | {load_note(doc)} |")
-                lines.append(f"| latency | level {level}: age of the parent reference at command p50 / p99 | {a['p50']:.1f} / {a['p99']:.1f} ms | {load_note(doc)} |")
+                lines.append(
+                    f"| latency | level {level}: transport leader -> level {level} p50 / p99 / max | {c['p50']:.2f} / {c['p99']:.2f} / {c['max']:.2f} ms | {load_note(doc)} |"
+                )
+                lines.append(
+                    f"| latency | level {level}: end to end (incl. tick waits) p50 / p99 / max | {e['p50']:.1f} / {e['p99']:.1f} / {e['max']:.1f} ms | {load_note(doc)} |"
+                )
+                lines.append(
+                    f"| latency | level {level}: age of the parent reference at command p50 / p99 | {a['p50']:.1f} / {a['p99']:.1f} ms | {load_note(doc)} |"
+                )
     if doc := load("accuracy"):
         machine = machine or doc["machine"]
         for r in doc["results"]["rates"]:
@@ -44,7 +54,9 @@ def main() -> None:
         machine = machine or doc["machine"]
         for r in doc["results"]["cases"]:
             if "error" in r:
-                lines.append(f"| scale | {r['robots']} robots, {r['robots_per_process']}/process | {r['error']} | {load_note(doc)} |")
+                lines.append(
+                    f"| scale | {r['robots']} robots, {r['robots_per_process']}/process | {r['error']} | {load_note(doc)} |"
+                )
                 continue
             lines.append(
                 f"| scale | {r['robots']} robots, {r['robots_per_process']}/process: missed periods mean / worst; CPU; Pss/robot; start-up | "
@@ -62,10 +74,16 @@ def main() -> None:
         machine = machine or doc["machine"]
         r = doc["results"]
         for name, c in r["codec"].items():
-            lines.append(f"| wire | {name}: bytes; encode; decode | {c['bytes']} B; {c['encode_us']:.1f} us; {c['decode_us']:.1f} us | {load_note(doc)} |")
+            lines.append(
+                f"| wire | {name}: bytes; encode; decode | {c['bytes']} B; {c['encode_us']:.1f} us; {c['decode_us']:.1f} us | {load_note(doc)} |"
+            )
         z, t = r["zenoh_via_router_us"], r["raw_tcp_us"]
-        lines.append(f"| wire | pose publish -> deliver, zenoh via router, p50 / p99 / max | {z['p50']:.0f} / {z['p99']:.0f} / {z['max']:.0f} us | {load_note(doc)} |")
-        lines.append(f"| wire | same payload over raw TCP loopback, p50 / p99 / max | {t['p50']:.0f} / {t['p99']:.0f} / {t['max']:.0f} us | {load_note(doc)} |")
+        lines.append(
+            f"| wire | pose publish -> deliver, zenoh via router, p50 / p99 / max | {z['p50']:.0f} / {z['p99']:.0f} / {z['max']:.0f} us | {load_note(doc)} |"
+        )
+        lines.append(
+            f"| wire | same payload over raw TCP loopback, p50 / p99 / max | {t['p50']:.0f} / {t['p99']:.0f} / {t['max']:.0f} us | {load_note(doc)} |"
+        )
     if machine:
         lines.append("")
         lines.append(

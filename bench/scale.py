@@ -22,13 +22,13 @@ import time
 from pathlib import Path
 from typing import Any
 
-import zenoh
-
 import benchlib
+import zenoh
+from fleet_harness import launched, processes_mentioning, write_config
+
 from fleet.config import load_config
 from fleet.contract.wire import Mission, Status, WireError, decode
 from fleet.runtime.zenoh_session import open_session
-from fleet_harness import launched, processes_mentioning, write_config
 
 TICKS = os.sysconf("SC_CLK_TCK")
 
@@ -58,7 +58,9 @@ def pss_mb(pids: list[int]) -> float:
 
 
 def measure(followers: int, per_process: int, window_s: float, rate_hz: float, directory: Path) -> dict[str, Any]:
-    data = benchlib.fleet_dict([3, followers], rate_hz=rate_hz, fleet={"robots_per_process": per_process, "start_timeout_s": 150.0})
+    data = benchlib.fleet_dict(
+        [3, followers], rate_hz=rate_hz, fleet={"robots_per_process": per_process, "start_timeout_s": 150.0}
+    )
     config_path = write_config(directory, data)
     config = load_config(config_path)
     labels = config.robot_labels()
@@ -81,7 +83,12 @@ def measure(followers: int, per_process: int, window_s: float, rate_hz: float, d
         except WireError:
             pass
 
-    row: dict[str, Any] = {"robots": len(labels), "robots_per_process": per_process, "rate_hz": rate_hz, "window_s": window_s}
+    row: dict[str, Any] = {
+        "robots": len(labels),
+        "robots_per_process": per_process,
+        "rate_hz": rate_hz,
+        "window_s": window_s,
+    }
     started = time.time()
     with launched(config_path, log_dir=directory / f"logs-{len(labels)}-{per_process}") as launcher:
         with open_session(config.zenoh, wait_s=30.0) as session:
@@ -124,8 +131,11 @@ def measure(followers: int, per_process: int, window_s: float, rate_hz: float, d
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
-    parser.add_argument("--cases", default="5x1,12x1,19x1,32x1,32x10,49x10",
-                        help="FOLLOWERSxROBOTS_PER_PROCESS,...: 4 + 3·FOLLOWERS robots each")
+    parser.add_argument(
+        "--cases",
+        default="5x1,12x1,19x1,32x1,32x10,49x10",
+        help="FOLLOWERSxROBOTS_PER_PROCESS,...: 4 + 3·FOLLOWERS robots each",
+    )
     parser.add_argument("--window", type=float, default=15.0)
     parser.add_argument("--rate-hz", type=float, default=50.0)
     args = parser.parse_args()
@@ -136,13 +146,21 @@ def main() -> None:
             followers, per_process = (int(x) for x in case.split("x"))
             rows.append(measure(followers, per_process, args.window, args.rate_hz, Path(tmp)))
             print(f"  {rows[-1]}", flush=True)
-    carried = [r for r in rows if "error" not in r and r["missed_fraction_worst"] < 0.01 and r["running"] == r["robots"]]
-    best = {per: max((r["robots"] for r in carried if r["robots_per_process"] == per), default=0) for per in {r["robots_per_process"] for r in rows}}
+    carried = [
+        r for r in rows if "error" not in r and r["missed_fraction_worst"] < 0.01 and r["running"] == r["robots"]
+    ]
+    best = {
+        per: max((r["robots"] for r in carried if r["robots_per_process"] == per), default=0)
+        for per in {r["robots_per_process"] for r in rows}
+    }
     summary = "; ".join(
         f"{r['robots']} robots x{r['robots_per_process']}/proc: "
-        + (r["error"] if "error" in r else
-           f"missed worst {100 * r['missed_fraction_worst']:.2f} %, {r['cpu_cores']:.2f} cores, "
-           f"{r['pss_mb_per_robot']:.1f} MB/robot, start-up {r['startup_s']:.1f} s")
+        + (
+            r["error"]
+            if "error" in r
+            else f"missed worst {100 * r['missed_fraction_worst']:.2f} %, {r['cpu_cores']:.2f} cores, "
+            f"{r['pss_mb_per_robot']:.1f} MB/robot, start-up {r['startup_s']:.1f} s"
+        )
         for r in rows
     )
     run.finish({"cases": rows, "largest_under_1pct_missed": best}, summary)

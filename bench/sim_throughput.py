@@ -11,6 +11,7 @@ import argparse
 import time
 
 import benchlib
+
 from fleet.config import FleetConfig
 from sim.world import simulate
 
@@ -48,7 +49,9 @@ def measure(robots: int, sim_s: float, rate_hz: float) -> dict[str, float]:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--sizes", default="10,100,1000,10000")
-    parser.add_argument("--sim-s", type=float, default=20.0, help="simulated seconds per size (10000 robots: a quarter)")
+    parser.add_argument(
+        "--sim-s", type=float, default=20.0, help="simulated seconds per size (10000 robots: a quarter)"
+    )
     parser.add_argument("--rate-hz", type=float, default=50.0)
     args = parser.parse_args()
     run = benchlib.Run("sim_throughput")
@@ -56,7 +59,10 @@ def main() -> None:
     for robots in (int(s) for s in args.sizes.split(",")):
         sim_s = args.sim_s if robots < 10000 else max(args.sim_s / 4, 1.0)
         rows.append(measure(robots, sim_s, args.rate_hz))
-    summary = ", ".join(f"{r['robots']}: {r['robot_steps_per_s'] / 1e6:.2f} M robot-steps/s ({r['real_time_factor']:g}x RT)" for r in rows)
+    summary = ", ".join(
+        f"{r['robots']}: {r['robot_steps_per_s'] / 1e6:.2f} M robot-steps/s ({r['real_time_factor']:g}x RT)"
+        for r in rows
+    )
     run.finish({"sizes": rows}, summary)
 
 

@@ -23,12 +23,24 @@ import timeit
 from pathlib import Path
 
 import benchlib
+
 from fleet.contract.wire import Pose, Reference, Status, decode, encode
 
 POSE = Pose(t=time.time(), x=12.345678, y=-3.21, theta=1.234, v=0.98, omega=0.1)
 REFERENCE = Reference(
-    t=time.time(), x=1.0, y=2.0, vx=0.5, vy=0.4, ax=0.01, ay=-0.02, theta=0.3, v=0.64, omega=0.1,
-    leader_theta=0.2, leader_omega=0.1, leader_domega=0.0,
+    t=time.time(),
+    x=1.0,
+    y=2.0,
+    vx=0.5,
+    vy=0.4,
+    ax=0.01,
+    ay=-0.02,
+    theta=0.3,
+    v=0.64,
+    omega=0.1,
+    leader_theta=0.2,
+    leader_omega=0.1,
+    leader_domega=0.0,
 )
 STATUS = Status(t=time.time(), state="running", tracking_error_m=0.01, missed_periods=3)
 
@@ -83,8 +95,8 @@ def child_tcp(port: int, count: int) -> None:
             buffer += chunk
             while len(buffer) >= 2 and len(buffer) >= 2 + struct.unpack("!H", buffer[:2])[0]:
                 size = struct.unpack("!H", buffer[:2])[0]
-                arrivals.append((now, buffer[2:2 + size]))
-                buffer = buffer[2 + size:]
+                arrivals.append((now, buffer[2 : 2 + size]))
+                buffer = buffer[2 + size :]
     report(arrivals)
 
 
@@ -96,7 +108,10 @@ def report(arrivals: list[tuple[float, bytes]]) -> None:
 # ----- the sending parent ----------------------------------------------------------------------
 def start_child(args: list[str]) -> subprocess.Popen[str]:
     child = subprocess.Popen(
-        [sys.executable, __file__, *args], cwd=benchlib.REPO, stdout=subprocess.PIPE, text=True,
+        [sys.executable, __file__, *args],
+        cwd=benchlib.REPO,
+        stdout=subprocess.PIPE,
+        text=True,
         env=dict(os.environ, PYTHONPATH=str(benchlib.BENCH)),
     )
     assert child.stdout is not None
@@ -128,10 +143,10 @@ def paced(send: object, count: int, interval_s: float) -> None:
 
 def over_zenoh(count: int, warmup: int, interval_s: float) -> list[float]:
     import zenoh
+    from fleet_harness import write_config
 
     from fleet.config import load_config
     from fleet.runtime.zenoh_session import open_session
-    from fleet_harness import write_config
 
     with tempfile.TemporaryDirectory(prefix="bench-wire-") as tmp:
         config_path = write_config(Path(tmp), benchlib.fleet_dict([1]))
@@ -161,7 +176,11 @@ def over_tcp(count: int, warmup: int, interval_s: float) -> list[float]:
             connection, _ = server.accept()
             with connection:
                 connection.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-                paced(lambda payload: connection.sendall(struct.pack("!H", len(payload)) + payload), count + warmup, interval_s)
+                paced(
+                    lambda payload: connection.sendall(struct.pack("!H", len(payload)) + payload),
+                    count + warmup,
+                    interval_s,
+                )
                 return collect(child, warmup)
         finally:
             benchlib.stop_process(child)

@@ -35,7 +35,9 @@ class SimBridge(Bridge):
     def latest_pose(self) -> MeasuredPose:
         now = self._advance()
         s = self._state
-        return MeasuredPose(now, float(s.x_m[0]), float(s.y_m[0]), float(s.theta_rad[0]), float(s.v_mps[0]), float(s.omega_radps[0]))
+        return MeasuredPose(
+            now, float(s.x_m[0]), float(s.y_m[0]), float(s.theta_rad[0]), float(s.v_mps[0]), float(s.omega_radps[0])
+        )
 
     def health(self) -> BridgeHealth:
         return BridgeHealth("ok", armed=True, mode="SIM")

@@ -62,9 +62,9 @@ def cmd_router(args: argparse.Namespace) -> int:
 
 
 def cmd_agent(args: argparse.Namespace) -> int:
-    from fleet.runtime.bridge_factory import make_bridge
-    from fleet.runtime.agent import Agent
     from fleet.ops.process import CHILD_SHUTDOWN_S, die_with_launcher, setup_logging, stop_on_signals
+    from fleet.runtime.agent import Agent
+    from fleet.runtime.bridge_factory import make_bridge
     from fleet.runtime.zenoh_session import open_session, robot_identity
 
     config = _config(args.config)
@@ -78,17 +78,29 @@ def cmd_agent(args: argparse.Namespace) -> int:
     with open_session(table, wait_s=30.0, stop=stop, identity=args.identity or robot_identity(label)) as session:
         bridge.start()
         agent = Agent(config, label, session, bridge)
-        log.info("robot %s (number %d) up, %s bridge, %.0f Hz", label, agent.robot.number, config.bridge.kind, config.fleet.rate_hz)
+        log.info(
+            "robot %s (number %d) up, %s bridge, %.0f Hz",
+            label,
+            agent.robot.number,
+            config.bridge.kind,
+            config.fleet.rate_hz,
+        )
         agent.run(stop, args.duration)
         c = agent.counters
-        log.info("stopped after %d periods (%d missed, %d stale, %d payloads rejected)", c.periods, c.missed_periods, c.stale_periods, c.rejected)
+        log.info(
+            "stopped after %d periods (%d missed, %d stale, %d payloads rejected)",
+            c.periods,
+            c.missed_periods,
+            c.stale_periods,
+            c.rejected,
+        )
     return 0
 
 
 def cmd_host(args: argparse.Namespace) -> int:
+    from fleet.ops.process import CHILD_SHUTDOWN_S, die_with_launcher, setup_logging, stop_on_signals
     from fleet.runtime.bridge_factory import make_bridge
     from fleet.runtime.host import Host, parse_robots
-    from fleet.ops.process import CHILD_SHUTDOWN_S, die_with_launcher, setup_logging, stop_on_signals
     from fleet.runtime.zenoh_session import open_session, robot_identity
 
     config = _config(args.config)
@@ -106,7 +118,12 @@ def cmd_host(args: argparse.Namespace) -> int:
         for bridge in bridges:
             bridge.start()
         host = Host(config, labels, session, bridges, trace=args.trace)
-        log.info("robots %s up in one process, %s bridges, %.0f Hz", ", ".join(map(str, labels)), config.bridge.kind, config.fleet.rate_hz)
+        log.info(
+            "robots %s up in one process, %s bridges, %.0f Hz",
+            ", ".join(map(str, labels)),
+            config.bridge.kind,
+            config.fleet.rate_hz,
+        )
         host.run(stop, args.duration)
         missed = max(agent.counters.missed_periods for agent in host.agents)
         log.info("stopped after %d periods (%d missed)", host.agents[0].counters.periods, missed)
@@ -133,7 +150,9 @@ def cmd_sim(args: argparse.Namespace) -> int:
 
     config = _config(args.config)
     duration = _positive("--duration", args.duration) or 60.0
-    recording = Recording(args.record, config=config, config_text=Path(args.config).read_text()) if args.record else None
+    recording = (
+        Recording(args.record, config=config, config_text=Path(args.config).read_text()) if args.record else None
+    )
     bar = _progress_bar(duration)
     _interrupt_on_sigterm()  # so that the recording is finished, as on Ctrl-C
     try:
@@ -165,8 +184,8 @@ def _interrupt_on_sigterm() -> None:
 
 
 def cmd_record(args: argparse.Namespace) -> int:
-    from fleet.ops.process import CHILD_SHUTDOWN_S, die_with_launcher, setup_logging, stop_on_signals
     from fleet.observe.record import record_fleet
+    from fleet.ops.process import CHILD_SHUTDOWN_S, die_with_launcher, setup_logging, stop_on_signals
 
     config = _config(args.config)
     setup_logging("record", args.verbose)
@@ -178,8 +197,8 @@ def cmd_record(args: argparse.Namespace) -> int:
 
 def _record_alive(recording: object, config: FleetConfig, t_s: float) -> None:
     """In a sim every robot is alive from the start: say so as a live recorder would."""
-    from fleet.observe.record import Liveliness, Recording
     from fleet.contract.wire import Keys
+    from fleet.observe.record import Liveliness, Recording
 
     assert isinstance(recording, Recording)
     keys = Keys(config.fleet.name)
@@ -219,8 +238,8 @@ def cmd_plot(args: argparse.Namespace) -> int:
 
 
 def cmd_view(args: argparse.Namespace) -> int:
-    from fleet.ops.process import die_with_launcher, setup_logging, stop_on_signals
     from fleet.observe.view import serve_view
+    from fleet.ops.process import die_with_launcher, setup_logging, stop_on_signals
 
     config = _config(args.config)
     if not 0 <= args.port <= 65535:
@@ -255,8 +274,8 @@ def cmd_status(args: argparse.Namespace) -> int:
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
-    from fleet.ops.process import setup_logging, stop_on_signals
     from fleet.observe.replay import replay
+    from fleet.ops.process import setup_logging, stop_on_signals
 
     config = _config(args.config)
     speed = _positive("--speed", args.speed) or 1.0
@@ -272,9 +291,9 @@ def cmd_replay(args: argparse.Namespace) -> int:
 def cmd_formation(args: argparse.Namespace) -> int:
     import json
 
-    from fleet.runtime.commands import CommandRejected
-    from fleet.ops.operator import book_from, held_commands, report, set_formation
     from fleet.contract.wire import Keys
+    from fleet.ops.operator import book_from, held_commands, report, set_formation
+    from fleet.runtime.commands import CommandRejected
     from fleet.runtime.zenoh_session import open_session
 
     config = _config(args.config)
@@ -289,7 +308,9 @@ def cmd_formation(args: argparse.Namespace) -> int:
             raise UsageError(f"--level: fleet {config.fleet.name} has levels 1..{len(config.levels)}, got {args.level}")
         with open_session(config.zenoh, wait_s=5.0, identity=_identity(args, "operator")) as session:
             try:
-                command, previous, holders = set_formation(config, session, args.level, changes, args.in_s, args.duration)
+                command, previous, holders = set_formation(
+                    config, session, args.level, changes, args.in_s, args.duration
+                )
             except CommandRejected as error:
                 raise UsageError(f"formation set: {error}") from None
         t = command.target
@@ -337,7 +358,9 @@ def cmd_keys(args: argparse.Namespace) -> int:
     except OSError as error:
         raise UsageError(f"keys: cannot write {out}: {error.strerror or error}") from None
     count = (len(written) - 4) // 3  # CA pair, users.txt, mavlink.key; a certificate, key and password each
-    print(f"keys: {len(written)} files for fleet {config.fleet.name} in {out}: a CA, {count} identities, a MAVLink signing key")
+    print(
+        f"keys: {len(written)} files for fleet {config.fleet.name} in {out}: a CA, {count} identities, a MAVLink signing key"
+    )
     return 0
 
 
@@ -353,8 +376,8 @@ def cmd_check(args: argparse.Namespace) -> int:
 
 
 def cmd_drive(args: argparse.Namespace) -> int:
-    from fleet.ops.process import stop_on_signals
     from fleet.contract.wire import Keys, Teleop, encode
+    from fleet.ops.process import stop_on_signals
     from fleet.runtime.zenoh_session import open_session
 
     config = _config(args.config)
@@ -385,8 +408,8 @@ def cmd_graph(args: argparse.Namespace) -> int:
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
-    from fleet.ops.launch import launch
     from fleet.observe.plot import load_run, plot_run
+    from fleet.ops.launch import launch
     from fleet.ops.process import setup_logging, stop_on_signals
 
     if not DEMO_CONFIG.is_file():
@@ -408,7 +431,13 @@ def cmd_demo(args: argparse.Namespace) -> int:
 def _progress_bar(total_s: float) -> Callable[..., None]:
     from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
-    progress = Progress(TextColumn("sim"), BarColumn(), TextColumn("{task.completed:.0f}/{task.total:.0f} s"), TimeRemainingColumn(), transient=True)
+    progress = Progress(
+        TextColumn("sim"),
+        BarColumn(),
+        TextColumn("{task.completed:.0f}/{task.total:.0f} s"),
+        TimeRemainingColumn(),
+        transient=True,
+    )
     task = progress.add_task("sim", total=total_s)
     progress.start()
 
@@ -424,7 +453,10 @@ def _progress_bar(total_s: float) -> Callable[..., None]:
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="fleet", description=__doc__)
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
-    parser.add_argument("--identity", help="open zenoh sessions as this identity when [security] is on (router, robot-L-I-J, operator, tools)")
+    parser.add_argument(
+        "--identity",
+        help="open zenoh sessions as this identity when [security] is on (router, robot-L-I-J, operator, tools)",
+    )
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
     p = sub.add_parser("router", help="run a zenoh router for the fleet")
@@ -450,7 +482,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("keys", help="a fleet's CA, certificates, passwords and MAVLink signing key")
     p.add_argument("config")
     p.add_argument("--out", metavar="DIR", help="default: [security] dir")
-    p.add_argument("--router-name", action="append", metavar="HOST", help="another name or address for the router certificate")
+    p.add_argument(
+        "--router-name", action="append", metavar="HOST", help="another name or address for the router certificate"
+    )
     p.set_defaults(func=cmd_keys)
 
     p = sub.add_parser("launch", help="run the whole fleet, one process per robot")

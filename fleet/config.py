@@ -11,7 +11,16 @@ from pathlib import Path
 from typing import Annotated, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, ValidationError, ValidationInfo, field_validator, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    PrivateAttr,
+    ValidationError,
+    ValidationInfo,
+    field_validator,
+    model_validator,
+)
 
 from fleet.core.formation import Formation, LevelSpec
 from fleet.core.hierarchy import Label, LevelShape
@@ -368,7 +377,9 @@ class ZenohTable(_Table):
         if site is None:
             return self
         if site not in self.sites:
-            raise ConfigError(f"--site: no [zenoh.sites.{site}] in the config (sites: {', '.join(self.sites) or 'none'})")
+            raise ConfigError(
+                f"--site: no [zenoh.sites.{site}] in the config (sites: {', '.join(self.sites) or 'none'})"
+            )
         overrides = {k: v for k, v in self.sites[site].model_dump().items() if v is not None}
         return self.model_copy(update=overrides)
 
@@ -424,7 +435,9 @@ class FleetConfig(_Table):
         commands: list[tuple[int, FormationCommand]] = []
         for index, entry in sorted(enumerate(self.schedule), key=lambda item: item[1].at_s):
             if entry.level > len(self.levels):
-                raise ValueError(f"schedule[{index}].level: the config has {len(self.levels)} levels, got {entry.level}")
+                raise ValueError(
+                    f"schedule[{index}].level: the config has {len(self.levels)} levels, got {entry.level}"
+                )
             target = entry.transform.applied_to(current[entry.level])
             error = validation_error(target)
             if error is not None:
@@ -491,4 +504,3 @@ def load_config(path: str | Path) -> FleetConfig:
     except OSError as error:
         raise ConfigError(f"{path}: cannot read config: {error.strerror}") from None
     return parse_config(text, str(path), base_dir=path.resolve().parent)
-

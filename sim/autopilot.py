@@ -212,7 +212,14 @@ class RoverAutopilot:
         return Result.ACCEPTED
 
     def set_position_target(
-        self, now_s: float, frame: int, type_mask: int, vx_mps: float, vy_mps: float, yaw_rad: float, yaw_rate_radps: float
+        self,
+        now_s: float,
+        frame: int,
+        type_mask: int,
+        vx_mps: float,
+        vy_mps: float,
+        yaw_rad: float,
+        yaw_rate_radps: float,
     ) -> bool:
         """SET_POSITION_TARGET_LOCAL_NED, never acknowledged. Velocities and yaw are NED
         (yaw_rate positive clockwise). Returns whether it became the GUIDED target."""

@@ -25,7 +25,7 @@ from bridges.mavlink.signing import SigningKeyError, fleet_key
 from fleet.config import SIGNING_KEY_ENV, ConfigError, FleetConfig
 from fleet.core.hierarchy import Label
 from sim.autopilot import FORCE_MAGIC, Mode, Result, RoverAutopilot, RoverSettings, Severity, wrap_pi
-from sim.faults import DelayLine, FaultSettings, Faults
+from sim.faults import DelayLine, Faults, FaultSettings
 from sim.geo import offset_to_latlon
 from sim.rover_params import ParamTable, rover_params
 from sim.streams import MessageSchedule
@@ -68,7 +68,10 @@ DEFAULT_RATES_S: dict[int, float | None] = {
 # REQUEST_DATA_STREAM (MAVProxy's way of asking for rates): stream id -> messages
 DATA_STREAMS: dict[int, tuple[int, ...]] = {
     mavlink.MAV_DATA_STREAM_EXTENDED_STATUS: (mavlink.MAVLINK_MSG_ID_SYS_STATUS, mavlink.MAVLINK_MSG_ID_GPS_RAW_INT),
-    mavlink.MAV_DATA_STREAM_POSITION: (mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED),
+    mavlink.MAV_DATA_STREAM_POSITION: (
+        mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,
+        mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED,
+    ),
     mavlink.MAV_DATA_STREAM_EXTRA1: (mavlink.MAVLINK_MSG_ID_ATTITUDE,),
     mavlink.MAV_DATA_STREAM_EXTRA2: (mavlink.MAVLINK_MSG_ID_VFR_HUD,),
     mavlink.MAV_DATA_STREAM_EXTRA3: (mavlink.MAVLINK_MSG_ID_SYSTEM_TIME, mavlink.MAVLINK_MSG_ID_BATTERY_STATUS),
@@ -112,8 +115,16 @@ class SitlSpec:
         if sitl.require_signing and key is None:
             raise ConfigError(f"sitl.require_signing: needs bridge.signing_key or ${SIGNING_KEY_ENV} (64 hex digits)")
         return cls(
-            label, robot.number, config.bridge.port_for(robot.number), system_id, config.start_pose(robot.number),
-            config.fleet.datum, settings, faults, sitl.seed, key,
+            label,
+            robot.number,
+            config.bridge.port_for(robot.number),
+            system_id,
+            config.start_pose(robot.number),
+            config.fleet.datum,
+            settings,
+            faults,
+            sitl.seed,
+            key,
         )
 
 
@@ -143,7 +154,9 @@ class _Outbox:
 class Link:
     """One client connection: decoder, encoder, rates, delay line and unsent bytes."""
 
-    def __init__(self, sock: socket.socket, peer: str, link_id: int, system_id: int, now_s: float, latency_s: float) -> None:
+    def __init__(
+        self, sock: socket.socket, peer: str, link_id: int, system_id: int, now_s: float, latency_s: float
+    ) -> None:
         self.sock = sock
         self.peer = peer
         self.link_id = link_id
@@ -186,7 +199,9 @@ class SitlRover:
             server.bind((HOST, self.spec.port))
         except OSError as error:
             server.close()
-            raise OSError(f"rover {self.spec.label}: cannot listen on {HOST}:{self.spec.port}: {error.strerror}") from None
+            raise OSError(
+                f"rover {self.spec.label}: cannot listen on {HOST}:{self.spec.port}: {error.strerror}"
+            ) from None
         server.listen(8)
         server.setblocking(False)
         self._server = server
@@ -253,7 +268,14 @@ class SitlRover:
             return
         sock.setblocking(False)
         sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-        link = Link(sock, f"{address[0]}:{address[1]}", self._next_link_id, self.spec.system_id, self.clock(), self.spec.faults.latency_s)
+        link = Link(
+            sock,
+            f"{address[0]}:{address[1]}",
+            self._next_link_id,
+            self.spec.system_id,
+            self.clock(),
+            self.spec.faults.latency_s,
+        )
         self._next_link_id = (self._next_link_id + 1) % 256
         self._apply_signing(link)
         self.links.append(link)
@@ -398,7 +420,13 @@ class SitlRover:
             self._send(link, ack, now_s)
         elif kind == "SET_POSITION_TARGET_LOCAL_NED":
             self.autopilot.set_position_target(
-                now_s, int(message.coordinate_frame), int(message.type_mask), message.vx, message.vy, message.yaw, message.yaw_rate
+                now_s,
+                int(message.coordinate_frame),
+                int(message.type_mask),
+                message.vx,
+                message.vy,
+                message.yaw,
+                message.yaw_rate,
             )
         elif kind == "PARAM_REQUEST_LIST":
             for index in range(len(self.params)):
@@ -408,13 +436,23 @@ class SitlRover:
         elif kind == "PARAM_SET":
             self._param_set(message, now_s)
         elif kind == "MISSION_REQUEST_LIST":
-            self._send(link, link.mav.mission_count_encode(
-                message.get_srcSystem(), message.get_srcComponent(), 0, message.mission_type), now_s)
+            self._send(
+                link,
+                link.mav.mission_count_encode(
+                    message.get_srcSystem(), message.get_srcComponent(), 0, message.mission_type
+                ),
+                now_s,
+            )
         elif kind in ("MISSION_COUNT", "MISSION_CLEAR_ALL"):
             empty = kind == "MISSION_CLEAR_ALL" or message.count == 0
             result = mavlink.MAV_MISSION_ACCEPTED if empty else mavlink.MAV_MISSION_UNSUPPORTED
-            self._send(link, link.mav.mission_ack_encode(
-                message.get_srcSystem(), message.get_srcComponent(), result, message.mission_type), now_s)
+            self._send(
+                link,
+                link.mav.mission_ack_encode(
+                    message.get_srcSystem(), message.get_srcComponent(), result, message.mission_type
+                ),
+                now_s,
+            )
         elif kind == "REQUEST_DATA_STREAM":
             for msg_id in DATA_STREAMS.get(int(message.req_stream_id), ()):
                 rate = float(message.req_message_rate) if message.start_stop else 0.0
@@ -530,7 +568,16 @@ class SitlRover:
     def _home_position(self, link: Link) -> Any:
         lat, lon = self._latlon_e7(0.0, 0.0)
         return link.mav.home_position_encode(
-            lat, lon, int(ALTITUDE_AMSL_M * 1000), 0.0, 0.0, 0.0, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0,
+            lat,
+            lon,
+            int(ALTITUDE_AMSL_M * 1000),
+            0.0,
+            0.0,
+            0.0,
+            [1.0, 0.0, 0.0, 0.0],
+            0.0,
+            0.0,
+            0.0,
             int(self.wall_clock() * 1e6),
         )
 
@@ -544,7 +591,9 @@ class SitlRover:
         param = self.params.at(index)
         if param is None:
             raise IndexError(f"no parameter {index}")
-        return mavlink.MAVLink_param_value_message(param.name.encode(), param.value, param.type, len(self.params), index)
+        return mavlink.MAVLink_param_value_message(
+            param.name.encode(), param.value, param.type, len(self.params), index
+        )
 
     def _telemetry(self, link: Link, msg_id: int, now_s: float) -> Any | None:
         """The message `msg_id` as of now, or None for one this rover does not send."""
@@ -555,9 +604,12 @@ class SitlRover:
             return self._heartbeat()
         if msg_id == mavlink.MAVLINK_MSG_ID_SYS_STATUS:
             sensors = (
-                mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO | mavlink.MAV_SYS_STATUS_SENSOR_3D_ACCEL
-                | mavlink.MAV_SYS_STATUS_SENSOR_3D_MAG | mavlink.MAV_SYS_STATUS_SENSOR_GPS
-                | mavlink.MAV_SYS_STATUS_AHRS | mavlink.MAV_SYS_STATUS_SENSOR_BATTERY
+                mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO
+                | mavlink.MAV_SYS_STATUS_SENSOR_3D_ACCEL
+                | mavlink.MAV_SYS_STATUS_SENSOR_3D_MAG
+                | mavlink.MAV_SYS_STATUS_SENSOR_GPS
+                | mavlink.MAV_SYS_STATUS_AHRS
+                | mavlink.MAV_SYS_STATUS_SENSOR_BATTERY
             )
             healthy = sensors if ap.prearm_ok(now_s) else sensors & ~mavlink.MAV_SYS_STATUS_AHRS
             return mav.sys_status_encode(sensors, sensors, healthy, 100, 12600, 0, 100, 0, 0, 0, 0, 0, 0)
@@ -573,8 +625,17 @@ class SitlRover:
         if msg_id == mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE:
             return mav.extended_sys_state_encode(mavlink.MAV_VTOL_STATE_UNDEFINED, mavlink.MAV_LANDED_STATE_ON_GROUND)
         if msg_id == mavlink.MAVLINK_MSG_ID_BATTERY_STATUS:
-            return mav.battery_status_encode(0, mavlink.MAV_BATTERY_FUNCTION_ALL, mavlink.MAV_BATTERY_TYPE_LIPO,
-                                             32767, [12600] + [65535] * 9, -1, -1, -1, 100)
+            return mav.battery_status_encode(
+                0,
+                mavlink.MAV_BATTERY_FUNCTION_ALL,
+                mavlink.MAV_BATTERY_TYPE_LIPO,
+                32767,
+                [12600] + [65535] * 9,
+                -1,
+                -1,
+                -1,
+                100,
+            )
         north_m, east_m, vn_mps, ve_mps, yaw_rad, yawspeed = self._ned(noisy=True)
         heading_cdeg = int(round(math.degrees(yaw_rad) * 100.0)) % 36000
         if msg_id == mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
@@ -586,10 +647,21 @@ class SitlRover:
             alt_mm = int(ALTITUDE_AMSL_M * 1000)
             if msg_id == mavlink.MAVLINK_MSG_ID_GPS_RAW_INT:
                 speed_cms = int(round(abs(ap.speed_mps) * 100))
-                return mav.gps_raw_int_encode(int(self.wall_clock() * 1e6), mavlink.GPS_FIX_TYPE_3D_FIX, lat, lon,
-                                              alt_mm, 121, 200, speed_cms, heading_cdeg, 10)
-            return mav.global_position_int_encode(boot_ms, lat, lon, alt_mm, 0, int(round(vn_mps * 100)),
-                                                  int(round(ve_mps * 100)), 0, heading_cdeg)
+                return mav.gps_raw_int_encode(
+                    int(self.wall_clock() * 1e6),
+                    mavlink.GPS_FIX_TYPE_3D_FIX,
+                    lat,
+                    lon,
+                    alt_mm,
+                    121,
+                    200,
+                    speed_cms,
+                    heading_cdeg,
+                    10,
+                )
+            return mav.global_position_int_encode(
+                boot_ms, lat, lon, alt_mm, 0, int(round(vn_mps * 100)), int(round(ve_mps * 100)), 0, heading_cdeg
+            )
         if msg_id == mavlink.MAVLINK_MSG_ID_VFR_HUD:
             throttle = int(min(100, abs(ap.commanded_mps) / self.autopilot.settings.max_speed_mps * 100))
             return mav.vfr_hud_encode(0.0, abs(ap.speed_mps), heading_cdeg // 100, throttle, ALTITUDE_AMSL_M, 0.0)
@@ -609,7 +681,14 @@ def run_rover(config: FleetConfig, label: Label, stop: threading.Event) -> None:
     x_m, y_m, theta_rad = spec.start_pose_enu
     log.info(
         "rover %s (number %d, system %d) listening on tcp:%s:%d; starts at x=%.2f y=%.2f m, theta=%.3f rad%s",
-        label, spec.number, spec.system_id, HOST, spec.port, x_m, y_m, theta_rad,
+        label,
+        spec.number,
+        spec.system_id,
+        HOST,
+        spec.port,
+        x_m,
+        y_m,
+        theta_rad,
         ", signing required" if spec.signing_key is not None else "",
     )
     rover.serve(stop)

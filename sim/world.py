@@ -14,13 +14,13 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from fleet.runtime.commands import to_message
 from fleet.config import FleetConfig
+from fleet.contract.wire import Keys, Mission, Pose, Reference
 from fleet.core.formation import Formation
 from fleet.core.steering import steer
-from fleet.observe.record import Recording
-from fleet.contract.wire import Keys, Mission, Pose, Reference
 from fleet.core.unicycle import VehicleLimits, VehicleState, step
+from fleet.observe.record import Recording
+from fleet.runtime.commands import to_message
 
 Array = NDArray[np.float64]
 
@@ -103,21 +103,35 @@ def simulate(
     return SimResult(times, poses, slots)
 
 
-def _record_step(recording: Recording, keys: Keys, labels: list, t: float, state: VehicleState, points, targets) -> None:  # type: ignore[no-untyped-def]
+def _record_step(
+    recording: Recording, keys: Keys, labels: list, t: float, state: VehicleState, points, targets
+) -> None:  # type: ignore[no-untyped-def]
     for n, label in enumerate(labels):
         recording.write(
             keys.pose(label),
-            Pose(t=t, x=float(state.x_m[n]), y=float(state.y_m[n]), theta=float(state.theta_rad[n]),
-                 v=float(state.v_mps[n]), omega=float(state.omega_radps[n])),
+            Pose(
+                t=t,
+                x=float(state.x_m[n]),
+                y=float(state.y_m[n]),
+                theta=float(state.theta_rad[n]),
+                v=float(state.v_mps[n]),
+                omega=float(state.omega_radps[n]),
+            ),
             t,
         )
         recording.write(
             keys.reference(label),
             Reference(
-                t=t, x=float(points.position_m[n, 0]), y=float(points.position_m[n, 1]),
-                vx=float(points.velocity_mps[n, 0]), vy=float(points.velocity_mps[n, 1]),
-                ax=float(points.acceleration_mps2[n, 0]), ay=float(points.acceleration_mps2[n, 1]),
-                theta=float(targets.theta_rad[n]), v=float(targets.v_mps[n]), omega=float(targets.omega_radps[n]),
+                t=t,
+                x=float(points.position_m[n, 0]),
+                y=float(points.position_m[n, 1]),
+                vx=float(points.velocity_mps[n, 0]),
+                vy=float(points.velocity_mps[n, 1]),
+                ax=float(points.acceleration_mps2[n, 0]),
+                ay=float(points.acceleration_mps2[n, 1]),
+                theta=float(targets.theta_rad[n]),
+                v=float(targets.v_mps[n]),
+                omega=float(targets.omega_radps[n]),
             ),
             t,
         )

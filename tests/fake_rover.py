@@ -11,14 +11,19 @@ import threading
 import time
 
 os.environ.setdefault("MAVLINK20", "1")
-from pymavlink import mavutil  # noqa: E402
+from pymavlink import mavutil
 
 mavutil.set_dialect("ardupilotmega")
 mav = mavutil.mavlink
 
 
 class FakeRover:
-    def __init__(self, origin_deg: tuple[float, float], start_ned: tuple[float, float, float] = (0.0, 0.0, 0.0), prearm_delay_s: float = 0.0) -> None:
+    def __init__(
+        self,
+        origin_deg: tuple[float, float],
+        start_ned: tuple[float, float, float] = (0.0, 0.0, 0.0),
+        prearm_delay_s: float = 0.0,
+    ) -> None:
         self.listener = socket.socket()
         self.listener.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         self.listener.bind(("127.0.0.1", 0))
@@ -96,7 +101,9 @@ class FakeRover:
                 next_tel = now + 0.04
                 vn, ve = self.v * math.cos(self.yaw), self.v * math.sin(self.yaw)
                 link.local_position_ned_send(boot_ms, self.north, self.east, 0.0, vn, ve, 0.0)
-                link.attitude_send(boot_ms, 0.0, 0.0, math.atan2(math.sin(self.yaw), math.cos(self.yaw)), 0.0, 0.0, self.yaw_rate)
+                link.attitude_send(
+                    boot_ms, 0.0, 0.0, math.atan2(math.sin(self.yaw), math.cos(self.yaw)), 0.0, 0.0, self.yaw_rate
+                )
             time.sleep(0.005)
 
     def _on(self, link: mav.MAVLink, message: mav.MAVLink_message) -> None:
@@ -111,7 +118,10 @@ class FakeRover:
                     result = mav.MAV_RESULT_FAILED
                 else:
                     self.armed = message.param1 == 1
-            elif message.command == mav.MAV_CMD_REQUEST_MESSAGE and int(message.param1) == mav.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN:
+            elif (
+                message.command == mav.MAV_CMD_REQUEST_MESSAGE
+                and int(message.param1) == mav.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN
+            ):
                 link.gps_global_origin_send(int(self.origin_deg[0] * 1e7), int(self.origin_deg[1] * 1e7), 0)
             link.command_ack_send(message.command, result)
         elif kind == "SET_POSITION_TARGET_LOCAL_NED" and self.mode == 15 and self.armed:

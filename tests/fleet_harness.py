@@ -27,8 +27,8 @@ import tomli_w
 import zenoh
 
 from fleet.config import FleetConfig, load_config
-from fleet.core.hierarchy import Label
 from fleet.contract.wire import Pose, Reference, Status, WireError, decode
+from fleet.core.hierarchy import Label
 from fleet.runtime.zenoh_session import open_session
 
 REPO = Path(__file__).resolve().parents[1]
@@ -88,7 +88,9 @@ def processes_mentioning(marker: str) -> list[tuple[int, str]]:
             continue
         try:
             cmdline = (entry / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
-            state = next((line for line in (entry / "status").read_text().splitlines() if line.startswith("State:")), "")
+            state = next(
+                (line for line in (entry / "status").read_text().splitlines() if line.startswith("State:")), ""
+            )
         except OSError:
             continue
         if marker in cmdline and "zombie" not in state:
@@ -122,9 +124,7 @@ def launched(config_path: Path, *extra: str, log_dir: Path | None = None) -> Ite
     args = ["launch", str(config_path), *extra]
     if log_dir is not None:
         args += ["--log-dir", str(log_dir)]
-    process = subprocess.Popen(
-        fleet_cmd(*args), cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
-    )
+    process = subprocess.Popen(fleet_cmd(*args), cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     failed = False
     try:
         yield process
@@ -163,7 +163,11 @@ class Watcher:
 
     def on_sample(self, sample: zenoh.Sample) -> None:
         parts = str(sample.key_expr).split("/")
-        kinds = {"pose": (Pose, self.poses), "reference": (Reference, self.references), "status": (Status, self.statuses)}
+        kinds = {
+            "pose": (Pose, self.poses),
+            "reference": (Reference, self.references),
+            "status": (Status, self.statuses),
+        }
         if len(parts) != 6 or parts[2] not in kinds:
             return
         model, store = kinds[parts[2]]
@@ -193,11 +197,17 @@ class Watcher:
         lines = []
         with self.lock:
             for label in self.config.robot_labels():
-                poses, refs, statuses = self.poses.get(label, []), self.references.get(label, []), self.statuses.get(label, [])
+                poses, refs, statuses = (
+                    self.poses.get(label, []),
+                    self.references.get(label, []),
+                    self.statuses.get(label, []),
+                )
                 line = f"  {label}: {len(poses)} poses, {len(refs)} references, {len(statuses)} statuses"
                 if statuses:
                     s = statuses[-1]
-                    line += f"; last status {s.state!r} {s.detail!r} bridge {s.bridge!r} mode {s.mode!r} armed {s.armed}"
+                    line += (
+                        f"; last status {s.state!r} {s.detail!r} bridge {s.bridge!r} mode {s.mode!r} armed {s.armed}"
+                    )
                 lines.append(line)
         return "\n".join(lines)
 

@@ -14,8 +14,8 @@ import time
 import zenoh
 
 from fleet.config import load_config
-from fleet.ops.process import stop_on_signals
 from fleet.contract.wire import Pose, Reference, Status, WireError, decode
+from fleet.ops.process import stop_on_signals
 
 PERIOD_S = 0.2
 

@@ -21,11 +21,11 @@ import threading
 import time
 from typing import Any
 
-from fleet.contract.bridge import Bridge, BridgeError, BridgeHealth, Clock, MeasuredPose
 from bridges.mavlink import connection as mav
 from bridges.mavlink.frames import DEGE7, Datum, omega_to_yaw_rate
 from bridges.mavlink.telemetry import PoseTracker
 from fleet.config import BridgeTable
+from fleet.contract.bridge import Bridge, BridgeError, BridgeHealth, Clock, MeasuredPose
 
 log = logging.getLogger("bridges.mavlink")
 
@@ -149,7 +149,9 @@ class MavlinkBridge(Bridge):
                 "signed_received": float(self._signed_received),
                 "unsigned_received": float(self._link.unsigned_received if self._link is not None else 0),
             }
-            return BridgeHealth(state, armed=self._armed, mode=mode, link_age_s=max(0.0, age_s), detail=detail, extra=extra)
+            return BridgeHealth(
+                state, armed=self._armed, mode=mode, link_age_s=max(0.0, age_s), detail=detail, extra=extra
+            )
 
     def stop(self) -> None:
         """Zero speed, then HOLD or disarm as `on_stop` says, then close."""
@@ -164,11 +166,17 @@ class MavlinkBridge(Bridge):
                 self.send(0.0, 0.0)
                 time.sleep(0.05)
             if self.settings.on_stop == "hold":
-                self._finish(lambda: link.command_long(self.system_id, mav.MAV_CMD_DO_SET_MODE, 1.0, float(HOLD)),
-                             lambda: self._custom_mode == HOLD, "HOLD")
+                self._finish(
+                    lambda: link.command_long(self.system_id, mav.MAV_CMD_DO_SET_MODE, 1.0, float(HOLD)),
+                    lambda: self._custom_mode == HOLD,
+                    "HOLD",
+                )
             elif self.settings.on_stop == "disarm":
-                self._finish(lambda: link.command_long(self.system_id, mav.MAV_CMD_COMPONENT_ARM_DISARM, 0.0),
-                             lambda: not self._armed, "disarmed")
+                self._finish(
+                    lambda: link.command_long(self.system_id, mav.MAV_CMD_COMPONENT_ARM_DISARM, 0.0),
+                    lambda: not self._armed,
+                    "disarmed",
+                )
         elif self.settings.on_stop != "none":
             log.warning("%s: vehicle not reachable at stop; it stops by itself 3 s after the last target", self.url)
         self._shutdown()
@@ -207,15 +215,21 @@ class MavlinkBridge(Bridge):
                 if self._tracker.origin is not None:
                     self._last_position_mono = now_mono
             elif kind == "GLOBAL_POSITION_INT":
-                self._tracker.on_global_position(now_s, message.lat * DEGE7, message.lon * DEGE7, message.vx / 100.0, message.vy / 100.0)
+                self._tracker.on_global_position(
+                    now_s, message.lat * DEGE7, message.lon * DEGE7, message.vx / 100.0, message.vy / 100.0
+                )
                 if self._tracker.origin is None:
                     self._last_position_mono = now_mono
             elif kind == "GPS_GLOBAL_ORIGIN":
                 first = self._tracker.origin is None
                 self._tracker.on_origin(message.latitude * DEGE7, message.longitude * DEGE7)
                 if first:
-                    log.info("%s: origin %.7f, %.7f; placing the vehicle by LOCAL_POSITION_NED", self.url,
-                             message.latitude * DEGE7, message.longitude * DEGE7)
+                    log.info(
+                        "%s: origin %.7f, %.7f; placing the vehicle by LOCAL_POSITION_NED",
+                        self.url,
+                        message.latitude * DEGE7,
+                        message.longitude * DEGE7,
+                    )
             elif kind == "COMMAND_ACK":
                 self._acks[message.command] = message.result
             elif kind == "STATUSTEXT":
@@ -313,9 +327,13 @@ class MavlinkBridge(Bridge):
         link.heartbeat()
         if not self._wait(lambda: self._last_heartbeat_mono is not None, self.settings.connect_timeout_s):
             hint = "; is the vehicle signing with another key?" if link.signed else ""
-            raise BridgeError(f"{self.url}: no HEARTBEAT from system {self.system_id} within {self.settings.connect_timeout_s:g} s{hint}")
+            raise BridgeError(
+                f"{self.url}: no HEARTBEAT from system {self.system_id} within {self.settings.connect_timeout_s:g} s{hint}"
+            )
         if self._vehicle_type != mav.MAV_TYPE_GROUND_ROVER:
-            raise BridgeError(f"{self.url}: system {self.system_id} is MAV_TYPE {self._vehicle_type}, not a ground rover (10)")
+            raise BridgeError(
+                f"{self.url}: system {self.system_id} is MAV_TYPE {self._vehicle_type}, not a ground rover (10)"
+            )
         self._set_state("connecting", "asking for telemetry, GUIDED and arming")
         self._request_telemetry(link)
         if self.drive:
@@ -323,10 +341,16 @@ class MavlinkBridge(Bridge):
             self._arm(link)
         self._ready = True
         self._set_state("ok", "")
-        log.info("%s: %s%s", self.url, "armed in GUIDED" if self.drive else "observing (driven by someone else)",
-                 ", signing what it sends" if link.signed else "")
+        log.info(
+            "%s: %s%s",
+            self.url,
+            "armed in GUIDED" if self.drive else "observing (driven by someone else)",
+            ", signing what it sends" if link.signed else "",
+        )
         if link.signed and link.unsigned_received:
-            log.warning("%s: the vehicle does not sign its messages (%d unsigned so far)", self.url, link.unsigned_received)
+            log.warning(
+                "%s: the vehicle does not sign its messages (%d unsigned so far)", self.url, link.unsigned_received
+            )
 
     def _request_telemetry(self, link: mav.Link) -> None:
         for message_id in (mav.MSG_LOCAL_POSITION_NED, mav.MSG_ATTITUDE, mav.MSG_GLOBAL_POSITION_INT):
@@ -358,7 +382,9 @@ class MavlinkBridge(Bridge):
                 return
             if time.monotonic() > deadline:
                 answer = "no COMMAND_ACK" if result is None else f"COMMAND_ACK {mav.result_name(result)}"
-                raise BridgeError(f"{self.url}: the vehicle did not enter GUIDED within {timeout_s:g} s ({answer}{self._last_text()})")
+                raise BridgeError(
+                    f"{self.url}: the vehicle did not enter GUIDED within {timeout_s:g} s ({answer}{self._last_text()})"
+                )
 
     def _last_text(self) -> str:
         with self._lock:
@@ -383,16 +409,20 @@ class MavlinkBridge(Bridge):
                 return
             with self._lock:
                 fresh = min(self._text_count - seen, len(self._texts))
-                recent = list(self._texts)[len(self._texts) - fresh:]
+                recent = list(self._texts)[len(self._texts) - fresh :]
             reasons = [t for t in recent if "arm" in t.lower()]
             answer = "no COMMAND_ACK" if result is None else f"COMMAND_ACK {mav.result_name(result)}"
             reason = reasons[-1] if reasons else answer
             if reason not in reported:
                 reported.add(reason)
-                log.warning("%s: arming refused (%s); retrying for up to %.0f s", self.url, reason, self.settings.arm_timeout_s)
+                log.warning(
+                    "%s: arming refused (%s); retrying for up to %.0f s", self.url, reason, self.settings.arm_timeout_s
+                )
             self._set_state("connecting", f"arming refused: {reason}")
             if time.monotonic() > deadline:
-                raise BridgeError(f"{self.url}: the vehicle refused to arm for {self.settings.arm_timeout_s:g} s: {reason}")
+                raise BridgeError(
+                    f"{self.url}: the vehicle refused to arm for {self.settings.arm_timeout_s:g} s: {reason}"
+                )
 
     def _watch(self) -> bool:
         """Read until the vehicle falls silent (True: reconnect) or the bridge halts (False)."""

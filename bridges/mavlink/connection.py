@@ -18,7 +18,7 @@ from typing import Any
 # Speak MAVLink 2 from the first byte (signing needs it); pymavlink reads this at dialect load.
 os.environ.setdefault("MAVLINK20", "1")
 
-from pymavlink import mavutil  # noqa: E402
+from pymavlink import mavutil
 
 mavutil.set_dialect("ardupilotmega")
 mavlink: Any = mavutil.mavlink
@@ -111,9 +111,16 @@ class Link:
             remaining = deadline - time.monotonic()
             try:
                 if url.startswith("tcp:"):
-                    connection = _BoundedTcp(url[4:], max(0.1, min(remaining, 5.0)), source_system=source_system, source_component=GCS_COMPONENT)
+                    connection = _BoundedTcp(
+                        url[4:],
+                        max(0.1, min(remaining, 5.0)),
+                        source_system=source_system,
+                        source_component=GCS_COMPONENT,
+                    )
                 else:
-                    connection = mavutil.mavlink_connection(url, source_system=source_system, source_component=GCS_COMPONENT, retries=0)
+                    connection = mavutil.mavlink_connection(
+                        url, source_system=source_system, source_component=GCS_COMPONENT, retries=0
+                    )
                 return cls(connection, url, signing_key)
             except (OSError, ValueError) as error:
                 last_error = error
@@ -161,12 +168,28 @@ class Link:
     def request_message(self, system_id: int, message_id: int) -> None:
         self.command_long(system_id, MAV_CMD_REQUEST_MESSAGE, float(message_id))
 
-    def velocity_target(self, system_id: int, boot_ms: int, vx_mps: float, yaw_rate_radps: float, component: int = 1) -> None:
+    def velocity_target(
+        self, system_id: int, boot_ms: int, vx_mps: float, yaw_rate_radps: float, component: int = 1
+    ) -> None:
         """SET_POSITION_TARGET_LOCAL_NED in the body frame: forward speed and yaw rate (clockwise)."""
         self._write(
             self._conn.mav.set_position_target_local_ned_send,
-            boot_ms & 0xFFFFFFFF, system_id, component, MAV_FRAME_BODY_NED, VELOCITY_YAW_RATE_MASK,
-            0.0, 0.0, 0.0, vx_mps, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, yaw_rate_radps,
+            boot_ms & 0xFFFFFFFF,
+            system_id,
+            component,
+            MAV_FRAME_BODY_NED,
+            VELOCITY_YAW_RATE_MASK,
+            0.0,
+            0.0,
+            0.0,
+            vx_mps,
+            0.0,
+            0.0,
+            0.0,
+            0.0,
+            0.0,
+            0.0,
+            yaw_rate_radps,
         )
 
     def close(self) -> None:

@@ -84,7 +84,9 @@ class Datum:
         lon_deg = self.lon_deg + math.degrees(x_m / (EARTH_RADIUS_M * math.cos(math.radians(self.lat_deg))))
         return lat_deg, (lon_deg + 180.0) % 360.0 - 180.0
 
-    def local_to_fleet(self, origin_lat_deg: float, origin_lon_deg: float, north_m: float, east_m: float) -> tuple[float, float]:
+    def local_to_fleet(
+        self, origin_lat_deg: float, origin_lon_deg: float, north_m: float, east_m: float
+    ) -> tuple[float, float]:
         """A vehicle's LOCAL_POSITION_NED (north, east from its own origin) in the fleet frame:
         the origin's offset from the datum plus the local vector turned to ENU."""
         ox_m, oy_m = self.to_enu(origin_lat_deg, origin_lon_deg)

@@ -15,8 +15,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from bridges.mavlink.frames import Datum, forward_speed, ned_to_enu, yaw_rate_to_omega, yaw_to_theta
 from fleet.contract.bridge import MeasuredPose
-from bridges.mavlink.frames import Datum, ned_to_enu, yaw_rate_to_omega, yaw_to_theta, forward_speed
 
 
 @dataclass(frozen=True)

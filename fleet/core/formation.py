@@ -65,8 +65,10 @@ class Formation:
         # Inside a level a child may hang under an earlier sibling (a tree), so each level is
         # placed in batches whose references are already placed.
         self._level_batches = [
-            [_Batch.of(members, self._references[members], self.offsets_m[members])
-             for members in _by_depth(np.array([r.number for r in self.hierarchy.at_level(k)]), self._references)]
+            [
+                _Batch.of(members, self._references[members], self.offsets_m[members])
+                for members in _by_depth(np.array([r.number for r in self.hierarchy.at_level(k)]), self._references)
+            ]
             for k in range(1, len(self.levels) + 1)
         ]
         # F, Ḟ, F̈ change only while a command runs; between commands the last ones are reused.
@@ -93,7 +95,9 @@ class Formation:
             return cached[1]
         f, f_dot, f_ddot = derivatives(state.value, state.rate, state.acceleration)
         if turned:
-            f, f_dot, f_ddot = leader_frame(f, f_dot, f_ddot, heading.theta_rad, heading.omega_radps, heading.domega_radps2)
+            f, f_dot, f_ddot = leader_frame(
+                f, f_dot, f_ddot, heading.theta_rad, heading.omega_radps, heading.domega_radps2
+            )
         for m in (f, f_dot, f_ddot):
             m.flags.writeable = False
         self._transform_cache[level - 1] = (key, (f, f_dot, f_ddot))
@@ -115,7 +119,9 @@ class Formation:
         """
         spec = self.level_of(number)
         if spec.reference == "actual" and actual_position_m is not None:
-            reference = Kinematics(np.asarray(actual_position_m, dtype=np.float64), reference.velocity_mps, reference.acceleration_mps2)
+            reference = Kinematics(
+                np.asarray(actual_position_m, dtype=np.float64), reference.velocity_mps, reference.acceleration_mps2
+            )
         f, f_dot, f_ddot = self.transform_at(self.hierarchy.robots[number].label.level, t_s, heading)
         point = place(reference, f, f_dot, f_ddot, self.offsets_m[number])
         return point, pose_of(point, reference_theta_rad)

@@ -29,9 +29,7 @@ class LevelShape:
             raise ValueError("children must be >= 1")
         if self.parents is not None:
             if len(self.parents) != self.children:
-                raise ValueError(
-                    f"parents must list one parent per child ({self.children}), got {len(self.parents)}"
-                )
+                raise ValueError(f"parents must list one parent per child ({self.children}), got {len(self.parents)}")
             for j, parent in enumerate(self.parents, start=1):
                 if not 0 <= parent < j:
                     raise ValueError(

@@ -61,7 +61,12 @@ def park(x_m: Array, y_m: Array, theta_rad: Array, goal: UnicyclePose, rest: Res
 
 
 def steer(
-    x_m: Array | float, y_m: Array | float, theta_rad: Array | float, reference: UnicyclePose, gains: Gains, rest: RestPolicy
+    x_m: Array | float,
+    y_m: Array | float,
+    theta_rad: Array | float,
+    reference: UnicyclePose,
+    gains: Gains,
+    rest: RestPolicy,
 ) -> tuple[Array, Array, Array]:
     """(v, ω) for robots at the given poses, and their tracking error norm |(x_e, y_e)|."""
     error = tracking_error(x_m, y_m, theta_rad, reference)

@@ -105,9 +105,7 @@ class Timeline:
         value, _, _ = self._evaluate(k, t)
         return value
 
-    def _evaluate(
-        self, k: int, t: float
-    ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    def _evaluate(self, k: int, t: float) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
         command = self._commands[k]
         origin = self._origins[k]
         delta = command.target.as_array() - origin

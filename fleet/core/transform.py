@@ -48,10 +48,7 @@ def validation_error(params: TransformParams) -> str | None:
     if params.beta <= 0.0:
         return f"beta must be > 0 (got {params.beta:g})"
     if params.alpha * params.beta - params.gamma**2 <= 0.0:
-        return (
-            f"alpha*beta must exceed gamma^2 (got {params.alpha:g}*{params.beta:g} "
-            f"<= {params.gamma:g}^2)"
-        )
+        return f"alpha*beta must exceed gamma^2 (got {params.alpha:g}*{params.beta:g} <= {params.gamma:g}^2)"
     return None
 
 

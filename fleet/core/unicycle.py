@@ -80,8 +80,6 @@ def step(state: VehicleState, v_cmd_mps: Array, omega_cmd_radps: Array, dt_s: fl
     if np.isfinite(limits.max_accel_mps2):
         dv_max = limits.max_accel_mps2 * dt_s
         v_target = state.v_mps + np.clip(v_target - state.v_mps, -dv_max, dv_max)
-    state.x_m, state.y_m, state.theta_rad = arc(
-        state.x_m, state.y_m, state.theta_rad, v_target, omega_target, dt_s
-    )
+    state.x_m, state.y_m, state.theta_rad = arc(state.x_m, state.y_m, state.theta_rad, v_target, omega_target, dt_s)
     state.theta_rad = wrap_angle(state.theta_rad)
     state.v_mps, state.omega_radps = v_target, omega_target

@@ -97,9 +97,7 @@ def pose_of(point: Kinematics, fallback_theta_rad: Array | float) -> UnicyclePos
     safe_sq = np.where(moving, speed_sq, 1.0)
     theta = np.where(moving, np.arctan2(vy, vx), np.asarray(fallback_theta_rad, dtype=np.float64))
     omega = np.where(moving, (vx * ay - vy * ax) / safe_sq, 0.0)
-    return UnicyclePose(
-        point.position_m[..., 0], point.position_m[..., 1], theta, np.where(moving, speed, 0.0), omega
-    )
+    return UnicyclePose(point.position_m[..., 0], point.position_m[..., 1], theta, np.where(moving, speed, 0.0), omega)
 
 
 def leader_frame(

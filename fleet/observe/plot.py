@@ -125,13 +125,19 @@ def plot_run(run: Run, output: str | Path, title: str = "") -> Path:
                 px, py, _ = points[parent]
                 ax_xy.plot([px, x], [py, y], color="0.35", lw=0.8)
         lx, ly, _ = points.get(Label(0, 0, 0), next(iter(points.values())))
-        ax_xy.annotate(f"t={instant - t0:.0f} s", (lx, ly), xytext=(6, 6), textcoords="offset points", fontsize=8, color="0.3")
+        ax_xy.annotate(
+            f"t={instant - t0:.0f} s", (lx, ly), xytext=(6, 6), textcoords="offset points", fontsize=8, color="0.3"
+        )
     ax_xy.set_aspect("equal", adjustable="datalim")
     ax_xy.set_xlabel("x east [m]")
     ax_xy.set_ylabel("y north [m]")
     ax_xy.set_title(title or "trajectories (solid), slots (dashed, circles), links (grey)")
     handles = [Line2D([], [], color=colours[level], lw=2, label=f"level {level}") for level in levels]
-    handles.append(Line2D([], [], color="0.35", lw=0.8, label="hierarchy link" + ("" if run.parents is not None else " (group roots)")))
+    handles.append(
+        Line2D(
+            [], [], color="0.35", lw=0.8, label="hierarchy link" + ("" if run.parents is not None else " (group roots)")
+        )
+    )
     ax_xy.legend(handles=handles, fontsize=8, loc="best")
     for level in levels:
         series = [run.error_series(label) for label in run.poses if label.level == level and label in run.slots]
@@ -147,7 +153,15 @@ def plot_run(run: Run, output: str | Path, title: str = "") -> Path:
         ax_err.axvspan(begin, begin + command["duration"], color=colours.get(level, "0.5"), alpha=0.12)
         ax_err.axvline(begin, color=colours.get(level, "0.5"), lw=0.8, ls="--")
         text = f"L{level}: φ={command['phi']:.2f} α={command['alpha']:.2f} β={command['beta']:.2f}"
-        ax_err.annotate(text, (begin, 1.0), xycoords=("data", "axes fraction"), xytext=(3, -12), textcoords="offset points", fontsize=7, rotation=0)
+        ax_err.annotate(
+            text,
+            (begin, 1.0),
+            xycoords=("data", "axes fraction"),
+            xytext=(3, -12),
+            textcoords="offset points",
+            fontsize=7,
+            rotation=0,
+        )
     ax_err.set_yscale("symlog", linthresh=0.01)
     ax_err.set_ylim(bottom=0.0)
     ax_err.set_xlabel("time since start [s]")
@@ -155,7 +169,13 @@ def plot_run(run: Run, output: str | Path, title: str = "") -> Path:
     ax_err.set_title("formation error per level (dashed: formation commands)")
     ax_err.legend(fontsize=8)
     if not run.finished:
-        fig.text(0.01, 0.01, "recording not finished (recorder killed?): shown up to its last flush", fontsize=8, color="firebrick")
+        fig.text(
+            0.01,
+            0.01,
+            "recording not finished (recorder killed?): shown up to its last flush",
+            fontsize=8,
+            color="firebrick",
+        )
     fig.tight_layout()
     output = Path(output)
     output.parent.mkdir(parents=True, exist_ok=True)
@@ -168,7 +188,11 @@ def _at(series: Array, instant: float) -> tuple[float, float, float]:
     """(x, y, θ) of a (t, x, y, θ) series at `instant`, θ interpolated without wrapping jumps."""
     t = series[:, 0]
     theta = np.unwrap(series[:, 3])
-    return (float(np.interp(instant, t, series[:, 1])), float(np.interp(instant, t, series[:, 2])), float(np.interp(instant, t, theta)))
+    return (
+        float(np.interp(instant, t, series[:, 1])),
+        float(np.interp(instant, t, series[:, 2])),
+        float(np.interp(instant, t, theta)),
+    )
 
 
 def _group_roots(labels: list[Label]) -> dict[Label, Label]:

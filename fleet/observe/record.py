@@ -29,6 +29,7 @@ import zenoh
 from mcap.writer import CompressionType, Writer
 
 from fleet.config import FleetConfig
+from fleet.contract.wire import FormationMsg, Message, Mission, Pose, Reference, Status, WireError, decode
 from fleet.observe.scene import SceneState, formation_error
 from fleet.observe.scene_foxglove import (
     ERROR_TOPIC,
@@ -40,7 +41,6 @@ from fleet.observe.scene_foxglove import (
     scene_update,
     schema_record,
 )
-from fleet.contract.wire import FormationMsg, Mission, Pose, Reference, Status, WireError, Message, decode
 from fleet.runtime.zenoh_session import open_session
 
 log = logging.getLogger("fleet.observe.record")
@@ -65,6 +65,7 @@ class Liveliness(Message):
 
     t: float
     alive: bool
+
 
 # The payload model of each key family, by the path segment after `fleet/<name>/`.
 MODELS: dict[str, type[Message]] = {
@@ -128,7 +129,9 @@ class Recording:
             record = schema_record(message_type)
             if record.name not in self._schemas:
                 self._schemas[record.name] = self._writer.register_schema(record.name, record.encoding, record.data)
-            self._channels[topic] = self._writer.register_channel(topic, record.message_encoding, self._schemas[record.name])
+            self._channels[topic] = self._writer.register_channel(
+                topic, record.message_encoding, self._schemas[record.name]
+            )
         return self._channels[topic]
 
     def _json_channel(self, topic: str, name: str, schema: dict[str, Any]) -> int:
@@ -164,8 +167,13 @@ class Recording:
         log_ns = int(t_s * 1e9)
         update, transforms = scene_update(scene), frame_transforms(scene)
         error = formation_error(scene, self._scene.levels)
-        for topic, kind, data in ((SCENE_TOPIC, type(update), update.encode()), (TF_TOPIC, type(transforms), transforms.encode())):
-            self._writer.add_message(self._foxglove_channel(topic, kind), log_time=log_ns, data=data, publish_time=log_ns)
+        for topic, kind, data in (
+            (SCENE_TOPIC, type(update), update.encode()),
+            (TF_TOPIC, type(transforms), transforms.encode()),
+        ):
+            self._writer.add_message(
+                self._foxglove_channel(topic, kind), log_time=log_ns, data=data, publish_time=log_ns
+            )
         channel = self._json_channel(ERROR_TOPIC, "FormationError", error_json_schema())
         self._writer.add_message(channel, log_time=log_ns, data=encode_error(error), publish_time=log_ns)
 

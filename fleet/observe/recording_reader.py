@@ -53,8 +53,12 @@ def read_recording(path: str | Path) -> RecordingContents:
                     schema = schemas.get(channel.schema_id)
                     contents.messages.append(
                         RecordedMessage(
-                            channel.topic, schema.name if schema is not None else "", channel.message_encoding,
-                            record.log_time, record.publish_time, record.data,
+                            channel.topic,
+                            schema.name if schema is not None else "",
+                            channel.message_encoding,
+                            record.log_time,
+                            record.publish_time,
+                            record.data,
                         )
                     )
                 elif isinstance(record, Schema):

@@ -25,9 +25,9 @@ import zenoh
 from pydantic import ValidationError
 
 from fleet.config import FleetConfig
+from fleet.contract.wire import encode
 from fleet.observe.record import model_for_key
 from fleet.observe.recording_reader import RecordedMessage, read_recording
-from fleet.contract.wire import encode
 from fleet.runtime.zenoh_session import open_session
 
 log = logging.getLogger("fleet.observe.replay")
@@ -75,8 +75,11 @@ def replay(
         return 0
     names = {m.topic.split("/")[1] for m in messages}
     if config.fleet.name not in names:
-        log.warning("the recording is of fleet %s, the config names %s: replaying on the recording's keys",
-                    ", ".join(sorted(names)), config.fleet.name)
+        log.warning(
+            "the recording is of fleet %s, the config names %s: replaying on the recording's keys",
+            ", ".join(sorted(names)),
+            config.fleet.name,
+        )
     first_s = messages[0].log_time_ns * 1e-9
     published = 0
     with open_session(config.zenoh) as session:
@@ -86,8 +89,13 @@ def replay(
         started_wall = clock()
         started = time.monotonic()
         mapping = Retime(first_s, started_wall, speed) if retime else None
-        log.info("replaying %d messages (%.1f s recorded) at %gx%s", len(messages),
-                 messages[-1].log_time_ns * 1e-9 - first_s, speed, ", retimed" if retime else "")
+        log.info(
+            "replaying %d messages (%.1f s recorded) at %gx%s",
+            len(messages),
+            messages[-1].log_time_ns * 1e-9 - first_s,
+            speed,
+            ", retimed" if retime else "",
+        )
         try:
             for message in messages:
                 due = started + (message.log_time_ns * 1e-9 - first_s) / speed
@@ -127,7 +135,11 @@ class LiveFleet(RuntimeError):
 
 def _refuse_live_fleets(session: zenoh.Session, names: set[str], timeout_s: float = 1.0) -> None:
     for name in sorted(names):
-        alive = [str(r.ok.key_expr) for r in session.liveliness().get(f"fleet/{name}/alive/**", timeout=timeout_s) if r.ok is not None]
+        alive = [
+            str(r.ok.key_expr)
+            for r in session.liveliness().get(f"fleet/{name}/alive/**", timeout=timeout_s)
+            if r.ok is not None
+        ]
         if alive:
             raise LiveFleet(
                 f"fleet {name} is running ({len(alive)} robots alive): replay it on a router of its own, "

@@ -13,8 +13,8 @@ from dataclasses import dataclass, field
 
 from pydantic import BaseModel, ConfigDict
 
-from fleet.core.hierarchy import Hierarchy, Label
 from fleet.contract.wire import Pose, Reference
+from fleet.core.hierarchy import Hierarchy, Label
 
 Colour = tuple[float, float, float, float]
 

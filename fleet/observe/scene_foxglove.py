@@ -97,21 +97,46 @@ def scene_update(scene: Scene) -> SceneUpdate:
             color=colour,
         )
         text = TextPrimitive(
-            pose=_pose(mark.x_m, mark.y_m + 0.5, 0.0, 0.3), billboard=True, font_size=12.0,
-            scale_invariant=True, color=colour, text=mark.label.key(),
+            pose=_pose(mark.x_m, mark.y_m + 0.5, 0.0, 0.3),
+            billboard=True,
+            font_size=12.0,
+            scale_invariant=True,
+            color=colour,
+            text=mark.label.key(),
         )
-        entities.append(SceneEntity(timestamp=stamp, frame_id=WORLD_FRAME, id=f"robot/{mark.label.key()}", lifetime=lifetime, arrows=[arrow], texts=[text]))
+        entities.append(
+            SceneEntity(
+                timestamp=stamp,
+                frame_id=WORLD_FRAME,
+                id=f"robot/{mark.label.key()}",
+                lifetime=lifetime,
+                arrows=[arrow],
+                texts=[text],
+            )
+        )
     for mark in scene.slots:
         disc = CylinderPrimitive(
             pose=_pose(mark.x_m, mark.y_m, mark.theta_rad, 0.01),
             size=Vector3(x=SLOT_DIAMETER_M, y=SLOT_DIAMETER_M, z=0.02),
-            bottom_scale=1.0, top_scale=1.0,
+            bottom_scale=1.0,
+            top_scale=1.0,
             color=_colour(level_colour(mark.level, SLOT_ALPHA)),
         )
-        entities.append(SceneEntity(timestamp=stamp, frame_id=WORLD_FRAME, id=f"slot/{mark.label.key()}", lifetime=lifetime, cylinders=[disc]))
+        entities.append(
+            SceneEntity(
+                timestamp=stamp,
+                frame_id=WORLD_FRAME,
+                id=f"slot/{mark.label.key()}",
+                lifetime=lifetime,
+                cylinders=[disc],
+            )
+        )
     points = []
     for link in scene.links:
-        points += [Point3(x=link.start_m[0], y=link.start_m[1], z=0.05), Point3(x=link.end_m[0], y=link.end_m[1], z=0.05)]
+        points += [
+            Point3(x=link.start_m[0], y=link.start_m[1], z=0.05),
+            Point3(x=link.end_m[0], y=link.end_m[1], z=0.05),
+        ]
     line = LinePrimitive(type=LinePrimitiveLineType.LineList, thickness=0.05, points=points, color=_colour(LINK_COLOUR))
     entities.append(SceneEntity(timestamp=stamp, frame_id=WORLD_FRAME, id="links", lifetime=lifetime, lines=[line]))
     return SceneUpdate(entities=entities)
@@ -123,8 +148,11 @@ def frame_transforms(scene: Scene) -> FrameTransforms:
     for mark in scene.robots:
         transforms.append(
             FrameTransform(
-                timestamp=stamp, parent_frame_id=WORLD_FRAME, child_frame_id=robot_frame(mark),
-                translation=Vector3(x=mark.x_m, y=mark.y_m, z=0.0), rotation=_yaw(mark.theta_rad),
+                timestamp=stamp,
+                parent_frame_id=WORLD_FRAME,
+                child_frame_id=robot_frame(mark),
+                translation=Vector3(x=mark.x_m, y=mark.y_m, z=0.0),
+                rotation=_yaw(mark.theta_rad),
             )
         )
     return FrameTransforms(transforms=transforms)

@@ -17,10 +17,17 @@ import zenoh
 from foxglove.channels import FrameTransformsChannel, SceneUpdateChannel
 
 from fleet.config import FleetConfig
+from fleet.contract.wire import Pose, Reference, WireError, decode
 from fleet.observe.record import model_for_key
 from fleet.observe.scene import SceneState, formation_error
-from fleet.observe.scene_foxglove import ERROR_TOPIC, SCENE_TOPIC, TF_TOPIC, error_json_schema, frame_transforms, scene_update
-from fleet.contract.wire import Pose, Reference, WireError, decode
+from fleet.observe.scene_foxglove import (
+    ERROR_TOPIC,
+    SCENE_TOPIC,
+    TF_TOPIC,
+    error_json_schema,
+    frame_transforms,
+    scene_update,
+)
 from fleet.runtime.zenoh_session import open_session
 
 log = logging.getLogger("fleet.observe.view")

@@ -58,7 +58,9 @@ def _write(path: Path, data: bytes, secret: bool) -> None:
 
 
 def _key_pem(key: ec.EllipticCurvePrivateKey) -> bytes:
-    return key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8, serialization.NoEncryption())
+    return key.private_bytes(
+        serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8, serialization.NoEncryption()
+    )
 
 
 def _subject_alt_names(names: Iterable[str]) -> x509.SubjectAlternativeName:
@@ -72,7 +74,12 @@ def _subject_alt_names(names: Iterable[str]) -> x509.SubjectAlternativeName:
 
 
 def _name(common_name: str, fleet: str) -> x509.Name:
-    return x509.Name([x509.NameAttribute(NameOID.ORGANIZATION_NAME, f"fleet {fleet}"), x509.NameAttribute(NameOID.COMMON_NAME, common_name)])
+    return x509.Name(
+        [
+            x509.NameAttribute(NameOID.ORGANIZATION_NAME, f"fleet {fleet}"),
+            x509.NameAttribute(NameOID.COMMON_NAME, common_name),
+        ]
+    )
 
 
 def make_ca(fleet: str, now: datetime.datetime) -> tuple[ec.EllipticCurvePrivateKey, x509.Certificate]:
@@ -95,7 +102,11 @@ def make_ca(fleet: str, now: datetime.datetime) -> tuple[ec.EllipticCurvePrivate
 
 
 def issue(
-    ca_key: ec.EllipticCurvePrivateKey, ca_cert: x509.Certificate, common_name: str, names: Iterable[str], fleet: str,
+    ca_key: ec.EllipticCurvePrivateKey,
+    ca_cert: x509.Certificate,
+    common_name: str,
+    names: Iterable[str],
+    fleet: str,
     now: datetime.datetime,
 ) -> tuple[ec.EllipticCurvePrivateKey, x509.Certificate]:
     """A leaf certificate for both TLS roles: routers dial each other, clients present theirs."""
@@ -110,7 +121,9 @@ def issue(
         .not_valid_after(now + datetime.timedelta(days=VALIDITY_DAYS))
         .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
         .add_extension(x509.KeyUsage(True, False, True, False, False, False, False, False, False), critical=True)
-        .add_extension(x509.ExtendedKeyUsage([ExtendedKeyUsageOID.SERVER_AUTH, ExtendedKeyUsageOID.CLIENT_AUTH]), critical=False)
+        .add_extension(
+            x509.ExtendedKeyUsage([ExtendedKeyUsageOID.SERVER_AUTH, ExtendedKeyUsageOID.CLIENT_AUTH]), critical=False
+        )
         .add_extension(_subject_alt_names(names), critical=False)
         .add_extension(x509.AuthorityKeyIdentifier.from_issuer_public_key(ca_key.public_key()), critical=False)
         .sign(ca_key, hashes.SHA256())
@@ -123,7 +136,7 @@ def generate(config: FleetConfig, out: Path, extra_router_names: Iterable[str] =
     dictionary and a MAVLink signing key into `out`; returns the files written."""
     out.mkdir(parents=True, exist_ok=True)
     os.chmod(out, 0o700)
-    now = datetime.datetime.now(datetime.timezone.utc)
+    now = datetime.datetime.now(datetime.UTC)
     fleet = config.fleet.name
     ca_key, ca_cert = make_ca(fleet, now)
     written = [out / "ca.pem", out / "ca.key"]

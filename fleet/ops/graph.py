@@ -3,8 +3,8 @@
 from __future__ import annotations
 
 from fleet.config import FleetConfig
-from fleet.core.hierarchy import Hierarchy
 from fleet.contract.wire import Keys
+from fleet.core.hierarchy import Hierarchy
 
 
 def render_tree(config: FleetConfig) -> str:
@@ -22,7 +22,9 @@ def render_tree(config: FleetConfig) -> str:
             return f"{robot.label}  leader ({config.leader.path})  #{number}  {keys.pose(robot.label)}"
         spec = formation.level_of(number)
         hx, hy = formation.offsets_m[number]
-        options = "" if (spec.frame, spec.reference) == ("world", "virtual") else f" [{spec.frame} frame, {spec.reference}]"
+        options = (
+            "" if (spec.frame, spec.reference) == ("world", "virtual") else f" [{spec.frame} frame, {spec.reference}]"
+        )
         return f"{robot.label}  #{number}  h=({hx:g}, {hy:g}) under F{robot.label.level}{options}  {keys.pose(robot.label)}"
 
     def walk(number: int, prefix: str) -> None:

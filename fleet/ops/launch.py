@@ -24,9 +24,9 @@ from typing import IO
 import zenoh
 
 from fleet.config import FleetConfig
+from fleet.contract.wire import Keys, Mission, WireError, decode
 from fleet.core.hierarchy import Label
 from fleet.ops.process import LAUNCHER_PID_ENV
-from fleet.contract.wire import Keys, Mission, WireError, decode
 from fleet.runtime.zenoh_session import open_session, reachable
 
 log = logging.getLogger("fleet.ops.launch")
@@ -172,7 +172,7 @@ def launch(
                 return 0 if stop.is_set() else 1
             per_process = config.fleet.robots_per_process
             for first in range(0, len(labels), per_process):
-                group = labels[first:first + per_process]
+                group = labels[first : first + per_process]
                 if per_process == 1:
                     supervisor.start(f"agent-{group[0]}", fleet_command("agent", config_path, "--robot", str(group[0])))
                 else:  # named for its first robot, so the leader's host is still "agent-0/0/0"
@@ -198,7 +198,9 @@ def launch(
                 with alive_lock:
                     count = sum(1 for label in labels if keys.alive(label) in alive)
                 total = f"/{duration_s:.0f}" if duration_s is not None else ""
-                progress.show(f"fleet {config.fleet.name}: t = {elapsed:5.1f}{total} s, {count}/{len(labels)} robots alive")
+                progress.show(
+                    f"fleet {config.fleet.name}: t = {elapsed:5.1f}{total} s, {count}/{len(labels)} robots alive"
+                )
                 stop.wait(0.1)
             progress.show(f"fleet {config.fleet.name}: stopping", force=True)
             progress.done()
@@ -231,8 +233,10 @@ def _start_rovers(config: FleetConfig, config_path: str, supervisor: Supervisor,
     """One `fleet sitl` per robot, then wait (bounded) until each one's port accepts connections."""
     robots = config.formation().hierarchy.robots
     rovers = [
-        (supervisor.start(f"sitl-{robot.label}", fleet_command("sitl", config_path, "--robot", str(robot.label))),
-         rover_address(config, robot.number, robot.label))
+        (
+            supervisor.start(f"sitl-{robot.label}", fleet_command("sitl", config_path, "--robot", str(robot.label))),
+            rover_address(config, robot.number, robot.label),
+        )
         for robot in robots
     ]
     deadline = time.monotonic() + SITL_WAIT_S
@@ -295,7 +299,9 @@ def _wait_for_mission(
             waited = time.monotonic() - started
             with alive_lock:
                 missing = [str(label) for label in labels if keys.alive(label) not in alive]
-            progress.show(f"fleet {config.fleet.name}: waiting for robots, {len(labels) - len(missing)}/{len(labels)} up")
+            progress.show(
+                f"fleet {config.fleet.name}: waiting for robots, {len(labels) - len(missing)}/{len(labels)} up"
+            )
             if waited > config.fleet.start_timeout_s and missing and not reported:
                 log.warning("still missing after %.0f s: %s", waited, ", ".join(missing))
                 reported = True

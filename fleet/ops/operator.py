@@ -14,12 +14,12 @@ from dataclasses import dataclass
 import numpy as np
 import zenoh
 
-from fleet.runtime.commands import CommandRejected, FormationBook, to_command, to_message
 from fleet.config import FleetConfig
+from fleet.contract.wire import FormationMsg, Keys, WireError, decode, encode
 from fleet.core.formation import Formation
 from fleet.core.timeline import FormationCommand
 from fleet.core.transform import TransformParams, derivatives, validation_error
-from fleet.contract.wire import FormationMsg, Keys, WireError, decode, encode
+from fleet.runtime.commands import CommandRejected, FormationBook, to_command, to_message
 from fleet.runtime.zenoh_session import get_all
 
 QUERY_TIMEOUT_S = 2.0
@@ -42,13 +42,20 @@ class LevelReport:
             "beta": self.value.beta,
             "gamma": self.value.gamma,
             "F": np.round(f, 6).tolist(),
-            "target": {"phi": self.target.phi, "alpha": self.target.alpha, "beta": self.target.beta, "gamma": self.target.gamma},
+            "target": {
+                "phi": self.target.phi,
+                "alpha": self.target.alpha,
+                "beta": self.target.beta,
+                "gamma": self.target.gamma,
+            },
             "transitioning": self.transitioning,
             "commands": self.commands,
         }
 
 
-def held_commands(session: zenoh.Session, keys: Keys, timeout_s: float = QUERY_TIMEOUT_S) -> dict[int, dict[FormationMsg, int]]:
+def held_commands(
+    session: zenoh.Session, keys: Keys, timeout_s: float = QUERY_TIMEOUT_S
+) -> dict[int, dict[FormationMsg, int]]:
     """Every formation command the living agents hold, per level, with how many hold it."""
     held: dict[int, dict[FormationMsg, int]] = defaultdict(lambda: defaultdict(int))
     for reply in get_all(session, f"{keys.prefix}/formation/*", timeout_s).wait(timeout_s + 1.0):
@@ -111,7 +118,9 @@ def set_formation(
     previous = book.formation.timeline(level).target_at(start)
     target = merged_target(previous, changes)
     command = to_command(
-        FormationMsg(phi=target.phi, alpha=target.alpha, beta=target.beta, gamma=target.gamma, start=start, duration=duration_s)
+        FormationMsg(
+            phi=target.phi, alpha=target.alpha, beta=target.beta, gamma=target.gamma, start=start, duration=duration_s
+        )
     )
     session.put(keys.formation(level), encode(to_message(command)), congestion_control=zenoh.CongestionControl.BLOCK)
     alive = sum(1 for reply in session.liveliness().get(f"{keys.prefix}/alive/**", timeout=1.0) if reply.ok is not None)

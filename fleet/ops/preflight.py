@@ -31,9 +31,13 @@ class RobotReport:
     def problems(self, config: FleetConfig) -> list[str]:
         out = []
         if self.max_speed_mps > config.robot.max_speed_mps:
-            out.append(f"{self.label}: reference speed {self.max_speed_mps:.2f} m/s exceeds max_speed_mps {config.robot.max_speed_mps:g}")
+            out.append(
+                f"{self.label}: reference speed {self.max_speed_mps:.2f} m/s exceeds max_speed_mps {config.robot.max_speed_mps:g}"
+            )
         if self.max_omega_radps > config.robot.max_omega_radps:
-            out.append(f"{self.label}: reference turn rate {self.max_omega_radps:.2f} rad/s exceeds max_omega_radps {config.robot.max_omega_radps:g}")
+            out.append(
+                f"{self.label}: reference turn rate {self.max_omega_radps:.2f} rad/s exceeds max_omega_radps {config.robot.max_omega_radps:g}"
+            )
         return out
 
 
@@ -142,7 +146,9 @@ def render(report: Preflight, config: FleetConfig) -> str:
     ]
     for r in report.robots:
         rest = ", ".join(f"{a:.1f}-{b:.1f}" for a, b in r.rest_intervals_s) or "never"
-        lines.append(f"{r.label:<10}{r.max_speed_mps:>12.3f}{r.max_omega_radps:>17.3f}{r.slowest_eigenvalue:>19.4f}   {rest}")
+        lines.append(
+            f"{r.label:<10}{r.max_speed_mps:>12.3f}{r.max_omega_radps:>17.3f}{r.slowest_eigenvalue:>19.4f}   {rest}"
+        )
     lines.append(
         f"closest slots: {report.closest_pair[0]} and {report.closest_pair[1]}, {report.min_separation_m:.2f} m "
         f"at t = {report.min_separation_at_s:.1f} s"

@@ -19,8 +19,8 @@ import zenoh
 from pydantic import BaseModel
 
 from fleet.config import FleetConfig
-from fleet.core.hierarchy import Label
 from fleet.contract.wire import Keys, Pose, Status, WireError, decode
+from fleet.core.hierarchy import Label
 from fleet.runtime.zenoh_session import open_session
 
 log = logging.getLogger("fleet.ops.status")
@@ -226,10 +226,25 @@ def render_table(status: FleetStatus):  # type: ignore[no-untyped-def]
     def number(value: float | None, digits: int = 2) -> str:
         return "-" if value is None else f"{value:.{digits}f}"
 
-    table = Table(title=f"fleet {status.fleet}: {status.alive}/{status.total} alive (rates over {status.window_s:.1f} s)")
-    for column in ("robot", "alive", "pose Hz", "pose age s", "error m", "state", "bridge", "armed", "mode", "link s", "flags"):
+    table = Table(
+        title=f"fleet {status.fleet}: {status.alive}/{status.total} alive (rates over {status.window_s:.1f} s)"
+    )
+    for column in (
+        "robot",
+        "alive",
+        "pose Hz",
+        "pose age s",
+        "error m",
+        "state",
+        "bridge",
+        "armed",
+        "mode",
+        "link s",
+        "flags",
+    ):
         table.add_column(
-            column, justify="right" if column in ("pose Hz", "pose age s", "error m", "link s") else "left",
+            column,
+            justify="right" if column in ("pose Hz", "pose age s", "error m", "link s") else "left",
             no_wrap=column in ("robot", "alive"),
         )
     for robot in status.robots:

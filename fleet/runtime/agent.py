@@ -22,21 +22,21 @@ from dataclasses import dataclass
 import numpy as np
 import zenoh
 
-from fleet.contract.bridge import Bridge, MeasuredPose
-from fleet.runtime.commands import CommandRejected, FormationBook, to_message
 from fleet.config import FleetConfig
+from fleet.contract.bridge import Bridge, MeasuredPose
+from fleet.contract.wire import FormationMsg, Keys, Mission, Pose, Reference, Status, Teleop, WireError, decode, encode
 from fleet.core.estimation import RateEstimator
 from fleet.core.formation import Heading
 from fleet.core.hierarchy import Label
 from fleet.core.paths import LeaderState
 from fleet.core.steering import at_rest, steer
-from fleet.core.virtual_leader import Kinematics, UnicyclePose
-from fleet.runtime.pacing import Pacer
-from fleet.ops.process import RateLimitedLog
-from fleet.runtime.zenoh_session import Replies, get_all
-from fleet.runtime.references import ReferenceSource
-from fleet.contract.wire import FormationMsg, Keys, Mission, Pose, Reference, Status, Teleop, WireError, decode, encode
 from fleet.core.unicycle import arc
+from fleet.core.virtual_leader import Kinematics, UnicyclePose
+from fleet.ops.process import RateLimitedLog
+from fleet.runtime.commands import CommandRejected, FormationBook, to_message
+from fleet.runtime.pacing import Pacer
+from fleet.runtime.references import ReferenceSource
+from fleet.runtime.zenoh_session import Replies, get_all
 
 log = logging.getLogger("fleet.runtime.agent")
 
@@ -71,8 +71,12 @@ def extrapolated_pose(pose: MeasuredPose, now_s: float) -> tuple[float, float, f
     if dt < 1e-4:  # under 0.1 mm at the speeds of a ground robot
         return pose.x_m, pose.y_m, pose.theta_rad
     x, y, theta = arc(
-        np.array([pose.x_m]), np.array([pose.y_m]), np.array([pose.theta_rad]),
-        np.array([pose.v_mps]), np.array([pose.omega_radps]), dt,
+        np.array([pose.x_m]),
+        np.array([pose.y_m]),
+        np.array([pose.theta_rad]),
+        np.array([pose.v_mps]),
+        np.array([pose.omega_radps]),
+        dt,
     )
     return float(x[0]), float(y[0]), float(theta[0])
 
@@ -222,7 +226,13 @@ class Agent:
             if self.book.accept(level, message):
                 log.info(
                     "formation level %d -> phi=%.3f alpha=%.3f beta=%.3f gamma=%.3f from %+.2f s over %.2f s",
-                    level, message.phi, message.alpha, message.beta, message.gamma, message.start - now, message.duration,
+                    level,
+                    message.phi,
+                    message.alpha,
+                    message.beta,
+                    message.gamma,
+                    message.start - now,
+                    message.duration,
                 )
         except (WireError, CommandRejected, ValueError) as error:
             self._reject(f"formation command on {key}", error, now)
@@ -276,7 +286,8 @@ class Agent:
         if self._alive_changed:
             self._update_departed()
         self._pending_replies = [
-            (deadline, replies) for deadline, replies in self._pending_replies
+            (deadline, replies)
+            for deadline, replies in self._pending_replies
             if self._drain_replies(replies, now) and now < deadline
         ]
 
@@ -316,7 +327,8 @@ class Agent:
         due = [(level, m) for level, m in self._schedule if m.start - SCHEDULE_LEAD_S <= now]
         for level, message in due:
             self.session.put(
-                self.keys.formation(level), encode(message),
+                self.keys.formation(level),
+                encode(message),
                 congestion_control=zenoh.CongestionControl.BLOCK,
             )
             self._accept_formation(self.keys.formation(level), encode(message), now)
@@ -349,13 +361,18 @@ class Agent:
             state = LeaderState(state.x_m, state.y_m, state.theta_rad, 0.0, 0.0, 0.0, 0.0)
         point = state.kinematics()
         pose = UnicyclePose(
-            np.asarray(state.x_m), np.asarray(state.y_m), np.asarray(state.theta_rad),
-            np.asarray(state.v_mps), np.asarray(state.omega_radps),
+            np.asarray(state.x_m),
+            np.asarray(state.y_m),
+            np.asarray(state.theta_rad),
+            np.asarray(state.v_mps),
+            np.asarray(state.omega_radps),
         )
         return point, pose, Heading(state.theta_rad, state.omega_radps, state.domega_radps2)
 
     # ----- one control period -------------------------------------------------------------
-    def _external_reference(self, now: float, pose: MeasuredPose | None) -> tuple[Kinematics, UnicyclePose, Heading] | None:
+    def _external_reference(
+        self, now: float, pose: MeasuredPose | None
+    ) -> tuple[Kinematics, UnicyclePose, Heading] | None:
         """An external leader's reference is its own measured motion, v̇ and ω̇ estimated."""
         if pose is None or now - pose.t_s > self.config.fleet.stale_after_s:
             return None
@@ -377,7 +394,9 @@ class Agent:
             log.info("external: the leader is driven by someone else; its motion is the fleet's reference")
         self.state, self.detail = "external", "" if fresh else "no driver"
 
-    def _reference(self, now: float, pose: MeasuredPose | None = None) -> tuple[Kinematics, UnicyclePose, Heading] | None:
+    def _reference(
+        self, now: float, pose: MeasuredPose | None = None
+    ) -> tuple[Kinematics, UnicyclePose, Heading] | None:
         if self.external:
             return self._external_reference(now, pose)
         if self.is_leader:
@@ -386,7 +405,10 @@ class Agent:
         parent_pose = self.source.parent_pose
         if parent_pose is not None and self.source.fresh(parent_pose.t, now):
             x, y, _ = extrapolated_pose(
-                MeasuredPose(parent_pose.t, parent_pose.x, parent_pose.y, parent_pose.theta, parent_pose.v, parent_pose.omega), now
+                MeasuredPose(
+                    parent_pose.t, parent_pose.x, parent_pose.y, parent_pose.theta, parent_pose.v, parent_pose.omega
+                ),
+                now,
             )
             actual = np.array([x, y])
         chosen = self.source.choose(now, actual)
@@ -397,7 +419,10 @@ class Agent:
                 parent = robots[self.source.parent]  # type: ignore[index]
                 heard = self.source.parent in self.source.latest
                 (log.warning if heard else log.info)(
-                    "reference from %s, standing in for %s%s", robots[source].label, parent.label, "" if heard else " (not heard yet)"
+                    "reference from %s, standing in for %s%s",
+                    robots[source].label,
+                    parent.label,
+                    "" if heard else " (not heard yet)",
                 )
             elif self._source_number is not None:
                 log.info("reference from %s again", robots[source].label)
@@ -418,7 +443,11 @@ class Agent:
         self._drain(now)
         pose = self.bridge.latest_pose()
         if pose is not None:
-            self.pose_pub.put(encode(Pose(t=pose.t_s, x=pose.x_m, y=pose.y_m, theta=pose.theta_rad, v=pose.v_mps, omega=pose.omega_radps)))
+            self.pose_pub.put(
+                encode(
+                    Pose(t=pose.t_s, x=pose.x_m, y=pose.y_m, theta=pose.theta_rad, v=pose.v_mps, omega=pose.omega_radps)
+                )
+            )
         reference = self._reference(now, pose)
         if self.external:
             self._drive_external(now)
@@ -432,7 +461,9 @@ class Agent:
             if newest is None:
                 self._hold("waiting", "no reference yet", "holding still until a reference arrives")
             else:
-                self._hold("stale", "reference stale", f"stopping the robot (newest reference {now - newest:.2f} s old)")
+                self._hold(
+                    "stale", "reference stale", f"stopping the robot (newest reference {now - newest:.2f} s old)"
+                )
             return
         point, target, heading = reference
         self.reference_pub.put(encode(reference_message(now, point, target, heading)))
@@ -455,10 +486,19 @@ class Agent:
     def _publish_status(self, now: float) -> None:
         health = self.bridge.health()
         status = Status(
-            t=now, state=self.state, detail=self.detail[:200], tracking_error_m=self._last_error_m,
-            rejected=self.counters.rejected, bridge=health.state, armed=health.armed, mode=health.mode[:32],
-            link_age_s=max(0.0, health.link_age_s), missed_periods=self.counters.missed_periods,
-            reference_from="" if self._source_number is None else str(self.formation.hierarchy.robots[self._source_number].label),
+            t=now,
+            state=self.state,
+            detail=self.detail[:200],
+            tracking_error_m=self._last_error_m,
+            rejected=self.counters.rejected,
+            bridge=health.state,
+            armed=health.armed,
+            mode=health.mode[:32],
+            link_age_s=max(0.0, health.link_age_s),
+            missed_periods=self.counters.missed_periods,
+            reference_from=""
+            if self._source_number is None
+            else str(self.formation.hierarchy.robots[self._source_number].label),
         )
         self.status_pub.put(encode(status))
 

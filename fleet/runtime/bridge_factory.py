@@ -6,9 +6,9 @@ reached exactly as a real one, at `[bridge] url` (or the robot's override) with 
 
 from __future__ import annotations
 
-from fleet.contract.bridge import Bridge, BridgeError, Clock
 from bridges.sim import SimBridge
 from fleet.config import FleetConfig
+from fleet.contract.bridge import Bridge, BridgeError, Clock
 from fleet.core.hierarchy import Label
 from fleet.core.unicycle import VehicleLimits
 

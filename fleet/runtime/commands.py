@@ -11,10 +11,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from fleet.contract.wire import FormationMsg
 from fleet.core.formation import Formation
 from fleet.core.timeline import FormationCommand
 from fleet.core.transform import TransformParams, validation_error
-from fleet.contract.wire import FormationMsg
 
 # Commands kept per level for late joiners; older ones no longer shape the transform once a
 # later command has finished its transition, but the latest few are enough to rebuild it.

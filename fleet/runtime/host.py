@@ -26,12 +26,12 @@ from typing import Any
 
 import zenoh
 
-from fleet.contract.bridge import Bridge
-from fleet.runtime.agent import STATUS_PERIOD_S, Agent
 from fleet.config import FleetConfig
-from fleet.core.hierarchy import Label
-from fleet.runtime.pacing import Pacer
+from fleet.contract.bridge import Bridge
 from fleet.contract.wire import Reference, Trace, WireError, decode, encode
+from fleet.core.hierarchy import Label
+from fleet.runtime.agent import STATUS_PERIOD_S, Agent
+from fleet.runtime.pacing import Pacer
 
 log = logging.getLogger("fleet.runtime.host")
 

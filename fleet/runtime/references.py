@@ -16,9 +16,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from fleet.contract.wire import Pose, Reference
 from fleet.core.formation import Formation, Heading
 from fleet.core.virtual_leader import Kinematics, UnicyclePose
-from fleet.contract.wire import Pose, Reference
 
 FUTURE_TOLERANCE_S = 1.0
 

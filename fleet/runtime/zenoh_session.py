@@ -59,7 +59,9 @@ def fleet_identities(config: FleetConfig) -> list[str]:
 def open_router(config: FleetConfig, site: str | None = None) -> zenoh.Session:
     """The fleet's router session (for `fleet router`), with its access rules when `[security] acl`."""
     table = config.zenoh.at_site(site)
-    return open_session(table, wait_s=0.0, mode="router", prefix=f"fleet/{config.fleet.name}", acl_identities=fleet_identities(config))
+    return open_session(
+        table, wait_s=0.0, mode="router", prefix=f"fleet/{config.fleet.name}", acl_identities=fleet_identities(config)
+    )
 
 
 def default_identity(mode: str) -> str:
@@ -97,15 +99,49 @@ def access_rules(prefix: str, identities: list[str], use_tls: bool, use_usrpwd: 
     read = ["declare_subscriber", "query", "declare_liveliness_subscriber", "liveliness_query"]
     everything = [*read, "put", "delete", "declare_queryable", "reply", "liveliness_token"]
     rules: list[dict[str, Any]] = [
-        {"id": "deliver", "messages": everything, "flows": ["egress"], "permission": "allow", "key_exprs": [f"{prefix}/**"]},
+        {
+            "id": "deliver",
+            "messages": everything,
+            "flows": ["egress"],
+            "permission": "allow",
+            "key_exprs": [f"{prefix}/**"],
+        },
         {"id": "read", "messages": read, "flows": ["ingress"], "permission": "allow", "key_exprs": [f"{prefix}/**"]},
-        {"id": "relay", "messages": everything, "flows": ["ingress"], "permission": "allow", "key_exprs": [f"{prefix}/**"]},
-        {"id": "command", "messages": ["put"], "flows": ["ingress"], "permission": "allow", "key_exprs": [f"{prefix}/formation/*"]},
-        {"id": "answer", "messages": ["declare_queryable", "reply"], "flows": ["ingress"], "permission": "allow",
-         "key_exprs": [f"{prefix}/formation/*"]},
-        {"id": "mission", "messages": ["put", "declare_queryable", "reply"], "flows": ["ingress"], "permission": "allow",
-         "key_exprs": [f"{prefix}/mission"]},
-        {"id": "tools", "messages": ["liveliness_token"], "flows": ["ingress"], "permission": "allow", "key_exprs": [f"{prefix}/tools/**"]},
+        {
+            "id": "relay",
+            "messages": everything,
+            "flows": ["ingress"],
+            "permission": "allow",
+            "key_exprs": [f"{prefix}/**"],
+        },
+        {
+            "id": "command",
+            "messages": ["put"],
+            "flows": ["ingress"],
+            "permission": "allow",
+            "key_exprs": [f"{prefix}/formation/*"],
+        },
+        {
+            "id": "answer",
+            "messages": ["declare_queryable", "reply"],
+            "flows": ["ingress"],
+            "permission": "allow",
+            "key_exprs": [f"{prefix}/formation/*"],
+        },
+        {
+            "id": "mission",
+            "messages": ["put", "declare_queryable", "reply"],
+            "flows": ["ingress"],
+            "permission": "allow",
+            "key_exprs": [f"{prefix}/mission"],
+        },
+        {
+            "id": "tools",
+            "messages": ["liveliness_token"],
+            "flows": ["ingress"],
+            "permission": "allow",
+            "key_exprs": [f"{prefix}/tools/**"],
+        },
     ]
     subjects: list[dict[str, Any]] = []
     policies: list[dict[str, Any]] = []
@@ -126,14 +162,24 @@ def access_rules(prefix: str, identities: list[str], use_tls: bool, use_usrpwd: 
         else:
             own = identity.removeprefix("robot-").replace("-", "/")
             rule = f"own-{identity}"
-            rules.append({
-                "id": rule, "messages": ["put"], "flows": ["ingress"], "permission": "allow",
-                "key_exprs": [f"{prefix}/{kind}/{own}" for kind in ("pose", "reference", "status")],
-            })
-            rules.append({
-                "id": f"alive-{identity}", "messages": ["liveliness_token"], "flows": ["ingress"], "permission": "allow",
-                "key_exprs": [f"{prefix}/alive/{own}"],
-            })
+            rules.append(
+                {
+                    "id": rule,
+                    "messages": ["put"],
+                    "flows": ["ingress"],
+                    "permission": "allow",
+                    "key_exprs": [f"{prefix}/{kind}/{own}" for kind in ("pose", "reference", "status")],
+                }
+            )
+            rules.append(
+                {
+                    "id": f"alive-{identity}",
+                    "messages": ["liveliness_token"],
+                    "flows": ["ingress"],
+                    "permission": "allow",
+                    "key_exprs": [f"{prefix}/alive/{own}"],
+                }
+            )
             granted += [rule, f"alive-{identity}", "answer"]
             if own == "0/0/0":  # the leader starts the mission and publishes the config's schedule
                 granted += ["mission", "command"]
@@ -141,7 +187,9 @@ def access_rules(prefix: str, identities: list[str], use_tls: bool, use_usrpwd: 
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}
 
 
-def _secure(config: zenoh.Config, security: SecurityTable, mode: str, identity: str, acl: dict[str, Any] | None) -> None:
+def _secure(
+    config: zenoh.Config, security: SecurityTable, mode: str, identity: str, acl: dict[str, Any] | None
+) -> None:
     if security.tls:
         _insert(config, "transport/link/tls/root_ca_certificate", _key_file(security, "ca.pem"))
         _insert(config, "transport/link/tls/enable_mtls", True)
@@ -162,7 +210,10 @@ def _secure(config: zenoh.Config, security: SecurityTable, mode: str, identity: 
 
 
 def build_config(
-    table: ZenohTable, mode: str = "client", identity: str | None = None, acl_identities: list[str] | None = None,
+    table: ZenohTable,
+    mode: str = "client",
+    identity: str | None = None,
+    acl_identities: list[str] | None = None,
     prefix: str | None = None,
 ) -> zenoh.Config:
     """The zenoh configuration of one process. `identity` picks its certificate and password when
@@ -176,7 +227,9 @@ def build_config(
     if mode == "router":
         listen = table.listen_endpoints()
         config.insert_json5("listen/endpoints", json.dumps(listen))
-        config.insert_json5("connect/endpoints", json.dumps([e for e in [*table.routers, *table.endpoints()] if e not in listen]))
+        config.insert_json5(
+            "connect/endpoints", json.dumps([e for e in [*table.routers, *table.endpoints()] if e not in listen])
+        )
     else:
         config.insert_json5("connect/endpoints", json.dumps(table.endpoints()))
         config.insert_json5("listen/endpoints", "[]")
@@ -193,8 +246,12 @@ def build_config(
 
 
 def open_session(
-    table: ZenohTable, wait_s: float = 10.0, mode: str = "client", identity: str | None = None,
-    stop: threading.Event | None = None, **acl: Any,
+    table: ZenohTable,
+    wait_s: float = 10.0,
+    mode: str = "client",
+    identity: str | None = None,
+    stop: threading.Event | None = None,
+    **acl: Any,
 ) -> zenoh.Session:
     """Open a session, retrying while no router answers, for at most `wait_s` seconds (or until
     `stop` is set, which raises RouterUnreachable at once)."""

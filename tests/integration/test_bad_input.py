@@ -10,18 +10,29 @@ from pathlib import Path
 
 import msgpack
 import pytest
+from fleet_harness import launched, processes_mentioning, run_fleet, watching, write_config
 
 from fleet.config import load_config
-from fleet.core.hierarchy import Label
 from fleet.contract.wire import Keys
+from fleet.core.hierarchy import Label
 from fleet.runtime.zenoh_session import open_session
-from fleet_harness import launched, processes_mentioning, run_fleet, watching, write_config
 
 pytestmark = pytest.mark.integration
 
 
 def hostile_payloads(rng: random.Random, now: float) -> list[bytes]:
-    reference = {"t": now, "x": 0.0, "y": 0.0, "vx": 1.0, "vy": 0.0, "ax": 0.0, "ay": 0.0, "theta": 0.0, "v": 1.0, "omega": 0.0}
+    reference = {
+        "t": now,
+        "x": 0.0,
+        "y": 0.0,
+        "vx": 1.0,
+        "vy": 0.0,
+        "ax": 0.0,
+        "ay": 0.0,
+        "theta": 0.0,
+        "v": 1.0,
+        "omega": 0.0,
+    }
     return [
         bytes(rng.getrandbits(8) for _ in range(rng.randint(0, 64))),
         msgpack.packb([rng.random() for _ in range(6)]),
@@ -45,8 +56,13 @@ def test_garbage_everywhere_is_rejected_counted_and_changes_nothing(tmp_path: Pa
     labels = config.robot_labels()
     victim_parent, victims = Label(1, 0, 1), [Label(2, 1, 1), Label(2, 1, 2), Label(2, 1, 3)]
     targets = [
-        keys.reference(victim_parent), keys.pose(victim_parent), keys.reference(Label(0, 0, 0)),
-        keys.formation(1), keys.formation(2), keys.formation(99), keys.mission,
+        keys.reference(victim_parent),
+        keys.pose(victim_parent),
+        keys.reference(Label(0, 0, 0)),
+        keys.formation(1),
+        keys.formation(2),
+        keys.formation(99),
+        keys.mission,
     ]
     rng = random.Random(7)
     with launched(config_path, "--duration", "90", log_dir=tmp_path / "logs"):
@@ -61,7 +77,13 @@ def test_garbage_everywhere_is_rejected_counted_and_changes_nothing(tmp_path: Pa
                             attacker.put(key, payload)
                             sent += 1
                     # Queries with garbage in their payload and parameters are answered or ignored, never fatal.
-                    list(attacker.get(f"{keys.prefix}/formation/*?junk=\x01", payload=bytes(rng.getrandbits(8) for _ in range(32)), timeout=0.5))
+                    list(
+                        attacker.get(
+                            f"{keys.prefix}/formation/*?junk=\x01",
+                            payload=bytes(rng.getrandbits(8) for _ in range(32)),
+                            timeout=0.5,
+                        )
+                    )
                     time.sleep(0.05)
             time.sleep(2.0)
             # Every agent is still alive and every robot still on its slot.
@@ -70,7 +92,10 @@ def test_garbage_everywhere_is_rejected_counted_and_changes_nothing(tmp_path: Pa
             for label in labels:
                 pose, reference = w.latest(label)
                 dt = pose.t - reference.t
-                assert math.hypot(pose.x - reference.x - reference.vx * dt, pose.y - reference.y - reference.vy * dt) < 0.05
+                assert (
+                    math.hypot(pose.x - reference.x - reference.vx * dt, pose.y - reference.y - reference.vy * dt)
+                    < 0.05
+                )
             # The rejections are counted where they were heard.
             for label in victims:
                 assert w.statuses[label][-1].rejected > 50, (label, w.statuses[label][-1])

@@ -9,10 +9,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from fleet_harness import REPO, fleet_cmd, launched, watching, write_config
 
 from fleet.config import load_config
 from fleet.core.hierarchy import LEADER
-from fleet_harness import REPO, fleet_cmd, launched, watching, write_config
 
 pytestmark = pytest.mark.integration
 
@@ -26,7 +26,10 @@ def test_the_fleet_follows_an_external_leader(tmp_path: Path) -> None:
             start = w.latest(LEADER)[0]
             driver = subprocess.run(
                 fleet_cmd("drive", str(config_path), "--v", "0.8", "--omega", "0.1", "--duration", "15"),
-                cwd=REPO, capture_output=True, text=True, timeout=60,
+                cwd=REPO,
+                capture_output=True,
+                text=True,
+                timeout=60,
             )
             assert driver.returncode == 0, driver.stderr
             during = [p for p in w.poses[LEADER] if p.t > start.t + 2.0]

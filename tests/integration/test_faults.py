@@ -50,7 +50,9 @@ def settled_fleet(tmp_path: Path, **overrides):  # type: ignore[no-untyped-def]
 
 
 @pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGSTOP], ids=["killed", "frozen"])
-def test_a_lost_sub_leaders_children_keep_their_slots_and_it_takes_its_place_again(tmp_path: Path, sig: signal.Signals) -> None:
+def test_a_lost_sub_leaders_children_keep_their_slots_and_it_takes_its_place_again(
+    tmp_path: Path, sig: signal.Signals
+) -> None:
     """Killed: its liveliness token goes at once. Frozen: its references go stale (and its token
     after the lease). Either way its children build on the leader, and return when it does."""
     config_path = settled_fleet(tmp_path)
@@ -58,15 +60,28 @@ def test_a_lost_sub_leaders_children_keep_their_slots_and_it_takes_its_place_aga
     with launched(config_path, "--duration", "120", log_dir=tmp_path / "logs"):
         with watching(config_path) as w:
             w.wait_for(lambda: all(all(w.latest(label)) for label in labels), 60, "every robot")
-            w.wait_for(lambda: all(w.statuses[c] and w.statuses[c][-1].reference_from == str(SUB_LEADER) for c in CHILDREN), 20, "children on their sub-leader")
+            w.wait_for(
+                lambda: all(w.statuses[c] and w.statuses[c][-1].reference_from == str(SUB_LEADER) for c in CHILDREN),
+                20,
+                "children on their sub-leader",
+            )
             time.sleep(2.0)
             killed_at = time.time()
             pid = kill(config_path, SUB_LEADER, sig)
             w.wait_for(
-                lambda: all(w.statuses[c][-1].reference_from == "0/0/0" and w.statuses[c][-1].t > killed_at for c in CHILDREN),
-                5, "children to build on the leader instead",
+                lambda: all(
+                    w.statuses[c][-1].reference_from == "0/0/0" and w.statuses[c][-1].t > killed_at for c in CHILDREN
+                ),
+                5,
+                "children to build on the leader instead",
             )
-            noticed_s = max(next(s.t for s in w.statuses[c] if s.t > killed_at and s.reference_from == "0/0/0") for c in CHILDREN) - killed_at
+            noticed_s = (
+                max(
+                    next(s.t for s in w.statuses[c] if s.t > killed_at and s.reference_from == "0/0/0")
+                    for c in CHILDREN
+                )
+                - killed_at
+            )
             # Liveliness sees a killed process leave in milliseconds; status comes at 2 Hz.
             print(f"\nmeasured: children noticed their sub-leader's loss ({sig.name}) after {noticed_s:.3f} s")
             assert noticed_s < 1.5, f"children noticed after {noticed_s:.2f} s"
@@ -82,13 +97,21 @@ def test_a_lost_sub_leaders_children_keep_their_slots_and_it_takes_its_place_aga
                 os.kill(pid, signal.SIGCONT)
                 back = None
             else:
-                back = subprocess.Popen(fleet_cmd("agent", str(config_path), "--robot", str(SUB_LEADER)), cwd=REPO,
-                                        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                back = subprocess.Popen(
+                    fleet_cmd("agent", str(config_path), "--robot", str(SUB_LEADER)),
+                    cwd=REPO,
+                    stdout=subprocess.DEVNULL,
+                    stderr=subprocess.DEVNULL,
+                )
             try:
                 back_at = time.time()
                 w.wait_for(
-                    lambda: all(w.statuses[c][-1].reference_from == str(SUB_LEADER) and w.statuses[c][-1].t > back_at for c in CHILDREN),
-                    20, "children to return to their sub-leader",
+                    lambda: all(
+                        w.statuses[c][-1].reference_from == str(SUB_LEADER) and w.statuses[c][-1].t > back_at
+                        for c in CHILDREN
+                    ),
+                    20,
+                    "children to return to their sub-leader",
                 )
                 time.sleep(1.0)
                 assert max(slot_distance(w, c) for c in CHILDREN) < 0.05
@@ -109,11 +132,19 @@ def test_when_the_leader_dies_every_robot_stops(tmp_path: Path) -> None:
             assert all(w.latest(label)[0].v > 0.5 for label in followers), "robots should be moving"
             killed_at = time.time()
             kill(config_path, LEADER)
-            w.wait_for(lambda: all(w.latest(l)[0].v == 0.0 and w.latest(l)[0].t > killed_at for l in followers), 5, "every robot to stop")
-            stopped_s = max(next(p.t for p in w.poses[l] if p.t > killed_at and p.v == 0.0) for l in followers) - killed_at
+            w.wait_for(
+                lambda: all(w.latest(l)[0].v == 0.0 and w.latest(l)[0].t > killed_at for l in followers),
+                5,
+                "every robot to stop",
+            )
+            stopped_s = (
+                max(next(p.t for p in w.poses[l] if p.t > killed_at and p.v == 0.0) for l in followers) - killed_at
+            )
             # The references go stale after stale_after_s; a killed leader's token goes at once.
             print(f"\nmeasured: every robot stopped {stopped_s:.3f} s after the leader died")
-            assert stopped_s < config.fleet.stale_after_s + 0.5, f"robots stopped {stopped_s:.2f} s after the leader died"
+            assert stopped_s < config.fleet.stale_after_s + 0.5, (
+                f"robots stopped {stopped_s:.2f} s after the leader died"
+            )
             time.sleep(2.0)
             assert all(w.latest(l)[0].v == 0.0 for l in followers), "robots must stay stopped"
             assert {w.statuses[l][-1].state for l in followers} == {"stale"}
@@ -131,7 +162,9 @@ def test_losing_the_router_stops_the_robots_and_they_resume_when_it_returns(tmp_
             kill(config_path, f"fleet router {config_path}")
             cut_at = time.time()
             # The launcher brings the router back; every client reconnects by itself.
-            w.wait_for(lambda: all(w.latest(l)[0].t > cut_at + 1.0 for l in labels), 30, "poses after the router's return")
+            w.wait_for(
+                lambda: all(w.latest(l)[0].t > cut_at + 1.0 for l in labels), 30, "poses after the router's return"
+            )
             after = {label: next(p for p in w.poses[label] if p.t > cut_at) for label in labels}
             gap_s = min(a.t for a in after.values()) - cut_at
             for label in labels:
@@ -142,9 +175,18 @@ def test_losing_the_router_stops_the_robots_and_they_resume_when_it_returns(tmp_
             # Measured: a gap of about 1 s (the launcher restarts the router, clients reconnect),
             # over which robots moved 4-6 cm: losing the router's links drops every liveliness
             # token at once, so the robots stop without waiting for stale references.
-            print(f"\nmeasured: router gap {gap_s:.2f} s, worst travel {max(math.hypot(after[l].x - before[l].x, after[l].y - before[l].y) for l in labels):.3f} m")
+            print(
+                f"\nmeasured: router gap {gap_s:.2f} s, worst travel {max(math.hypot(after[l].x - before[l].x, after[l].y - before[l].y) for l in labels):.3f} m"
+            )
             assert gap_s > 0.3, f"the router came back after only {gap_s:.2f} s; too short to tell stopped from moving"
-            w.wait_for(lambda: all(w.statuses[l] and w.statuses[l][-1].state == "running" and w.statuses[l][-1].t > cut_at for l in labels), 20, "every robot running again")
+            w.wait_for(
+                lambda: all(
+                    w.statuses[l] and w.statuses[l][-1].state == "running" and w.statuses[l][-1].t > cut_at
+                    for l in labels
+                ),
+                20,
+                "every robot running again",
+            )
             time.sleep(10.0)
             worst = max(slot_distance(w, label) for label in labels)
             print(f"measured: formation error 10 s after the router returned {worst:.4f} m")
@@ -155,8 +197,12 @@ def test_losing_the_router_stops_the_robots_and_they_resume_when_it_returns(tmp_
 def test_killing_the_launcher_leaves_no_process(tmp_path: Path, sig: signal.Signals) -> None:
     config_path = settled_fleet(tmp_path)
     labels = load_config(config_path).robot_labels()
-    launcher = subprocess.Popen(fleet_cmd("launch", str(config_path), "--log-dir", str(tmp_path / "logs")), cwd=REPO,
-                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    launcher = subprocess.Popen(
+        fleet_cmd("launch", str(config_path), "--log-dir", str(tmp_path / "logs")),
+        cwd=REPO,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
     try:
         with watching(config_path) as w:
             w.wait_for(lambda: all(w.latest(label)[0] for label in labels), 60, "every robot")
@@ -186,7 +232,12 @@ def test_with_two_routers_listed_the_fleet_fails_over_when_one_dies(tmp_path: Pa
     routers_path.write_text(config_path.read_text())
     labels = load_config(config_path).robot_labels()
     routers = [
-        subprocess.Popen(fleet_cmd("router", str(routers_path), *site), cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        subprocess.Popen(
+            fleet_cmd("router", str(routers_path), *site),
+            cwd=REPO,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        )
         for site in ([], ["--site", "b"])
     ]
     try:
@@ -199,10 +250,16 @@ def test_with_two_routers_listed_the_fleet_fails_over_when_one_dies(tmp_path: Pa
                 routers[0].wait()
                 cut_at = time.time()
                 w.wait_for(
-                    lambda: all(w.statuses[l] and w.statuses[l][-1].t > cut_at + 2.0 and w.statuses[l][-1].state == "running" for l in labels),
-                    30, "every robot running again through router b",
+                    lambda: all(
+                        w.statuses[l] and w.statuses[l][-1].t > cut_at + 2.0 and w.statuses[l][-1].state == "running"
+                        for l in labels
+                    ),
+                    30,
+                    "every robot running again through router b",
                 )
-                print(f"\nmeasured: every robot running through the second router {max(w.statuses[l][-1].t for l in labels) - cut_at:.1f} s after the first died")
+                print(
+                    f"\nmeasured: every robot running through the second router {max(w.statuses[l][-1].t for l in labels) - cut_at:.1f} s after the first died"
+                )
                 time.sleep(8.0)
                 worst = max(slot_distance(w, label) for label in labels)
                 assert worst < 0.1, f"formation error 8 s after failing over: {worst:.3f} m"

@@ -7,9 +7,9 @@ import time
 from pathlib import Path
 
 import pytest
+from fleet_harness import launched, processes_mentioning, run_fleet, watching, write_config
 
 from fleet.config import load_config
-from fleet_harness import launched, processes_mentioning, run_fleet, watching, write_config
 
 pytestmark = pytest.mark.integration
 
@@ -28,7 +28,9 @@ def test_launch_with_three_robots_per_process_converges(tmp_path: Path) -> None:
                 pose, reference = watcher.latest(label)
                 assert pose is not None and reference is not None
                 dt = pose.t - reference.t
-                errors[label] = math.hypot(pose.x - reference.x - reference.vx * dt, pose.y - reference.y - reference.vy * dt)
+                errors[label] = math.hypot(
+                    pose.x - reference.x - reference.vx * dt, pose.y - reference.y - reference.vy * dt
+                )
             with watcher.lock:
                 statuses = {label: watcher.statuses[label][-1] for label in labels if watcher.statuses.get(label)}
         assert launcher.wait(timeout=60) == 0

@@ -8,11 +8,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from fleet_harness import launched, run_fleet, watching, write_config
 from mcap.reader import make_reader
 
 from fleet.config import load_config
 from fleet.core.hierarchy import LEADER
-from fleet_harness import launched, run_fleet, watching, write_config
 
 pytestmark = pytest.mark.integration
 
@@ -37,7 +37,11 @@ def test_example1_converges_with_every_robot_in_its_own_process(tmp_path: Path) 
     labels = config.robot_labels()
     with launched(config_path, "--duration", "40", log_dir=tmp_path / "logs") as launcher:
         with watching(config_path) as watcher:
-            watcher.wait_for(lambda: all(all(watcher.latest(label)) for label in labels), 60, "a pose and a reference from every robot")
+            watcher.wait_for(
+                lambda: all(all(watcher.latest(label)) for label in labels),
+                60,
+                "a pose and a reference from every robot",
+            )
             # Every robot is its own process: nine agents besides the router.
             start_errors = [slot_distance(*watcher.latest(label)) for label in labels[1:]]
             time.sleep(25.0)
@@ -70,7 +74,11 @@ def test_three_levels_track_a_scheduled_change_at_two_levels(tmp_path: Path) -> 
     record = tmp_path / "run.mcap"
     with launched(config_path, "--duration", "20", "--record", str(record), log_dir=tmp_path / "logs") as launcher:
         with watching(config_path) as watcher:
-            watcher.wait_for(lambda: all(all(watcher.latest(label)) for label in labels), 60, "a pose and a reference from every robot")
+            watcher.wait_for(
+                lambda: all(all(watcher.latest(label)) for label in labels),
+                60,
+                "a pose and a reference from every robot",
+            )
             watcher.wait_for(lambda: launcher.poll() is not None, 80, "the launch to finish")
     assert launcher.returncode == 0
     # Through both transitions (8–14 s after the start) every robot stays close to its slot:
@@ -108,7 +116,9 @@ def test_sim_and_launch_agree(tmp_path: Path) -> None:
     sim_record, launch_record = tmp_path / "sim.mcap", tmp_path / "launch.mcap"
     result = run_fleet("sim", str(config_path), "--duration", "20", "--record", str(sim_record), timeout_s=120)
     assert result.returncode == 0, result.stderr
-    with launched(config_path, "--duration", "20", "--record", str(launch_record), log_dir=tmp_path / "logs") as launcher:
+    with launched(
+        config_path, "--duration", "20", "--record", str(launch_record), log_dir=tmp_path / "logs"
+    ) as launcher:
         assert launcher.wait(timeout=120) == 0
     from fleet.observe.plot import load_run
 

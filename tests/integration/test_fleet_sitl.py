@@ -15,10 +15,22 @@ import time
 from pathlib import Path
 
 import pytest
+from fleet_harness import (
+    REPO,
+    Watcher,
+    assert_no_processes,
+    fleet_cmd,
+    launched,
+    listening,
+    processes_mentioning,
+    run_fleet,
+    terminate,
+    watching,
+    write_config,
+)
 
 from fleet.config import FleetConfig, load_config
 from fleet.core.hierarchy import Label
-from fleet_harness import REPO, Watcher, assert_no_processes, fleet_cmd, launched, listening, processes_mentioning, run_fleet, terminate, watching, write_config
 
 pytestmark = pytest.mark.integration
 
@@ -33,7 +45,9 @@ SETTLED_M = 0.15
 
 def require_sitl() -> None:
     result = run_fleet("sitl", "--help", timeout_s=30)
-    assert result.returncode == 0, f"`fleet sitl` is missing (the SITL rover, sim/sitl.py): {result.stderr.strip()[-300:]}"
+    assert result.returncode == 0, (
+        f"`fleet sitl` is missing (the SITL rover, sim/sitl.py): {result.stderr.strip()[-300:]}"
+    )
 
 
 def free_port_block(count: int, step: int = 10) -> int:
@@ -62,12 +76,16 @@ def slot_distance(pose, reference) -> float:  # type: ignore[no-untyped-def]
     return math.hypot(pose.x - x, pose.y - y)
 
 
-def run_and_measure(config_path: Path, config: FleetConfig, tmp_path: Path) -> tuple[list[float], dict[Label, float], Watcher]:
+def run_and_measure(
+    config_path: Path, config: FleetConfig, tmp_path: Path
+) -> tuple[list[float], dict[Label, float], Watcher]:
     labels = config.robot_labels()
     with launched(config_path, "--duration", str(SETTLE_S + 10.0), log_dir=tmp_path / "logs") as launcher:
         with watching(config_path) as watcher:
             watcher.wait_for(lambda: all(watcher.latest(label)[0] for label in labels), 60, "a pose from every robot")
-            watcher.wait_for(lambda: all(watcher.latest(label)[1] for label in labels), 30, "a reference from every robot")
+            watcher.wait_for(
+                lambda: all(watcher.latest(label)[1] for label in labels), 30, "a reference from every robot"
+            )
             start_errors = [slot_distance(*watcher.latest(label)) for label in labels[1:]]  # type: ignore[arg-type]
             processes = processes_mentioning(str(config_path))
             history = []
@@ -81,7 +99,10 @@ def run_and_measure(config_path: Path, config: FleetConfig, tmp_path: Path) -> t
     agents = {pid for pid, cmd in processes if " agent " in cmd}
     assert len(agents) == len(labels), f"one agent process per robot: {processes}"
     print("worst slot distance every 5 s: " + ", ".join(f"{e:.3f}" for e in history))
-    print(f"start errors {max(start_errors):.2f} m; after {SETTLE_S:.0f} s: " + ", ".join(f"{k} {v:.3f}" for k, v in errors.items()))
+    print(
+        f"start errors {max(start_errors):.2f} m; after {SETTLE_S:.0f} s: "
+        + ", ".join(f"{k} {v:.3f}" for k, v in errors.items())
+    )
     return start_errors, errors, watcher
 
 
@@ -134,8 +155,13 @@ def test_example1_converges_over_mavlink_on_rovers_started_apart(tmp_path: Path)
     rovers_config.parent.mkdir()
     rovers_config.write_text(config_path.read_text())
     sitl_log = (tmp_path / "sitl.log").open("wb")
-    rovers = subprocess.Popen(fleet_cmd("sitl", str(rovers_config), "--log-dir", str(tmp_path / "sitl-logs")), cwd=REPO,
-                              stdout=sitl_log, stderr=subprocess.STDOUT, start_new_session=True)
+    rovers = subprocess.Popen(
+        fleet_cmd("sitl", str(rovers_config), "--log-dir", str(tmp_path / "sitl-logs")),
+        cwd=REPO,
+        stdout=sitl_log,
+        stderr=subprocess.STDOUT,
+        start_new_session=True,
+    )
     try:
         deadline = time.monotonic() + 30.0
         for number in range(len(config.robot_labels())):
@@ -152,39 +178,51 @@ def test_example1_converges_over_mavlink_on_rovers_started_apart(tmp_path: Path)
     assert_no_processes(str(rovers_config))
 
 
-
-
 def test_a_rover_that_goes_silent_mid_run_is_reported_and_rejoins(tmp_path: Path) -> None:
     """SIGSTOP one robot's rover while the fleet runs: its agent keeps running, reports the bridge
     lost, and once the rover continues the bridge reconnects and the robot returns to its slot."""
     require_sitl()
-    config_path = write_config(tmp_path, bridge={"kind": "sitl", "base_port": free_port_block(9), "silent_after_s": 1.5})
+    config_path = write_config(
+        tmp_path, bridge={"kind": "sitl", "base_port": free_port_block(9), "silent_after_s": 1.5}
+    )
     config = load_config(config_path)
     labels = config.robot_labels()
     victim = Label(2, 1, 1)
     with launched(config_path, "--duration", "45", log_dir=tmp_path / "logs") as launcher:
         with watching(config_path) as watcher:
-            watcher.wait_for(lambda: all(watcher.latest(label)[1] for label in labels), 60, "a reference from every robot")
+            watcher.wait_for(
+                lambda: all(watcher.latest(label)[1] for label in labels), 60, "a reference from every robot"
+            )
             time.sleep(5.0)
-            rover = [pid for pid, cmd in processes_mentioning(str(config_path)) if " sitl " in cmd and str(victim) in cmd]
+            rover = [
+                pid for pid, cmd in processes_mentioning(str(config_path)) if " sitl " in cmd and str(victim) in cmd
+            ]
             assert len(rover) == 1, rover
             import os
 
             os.kill(rover[0], signal.SIGSTOP)
             stopped = time.monotonic()
             try:
-                watcher.wait_for(lambda: watcher.statuses[victim][-1].bridge == "lost", 6.0, f"{victim}'s agent to report its bridge lost")
+                watcher.wait_for(
+                    lambda: watcher.statuses[victim][-1].bridge == "lost",
+                    6.0,
+                    f"{victim}'s agent to report its bridge lost",
+                )
                 lost_s = time.monotonic() - stopped
                 time.sleep(2.0)
                 agents_alive = all(watcher.statuses[label][-1].t > time.time() - 2.0 for label in labels)
             finally:
                 os.kill(rover[0], signal.SIGCONT)
             resumed = time.monotonic()
-            watcher.wait_for(lambda: watcher.statuses[victim][-1].bridge == "ok", 20.0, f"{victim}'s bridge to reconnect")
+            watcher.wait_for(
+                lambda: watcher.statuses[victim][-1].bridge == "ok", 20.0, f"{victim}'s bridge to reconnect"
+            )
             back_s = time.monotonic() - resumed
             time.sleep(15.0)
             error = slot_distance(*watcher.latest(victim))  # type: ignore[arg-type]
         assert launcher.wait(timeout=60) == 0
     assert agents_alive, "every agent keeps publishing its status while one rover is silent"
-    print(f"{victim}: bridge lost {lost_s:.1f} s after SIGSTOP, ok {back_s:.1f} s after SIGCONT, {error:.3f} m off its slot 15 s later")
+    print(
+        f"{victim}: bridge lost {lost_s:.1f} s after SIGSTOP, ok {back_s:.1f} s after SIGCONT, {error:.3f} m off its slot 15 s later"
+    )
     assert error < SETTLED_M, f"{victim} did not return to its slot: {error:.3f} m"

@@ -12,13 +12,13 @@ from pathlib import Path
 import msgpack
 import numpy as np
 import pytest
+from fleet_harness import REPO, fleet_cmd, launched, processes_mentioning, run_fleet, watching, write_config
 
 from fleet.config import load_config
+from fleet.contract.wire import Keys
 from fleet.core.hierarchy import Label
 from fleet.core.transform import TransformParams, matrix
-from fleet.contract.wire import Keys
 from fleet.runtime.zenoh_session import open_session
-from fleet_harness import REPO, fleet_cmd, launched, processes_mentioning, run_fleet, watching, write_config
 
 pytestmark = pytest.mark.integration
 
@@ -54,22 +54,41 @@ def test_operator_reshapes_a_running_fleet_and_bad_commands_change_nothing(tmp_p
             # Malformed and invalid commands, straight onto the wire from an outside client.
             bad = [
                 b"\x00\xffnot msgpack",
-                msgpack.packb({"phi": 0.0, "alpha": -1.0, "beta": 1.0, "gamma": 0.0, "start": time.time(), "duration": 1.0}),
-                msgpack.packb({"phi": 0.0, "alpha": 1.0, "beta": 1.0, "gamma": 3.0, "start": time.time(), "duration": 1.0}),
-                msgpack.packb({"phi": float("nan"), "alpha": 1.0, "beta": 1.0, "gamma": 0.0, "start": time.time(), "duration": 1.0}),
+                msgpack.packb(
+                    {"phi": 0.0, "alpha": -1.0, "beta": 1.0, "gamma": 0.0, "start": time.time(), "duration": 1.0}
+                ),
+                msgpack.packb(
+                    {"phi": 0.0, "alpha": 1.0, "beta": 1.0, "gamma": 3.0, "start": time.time(), "duration": 1.0}
+                ),
+                msgpack.packb(
+                    {
+                        "phi": float("nan"),
+                        "alpha": 1.0,
+                        "beta": 1.0,
+                        "gamma": 0.0,
+                        "start": time.time(),
+                        "duration": 1.0,
+                    }
+                ),
                 msgpack.packb({"alpha": 2.0}),
             ]
             with open_session(config.zenoh) as session:
                 for payload in bad:
                     session.put(keys.formation(2), payload)
-                session.put(keys.formation(7), msgpack.packb({"phi": 0.0, "alpha": 2.0, "beta": 1.0, "gamma": 0.0, "start": time.time(), "duration": 1.0}))
+                session.put(
+                    keys.formation(7),
+                    msgpack.packb(
+                        {"phi": 0.0, "alpha": 2.0, "beta": 1.0, "gamma": 0.0, "start": time.time(), "duration": 1.0}
+                    ),
+                )
             time.sleep(2.0)
             np.testing.assert_allclose(relative_offset(watcher), f2_initial @ H_CHILD, atol=0.01)
             for level in formation_get(config_path):
                 assert level["commands"] == 0, level
             watcher.wait_for(
                 lambda: watcher.statuses[CHILD] and watcher.statuses[CHILD][-1].rejected >= len(bad),
-                10, "the child to count the rejected commands",
+                10,
+                "the child to count the rejected commands",
             )
 
             # The CLI refuses an invalid change before sending anything.
@@ -77,7 +96,9 @@ def test_operator_reshapes_a_running_fleet_and_bad_commands_change_nothing(tmp_p
             assert refused.returncode == 2 and "alpha*beta" in refused.stderr
 
             # A valid change of level 2 while the robots move.
-            result = run_fleet("formation", "set", str(config_path), "--level", "2", "--alpha", "1.6", "--in", "1", "--duration", "3")
+            result = run_fleet(
+                "formation", "set", str(config_path), "--level", "2", "--alpha", "1.6", "--in", "1", "--duration", "3"
+            )
             assert result.returncode == 0, result.stderr
             assert f"held by {len(config.robot_labels())} agents" in result.stdout, result.stdout
             time.sleep(6.0)
@@ -98,14 +119,18 @@ def test_operator_reshapes_a_running_fleet_and_bad_commands_change_nothing(tmp_p
             subprocess.run(["kill", "-KILL", str(pid)], check=True)
             time.sleep(1.0)
             restarted = subprocess.Popen(
-                fleet_cmd("agent", str(config_path), "--robot", str(CHILD)), cwd=REPO,
-                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                fleet_cmd("agent", str(config_path), "--robot", str(CHILD)),
+                cwd=REPO,
+                stdout=subprocess.DEVNULL,
+                stderr=subprocess.PIPE,
+                text=True,
             )
             try:
                 restart_time = time.time()
                 watcher.wait_for(
-                    lambda: (watcher.latest(CHILD)[1] is not None and watcher.latest(CHILD)[1].t > restart_time + 2.0),
-                    30, "references from the restarted robot",
+                    lambda: watcher.latest(CHILD)[1] is not None and watcher.latest(CHILD)[1].t > restart_time + 2.0,
+                    30,
+                    "references from the restarted robot",
                 )
                 np.testing.assert_allclose(relative_offset(watcher), f2_new @ H_CHILD, atol=0.01)
             finally:

@@ -18,14 +18,14 @@ from typing import Any
 
 import numpy as np
 import pytest
+from fleet_harness import REPO, assert_no_processes, fleet_cmd, free_tcp_port, listening, run_fleet, write_config
 
-from fleet.contract.bridge import BridgeError, MeasuredPose
-from fleet.runtime.bridge_factory import make_bridge
 from bridges.mavlink import MavlinkBridge
 from bridges.mavlink.connection import Link
 from fleet.config import FleetConfig, load_config
+from fleet.contract.bridge import BridgeError, MeasuredPose
 from fleet.core.hierarchy import Label
-from fleet_harness import REPO, assert_no_processes, fleet_cmd, free_tcp_port, listening, run_fleet, write_config
+from fleet.runtime.bridge_factory import make_bridge
 
 pytestmark = pytest.mark.integration
 
@@ -36,24 +36,32 @@ FAST = {"connect_timeout_s": 5.0, "arm_timeout_s": 20.0, "silent_after_s": 1.5, 
 
 def require_sitl() -> None:
     result = run_fleet("sitl", "--help", timeout_s=30)
-    assert result.returncode == 0, f"`fleet sitl` is missing (the SITL rover, sim/sitl.py): {result.stderr.strip()[-300:]}"
+    assert result.returncode == 0, (
+        f"`fleet sitl` is missing (the SITL rover, sim/sitl.py): {result.stderr.strip()[-300:]}"
+    )
 
 
-def config_for(tmp_path: Path, bridge: dict[str, Any] | None = None, sitl: dict[str, Any] | None = None) -> tuple[Path, FleetConfig]:
-    path = write_config(tmp_path, bridge={"kind": "mavlink", "base_port": free_tcp_port(), **FAST, **(bridge or {})}, sitl=sitl or {})
+def config_for(
+    tmp_path: Path, bridge: dict[str, Any] | None = None, sitl: dict[str, Any] | None = None
+) -> tuple[Path, FleetConfig]:
+    path = write_config(
+        tmp_path, bridge={"kind": "mavlink", "base_port": free_tcp_port(), **FAST, **(bridge or {})}, sitl=sitl or {}
+    )
     return path, load_config(path)
-
-
 
 
 def start_rover(path: Path, config: FleetConfig, log_path: Path) -> subprocess.Popen[bytes]:
     with log_path.open("ab") as out:
-        process = subprocess.Popen(fleet_cmd("sitl", str(path), "--robot", "0/0/0"), cwd=REPO, stdout=out, stderr=subprocess.STDOUT)
+        process = subprocess.Popen(
+            fleet_cmd("sitl", str(path), "--robot", "0/0/0"), cwd=REPO, stdout=out, stderr=subprocess.STDOUT
+        )
     deadline = time.monotonic() + 20.0
     while not listening(config.bridge.port_for(0)):
         if process.poll() is not None or time.monotonic() > deadline:
             process.kill()
-            raise AssertionError(f"`fleet sitl` did not listen on {config.bridge.port_for(0)}:\n{log_path.read_text()[-2000:]}")
+            raise AssertionError(
+                f"`fleet sitl` did not listen on {config.bridge.port_for(0)}:\n{log_path.read_text()[-2000:]}"
+            )
         time.sleep(0.1)
     return process
 
@@ -85,7 +93,9 @@ def bridge_of(config: FleetConfig) -> MavlinkBridge:
     return bridge
 
 
-def drive(bridge: MavlinkBridge, v_mps: float, omega_radps: float, duration_s: float, rate_hz: float = 20.0) -> list[MeasuredPose]:
+def drive(
+    bridge: MavlinkBridge, v_mps: float, omega_radps: float, duration_s: float, rate_hz: float = 20.0
+) -> list[MeasuredPose]:
     poses: list[MeasuredPose] = []
     end = time.monotonic() + duration_s
     while time.monotonic() < end:
@@ -131,7 +141,9 @@ def test_positive_omega_turns_counter_clockwise_in_the_fleet_frame(tmp_path: Pat
             assert (health.state, health.mode, health.armed) == ("ok", "GUIDED", True), health
             first = drive(bridge, 0.0, 0.0, 0.5)[-1]
             x0, y0, theta0 = config.start_pose(0)
-            assert (first.x_m, first.y_m) == pytest.approx((x0, y0), abs=0.05), "the rover is not where the fleet frame puts it"
+            assert (first.x_m, first.y_m) == pytest.approx((x0, y0), abs=0.05), (
+                "the rover is not where the fleet frame puts it"
+            )
             assert abs(math.remainder(first.theta_rad - theta0, math.tau)) < 0.02
             poses = drive(bridge, 1.0, 0.5, 4.0)
         finally:
@@ -205,8 +217,10 @@ def test_a_silent_vehicle_is_lost_then_the_bridge_reconnects_and_drives(tmp_path
             assert bridge.health().mode == "GUIDED" and bridge.health().armed
         finally:
             bridge.stop()
-    print(f"SIGSTOP: lost after {lost_s:.1f} s, ok {back_s:.1f} s after SIGCONT; SIGKILL: lost after {killed_lost_s:.1f} s, "
-          f"ok {restarted_s:.1f} s after the new rover listened; reconnections took {bridge.reconnect_times_s}")
+    print(
+        f"SIGSTOP: lost after {lost_s:.1f} s, ok {back_s:.1f} s after SIGCONT; SIGKILL: lost after {killed_lost_s:.1f} s, "
+        f"ok {restarted_s:.1f} s after the new rover listened; reconnections took {bridge.reconnect_times_s}"
+    )
 
 
 def test_stop_leaves_the_vehicle_in_hold_at_zero_speed(tmp_path: Path) -> None:
@@ -235,7 +249,9 @@ def test_signing_works_when_both_sides_have_the_key(tmp_path: Path, monkeypatch:
             extra = bridge.health().extra
         finally:
             bridge.stop()
-        assert math.hypot(poses[-1].x_m - poses[0].x_m, poses[-1].y_m - poses[0].y_m) > 0.5, "signed targets were not obeyed"
+        assert math.hypot(poses[-1].x_m - poses[0].x_m, poses[-1].y_m - poses[0].y_m) > 0.5, (
+            "signed targets were not obeyed"
+        )
         assert extra["signed_received"] > 10 and extra["unsigned_received"] == 0, extra
         bridge_table = config.bridge.model_copy(update={"signing_key": None, "connect_timeout_s": 3.0})
         unsigned = config.model_copy(update={"bridge": bridge_table})

@@ -26,7 +26,6 @@ from typing import Any
 
 import pytest
 import tomli_w
-
 from fleet_harness import REPO, assert_no_processes, write_config
 
 pytestmark = pytest.mark.integration
@@ -100,13 +99,19 @@ class Probe:
 
 def in_ns(ns: str, args: list[str], stdout: Any = subprocess.DEVNULL) -> subprocess.Popen[str]:
     """A process inside namespace `ns` (`ip netns exec` execs it: the pid is the process's own)."""
-    return subprocess.Popen(["ip", "netns", "exec", ns, *args], cwd=REPO, stdout=stdout, stderr=subprocess.DEVNULL, text=True)
+    return subprocess.Popen(
+        ["ip", "netns", "exec", ns, *args], cwd=REPO, stdout=stdout, stderr=subprocess.DEVNULL, text=True
+    )
 
 
 def fleet_in(ns: str, *args: str, log: Path) -> subprocess.Popen[str]:
     out = log.open("w")
     process = subprocess.Popen(
-        ["ip", "netns", "exec", ns, sys.executable, "-m", "fleet", *args], cwd=REPO, stdout=out, stderr=subprocess.STDOUT, text=True
+        ["ip", "netns", "exec", ns, sys.executable, "-m", "fleet", *args],
+        cwd=REPO,
+        stdout=out,
+        stderr=subprocess.STDOUT,
+        text=True,
     )
     out.close()
     return process
@@ -171,7 +176,13 @@ def test_robots_beyond_a_cut_link_go_stale_stop_and_rejoin(tmp_path: Path, proto
         data["security"] = {"dir": "keys", "tls": True, "acl": True}
     config_path.write_text(tomli_w.dumps(data))
     if protocol == "tls":
-        keys = subprocess.run([sys.executable, "-m", "fleet", "keys", str(config_path)], cwd=REPO, capture_output=True, text=True, timeout=60)
+        keys = subprocess.run(
+            [sys.executable, "-m", "fleet", "keys", str(config_path)],
+            cwd=REPO,
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
         assert keys.returncode == 0, keys.stderr
     logs = tmp_path / "logs"
     logs.mkdir()
@@ -183,22 +194,40 @@ def test_robots_beyond_a_cut_link_go_stale_stop_and_rejoin(tmp_path: Path, proto
             processes.append(fleet_in(ns_a, "router", str(config_path), "--site", "a", log=logs / "router-a.log"))
             for ns, labels in [(ns_a, SITE_A), (ns_b, SITE_B)]:
                 for label in labels:
-                    processes.append(fleet_in(ns, "agent", str(config_path), "--robot", label, log=logs / f"agent-{label.replace('/', '-')}.log"))
+                    processes.append(
+                        fleet_in(
+                            ns,
+                            "agent",
+                            str(config_path),
+                            "--robot",
+                            label,
+                            log=logs / f"agent-{label.replace('/', '-')}.log",
+                        )
+                    )
             probe_a, probe_b = Probe(ns_a, config_path), Probe(ns_b, config_path)
             processes += [probe_a.process, probe_b.process]
 
             # Both sites hear every robot, and the fleet converges across the link.
             everyone = SITE_A + SITE_B
-            wait_until(lambda: all(state_of(p.latest(), label) == "running" for p in (probe_a, probe_b) for label in everyone),
-                       60, "every robot running, heard in both namespaces")
-            figures["converged_s"] = wait_until(lambda: max(slot_error(probe_b.latest(), label) for label in everyone) < 0.05,
-                                                40, "Example 1 to converge across the link")
+            wait_until(
+                lambda: all(state_of(p.latest(), label) == "running" for p in (probe_a, probe_b) for label in everyone),
+                60,
+                "every robot running, heard in both namespaces",
+            )
+            figures["converged_s"] = wait_until(
+                lambda: max(slot_error(probe_b.latest(), label) for label in everyone) < 0.05,
+                40,
+                "Example 1 to converge across the link",
+            )
 
             # Cut the link: the robots beyond it lose their leader's reference and stop.
             cut = time.time()
             ip("-n", ns_a, "link", "set", veth_a, "down")
-            figures["stale_s"] = wait_until(lambda: all(state_of(probe_b.latest(), label) == "stale" for label in SITE_B),
-                                            10, "site B's robots to say stale")
+            figures["stale_s"] = wait_until(
+                lambda: all(state_of(probe_b.latest(), label) == "stale" for label in SITE_B),
+                10,
+                "site B's robots to say stale",
+            )
             time.sleep(1.0)
             still = time.time()
             time.sleep(3.0)
@@ -212,11 +241,19 @@ def test_robots_beyond_a_cut_link_go_stale_stop_and_rejoin(tmp_path: Path, proto
             # Restore it: they resume and close the gap to their slots.
             restored = time.time()
             ip("-n", ns_a, "link", "set", veth_a, "up")
-            figures["resumed_s"] = wait_until(lambda: all(state_of(probe_b.latest(), label) == "running" for label in SITE_B),
-                                              20, "site B's robots to resume")
-            figures["reconverged_s"] = wait_until(
-                lambda: max(slot_error(probe_b.latest(), label) for label in everyone) < 0.05, 60, "site B to reconverge"
-            ) + figures["resumed_s"]
+            figures["resumed_s"] = wait_until(
+                lambda: all(state_of(probe_b.latest(), label) == "running" for label in SITE_B),
+                20,
+                "site B's robots to resume",
+            )
+            figures["reconverged_s"] = (
+                wait_until(
+                    lambda: max(slot_error(probe_b.latest(), label) for label in everyone) < 0.05,
+                    60,
+                    "site B to reconverge",
+                )
+                + figures["resumed_s"]
+            )
             assert all(travelled_m(probe_b.since(restored), label) > 1.0 for label in SITE_B)
         finally:
             stop_all(processes)

@@ -6,7 +6,6 @@ import json
 from pathlib import Path
 
 import pytest
-
 from fleet_harness import run_fleet, write_config
 
 pytestmark = pytest.mark.integration

@@ -11,12 +11,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from fleet_harness import REPO, assert_no_processes, fleet_cmd, launched, run_fleet, watching, write_config
 from mcap.exceptions import EndOfFile
 from mcap.reader import NonSeekingReader, make_reader
 
 from fleet.config import load_config
 from fleet.contract.wire import Keys
-from fleet_harness import REPO, assert_no_processes, fleet_cmd, launched, run_fleet, watching, write_config
 
 pytestmark = pytest.mark.integration
 
@@ -32,7 +32,9 @@ def _summary(path: Path) -> tuple[dict[str, str], Counter[str], dict[str, dict[s
         summary = reader.get_summary()
         assert summary is not None and summary.statistics is not None, f"{path} has no summary"
         topics = {c.topic: summary.schemas[c.schema_id].name for c in summary.channels.values()}
-        counts = Counter({summary.channels[cid].topic: n for cid, n in summary.statistics.channel_message_counts.items()})
+        counts = Counter(
+            {summary.channels[cid].topic: n for cid, n in summary.statistics.channel_message_counts.items()}
+        )
         metadata = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
     return topics, counts, metadata
 
@@ -82,9 +84,14 @@ def test_launch_record_and_a_sigkilled_recorder(tmp_path: Path) -> None:
     live, killed = tmp_path / "live.mcap", tmp_path / "killed.mcap"
     with launched(config, "--duration", "9", "--record", str(live), log_dir=tmp_path / "logs") as launch:
         with watching(config) as watcher:
-            watcher.wait_for(lambda: all(watcher.latest(label)[0] is not None for label in labels), 60, "every robot's pose")
+            watcher.wait_for(
+                lambda: all(watcher.latest(label)[0] is not None for label in labels), 60, "every robot's pose"
+            )
         recorder = subprocess.Popen(
-            fleet_cmd("record", str(config), "-o", str(killed)), cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+            fleet_cmd("record", str(config), "-o", str(killed)),
+            cwd=REPO,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
         )
         try:
             deadline = time.monotonic() + 30

@@ -19,13 +19,13 @@ import msgpack
 import numpy as np
 import pytest
 import zenoh
+from fleet_harness import launched, run_fleet, watching, write_config
 
 from fleet.config import FleetConfig, load_config
+from fleet.contract.wire import Keys
 from fleet.core.hierarchy import LEADER, Label
 from fleet.core.transform import TransformParams, matrix
-from fleet.contract.wire import Keys
 from fleet.runtime.zenoh_session import open_session
-from fleet_harness import launched, run_fleet, watching, write_config
 
 pytestmark = pytest.mark.integration
 
@@ -87,7 +87,9 @@ def formation_get(config_path: Path) -> list[dict]:  # type: ignore[type-arg]
 
 
 def spoof_command(level: int) -> bytes:
-    return msgpack.packb({"phi": 0.0, "alpha": 1.6, "beta": 1.0, "gamma": 0.0, "start": time.time() + 0.5, "duration": 0.5})
+    return msgpack.packb(
+        {"phi": 0.0, "alpha": 1.6, "beta": 1.0, "gamma": 0.0, "start": time.time() + 0.5, "duration": 0.5}
+    )
 
 
 def test_secured_fleet_converges_refuses_intruders_and_obeys_the_operator(tmp_path: Path) -> None:
@@ -103,7 +105,11 @@ def test_secured_fleet_converges_refuses_intruders_and_obeys_the_operator(tmp_pa
     started = time.monotonic()
     with launched(config_path, "--duration", "90", log_dir=tmp_path / "logs"):
         with watching(config_path, wait_s=30.0) as watcher:  # as `tools`: read-only
-            watcher.wait_for(lambda: all(all(watcher.latest(label)) for label in labels), 60, "a pose and a reference from every robot")
+            watcher.wait_for(
+                lambda: all(all(watcher.latest(label)) for label in labels),
+                60,
+                "a pose and a reference from every robot",
+            )
             up_s = time.monotonic() - started
             time.sleep(20.0)
             errors = {label: slot_distance(*watcher.latest(label)) for label in labels}
@@ -113,11 +119,23 @@ def test_secured_fleet_converges_refuses_intruders_and_obeys_the_operator(tmp_pa
             # Without the fleet's credentials nobody gets in.
             tls = "transport/link/tls/"
             ca = {f"{tls}root_ca_certificate": str(keys_dir / "ca.pem")}
-            password = {"transport/auth/usrpwd/user": "operator", "transport/auth/usrpwd/password": (keys_dir / "operator.password").read_text().strip()}
-            foreign = {**ca, f"{tls}enable_mtls": True, f"{tls}connect_certificate": str(other_ca / "operator.pem"),
-                       f"{tls}connect_private_key": str(other_ca / "operator.key"), **password}
-            stolen_cert = {**ca, f"{tls}enable_mtls": True, f"{tls}connect_certificate": str(keys_dir / "operator.pem"),
-                           f"{tls}connect_private_key": str(keys_dir / "operator.key")}
+            password = {
+                "transport/auth/usrpwd/user": "operator",
+                "transport/auth/usrpwd/password": (keys_dir / "operator.password").read_text().strip(),
+            }
+            foreign = {
+                **ca,
+                f"{tls}enable_mtls": True,
+                f"{tls}connect_certificate": str(other_ca / "operator.pem"),
+                f"{tls}connect_private_key": str(other_ca / "operator.key"),
+                **password,
+            }
+            stolen_cert = {
+                **ca,
+                f"{tls}enable_mtls": True,
+                f"{tls}connect_certificate": str(keys_dir / "operator.pem"),
+                f"{tls}connect_private_key": str(keys_dir / "operator.key"),
+            }
             refusals = {
                 "plain TCP": refused(config, endpoint.replace("tls/", "tcp/"), password),
                 "TLS without a certificate": refused(config, endpoint, {**ca, **password}),
@@ -129,19 +147,45 @@ def test_secured_fleet_converges_refuses_intruders_and_obeys_the_operator(tmp_pa
             # A real robot's credentials (robot 2/1/1, compromised): it may speak only for itself.
             missions: list[bytes] = []
             with open_session(config.zenoh, identity="tools") as mission_watch:
-                mission_watch.declare_subscriber(keys.mission, lambda sample: missions.append(sample.payload.to_bytes()))
+                mission_watch.declare_subscriber(
+                    keys.mission, lambda sample: missions.append(sample.payload.to_bytes())
+                )
                 with open_session(config.zenoh, identity="robot-2-1-1") as intruder:
                     intruder.put(keys.formation(2), spoof_command(2))
                     intruder.put(keys.formation(1), spoof_command(1))
                     intruder.put(keys.mission, msgpack.packb({"t0": time.time() + 100.0}))
                     for _ in range(20):
-                        intruder.put(keys.pose(VICTIM), msgpack.packb({"t": time.time(), "x": SPOOF_X_M, "y": 0.0, "theta": 0.0, "v": 0.0, "omega": 0.0}))
-                        intruder.put(keys.reference(CHILD), msgpack.packb({
-                            "t": time.time(), "x": SPOOF_X_M, "y": 0.0, "vx": 0.0, "vy": 0.0, "ax": 0.0, "ay": 0.0, "theta": 0.0, "v": 0.0, "omega": 0.0,
-                        }))
+                        intruder.put(
+                            keys.pose(VICTIM),
+                            msgpack.packb(
+                                {"t": time.time(), "x": SPOOF_X_M, "y": 0.0, "theta": 0.0, "v": 0.0, "omega": 0.0}
+                            ),
+                        )
+                        intruder.put(
+                            keys.reference(CHILD),
+                            msgpack.packb(
+                                {
+                                    "t": time.time(),
+                                    "x": SPOOF_X_M,
+                                    "y": 0.0,
+                                    "vx": 0.0,
+                                    "vy": 0.0,
+                                    "ax": 0.0,
+                                    "ay": 0.0,
+                                    "theta": 0.0,
+                                    "v": 0.0,
+                                    "omega": 0.0,
+                                }
+                            ),
+                        )
                         time.sleep(0.02)
                     # What the access rules cannot stop: a compromised robot lies about its own pose.
-                    intruder.put(keys.status(Label(2, 1, 1)), msgpack.packb({"t": time.time(), "state": "lying", "detail": "", "tracking_error_m": 0.0, "rejected": 0}))
+                    intruder.put(
+                        keys.status(Label(2, 1, 1)),
+                        msgpack.packb(
+                            {"t": time.time(), "state": "lying", "detail": "", "tracking_error_m": 0.0, "rejected": 0}
+                        ),
+                    )
                 # The tools identity reads but may not command either.
                 with open_session(config.zenoh, identity="tools") as tools:
                     tools.put(keys.formation(2), spoof_command(2))
@@ -161,15 +205,21 @@ def test_secured_fleet_converges_refuses_intruders_and_obeys_the_operator(tmp_pa
             assert slot_distance(pose, reference) < 0.05, "the robots must keep moving in formation"
 
             # The operator identity (the default of `fleet formation set`) still reshapes the fleet.
-            result = run_fleet("formation", "set", str(config_path), "--level", "2", "--alpha", "1.6", "--in", "1", "--duration", "2")
+            result = run_fleet(
+                "formation", "set", str(config_path), "--level", "2", "--alpha", "1.6", "--in", "1", "--duration", "2"
+            )
             assert result.returncode == 0, result.stderr
             assert f"held by {len(labels)} agents" in result.stdout, result.stdout
             time.sleep(4.5)
-            np.testing.assert_allclose(relative_offset(watcher), matrix(TransformParams(math.pi / 6, 1.6, 1.0, 0.0)) @ H_CHILD, atol=0.01)
+            np.testing.assert_allclose(
+                relative_offset(watcher), matrix(TransformParams(math.pi / 6, 1.6, 1.0, 0.0)) @ H_CHILD, atol=0.01
+            )
             assert formation_get(config_path)[1]["commands"] == 1
             assert errors[LEADER] < 0.05
-    print(f"secured fleet up in {up_s:.1f} s; worst slot error {max(errors.values()):.4f} m; refused in "
-          + ", ".join(f"{what} {seconds * 1000:.0f} ms" for what, seconds in refusals.items()))
+    print(
+        f"secured fleet up in {up_s:.1f} s; worst slot error {max(errors.values()):.4f} m; refused in "
+        + ", ".join(f"{what} {seconds * 1000:.0f} ms" for what, seconds in refusals.items())
+    )
 
 
 def test_keys_are_private_and_missing_keys_are_one_line_errors(tmp_path: Path) -> None:

@@ -24,12 +24,12 @@ import numpy as np
 import pytest
 
 os.environ.setdefault("MAVLINK20", "1")
-from pymavlink import mavutil  # noqa: E402
+from fleet_harness import REPO, assert_no_processes, fleet_cmd, listening, processes_mentioning, terminate, write_config
+from pymavlink import mavutil
 
-from fleet.config import FleetConfig, load_config  # noqa: E402
-from fleet.core.hierarchy import Label  # noqa: E402
-from fleet_harness import REPO, assert_no_processes, fleet_cmd, listening, processes_mentioning, terminate, write_config  # noqa: E402
-from sim.geo import offset_to_latlon  # noqa: E402
+from fleet.config import FleetConfig, load_config
+from fleet.core.hierarchy import Label
+from sim.geo import offset_to_latlon
 
 mavutil.set_dialect("ardupilotmega")
 mav = mavutil.mavlink
@@ -62,8 +62,6 @@ def free_base_port(numbers: list[int]) -> int:
     raise AssertionError("no free port range found for the SITL rovers")
 
 
-
-
 @dataclass
 class Rover:
     config_path: Path
@@ -93,7 +91,10 @@ def rover(tmp_path: Path, robot: str = "0/0/0", env: dict[str, str] | None = Non
     started = time.monotonic()
     with log_path.open("ab") as out:
         process = subprocess.Popen(
-            fleet_cmd("sitl", str(config_path), "--robot", robot), cwd=REPO, stdout=out, stderr=subprocess.STDOUT,
+            fleet_cmd("sitl", str(config_path), "--robot", robot),
+            cwd=REPO,
+            stdout=out,
+            stderr=subprocess.STDOUT,
             env=dict(os.environ, **(env or {})),
         )
     handle = Rover(config_path, config, label, number, port, started, process, log_path)
@@ -174,7 +175,9 @@ class Client:
             0, 1, 1, mav.MAV_FRAME_BODY_NED, mask, 0, 0, 0, v_mps, 0, 0, 0, 0, 0, 0, yaw_rate_radps
         )
 
-    def stream(self, v_mps: float, yaw_rate_radps: float, duration_s: float, rate_hz: float = 10.0, mask: int = MASK_V_YAWRATE) -> None:
+    def stream(
+        self, v_mps: float, yaw_rate_radps: float, duration_s: float, rate_hz: float = 10.0, mask: int = MASK_V_YAWRATE
+    ) -> None:
         """Send the v/ω target at `rate_hz` for `duration_s`, listening in between."""
         end = time.monotonic() + duration_s
         while time.monotonic() < end:
@@ -219,7 +222,11 @@ def test_heartbeat_home_origin_and_start_pose_like_ardupilot_rover(tmp_path: Pat
     with rover(tmp_path, "2/1/2", fleet={"datum": list(DATUM)}) as r, client(r.port) as c:
         hb = c.heartbeat()
         assert hb is not None and c.conn.mavlink20()
-        assert (hb.type, hb.autopilot, hb.mavlink_version) == (mav.MAV_TYPE_GROUND_ROVER, mav.MAV_AUTOPILOT_ARDUPILOTMEGA, 3)
+        assert (hb.type, hb.autopilot, hb.mavlink_version) == (
+            mav.MAV_TYPE_GROUND_ROVER,
+            mav.MAV_AUTOPILOT_ARDUPILOTMEGA,
+            3,
+        )
         assert hb.base_mode & mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED and not hb.base_mode & ARMED_BIT
         assert hb.custom_mode in (MANUAL, HOLD)
         assert hb.get_srcSystem() == 1 and hb.get_srcComponent() == 1
@@ -257,7 +264,10 @@ def test_ground_station_handshake_and_two_clients(tmp_path: Path) -> None:
         first = gcs.wait("PARAM_VALUE")
         assert first is not None and first.param_count > 10
         deadline = time.monotonic() + 5.0
-        while len({m.param_index for _, m in gcs.heard["PARAM_VALUE"]}) < first.param_count and time.monotonic() < deadline:
+        while (
+            len({m.param_index for _, m in gcs.heard["PARAM_VALUE"]}) < first.param_count
+            and time.monotonic() < deadline
+        ):
             gcs.pump(0.1)
         names = {m.param_id for _, m in gcs.heard["PARAM_VALUE"]}
         assert {"SYSID_THISMAV", "WP_SPEED", "ATC_STR_RAT_MAX"} <= names and len(names) == first.param_count
@@ -351,7 +361,11 @@ def test_stops_3_s_after_targets_cease(tmp_path: Path) -> None:
         assert text is not None, f"no stop warning; heard {c.texts()}"
         assert text.text == "target not received last 3secs, stopping"
         assert 2.7 <= stopped_at - last_target <= 4.5
-        moving = [math.hypot(m.vx, m.vy) for t, m in c.heard["LOCAL_POSITION_NED"] if last_target + 0.5 <= t <= last_target + 2.5]
+        moving = [
+            math.hypot(m.vx, m.vy)
+            for t, m in c.heard["LOCAL_POSITION_NED"]
+            if last_target + 0.5 <= t <= last_target + 2.5
+        ]
         assert moving and min(moving) > 0.8, "it should keep going until the timeout"
         c.pump(1.5)
         at_rest = c.position()
@@ -384,7 +398,11 @@ def test_no_motion_while_disarmed_in_hold_or_manual(tmp_path: Path) -> None:
 
 def test_telemetry_rates_follow_set_message_interval_per_link(tmp_path: Path) -> None:
     with rover(tmp_path) as r, client(r.port) as c, client(r.port) as other:
-        pos, att, glob = mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED, mav.MAVLINK_MSG_ID_ATTITUDE, mav.MAVLINK_MSG_ID_GLOBAL_POSITION_INT
+        pos, att, glob = (
+            mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED,
+            mav.MAVLINK_MSG_ID_ATTITUDE,
+            mav.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,
+        )
         assert c.command(mav.MAV_CMD_SET_MESSAGE_INTERVAL, pos, 50_000, 0) == mav.MAV_RESULT_ACCEPTED  # 20 Hz
         assert c.command(mav.MAV_CMD_SET_MESSAGE_INTERVAL, att, 100_000, 0) == mav.MAV_RESULT_ACCEPTED  # 10 Hz
         assert c.command(mav.MAV_CMD_SET_MESSAGE_INTERVAL, glob, -1, 0) == mav.MAV_RESULT_ACCEPTED  # off
@@ -416,7 +434,11 @@ def test_telemetry_rates_follow_set_message_interval_per_link(tmp_path: Path) ->
 def test_signing_refuses_unsigned_and_wrongly_signed_commands(tmp_path: Path) -> None:
     key = bytes.fromhex(KEY_HEX)
     with rover(tmp_path, sitl={"require_signing": True}, env={"FLEET_MAVLINK_SIGNING_KEY": KEY_HEX}) as r:
-        with client(r.port) as unsigned, client(r.port, bytes(32 * [1]), expect_heartbeat=False) as wrong, client(r.port, key=key) as signed:
+        with (
+            client(r.port) as unsigned,
+            client(r.port, bytes(32 * [1]), expect_heartbeat=False) as wrong,
+            client(r.port, key=key) as signed,
+        ):
             hb = signed.heartbeat()
             assert hb is not None and hb.get_signed(), "the rover signs what it sends"
             # (the wrong-key client cannot check the rover's signatures, so it could not read an
@@ -438,7 +460,9 @@ def test_signing_refuses_unsigned_and_wrongly_signed_commands(tmp_path: Path) ->
             # ... and an all-zero key turns signing off when disarmed
             signed.conn.mav.setup_signing_send(1, 1, [0] * 32, 0)
             deadline = time.monotonic() + 3.0
-            while unsigned.command(mav.MAV_CMD_REQUEST_MESSAGE, mav.MAVLINK_MSG_ID_HOME_POSITION, timeout_s=0.5) is None:
+            while (
+                unsigned.command(mav.MAV_CMD_REQUEST_MESSAGE, mav.MAVLINK_MSG_ID_HOME_POSITION, timeout_s=0.5) is None
+            ):
                 assert time.monotonic() < deadline, "signing did not turn off"
             assert unsigned.set_mode(HOLD) == mav.MAV_RESULT_ACCEPTED
             assert unsigned.heartbeat(lambda m: m.custom_mode == HOLD and not m.get_signed()) is not None
@@ -451,13 +475,18 @@ def test_fleet_sitl_supervises_one_rover_per_robot(tmp_path: Path) -> None:
     config = load_config(config_path)
     log = (tmp_path / "sitl-fleet.log").open("wb")
     process = subprocess.Popen(
-        fleet_cmd("sitl", str(config_path), "--log-dir", str(tmp_path / "logs")), cwd=REPO, stdout=log, stderr=subprocess.STDOUT
+        fleet_cmd("sitl", str(config_path), "--log-dir", str(tmp_path / "logs")),
+        cwd=REPO,
+        stdout=log,
+        stderr=subprocess.STDOUT,
     )
     try:
         ports = [config.bridge.port_for(n) for n in numbers]
         deadline = time.monotonic() + 30.0
         while not all(listening(p) for p in ports):
-            assert process.poll() is None and time.monotonic() < deadline, (tmp_path / "sitl-fleet.log").read_text()[-2000:]
+            assert process.poll() is None and time.monotonic() < deadline, (tmp_path / "sitl-fleet.log").read_text()[
+                -2000:
+            ]
             time.sleep(0.1)
         children = [pid for pid, cmd in processes_mentioning(str(config_path)) if "--robot" in cmd]
         assert len(children) == len(numbers), "one rover process per robot"

@@ -11,11 +11,21 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from fleet_harness import (
+    REPO,
+    assert_no_processes,
+    fleet_cmd,
+    free_tcp_port,
+    launched,
+    run_fleet,
+    terminate,
+    watching,
+    write_config,
+)
 from websockets.exceptions import InvalidStatus
 from websockets.sync.client import ClientConnection, connect
 
 from fleet.config import load_config
-from fleet_harness import REPO, assert_no_processes, fleet_cmd, free_tcp_port, launched, run_fleet, terminate, watching, write_config
 
 pytestmark = pytest.mark.integration
 
@@ -59,11 +69,15 @@ def test_view_serves_the_scene_and_status_lists_every_robot(tmp_path: Path) -> N
         with watching(config) as watcher:
             watcher.wait_for(
                 lambda: all(watcher.latest(label)[0] is not None for label in load_config(config).robot_labels()),
-                60, "every robot's pose",
+                60,
+                "every robot's pose",
             )
         view = subprocess.Popen(
-            fleet_cmd("view", str(config), "--port", str(port)), cwd=REPO,
-            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+            fleet_cmd("view", str(config), "--port", str(port)),
+            cwd=REPO,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE,
+            text=True,
         )
         try:
             document = _status(config)
@@ -87,7 +101,9 @@ def test_view_serves_the_scene_and_status_lists_every_robot(tmp_path: Path) -> N
                     if isinstance(message, str) and json.loads(message).get("op") == "advertise":
                         channels.update({c["topic"]: c["id"] for c in json.loads(message)["channels"]})
                 assert {"/scene", "/tf", "/formation_error"} <= set(channels), channels
-                client.send(json.dumps({"op": "subscribe", "subscriptions": [{"id": 7, "channelId": channels["/scene"]}]}))
+                client.send(
+                    json.dumps({"op": "subscribe", "subscriptions": [{"id": 7, "channelId": channels["/scene"]}]})
+                )
                 deadline = time.monotonic() + 20
                 data = b""
                 while time.monotonic() < deadline:
@@ -113,10 +129,15 @@ def test_replay_of_a_recording_feeds_status(tmp_path: Path) -> None:
     recording = tmp_path / "sim.mcap"
     result = run_fleet("sim", str(config), "--duration", "10", "--record", str(recording))
     assert result.returncode == 0, result.stderr
-    router = subprocess.Popen(fleet_cmd("router", str(config)), cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    router = subprocess.Popen(
+        fleet_cmd("router", str(config)), cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+    )
     replay = subprocess.Popen(
-        fleet_cmd("replay", str(config), str(recording), "--retime"), cwd=REPO,
-        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+        fleet_cmd("replay", str(config), str(recording), "--retime"),
+        cwd=REPO,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
     )
     try:
         with watching(config, wait_s=30) as watcher:

@@ -12,13 +12,13 @@ from fleet.core.paths import Circle, LeaderState, Line, SpeedProfile
 from fleet.core.timeline import FormationCommand
 from fleet.core.tracking import (
     Gains,
+    characteristic_coefficients,
     control,
     error_dynamics,
     linearisation,
     lyapunov,
     lyapunov_rate,
     routh_hurwitz_stable,
-    characteristic_coefficients,
     tracking_error,
 )
 from fleet.core.transform import TransformParams, decompose, derivatives, matrix
@@ -115,8 +115,14 @@ def test_composed_t_matches_finite_differences_of_position(case: tuple[Formation
 
 @settings(max_examples=40, deadline=None)
 @given(
-    st.floats(-1.5, 1.5), st.floats(-1.5, 1.5), st.floats(-2.5, 2.5),
-    st.floats(0.0, 2.0), st.floats(-0.8, 0.8), positive, positive, positive,
+    st.floats(-1.5, 1.5),
+    st.floats(-1.5, 1.5),
+    st.floats(-2.5, 2.5),
+    st.floats(0.0, 2.0),
+    st.floats(-0.8, 0.8),
+    positive,
+    positive,
+    positive,
 )
 def test_lyapunov_never_increases_along_the_closed_loop(
     dx: float, dy: float, dtheta: float, v_ref: float, omega_ref: float, kx: float, ky: float, kt: float
@@ -176,17 +182,23 @@ def test_the_fleet_at_once_equals_each_robot_from_its_reference(case: tuple[Form
         np.testing.assert_allclose(point.position_m, points.position_m[robot.number], atol=1e-12)
         np.testing.assert_allclose(point.velocity_mps, points.velocity_mps[robot.number], atol=1e-12)
         np.testing.assert_allclose(point.acceleration_mps2, points.acceleration_mps2[robot.number], atol=1e-12)
-        np.testing.assert_allclose([pose.theta_rad, pose.v_mps, pose.omega_radps],
-                                   [poses.theta_rad[robot.number], poses.v_mps[robot.number], poses.omega_radps[robot.number]], atol=1e-9)
-    np.testing.assert_allclose([poses.theta_rad[0], poses.v_mps[0], poses.omega_radps[0]],
-                               [leader.theta_rad, leader.v_mps, leader.omega_radps])
+        np.testing.assert_allclose(
+            [pose.theta_rad, pose.v_mps, pose.omega_radps],
+            [poses.theta_rad[robot.number], poses.v_mps[robot.number], poses.omega_radps[robot.number]],
+            atol=1e-9,
+        )
+    np.testing.assert_allclose(
+        [poses.theta_rad[0], poses.v_mps[0], poses.omega_radps[0]], [leader.theta_rad, leader.v_mps, leader.omega_radps]
+    )
 
 
 @given(st.floats(-5, 5), st.floats(-5, 5), st.floats(-4, 4), st.floats(-2, 2), st.floats(-2, 2), st.floats(-1, 1))
 def test_the_leaders_row_is_its_kinematics(x: float, y: float, theta: float, v: float, omega: float, dv: float) -> None:
     state = LeaderState(x, y, theta, v, omega, dv, 0.0)
     k = state.kinematics()
-    np.testing.assert_allclose(state.kinematics_row(), np.concatenate([k.position_m, k.velocity_mps, k.acceleration_mps2]), atol=1e-12)
+    np.testing.assert_allclose(
+        state.kinematics_row(), np.concatenate([k.position_m, k.velocity_mps, k.acceleration_mps2]), atol=1e-12
+    )
 
 
 def test_a_settled_level_hands_out_its_last_transform_read_only() -> None:

@@ -12,12 +12,30 @@ from fleet.config import LeaderTable
 
 def paths() -> st.SearchStrategy[LeaderTable]:
     start = st.tuples(st.floats(-5, 5), st.floats(-5, 5), st.floats(-3.1, 3.1))
-    figure8 = st.builds(lambda s, r, v: LeaderTable(path="figure8", start=s, radius_m=r, speed_mps=v, ramp_s=3.0), start, st.floats(2, 15), st.floats(0.3, 2))
-    waypoints = st.builds(
-        lambda s, loop, v: LeaderTable(path="waypoints", start=s, waypoints=[(s[0] + 8, s[1] + 2), (s[0] + 12, s[1] + 9), (s[0] + 3, s[1] + 11)], loop=loop, speed_mps=v, ramp_s=3.0),
-        start, st.booleans(), st.floats(0.3, 2),
+    figure8 = st.builds(
+        lambda s, r, v: LeaderTable(path="figure8", start=s, radius_m=r, speed_mps=v, ramp_s=3.0),
+        start,
+        st.floats(2, 15),
+        st.floats(0.3, 2),
     )
-    circle = st.builds(lambda s, r: LeaderTable(path="circle", start=s, radius_m=r, speed_mps=1.0, ramp_s=3.0), start, st.sampled_from([-6.0, 4.0]))
+    waypoints = st.builds(
+        lambda s, loop, v: LeaderTable(
+            path="waypoints",
+            start=s,
+            waypoints=[(s[0] + 8, s[1] + 2), (s[0] + 12, s[1] + 9), (s[0] + 3, s[1] + 11)],
+            loop=loop,
+            speed_mps=v,
+            ramp_s=3.0,
+        ),
+        start,
+        st.booleans(),
+        st.floats(0.3, 2),
+    )
+    circle = st.builds(
+        lambda s, r: LeaderTable(path="circle", start=s, radius_m=r, speed_mps=1.0, ramp_s=3.0),
+        start,
+        st.sampled_from([-6.0, 4.0]),
+    )
     return st.one_of(figure8, waypoints, circle)
 
 
@@ -47,7 +65,9 @@ def test_open_waypoints_stop_on_the_last_point_and_loops_come_back() -> None:
     path = table.build()
     end = path.at(1000.0)
     assert (end.x_m, end.y_m, end.v_mps, end.omega_radps) == pytest.approx((10.0, 10.0, 0.0, 0.0), abs=1e-9)
-    loop = LeaderTable(path="waypoints", start=(0, 0, 0), waypoints=[(10, 0), (10, 10)], loop=True, speed_mps=1.0).build()
+    loop = LeaderTable(
+        path="waypoints", start=(0, 0, 0), waypoints=[(10, 0), (10, 10)], loop=True, speed_mps=1.0
+    ).build()
     length = loop.length_m  # type: ignore[attr-defined]
     a, b = loop.at(3.0), loop.at(3.0 + length)
     assert (a.x_m, a.y_m, a.theta_rad) == pytest.approx((b.x_m, b.y_m, b.theta_rad), abs=1e-6)

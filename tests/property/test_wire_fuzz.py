@@ -12,10 +12,19 @@ MODELS = [Pose, Reference, FormationMsg, Mission, Status]
 NOW = 1_800_000_000.0
 
 leaves = st.one_of(
-    st.none(), st.booleans(), st.integers(-(2**63), 2**64 - 1), st.floats(allow_nan=True, allow_infinity=True),
-    st.text(max_size=20), st.binary(max_size=20), st.just(NOW),
+    st.none(),
+    st.booleans(),
+    st.integers(-(2**63), 2**64 - 1),
+    st.floats(allow_nan=True, allow_infinity=True),
+    st.text(max_size=20),
+    st.binary(max_size=20),
+    st.just(NOW),
 )
-structures = st.recursive(leaves, lambda inner: st.lists(inner, max_size=4) | st.dictionaries(st.text(max_size=8), inner, max_size=6), max_leaves=20)
+structures = st.recursive(
+    leaves,
+    lambda inner: st.lists(inner, max_size=4) | st.dictionaries(st.text(max_size=8), inner, max_size=6),
+    max_leaves=20,
+)
 
 
 def fields_like(model: type) -> st.SearchStrategy[dict]:  # type: ignore[type-arg]

@@ -48,7 +48,9 @@ def test_schedule_is_checked_against_levels_and_merged_targets() -> None:
         parse_config(GOOD + "\n[[schedule]]\nat_s = 1.0\nlevel = 3\ntransform = { beta = 1.0 }\n")
     with pytest.raises(ConfigError, match=r"schedule\[0\].transform: alpha\*beta"):
         parse_config(GOOD + "\n[[schedule]]\nat_s = 1.0\nlevel = 1\ntransform = { gamma = 1.5 }\n")
-    config = parse_config(GOOD + "\n[[schedule]]\nat_s = 2.0\nlevel = 1\ntransform = { beta = 1.0 }\nduration_s = 3.0\n")
+    config = parse_config(
+        GOOD + "\n[[schedule]]\nat_s = 2.0\nlevel = 1\ntransform = { beta = 1.0 }\nduration_s = 3.0\n"
+    )
     [(level, command)] = config.schedule_commands(100.0)
     assert level == 1 and command.start_s == 102.0 and command.duration_s == 3.0
     assert (command.target.alpha, command.target.beta) == (1.0, 1.0)  # alpha kept, beta changed

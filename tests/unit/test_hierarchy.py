@@ -7,7 +7,15 @@ def test_example1_is_nine_robots_with_the_papers_labels() -> None:
     h = Hierarchy([LevelShape(2), LevelShape(3)])
     assert len(h) == 9  # m(n+1) + the leader, NOTES.md
     assert [str(r.label) for r in h.robots] == [
-        "0/0/0", "1/0/1", "1/0/2", "2/1/1", "2/1/2", "2/1/3", "2/2/1", "2/2/2", "2/2/3",
+        "0/0/0",
+        "1/0/1",
+        "1/0/2",
+        "2/1/1",
+        "2/1/2",
+        "2/1/3",
+        "2/2/1",
+        "2/2/2",
+        "2/2/3",
     ]
     assert h.parent(5).number == 1 and h.parent(6).number == 2
     assert [r.number for r in h.children(2)] == [6, 7, 8]

@@ -12,7 +12,9 @@ SHIPPED = Path(__file__).resolve().parents[2] / "configs" / "foxglove-layout.jso
 
 
 def test_shipped_layout_is_current() -> None:
-    assert SHIPPED.read_text() == layout_json(), "regenerate: python -m fleet.observe.layout > configs/foxglove-layout.json"
+    assert SHIPPED.read_text() == layout_json(), (
+        "regenerate: python -m fleet.observe.layout > configs/foxglove-layout.json"
+    )
 
 
 def test_layout_shows_the_scene_and_plots_the_error() -> None:

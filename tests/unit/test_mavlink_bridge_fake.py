@@ -6,18 +6,20 @@ import math
 import time
 
 import pytest
+from fake_rover import FakeRover
 
-from fleet.contract.bridge import BridgeError
 from bridges.mavlink import MavlinkBridge
 from bridges.mavlink.frames import Datum
-from fake_rover import FakeRover
 from fleet.config import BridgeTable
+from fleet.contract.bridge import BridgeError
 
 DATUM = Datum(-35.363261, 149.165230)
 
 
 def bridge_for(rover: FakeRover, **settings: object) -> MavlinkBridge:
-    table = BridgeTable(kind="mavlink", **{"connect_timeout_s": 3.0, "arm_timeout_s": 5.0, "silent_after_s": 1.0, **settings})
+    table = BridgeTable(
+        kind="mavlink", **{"connect_timeout_s": 3.0, "arm_timeout_s": 5.0, "silent_after_s": 1.0, **settings}
+    )
     return MavlinkBridge(f"tcp:127.0.0.1:{rover.port}", 1, table, DATUM)
 
 

@@ -32,7 +32,13 @@ def test_positive_omega_left_is_a_negative_mavlink_yaw_rate() -> None:
 
 @pytest.mark.parametrize(
     ("yaw_ned", "theta_enu"),
-    [(0.0, math.pi / 2), (math.pi / 2, 0.0), (math.pi, -math.pi / 2), (-math.pi / 2, -math.pi), (math.pi / 4, math.pi / 4)],
+    [
+        (0.0, math.pi / 2),
+        (math.pi / 2, 0.0),
+        (math.pi, -math.pi / 2),
+        (-math.pi / 2, -math.pi),
+        (math.pi / 4, math.pi / 4),
+    ],
 )
 def test_headings_convert_both_ways(yaw_ned: float, theta_enu: float) -> None:
     """North (yaw 0) is θ = π/2, east (yaw π/2) is θ = 0, west is ±π."""

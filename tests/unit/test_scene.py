@@ -8,12 +8,12 @@ from pathlib import Path
 from mcap.reader import make_reader
 
 from fleet.config import load_config, parse_config
+from fleet.contract.wire import Keys, Pose, Reference
 from fleet.core.hierarchy import Label
 from fleet.observe.record import CONFIG_METADATA, Liveliness, Recording
 from fleet.observe.recording_reader import read_recording
 from fleet.observe.scene import SceneState, formation_error, hierarchy_links
 from fleet.observe.scene_foxglove import ERROR_TOPIC, SCENE_TOPIC, TF_TOPIC, frame_transforms, scene_update
-from fleet.contract.wire import Keys, Pose, Reference
 
 CONFIG = Path(__file__).resolve().parents[2] / "configs" / "example1.toml"
 T0 = 1.8e9
@@ -51,7 +51,12 @@ def test_snapshot_holds_robots_slots_links_and_errors() -> None:
     assert [m.label for m in scene.slots] == [Label(1, 0, 1), Label(2, 1, 1)]
     assert len(scene.links) == 1  # only between robots both heard from
     link = scene.links[0]
-    assert (link.parent, link.child, link.start_m, link.end_m) == (Label(0, 0, 0), Label(1, 0, 1), (0.0, 0.0), (0.0, 4.0))
+    assert (link.parent, link.child, link.start_m, link.end_m) == (
+        Label(0, 0, 0),
+        Label(1, 0, 1),
+        (0.0, 0.0),
+        (0.0, 4.0),
+    )
     assert math.isclose(scene.error_m[Label(1, 0, 1)], 1.0)
     error = formation_error(scene, levels=2)
     assert error.levels_m == [1.0, 0.0] and error.worst_m == 1.0 and error.t == T0 + 0.1

@@ -14,7 +14,9 @@ from fleet.ops.credentials import generate
 from fleet.runtime.zenoh_session import KeyMaterialError, build_config
 
 BASE = (Path(__file__).resolve().parents[2] / "configs" / "example1.toml").read_text()
-SECURED = BASE + """
+SECURED = (
+    BASE
+    + """
 [zenoh]
 router = "tls/127.0.0.1:7447"
 [zenoh.sites.a]
@@ -26,6 +28,7 @@ tls = true
 usrpwd = true
 acl = true
 """
+)
 
 
 @pytest.mark.parametrize(
@@ -64,13 +67,26 @@ def test_each_identity_gets_its_own_credentials_and_only_the_router_gets_rules(t
     assert robot["auth"]["usrpwd"]["user"] == "robot-2-1-3"
     assert json.loads(build_config(config.zenoh).get_json("transport/auth/usrpwd/user")) == "tools"
     assert not json.loads(build_config(config.zenoh).get_json("access_control/enabled"))
-    router = build_config(config.zenoh.at_site("a"), mode="router", prefix="fleet/x", acl_identities=["router", "operator", "robot-0-0-0", "robot-2-1-3"])
+    router = build_config(
+        config.zenoh.at_site("a"),
+        mode="router",
+        prefix="fleet/x",
+        acl_identities=["router", "operator", "robot-0-0-0", "robot-2-1-3"],
+    )
     acl = json.loads(router.get_json("access_control"))
     assert acl["enabled"] and acl["default_permission"] == "deny"
     rules = {rule["id"]: rule for rule in acl["rules"]}
     granted = {policy["subjects"][0]: set(policy["rules"]) for policy in acl["policies"]}
-    assert rules["own-robot-2-1-3"]["key_exprs"] == ["fleet/x/pose/2/1/3", "fleet/x/reference/2/1/3", "fleet/x/status/2/1/3"]
-    assert "command" in granted["operator"] and "command" in granted["robot-0-0-0"] and "command" not in granted["robot-2-1-3"]
+    assert rules["own-robot-2-1-3"]["key_exprs"] == [
+        "fleet/x/pose/2/1/3",
+        "fleet/x/reference/2/1/3",
+        "fleet/x/status/2/1/3",
+    ]
+    assert (
+        "command" in granted["operator"]
+        and "command" in granted["robot-0-0-0"]
+        and "command" not in granted["robot-2-1-3"]
+    )
     assert json.loads(router.get_json("connect/endpoints")) == ["tls/10.77.0.2:7447"]
 
 

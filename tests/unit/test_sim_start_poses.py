@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from fleet.config import FleetConfig, load_config
 from fleet.cli import REPO_ROOT
+from fleet.config import FleetConfig, load_config
 from sim.world import start_poses
 
 
@@ -16,7 +16,12 @@ def _tree_config() -> FleetConfig:
             "leader": {"path": "line", "speed_mps": 0.5, "start": [1.0, -2.0, 0.4]},
             "levels": [
                 {"children": 2, "offsets": [[0.0, 2.0], [0.0, -2.0]], "frame": "leader"},
-                {"children": 3, "offsets": [[-2.0, 0.0], [-2.0, 1.0], [-2.0, -1.0]], "parents": [0, 1, 1], "reference": "actual"},
+                {
+                    "children": 3,
+                    "offsets": [[-2.0, 0.0], [-2.0, 1.0], [-2.0, -1.0]],
+                    "parents": [0, 1, 1],
+                    "reference": "actual",
+                },
             ],
             "sim": {"start_error": [0.3, -0.1, 0.05]},
         }

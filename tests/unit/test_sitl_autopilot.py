@@ -18,17 +18,23 @@ from sim.autopilot import (
     RoverSettings,
 )
 
-SETTINGS = RoverSettings(max_speed_mps=2.0, max_omega_radps=2.0, max_accel_mps2=100.0, time_constant_s=0.0, physics_hz=200.0)
+SETTINGS = RoverSettings(
+    max_speed_mps=2.0, max_omega_radps=2.0, max_accel_mps2=100.0, time_constant_s=0.0, physics_hz=200.0
+)
 
 
-def guided_armed(settings: RoverSettings = SETTINGS, pose: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> RoverAutopilot:
+def guided_armed(
+    settings: RoverSettings = SETTINGS, pose: tuple[float, float, float] = (0.0, 0.0, 0.0)
+) -> RoverAutopilot:
     ap = RoverAutopilot(pose, settings, now_s=0.0)
     assert ap.set_mode(Mode.GUIDED, 0.0) == Result.ACCEPTED
     assert ap.arm(0.0) == Result.ACCEPTED
     return ap
 
 
-def drive(ap: RoverAutopilot, v_mps: float, yaw_rate_ned: float, start_s: float, end_s: float, period_s: float = 0.1) -> None:
+def drive(
+    ap: RoverAutopilot, v_mps: float, yaw_rate_ned: float, start_s: float, end_s: float, period_s: float = 0.1
+) -> None:
     for k in range(round((end_s - start_s) / period_s)):
         t = start_s + k * period_s
         ap.set_position_target(t, Frame.BODY_NED, VELOCITY_AND_YAW_RATE_MASK, v_mps, 0.0, 0.0, yaw_rate_ned)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from sim.faults import DelayLine, FaultSettings, Faults
+from sim.faults import DelayLine, Faults, FaultSettings
 from sim.geo import latlon_to_offset, offset_to_latlon
 from sim.rover_params import INT8, REAL32, rover_params
 from sim.streams import MessageSchedule

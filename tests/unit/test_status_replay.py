@@ -2,10 +2,10 @@
 
 from __future__ import annotations
 
+from fleet.contract.wire import Pose, Status
 from fleet.core.hierarchy import Label
 from fleet.observe.replay import Retime, retimed
 from fleet.ops.status import Observations
-from fleet.contract.wire import Pose, Status
 
 T0 = 1.8e9
 LEADER, FOLLOWER, SILENT = Label(0, 0, 0), Label(1, 0, 1), Label(1, 0, 2)
@@ -17,7 +17,9 @@ def test_summary_lists_every_robot_with_rates_ages_and_flags() -> None:
         t = T0 + 0.02 * k
         observations.pose(LEADER, Pose(t=t, x=0.0, y=0.0, theta=0.0, v=0.0, omega=0.0), t)
     observations.pose(FOLLOWER, Pose(t=T0, x=1.0, y=0.0, theta=0.0, v=0.0, omega=0.0), T0)
-    observations.status(LEADER, Status(t=T0 + 1.9, state="running", tracking_error_m=0.01, armed=True, mode="GUIDED"), T0 + 1.9)
+    observations.status(
+        LEADER, Status(t=T0 + 1.9, state="running", tracking_error_m=0.01, armed=True, mode="GUIDED"), T0 + 1.9
+    )
     observations.status(FOLLOWER, Status(t=T0 + 1.9, state="degraded", bridge="lost"), T0 + 1.9)
     observations.liveliness(LEADER, True)
     observations.liveliness(FOLLOWER, True)

@@ -3,8 +3,8 @@ import math
 import msgpack
 import pytest
 
-from fleet.core.hierarchy import Label
 from fleet.contract.wire import FormationMsg, Keys, Pose, WireError, decode, encode
+from fleet.core.hierarchy import Label
 
 NOW = 1_800_000_000.0
 
