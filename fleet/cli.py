@@ -197,8 +197,9 @@ def cmd_record(args: argparse.Namespace) -> int:
 
 def _record_alive(recording: object, config: FleetConfig, t_s: float) -> None:
     """In a sim every robot is alive from the start: say so as a live recorder would."""
-    from fleet.contract.wire import Keys
-    from fleet.observe.record import Liveliness, Recording
+    from fleet.contract.keys import Keys
+    from fleet.contract.wire import Liveliness
+    from fleet.observe.record import Recording
 
     assert isinstance(recording, Recording)
     keys = Keys(config.fleet.name)
@@ -291,7 +292,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
 def cmd_formation(args: argparse.Namespace) -> int:
     import json
 
-    from fleet.contract.wire import Keys
+    from fleet.contract.keys import Keys
     from fleet.ops.operator import book_from, held_commands, report, set_formation
     from fleet.runtime.commands import CommandRejected
     from fleet.runtime.zenoh_session import open_session
@@ -376,7 +377,8 @@ def cmd_check(args: argparse.Namespace) -> int:
 
 
 def cmd_drive(args: argparse.Namespace) -> int:
-    from fleet.contract.wire import Keys, Teleop, encode
+    from fleet.contract.keys import Keys
+    from fleet.contract.wire import Teleop, encode
     from fleet.ops.process import stop_on_signals
     from fleet.runtime.zenoh_session import open_session
 

@@ -15,7 +15,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from fleet.config import FleetConfig
-from fleet.contract.wire import Keys, Mission, Pose, Reference
+from fleet.contract.keys import Keys
+from fleet.contract.wire import Mission, Pose, Reference
 from fleet.core.formation import Formation
 from fleet.core.steering import steer
 from fleet.core.unicycle import VehicleLimits, VehicleState, step

@@ -5,25 +5,18 @@ UNIX seconds. Decoding never raises anything but `WireError`: a receiver counts 
 keeps its last good state and goes on. Unknown extra fields are ignored so that newer senders
 can add fields; missing fields, wrong types, NaN, infinities and absurd magnitudes are refused.
 
-Keys, under `fleet/<name>/`:
-- `pose/<level>/<i>/<j>`       Pose, each robot's measured pose at the control rate
-- `reference/<level>/<i>/<j>`  Reference, the robot's virtual leader with its derivatives
-- `alive/<level>/<i>/<j>`      liveliness token held by the robot's process
-- `formation/<level>`          FormationMsg, full target of a formation change (also queryable)
-- `mission`                    Mission, the fleet's start time, published by the leader (queryable)
-- `status/<level>/<i>/<j>`     Status, the agent's health at about 2 Hz
-- `teleop/<level>/<i>/<j>`     Teleop, a driver's (v, ω) for an external leader on a sim bridge
-- `trace/<level>/<i>/<j>`      Trace, per-step timing, only from `fleet host --trace` (benchmarks)
+Keys and what each carries: `fleet.contract.keys`.
 """
 
 from __future__ import annotations
 
+from enum import StrEnum
 from typing import Annotated, Any, TypeVar
 
 import msgpack
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-from fleet.core.hierarchy import Label
+from fleet.contract.keys import parse_key
 
 # Magnitudes beyond these are not a robot's: a position a continent away, a speed of a jet.
 MAX_POSITION_M = 1.0e7
@@ -40,6 +33,8 @@ def _bounded(limit: float) -> Any:
 
 
 Time = Annotated[float, Field(ge=MIN_TIME_S, le=MAX_TIME_S, allow_inf_nan=False)]
+TimeOrUnset = Annotated[float, Field(ge=0.0, le=MAX_TIME_S, allow_inf_nan=False)]
+"""A time that may be 0.0 for "not known"."""
 Position = Annotated[float, _bounded(MAX_POSITION_M)]
 Speed = Annotated[float, _bounded(MAX_SPEED_MPS)]
 Accel = Annotated[float, _bounded(MAX_ACCEL_MPS2)]
@@ -105,11 +100,11 @@ class Teleop(Message):
 class Trace(Message):
     """One control step of one robot, for latency measurement (times are UNIX seconds)."""
 
-    t: float  # the step's start: the `t` of the reference it published
-    cmd: float  # just after the (v, ω) command was handed to the bridge
-    src: int = -1  # robot number whose reference was used (-1: none, or the leader's own path)
-    src_t: float = 0.0  # that reference's `t`
-    src_rx: float = 0.0  # when that reference reached this process (0: not seen by the tracer)
+    t: Time  # the step's start: the `t` of the reference it published
+    cmd: Time  # just after the (v, ω) command was handed to the bridge
+    src: Annotated[int, Field(ge=-1)] = -1  # robot number whose reference was used (-1: none, or the leader's own path)
+    src_t: TimeOrUnset = 0.0  # that reference's `t`
+    src_rx: TimeOrUnset = 0.0  # when that reference reached this process (0: not seen by the tracer)
 
 
 class Mission(Message):
@@ -118,9 +113,28 @@ class Mission(Message):
     t0: Time
 
 
+class RobotState(StrEnum):
+    """What an agent is doing, as its Status says it (the wire carries the value)."""
+
+    STARTING = "starting"
+    WAITING = "waiting"  # holding still: no reference yet, or the fleet has not set off
+    RUNNING = "running"
+    PAUSED = "paused"  # the leader, its fleet out of sight
+    DEGRADED = "degraded"  # tracking, but the bridge reports trouble
+    STALE = "stale"  # its reference is too old: stopped
+    NO_POSE = "no-pose"  # no pose from its vehicle: stopped
+    EXTERNAL = "external"  # an external leader, driven by someone else
+    STOPPED = "stopped"
+
+
+DEGRADED_STATES = frozenset({RobotState.DEGRADED, RobotState.STALE, RobotState.NO_POSE})
+"""States in which a robot is not tracking as it should."""
+
+
 class Status(Message):
     t: Time
     state: str = Field(max_length=32)
+    """A `RobotState` value; a string on the wire, so that newer agents may add states."""
     detail: str = Field(default="", max_length=200)
     tracking_error_m: Annotated[float, Field(ge=0.0, allow_inf_nan=False)] = 0.0
     rejected: Annotated[int, Field(ge=0)] = 0
@@ -132,6 +146,31 @@ class Status(Message):
     missed_periods: Annotated[int, Field(ge=0)] = 0
     reference_from: str = Field(default="", max_length=16)
     """The ancestor whose virtual leader this robot's is built on ("" for the leader or none)."""
+
+
+class Liveliness(Message):
+    """A recorded liveliness change of a robot's token: `alive` is False when it went away."""
+
+    t: Time
+    alive: bool
+
+
+# The payload model of each key family (`fleet/<name>/<family>/...`) that carries messages.
+MODELS: dict[str, type[Message]] = {
+    "pose": Pose,
+    "reference": Reference,
+    "formation": FormationMsg,
+    "mission": Mission,
+    "status": Status,
+    "teleop": Teleop,
+    "trace": Trace,
+}
+
+
+def model_for_key(key: str) -> type[Message] | None:
+    """The payload model of a fleet key, or None for a key that carries none (or is not a fleet's)."""
+    parsed = parse_key(key)
+    return None if parsed is None else MODELS.get(parsed.kind)
 
 
 M = TypeVar("M", bound=Message)
@@ -155,40 +194,3 @@ def decode(model: type[M], payload: bytes) -> M:
         first = error.errors()[0]
         where = ".".join(str(p) for p in first["loc"]) or model.__name__
         raise WireError(f"{where}: {first['msg']}") from None
-
-
-class Keys:
-    """Key expressions of one fleet."""
-
-    def __init__(self, fleet_name: str) -> None:
-        self.prefix = f"fleet/{fleet_name}"
-
-    def pose(self, label: Label) -> str:
-        return f"{self.prefix}/pose/{label.key()}"
-
-    def reference(self, label: Label) -> str:
-        return f"{self.prefix}/reference/{label.key()}"
-
-    def alive(self, label: Label) -> str:
-        return f"{self.prefix}/alive/{label.key()}"
-
-    def status(self, label: Label) -> str:
-        return f"{self.prefix}/status/{label.key()}"
-
-    def teleop(self, label: Label) -> str:
-        return f"{self.prefix}/teleop/{label.key()}"
-
-    def formation(self, level: int) -> str:
-        return f"{self.prefix}/formation/{level}"
-
-    @property
-    def mission(self) -> str:
-        return f"{self.prefix}/mission"
-
-    @property
-    def everything(self) -> str:
-        return f"{self.prefix}/**"
-
-    def label_of(self, key: str) -> Label:
-        """The robot label at the end of a per-robot key."""
-        return Label.parse("/".join(key.rsplit("/", 3)[-3:]))

@@ -29,7 +29,13 @@ import zenoh
 from mcap.writer import CompressionType, Writer
 
 from fleet.config import FleetConfig
-from fleet.contract.wire import FormationMsg, Message, Mission, Pose, Reference, Status, WireError, decode
+from fleet.contract.wire import (
+    Liveliness,
+    Message,
+    WireError,
+    decode,
+    model_for_key,
+)
 from fleet.observe.scene import SceneState, formation_error
 from fleet.observe.scene_foxglove import (
     ERROR_TOPIC,
@@ -58,28 +64,6 @@ def redacted_config(text: str) -> tuple[str, list[str]]:
     the text still parses), and the names of what was blanked."""
     blanked, count = _SIGNING_KEY.subn(lambda m: m.group(1) + "0" * 64 + m.group(3), text)
     return blanked, (["bridge.signing_key"] if count else [])
-
-
-class Liveliness(Message):
-    """A recorded liveliness change of a robot's token: `alive` is False when it went away."""
-
-    t: float
-    alive: bool
-
-
-# The payload model of each key family, by the path segment after `fleet/<name>/`.
-MODELS: dict[str, type[Message]] = {
-    "pose": Pose,
-    "reference": Reference,
-    "formation": FormationMsg,
-    "mission": Mission,
-    "status": Status,
-}
-
-
-def model_for_key(key: str) -> type[Message] | None:
-    parts = key.split("/")
-    return MODELS.get(parts[2]) if len(parts) > 2 and parts[0] == "fleet" else None
 
 
 class Recording:

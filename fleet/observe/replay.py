@@ -25,8 +25,7 @@ import zenoh
 from pydantic import ValidationError
 
 from fleet.config import FleetConfig
-from fleet.contract.wire import encode
-from fleet.observe.record import model_for_key
+from fleet.contract.wire import encode, model_for_key
 from fleet.observe.recording_reader import RecordedMessage, read_recording
 from fleet.runtime.zenoh_session import open_session
 

@@ -17,8 +17,7 @@ import zenoh
 from foxglove.channels import FrameTransformsChannel, SceneUpdateChannel
 
 from fleet.config import FleetConfig
-from fleet.contract.wire import Pose, Reference, WireError, decode
-from fleet.observe.record import model_for_key
+from fleet.contract.wire import Pose, Reference, WireError, decode, model_for_key
 from fleet.observe.scene import SceneState, formation_error
 from fleet.observe.scene_foxglove import (
     ERROR_TOPIC,

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from fleet.config import FleetConfig
-from fleet.contract.wire import Keys
+from fleet.contract.keys import Keys
 from fleet.core.hierarchy import Hierarchy
 
 

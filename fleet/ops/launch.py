@@ -24,7 +24,8 @@ from typing import IO
 import zenoh
 
 from fleet.config import FleetConfig
-from fleet.contract.wire import Keys, Mission, WireError, decode
+from fleet.contract.keys import Keys
+from fleet.contract.wire import Mission, WireError, decode
 from fleet.core.hierarchy import Label
 from fleet.ops.process import LAUNCHER_PID_ENV
 from fleet.runtime.zenoh_session import open_session, reachable

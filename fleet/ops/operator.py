@@ -15,7 +15,8 @@ import numpy as np
 import zenoh
 
 from fleet.config import FleetConfig
-from fleet.contract.wire import FormationMsg, Keys, WireError, decode, encode
+from fleet.contract.keys import Keys
+from fleet.contract.wire import FormationMsg, WireError, decode, encode
 from fleet.core.formation import Formation
 from fleet.core.timeline import FormationCommand
 from fleet.core.transform import TransformParams, derivatives, validation_error

@@ -19,7 +19,8 @@ import zenoh
 from pydantic import BaseModel
 
 from fleet.config import FleetConfig
-from fleet.contract.wire import Keys, Pose, Status, WireError, decode
+from fleet.contract.keys import Keys
+from fleet.contract.wire import Pose, Status, WireError, decode
 from fleet.core.hierarchy import Label
 from fleet.runtime.zenoh_session import open_session
 

@@ -24,7 +24,8 @@ import zenoh
 
 from fleet.config import FleetConfig
 from fleet.contract.bridge import Bridge, MeasuredPose
-from fleet.contract.wire import FormationMsg, Keys, Mission, Pose, Reference, Status, Teleop, WireError, decode, encode
+from fleet.contract.keys import Keys
+from fleet.contract.wire import FormationMsg, Mission, Pose, Reference, Status, Teleop, WireError, decode, encode
 from fleet.core.estimation import RateEstimator
 from fleet.core.formation import Heading
 from fleet.core.hierarchy import Label

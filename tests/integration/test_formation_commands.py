@@ -15,7 +15,7 @@ import pytest
 from fleet_harness import REPO, fleet_cmd, launched, processes_mentioning, run_fleet, watching, write_config
 
 from fleet.config import load_config
-from fleet.contract.wire import Keys
+from fleet.contract.keys import Keys
 from fleet.core.hierarchy import Label
 from fleet.core.transform import TransformParams, matrix
 from fleet.runtime.zenoh_session import open_session

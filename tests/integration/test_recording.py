@@ -16,7 +16,7 @@ from mcap.exceptions import EndOfFile
 from mcap.reader import NonSeekingReader, make_reader
 
 from fleet.config import load_config
-from fleet.contract.wire import Keys
+from fleet.contract.keys import Keys
 
 pytestmark = pytest.mark.integration
 

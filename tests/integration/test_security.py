@@ -22,7 +22,7 @@ import zenoh
 from fleet_harness import launched, run_fleet, watching, write_config
 
 from fleet.config import FleetConfig, load_config
-from fleet.contract.wire import Keys
+from fleet.contract.keys import Keys
 from fleet.core.hierarchy import LEADER, Label
 from fleet.core.transform import TransformParams, matrix
 from fleet.runtime.zenoh_session import open_session

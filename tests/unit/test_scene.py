@@ -8,9 +8,10 @@ from pathlib import Path
 from mcap.reader import make_reader
 
 from fleet.config import load_config, parse_config
-from fleet.contract.wire import Keys, Pose, Reference
+from fleet.contract.keys import Keys
+from fleet.contract.wire import Liveliness, Pose, Reference
 from fleet.core.hierarchy import Label
-from fleet.observe.record import CONFIG_METADATA, Liveliness, Recording
+from fleet.observe.record import CONFIG_METADATA, Recording
 from fleet.observe.recording_reader import read_recording
 from fleet.observe.scene import SceneState, formation_error, hierarchy_links
 from fleet.observe.scene_foxglove import ERROR_TOPIC, SCENE_TOPIC, TF_TOPIC, frame_transforms, scene_update

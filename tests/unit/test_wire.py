@@ -3,7 +3,8 @@ import math
 import msgpack
 import pytest
 
-from fleet.contract.wire import FormationMsg, Keys, Pose, WireError, decode, encode
+from fleet.contract.keys import Keys
+from fleet.contract.wire import FormationMsg, Pose, WireError, decode, encode
 from fleet.core.hierarchy import Label
 
 NOW = 1_800_000_000.0

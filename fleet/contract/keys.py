@@ -1,0 +1,129 @@
+"""Every zenoh key of one fleet, built and parsed in one place.
+
+Keys, under `fleet/<name>/`:
+- `pose/<level>/<i>/<j>`       Pose, each robot's measured pose at the control rate
+- `reference/<level>/<i>/<j>`  Reference, the robot's virtual leader with its derivatives
+- `alive/<level>/<i>/<j>`      liveliness token held by the robot's process
+- `status/<level>/<i>/<j>`     Status, the agent's health at about 2 Hz
+- `teleop/<level>/<i>/<j>`     Teleop, a driver's (v, ω) for an external leader on a sim bridge
+- `trace/<level>/<i>/<j>`      Trace, per-step timing, only from `fleet host --trace` (benchmarks)
+- `formation/<level>`          FormationMsg, full target of a formation change (also queryable)
+- `mission`                    Mission, the fleet's start time, published by the leader (queryable)
+- `tools/<name>`               liveliness tokens of tools (a recorder, a viewer)
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+from fleet.core.hierarchy import Label
+
+RobotKind = Literal["pose", "reference", "alive", "status", "teleop", "trace"]
+ROBOT_KINDS: tuple[RobotKind, ...] = ("pose", "reference", "alive", "status", "teleop", "trace")
+"""Key families with one key per robot, `<kind>/<level>/<i>/<j>`."""
+
+
+@dataclass(frozen=True)
+class ParsedKey:
+    """What a key names: its family, and the robot (per-robot keys) or level (`formation/<level>`)."""
+
+    fleet: str
+    kind: str
+    label: Label | None = None
+    level: int | None = None
+
+
+class Keys:
+    """Key expressions of one fleet."""
+
+    def __init__(self, fleet_name: str) -> None:
+        self.fleet_name = fleet_name
+        self.prefix = f"fleet/{fleet_name}"
+
+    # ----- one robot's keys ---------------------------------------------------------------
+    def robot(self, kind: RobotKind, label: Label) -> str:
+        return f"{self.prefix}/{kind}/{label.key()}"
+
+    def pose(self, label: Label) -> str:
+        return self.robot("pose", label)
+
+    def reference(self, label: Label) -> str:
+        return self.robot("reference", label)
+
+    def alive(self, label: Label) -> str:
+        return self.robot("alive", label)
+
+    def status(self, label: Label) -> str:
+        return self.robot("status", label)
+
+    def teleop(self, label: Label) -> str:
+        return self.robot("teleop", label)
+
+    def trace(self, label: Label) -> str:
+        return self.robot("trace", label)
+
+    # ----- the fleet's keys ---------------------------------------------------------------
+    def formation(self, level: int) -> str:
+        return f"{self.prefix}/formation/{level}"
+
+    @property
+    def mission(self) -> str:
+        return f"{self.prefix}/mission"
+
+    def tool(self, name: str) -> str:
+        return f"{self.prefix}/tools/{name}"
+
+    # ----- wildcards ----------------------------------------------------------------------
+    def every(self, kind: RobotKind) -> str:
+        """Every robot's key of one family, e.g. `fleet/<name>/pose/**`."""
+        return f"{self.prefix}/{kind}/**"
+
+    @property
+    def every_formation(self) -> str:
+        return f"{self.prefix}/formation/*"
+
+    @property
+    def every_tool(self) -> str:
+        return f"{self.prefix}/tools/**"
+
+    @property
+    def everything(self) -> str:
+        return f"{self.prefix}/**"
+
+    # ----- parsing ------------------------------------------------------------------------
+    def parse(self, key: str) -> ParsedKey | None:
+        """What a key of this fleet names, or None for a key outside it or of no known shape."""
+        parsed = parse_key(key)
+        return parsed if parsed is not None and parsed.fleet == self.fleet_name else None
+
+    def label_of(self, key: str) -> Label:
+        """The robot a per-robot key of this fleet names; ValueError for any other key."""
+        parsed = self.parse(key)
+        if parsed is None or parsed.label is None:
+            raise ValueError(f"not a per-robot key of fleet {self.fleet_name}: {key!r}")
+        return parsed.label
+
+
+def parse_key(key: str) -> ParsedKey | None:
+    """What a key of any fleet names (`fleet/<name>/...`), or None if it is of no known shape."""
+    parts = key.split("/")
+    if len(parts) < 3 or parts[0] != "fleet" or not parts[1]:
+        return None
+    fleet, kind, rest = parts[1], parts[2], parts[3:]
+    if kind in ROBOT_KINDS:
+        if len(rest) != 3:
+            return None
+        try:
+            return ParsedKey(fleet, kind, label=Label.parse("/".join(rest)))
+        except ValueError:
+            return None
+    if kind == "formation":
+        if len(rest) != 1 or not rest[0].isdigit():
+            return None
+        return ParsedKey(fleet, kind, level=int(rest[0]))
+    if kind == "mission":
+        return ParsedKey(fleet, kind) if not rest else None
+    if kind == "tools":
+        return ParsedKey(fleet, kind) if len(rest) == 1 and rest[0] else None
+    return None
