@@ -7,6 +7,7 @@ are rejected, so a typo is named instead of silently ignored.
 from __future__ import annotations
 
 import tomllib
+from functools import cached_property
 from pathlib import Path
 from typing import Annotated, Literal
 
@@ -23,7 +24,7 @@ from pydantic import (
 )
 
 from fleet.core.formation import Formation, LevelSpec
-from fleet.core.hierarchy import Label, LevelShape
+from fleet.core.hierarchy import Hierarchy, Label, LevelShape
 from fleet.core.paths import ArcLengthPath, Circle, CubicSpline, LeaderPath, Lemniscate, Line, SpeedProfile
 from fleet.core.steering import RestPolicy
 from fleet.core.timeline import FormationCommand
@@ -145,12 +146,7 @@ class PartialTransformTable(_Table):
     gamma: FiniteFloat | None = None
 
     def applied_to(self, base: TransformParams) -> TransformParams:
-        return TransformParams(
-            base.phi if self.phi is None else self.phi,
-            base.alpha if self.alpha is None else self.alpha,
-            base.beta if self.beta is None else self.beta,
-            base.gamma if self.gamma is None else self.gamma,
-        )
+        return base.with_changes(self.phi, self.alpha, self.beta, self.gamma)
 
 
 class LevelTable(_Table):
@@ -455,8 +451,13 @@ class FleetConfig(_Table):
         dx, dy, dtheta = self.sim.start_error
         return x + dx, y + dy, theta + dtheta
 
+    @cached_property
+    def hierarchy(self) -> Hierarchy:
+        """The fleet's hierarchy, built once (a config is immutable)."""
+        return Hierarchy([level.shape() for level in self.levels])
+
     def robot_labels(self) -> list[Label]:
-        return [robot.label for robot in self.formation().hierarchy.robots]
+        return [robot.label for robot in self.hierarchy.robots]
 
     @property
     def period_s(self) -> float:

@@ -16,6 +16,7 @@ from enum import IntEnum
 
 import numpy as np
 
+from fleet.core.angles import wrap_pi
 from fleet.core.unicycle import VehicleLimits, VehicleState, step
 
 TARGET_TIMEOUT_S = 3.0
@@ -126,10 +127,6 @@ class RoverSettings:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)!r}")
         if self.time_constant_s < 0.0 or self.prearm_delay_s < 0.0:
             raise ValueError("time_constant_s and prearm_delay_s must be >= 0")
-
-
-def wrap_pi(angle_rad: float) -> float:
-    return (angle_rad + math.pi) % (2.0 * math.pi) - math.pi
 
 
 class RoverAutopilot:

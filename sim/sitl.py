@@ -23,8 +23,9 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from bridges.mavlink.signing import SigningKeyError, fleet_key
 from fleet.config import SIGNING_KEY_ENV, ConfigError, FleetConfig
+from fleet.core.angles import wrap_pi
 from fleet.core.hierarchy import Label
-from sim.autopilot import FORCE_MAGIC, Mode, Result, RoverAutopilot, RoverSettings, Severity, wrap_pi
+from sim.autopilot import FORCE_MAGIC, Mode, Result, RoverAutopilot, RoverSettings, Severity
 from sim.faults import DelayLine, Faults, FaultSettings
 from sim.geo import offset_to_latlon
 from sim.rover_params import ParamTable, rover_params

@@ -12,18 +12,16 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
-from numpy.typing import NDArray
 
 from fleet.config import FleetConfig
 from fleet.contract.keys import Keys
 from fleet.contract.wire import Mission, Pose, Reference
+from fleet.core.arrays import Array
 from fleet.core.formation import Formation
 from fleet.core.steering import steer
 from fleet.core.unicycle import VehicleLimits, VehicleState, step
 from fleet.observe.record import Recording
 from fleet.runtime.commands import to_message
-
-Array = NDArray[np.float64]
 
 
 @dataclass

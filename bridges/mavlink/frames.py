@@ -16,13 +16,10 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from fleet.core.angles import wrap_pi
+
 EARTH_RADIUS_M = 6_378_137.0
 DEGE7 = 1e-7  # MAVLink's integer latitude/longitude unit, in degrees
-
-
-def wrap_pi(angle_rad: float) -> float:
-    """The angle in [−π, π)."""
-    return (angle_rad + math.pi) % (2.0 * math.pi) - math.pi
 
 
 def ned_to_enu(north_m: float, east_m: float) -> tuple[float, float]:

@@ -17,6 +17,8 @@ import msgpack
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from fleet.contract.keys import parse_key
+from fleet.core.formation import Heading
+from fleet.core.virtual_leader import Kinematics, UnicyclePose
 
 # Magnitudes beyond these are not a robot's: a position a continent away, a speed of a jet.
 MAX_POSITION_M = 1.0e7
@@ -78,6 +80,32 @@ class Reference(Message):
     leader_domega: Annotated[float, _bounded(MAX_ACCEL_MPS2)] = 0.0
 
 
+def reference_message(
+    t_s: float, point: Kinematics, pose: UnicyclePose, heading: Heading, n: int | None = None
+) -> Reference:
+    """The Reference of a virtual leader at t: of one robot, or of robot `n` of a batch."""
+    position, velocity, acceleration = point.position_m, point.velocity_mps, point.acceleration_mps2
+    theta, v, omega = pose.theta_rad, pose.v_mps, pose.omega_radps
+    if n is not None:
+        position, velocity, acceleration = position[n], velocity[n], acceleration[n]
+        theta, v, omega = theta[n], v[n], omega[n]
+    return Reference(
+        t=t_s,
+        x=float(position[0]),
+        y=float(position[1]),
+        vx=float(velocity[0]),
+        vy=float(velocity[1]),
+        ax=float(acceleration[0]),
+        ay=float(acceleration[1]),
+        theta=float(theta),
+        v=float(v),
+        omega=float(omega),
+        leader_theta=float(heading.theta_rad),
+        leader_omega=float(heading.omega_radps),
+        leader_domega=float(heading.domega_radps2),
+    )
+
+
 class FormationMsg(Message):
     """A formation command: the full target transform of one level, from `start` over `duration`."""
 
@@ -87,6 +115,11 @@ class FormationMsg(Message):
     gamma: Annotated[float, _bounded(1.0e3)]
     start: Time
     duration: Annotated[float, Field(ge=0.0, le=86_400.0, allow_inf_nan=False)]
+
+
+SCHEDULE_LEAD_S = 1.0
+"""The leader publishes a scheduled formation command this long before it starts (so that every
+robot holds it in time); the one-process simulator records it at the same moment."""
 
 
 class Teleop(Message):

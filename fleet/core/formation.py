@@ -14,13 +14,12 @@ from typing import Literal
 import numpy as np
 from numpy.typing import NDArray
 
+from fleet.core.arrays import Array
 from fleet.core.hierarchy import Hierarchy, LevelShape
 from fleet.core.paths import LeaderState
 from fleet.core.timeline import Timeline
 from fleet.core.transform import TransformParams, derivatives
 from fleet.core.virtual_leader import Kinematics, UnicyclePose, leader_frame, place, pose_of
-
-Array = NDArray[np.float64]
 
 
 @dataclass(frozen=True)

@@ -22,10 +22,10 @@ from typing import Literal
 import numpy as np
 from numpy.typing import NDArray
 
-from fleet.core.tracking import Gains, control, tracking_error, wrap_angle
+from fleet.core.angles import wrap_angle
+from fleet.core.arrays import Array
+from fleet.core.tracking import Gains, control, tracking_error
 from fleet.core.virtual_leader import UnicyclePose
-
-Array = NDArray[np.float64]
 
 REST_SPEED_MPS = 1e-3
 REST_RATE_RADPS = 1e-3
@@ -40,8 +40,13 @@ class RestPolicy:
     tolerance_m: float = 0.02
 
 
+def resting(v_mps: Array | float, omega_radps: Array | float) -> NDArray[np.bool_]:
+    """Where a reference moving at (v, ω) counts as at rest, where the tracking law C cannot converge."""
+    return (np.abs(v_mps) < REST_SPEED_MPS) & (np.abs(omega_radps) < REST_RATE_RADPS)
+
+
 def at_rest(reference: UnicyclePose) -> NDArray[np.bool_]:
-    return (np.abs(reference.v_mps) < REST_SPEED_MPS) & (np.abs(reference.omega_radps) < REST_RATE_RADPS)
+    return resting(reference.v_mps, reference.omega_radps)
 
 
 def park(x_m: Array, y_m: Array, theta_rad: Array, goal: UnicyclePose, rest: RestPolicy) -> tuple[Array, Array]:

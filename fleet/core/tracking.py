@@ -12,13 +12,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from numpy.typing import NDArray
 
+from fleet.core.angles import wrap_angle
+from fleet.core.arrays import Array
 from fleet.core.virtual_leader import UnicyclePose
-
-Array = NDArray[np.float64]
-
-TWO_PI = 2.0 * np.pi
 
 
 @dataclass(frozen=True)
@@ -32,13 +29,6 @@ class Gains:
             value = getattr(self, name)
             if not (np.isfinite(value) and value > 0.0):
                 raise ValueError(f"gain {name} must be finite and > 0 (got {value})")
-
-
-def wrap_angle(angle_rad: Array | float) -> Array:
-    """Angle folded into [−π, π). (With floor rather than %, which numpy computes several times
-    slower for floats.)"""
-    angle = np.asarray(angle_rad, dtype=np.float64)
-    return angle - TWO_PI * np.floor((angle + np.pi) / TWO_PI)
 
 
 @dataclass(frozen=True)

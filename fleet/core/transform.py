@@ -29,6 +29,21 @@ class TransformParams:
     beta: float = 1.0
     gamma: float = 0.0
 
+    def with_changes(
+        self,
+        phi: float | None = None,
+        alpha: float | None = None,
+        beta: float | None = None,
+        gamma: float | None = None,
+    ) -> TransformParams:
+        """These parameters with the ones given replaced (None keeps a parameter as it is)."""
+        return TransformParams(
+            self.phi if phi is None else phi,
+            self.alpha if alpha is None else alpha,
+            self.beta if beta is None else beta,
+            self.gamma if gamma is None else gamma,
+        )
+
     def as_array(self) -> NDArray[np.float64]:
         return np.array([self.phi, self.alpha, self.beta, self.gamma], dtype=np.float64)
 

@@ -11,11 +11,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from numpy.typing import NDArray
 
-from fleet.core.tracking import wrap_angle
-
-Array = NDArray[np.float64]
+from fleet.core.angles import wrap_angle
+from fleet.core.arrays import Array
 
 
 @dataclass(frozen=True)

@@ -4,7 +4,7 @@ A reference centre is carried as its position, velocity and acceleration (NOTES.
 ξ = ξ_C + F h then has ξ̇ = ξ̇_C + Ḟ h and ξ̈ = ξ̈_C + F̈ h, and the result is again a reference
 centre, so T(F2, T(F1, leader)) is two applications of `place`. The unicycle pose of a centre
 is θ = atan2(ẏ, ẋ), v = |ξ̇|, ω = (ẋÿ − ẏẍ)/v². Where the centre is at rest (v below
-`REST_SPEED_MPS`) its heading is undefined: the caller's fallback heading is used and ω = 0.
+`MIN_HEADING_SPEED_MPS`) its heading is undefined: the caller's fallback heading is used and ω = 0.
 
 Every function broadcasts over leading axes, so one call serves one robot or a whole fleet.
 """
@@ -14,11 +14,12 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from numpy.typing import NDArray
 
-Array = NDArray[np.float64]
+from fleet.core.arrays import Array
 
-REST_SPEED_MPS = 1e-6
+MIN_HEADING_SPEED_MPS = 1e-6
+"""Below this speed a centre has no heading of its own (not the same as at rest: see
+`steering.REST_SPEED_MPS`, where the tracking law gives way to the rest policy)."""
 
 
 @dataclass(frozen=True)
@@ -93,7 +94,7 @@ def pose_of(point: Kinematics, fallback_theta_rad: Array | float) -> UnicyclePos
     ax, ay = point.acceleration_mps2[..., 0], point.acceleration_mps2[..., 1]
     speed_sq = vx * vx + vy * vy
     speed = np.sqrt(speed_sq)
-    moving = speed > REST_SPEED_MPS
+    moving = speed > MIN_HEADING_SPEED_MPS
     safe_sq = np.where(moving, speed_sq, 1.0)
     theta = np.where(moving, np.arctan2(vy, vx), np.asarray(fallback_theta_rad, dtype=np.float64))
     omega = np.where(moving, (vx * ay - vy * ax) / safe_sq, 0.0)

@@ -12,12 +12,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-from numpy.typing import NDArray
 
+from fleet.core.arrays import Array
 from fleet.core.hierarchy import Label
 from fleet.observe.recording_reader import read_recording
-
-Array = NDArray[np.float64]
 
 
 @dataclass

@@ -93,9 +93,7 @@ def report(formation: Formation, now_s: float) -> list[LevelReport]:
 
 
 def merged_target(base: TransformParams, changes: dict[str, float | None]) -> TransformParams:
-    values = {name: getattr(base, name) for name in ("phi", "alpha", "beta", "gamma")}
-    values.update({name: value for name, value in changes.items() if value is not None})
-    target = TransformParams(**values)
+    target = base.with_changes(**changes)
     error = validation_error(target)
     if error is not None:
         raise CommandRejected(f"the resulting transform is invalid: {error}")

@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from fleet.config import FleetConfig
-from fleet.core.steering import REST_RATE_RADPS, REST_SPEED_MPS
+from fleet.core.steering import resting
 from fleet.core.tracking import linearisation
 
 CHECK_RATE_HZ = 20.0
@@ -88,7 +88,7 @@ def check(config: FleetConfig, duration_s: float | None = None) -> Preflight:
         rates.append(poses.omega_radps)
         positions.append(points.position_m)
     v, w, p = np.array(speeds), np.array(rates), np.array(positions)  # (T, N), (T, N), (T, N, 2)
-    resting = (np.abs(v) < REST_SPEED_MPS) & (np.abs(w) < REST_RATE_RADPS)
+    resting_mask = resting(v, w)
     robots = []
     for n, label in enumerate(labels):
         # From the first step on: at t = 0 every reference rests by design (the fleet sets off).
@@ -100,7 +100,7 @@ def check(config: FleetConfig, duration_s: float | None = None) -> Preflight:
                 float(np.max(np.abs(v[:, n]))),
                 float(np.max(np.abs(w[:, n]))),
                 slowest,
-                _intervals(times, resting[:, n]),
+                _intervals(times, resting_mask[:, n]),
             )
         )
     n = len(labels)
@@ -153,10 +153,10 @@ def render(report: Preflight, config: FleetConfig) -> str:
         f"closest slots: {report.closest_pair[0]} and {report.closest_pair[1]}, {report.min_separation_m:.2f} m "
         f"at t = {report.min_separation_at_s:.1f} s"
     )
-    resting = [r.label for r in report.robots if r.rest_intervals_s]
-    if resting:
+    resting_robots = [r.label for r in report.robots if r.rest_intervals_s]
+    if resting_robots:
         lines.append(
-            f"references at rest for {', '.join(resting)}: Theorem 2 does not hold there; "
+            f"references at rest for {', '.join(resting_robots)}: Theorem 2 does not hold there; "
             f"the robots {'park on their slots' if config.rest.policy == 'park' else 'hold where they are'} ([rest] policy)"
         )
     lines.extend(f"FAIL {p}" for p in report.problems)

@@ -25,7 +25,19 @@ import zenoh
 from fleet.config import FleetConfig
 from fleet.contract.bridge import Bridge, MeasuredPose
 from fleet.contract.keys import Keys
-from fleet.contract.wire import FormationMsg, Mission, Pose, Reference, Status, Teleop, WireError, decode, encode
+from fleet.contract.wire import (
+    SCHEDULE_LEAD_S,
+    FormationMsg,
+    Mission,
+    Pose,
+    Reference,
+    Status,
+    Teleop,
+    WireError,
+    decode,
+    encode,
+    reference_message,
+)
 from fleet.core.estimation import RateEstimator
 from fleet.core.formation import Heading
 from fleet.core.hierarchy import Label
@@ -45,25 +57,6 @@ STATUS_PERIOD_S = 0.5
 SYNC_PERIOD_S = 3.0
 QUERY_TIMEOUT_S = 1.0
 MAX_POSE_EXTRAPOLATION_S = 0.5
-SCHEDULE_LEAD_S = 1.0  # the leader publishes a scheduled command this long before it starts
-
-
-def reference_message(t_s: float, point: Kinematics, pose: UnicyclePose, heading: Heading) -> Reference:
-    return Reference(
-        t=t_s,
-        x=float(point.position_m[0]),
-        y=float(point.position_m[1]),
-        vx=float(point.velocity_mps[0]),
-        vy=float(point.velocity_mps[1]),
-        ax=float(point.acceleration_mps2[0]),
-        ay=float(point.acceleration_mps2[1]),
-        theta=float(pose.theta_rad),
-        v=float(pose.v_mps),
-        omega=float(pose.omega_radps),
-        leader_theta=heading.theta_rad,
-        leader_omega=heading.omega_radps,
-        leader_domega=heading.domega_radps2,
-    )
 
 
 def extrapolated_pose(pose: MeasuredPose, now_s: float) -> tuple[float, float, float]:

@@ -13,12 +13,12 @@ from bridges.mavlink.frames import (
     ned_to_enu,
     omega_to_yaw_rate,
     theta_to_yaw,
-    wrap_pi,
     yaw_rate_to_omega,
     yaw_to_theta,
 )
 from bridges.mavlink.signing import SigningKeyError, resolve_key
 from bridges.mavlink.telemetry import PoseTracker
+from fleet.core.angles import wrap_pi
 
 DATUM = Datum(-35.363261, 149.165230)
 M_PER_DEG = 6_378_137.0 * math.pi / 180.0

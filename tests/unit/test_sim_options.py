@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from fleet.config import FleetConfig, parse_config
-from fleet.core.tracking import wrap_angle
+from fleet.core.angles import wrap_angle
 from sim.world import simulate
 
 BASE = """

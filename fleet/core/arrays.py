@@ -1,0 +1,8 @@
+"""The array type of the core: float64 arrays of any shape."""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import NDArray
+
+Array = NDArray[np.float64]
