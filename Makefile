@@ -3,7 +3,7 @@ PYTHON ?= python3
 VENV   ?= .venv
 PY     := $(VENV)/bin/python
 
-.PHONY: demo test bench clean
+.PHONY: demo test lint bench clean
 
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -14,9 +14,16 @@ $(VENV)/.installed: pyproject.toml
 demo: $(VENV)/.installed
 	$(VENV)/bin/fleet demo
 
-test: $(VENV)/.installed
-	$(PY) -m pytest -q
+# The house's static checks: lint and format (ruff), the layers (import-linter: a forbidden
+# import fails and names itself), types (mypy).
+lint: $(VENV)/.installed
+	$(VENV)/bin/ruff check .
+	$(VENV)/bin/ruff format --check .
+	$(VENV)/bin/lint-imports
 	$(PY) -m mypy
+
+test: lint
+	$(PY) -m pytest -q
 
 # Benchmarks report, they do not judge: each writes bench/results/<name>.json and one line;
 # report.py turns them into the table of docs/benchmarks.md. About 6 minutes on 2 cores.
