@@ -279,9 +279,6 @@ class RoverAutopilot:
             self.commanded_mps, self.commanded_radps = v_mps, omega_radps
             step(self.vehicle, np.array([v_mps]), np.array([omega_radps]), dt_s, self._limits)
 
-    def next_step_s(self) -> float:
-        return self._physics_s + 1.0 / self.settings.physics_hz
-
     def _command(self, t_s: float) -> tuple[float, float]:
         if not self.armed or self.mode != Mode.GUIDED or self.target is None:
             return 0.0, 0.0

@@ -52,11 +52,6 @@ def result_name(result: int) -> str:
     return entry.name.removeprefix("MAV_RESULT_") if entry is not None else str(result)
 
 
-def command_name(command: int) -> str:
-    entry = mavlink.enums["MAV_CMD"].get(command)
-    return entry.name.removeprefix("MAV_CMD_") if entry is not None else str(command)
-
-
 class LinkError(OSError):
     """The link cannot be opened."""
 

@@ -37,10 +37,6 @@ class PoseTracker:
         self._omega_radps = 0.0
         self._pose: MeasuredPose | None = None
 
-    @property
-    def has_heading(self) -> bool:
-        return self._theta_rad is not None
-
     def on_origin(self, lat_deg: float, lon_deg: float) -> None:
         self.origin = Origin(lat_deg, lon_deg)
 
