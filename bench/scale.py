@@ -27,7 +27,7 @@ import zenoh
 from fleet_harness import launched, processes_mentioning, write_config
 
 from fleet.config import load_config
-from fleet.contract.wire import Mission, Status, WireError, decode
+from fleet.contract.wire import Mission, RobotState, Status, WireError, decode
 from fleet.runtime.zenoh_session import open_session
 
 TICKS = os.sysconf("SC_CLK_TCK")
@@ -119,7 +119,7 @@ def measure(followers: int, per_process: int, window_s: float, rate_hz: float, d
     missed = [after[key] - before[key] for key in after if key in before]
     row.update(
         robots_heard=len(missed),
-        running=sum(1 for s in states if s == "running"),
+        running=sum(1 for s in states if s == RobotState.RUNNING),
         missed_fraction_mean=round(sum(missed) / max(1, len(missed)) / periods, 5),
         missed_fraction_worst=round(max(missed, default=0) / periods, 5),
         cpu_cores=round((cpu_after - cpu_before) / elapsed, 3),

@@ -107,6 +107,7 @@ class Host:
         bridges: Sequence[Bridge],
         clock: Callable[[], float] = time.time,
         trace: bool = False,
+        monotonic: Callable[[], float] = time.monotonic,
     ) -> None:
         if len(labels) != len(bridges) or not labels:
             raise ValueError("a host needs one bridge per robot and at least one robot")
@@ -115,25 +116,46 @@ class Host:
         self.trace = trace
         self._clock = clock
         self.hosted = []
-        for label, bridge in zip(labels, bridges):
+        for label, bridge in zip(labels, bridges, strict=True):
             step_clock = _StepClock(clock)
-            self.hosted.append(_Hosted(Agent(config, label, session, bridge, step_clock), step_clock))
+            self.hosted.append(_Hosted(Agent(config, label, session, bridge, step_clock, monotonic), step_clock))
         self.agents = [h.agent for h in self.hosted]
         self._arrivals: _Arrivals | None = None
 
-    def _declare(self) -> None:
-        for hosted in self.hosted:
+    def declare(self) -> None:
+        """Declare every agent (their statuses and syncs spread over their periods), and the traces."""
+        count = len(self.hosted)
+        for k, hosted in enumerate(self.hosted):
+            hosted.agent.status_phase_s = STATUS_PERIOD_S * k / count
             hosted.agent.declare()
         if self.trace:
-            robots = self.agents[0].formation.hierarchy.robots
+            robots = self.config.hierarchy.robots
             keys = self.agents[0].keys
             sources = sorted({n for a in self.agents for n in a.source.ancestors})
             self._arrivals = _Arrivals(self.session, [keys.reference(robots[n].label) for n in sources], self._clock)
             for hosted in self.hosted:
-                label = hosted.agent.label
                 hosted.trace_pub = self.session.declare_publisher(
-                    f"{keys.prefix}/trace/{label.key()}", congestion_control=zenoh.CongestionControl.DROP
+                    keys.trace(hosted.agent.label), congestion_control=zenoh.CongestionControl.DROP
                 )
+
+    def tick(self, missed: int = 0) -> None:
+        """One period: each agent in turn, told of the `missed` periods before this one."""
+        for hosted in self.hosted:
+            hosted.agent.counters.missed_periods += missed
+            hosted.clock.arm()
+            hosted.agent.tick()
+            if self.trace:
+                self._publish_trace(hosted, self._clock())
+
+    def close(self) -> None:
+        """Stop every vehicle and undeclare every agent, whatever one of them raises."""
+        if self._arrivals is not None:
+            self._arrivals.undeclare()
+        for agent in self.agents:
+            try:
+                agent.close()
+            except Exception as error:  # one robot's failing bridge must not keep the others going
+                log.error("robot %s: stopping it failed: %s", agent.label, error)
 
     def _publish_trace(self, hosted: _Hosted, command_s: float) -> None:
         agent = hosted.agent
@@ -143,32 +165,18 @@ class Host:
         if number is not None and number in latest:
             src, src_t = int(number), float(latest[number].t)
             if self._arrivals is not None:
-                robots = agent.formation.hierarchy.robots
+                robots = self.config.hierarchy.robots
                 src_rx = self._arrivals.at(agent.keys.reference(robots[number].label), src_t)
         hosted.trace_pub.put(encode(Trace(t=hosted.clock.first, cmd=command_s, src=src, src_t=src_t, src_rx=src_rx)))
 
     def run(self, stop: threading.Event, duration_s: float | None = None) -> None:
         """Run every agent until `stop` (or for `duration_s`), then stop each vehicle and undeclare."""
-        count = len(self.hosted)
-        for k, hosted in enumerate(self.hosted):  # spread statuses and syncs over their periods
-            hosted.agent.status_phase_s = STATUS_PERIOD_S * k / count
-        self._declare()
+        self.declare()
         try:
             for missed in Pacer(self.config.period_s).periods(stop, duration_s):
-                for hosted in self.hosted:
-                    hosted.agent.counters.missed_periods += missed
-                    hosted.clock.arm()
-                    hosted.agent.tick()
-                    if self.trace:
-                        self._publish_trace(hosted, self._clock())
+                self.tick(missed)
         finally:
-            if self._arrivals is not None:
-                self._arrivals.undeclare()
-            for agent in self.agents:
-                try:
-                    agent.close()
-                except Exception as error:  # one robot's failing bridge must not keep the others going
-                    log.error("robot %s: stopping it failed: %s", agent.label, error)
+            self.close()
 
 
 def parse_robots(config: FleetConfig, text: str) -> list[Label]:

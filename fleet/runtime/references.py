@@ -13,9 +13,11 @@ No zenoh here: the agent feeds in what it hears and asks for the reference at it
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 
+from fleet.contract.bridge import MeasuredPose
 from fleet.contract.wire import Pose, Reference
 from fleet.core.formation import Formation, Heading
 from fleet.core.virtual_leader import Kinematics, UnicyclePose
@@ -42,11 +44,23 @@ def heading_of(reference: Reference, dt_s: float) -> Heading:
 
 @dataclass(frozen=True)
 class Chosen:
+    """A robot's virtual leader for one period: the point T is applied to, the unicycle pose
+    tracked, and the fleet leader's heading (for "leader"-frame levels below)."""
+
     point: Kinematics
     pose: UnicyclePose
     heading: Heading
-    source: int  # the ancestor whose reference was used
-    age_s: float
+    source: int | None = None  # the ancestor whose reference was used (None: the leader's own)
+    age_s: float = 0.0  # how old that reference was
+    paused: bool = False  # the leader's path, held still while its fleet is out of sight
+
+
+class Chooser(Protocol):
+    """Where a robot's reference comes from: an ancestor's, the leader's path or its own motion."""
+
+    def choose(self, now_s: float, pose: MeasuredPose | None) -> Chosen | None:
+        """The reference at `now_s` (given the robot's own measured pose), or None if there is none."""
+        ...
 
 
 class ReferenceSource:
@@ -62,7 +76,7 @@ class ReferenceSource:
         self.parent_pose: Pose | None = None
         self.departed: set[int] = set()
         # The robots between each ancestor and this one, top-down, ending with this robot.
-        chain = [number] + self.ancestors
+        chain = [number, *self.ancestors]
         self._paths = {a: list(reversed(chain[: k + 2])) for k, a in enumerate(self.ancestors)}
 
     def offer(self, ancestor: int, reference: Reference, now_s: float) -> bool:

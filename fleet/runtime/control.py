@@ -1,0 +1,141 @@
+"""The control step of one robot: its measured pose and its chosen reference become a command.
+
+A follower's reference is built from its nearest fresh ancestor's (`FollowerReference`). The
+step then decides: no reference (none yet, or too old) holds the robot still; no pose from the
+vehicle holds it still; a reference at rest before the leader has set off holds it still;
+otherwise the law C steers it onto its reference, from its pose carried to now.
+"""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+
+from fleet.config import FleetConfig
+from fleet.contract.bridge import Bridge, MeasuredPose
+from fleet.contract.wire import RobotState
+from fleet.core.hierarchy import Hierarchy
+from fleet.core.steering import at_rest, steer
+from fleet.core.unicycle import arc
+from fleet.runtime.link import Counters, FleetLink
+from fleet.runtime.references import Chosen, ReferenceSource
+
+log = logging.getLogger(__name__)
+
+MAX_POSE_EXTRAPOLATION_S = 0.5
+
+
+def extrapolated_pose(pose: MeasuredPose, now_s: float) -> tuple[float, float, float]:
+    """The measured pose carried to now along its own arc (measurements arrive a little late)."""
+    dt = min(max(now_s - pose.t_s, 0.0), MAX_POSE_EXTRAPOLATION_S)
+    if dt < 1e-4:  # under 0.1 mm at the speeds of a ground robot
+        return pose.x_m, pose.y_m, pose.theta_rad
+    x, y, theta = arc(
+        np.array([pose.x_m]),
+        np.array([pose.y_m]),
+        np.array([pose.theta_rad]),
+        np.array([pose.v_mps]),
+        np.array([pose.omega_radps]),
+        dt,
+    )
+    return float(x[0]), float(y[0]), float(theta[0])
+
+
+class FollowerReference:
+    """A follower's reference: from its nearest living, fresh ancestor, saying when that changes."""
+
+    def __init__(self, source: ReferenceSource, hierarchy: Hierarchy) -> None:
+        self.source = source
+        self.hierarchy = hierarchy
+        self.number: int | None = None
+        """The robot whose virtual leader this one's was built on in the last period."""
+
+    def choose(self, now_s: float, pose: MeasuredPose | None) -> Chosen | None:
+        actual = None
+        parent_pose = self.source.parent_pose
+        if parent_pose is not None and self.source.fresh(parent_pose.t, now_s):
+            p = parent_pose
+            x, y, _ = extrapolated_pose(MeasuredPose(p.t, p.x, p.y, p.theta, p.v, p.omega), now_s)
+            actual = np.array([x, y])
+        chosen = self.source.choose(now_s, actual)
+        number = None if chosen is None else chosen.source
+        if number != self.number and number is not None:
+            self._say_source(number)
+        self.number = number
+        return chosen
+
+    def _say_source(self, number: int) -> None:
+        robots = self.hierarchy.robots
+        if number != self.source.parent:
+            parent = robots[self.source.parent]  # type: ignore[index]
+            heard = self.source.parent in self.source.latest
+            (log.warning if heard else log.info)(
+                "reference from %s, standing in for %s%s",
+                robots[number].label,
+                parent.label,
+                "" if heard else " (not heard yet)",
+            )
+        elif self.number is not None:
+            log.info("reference from %s again", robots[number].label)
+
+
+class Control:
+    """Turns the chosen reference into the vehicle's (v, ω), and says what the robot is doing."""
+
+    def __init__(
+        self, config: FleetConfig, bridge: Bridge, link: FleetLink, source: ReferenceSource, counters: Counters
+    ) -> None:
+        self.bridge = bridge
+        self.link = link
+        self.source = source
+        self.counters = counters
+        self.gains = config.gains.build()
+        self.rest = config.rest.build()
+        self.stale_after_s = config.fleet.stale_after_s
+        self.state = RobotState.STARTING
+        self.detail = ""
+        self.last_error_m = 0.0
+
+    def measure(self) -> MeasuredPose | None:
+        """The vehicle's newest pose, published for whoever watches (and the robots below)."""
+        pose = self.bridge.latest_pose()
+        if pose is not None:
+            self.link.publish_pose(pose)
+        return pose
+
+    def command(self, now: float, pose: MeasuredPose | None, chosen: Chosen | None) -> None:
+        """Publish the reference and drive the vehicle onto it, or hold it still and say why."""
+        if chosen is None:
+            self.counters.stale_periods += 1
+            newest = max((r.t for r in self.source.latest.values()), default=None)
+            if newest is None:
+                self._hold(RobotState.WAITING, "no reference yet", "holding still until a reference arrives")
+            else:
+                age_s = now - newest
+                self._hold(
+                    RobotState.STALE, "reference stale", f"stopping the robot (newest reference {age_s:.2f} s old)"
+                )
+            return
+        self.link.publish_reference(now, chosen)
+        if pose is None:
+            self._hold(RobotState.NO_POSE, "no pose from vehicle", "stopping the robot (no pose from the vehicle yet)")
+            return
+        if self.link.mission_t0 is None and bool(at_rest(chosen.pose)):
+            self._hold(RobotState.WAITING, "waiting for the fleet to start", "holding still until the leader sets off")
+            return
+        x, y, theta = extrapolated_pose(pose, now)
+        v, omega, error_m = steer(x, y, theta, chosen.pose, self.gains, self.rest)
+        self.bridge.send(float(v), float(omega))
+        self.last_error_m = float(error_m)
+        health = self.bridge.health()
+        state = RobotState.PAUSED if chosen.paused else RobotState.RUNNING if health.ok else RobotState.DEGRADED
+        if state != self.state:
+            log.info("%s: tracking %s", state, "the leader's path" if self.link.is_leader else "its virtual leader")
+        self.state, self.detail = state, "" if health.ok else health.detail
+
+    def _hold(self, state: RobotState, detail: str, message: str) -> None:
+        self.bridge.send(0.0, 0.0)
+        if state != self.state:
+            (log.info if state == RobotState.WAITING else log.warning)("%s: %s", state, message)
+        self.state, self.detail = state, detail

@@ -1,0 +1,292 @@
+"""One robot's link to its fleet: every zenoh declaration an agent makes, and what it hears.
+
+Each period the agent drains the link: formation commands go into the formation book, the
+ancestors' references and the parent's pose into the reference source, the fleet's start into
+`mission_t0` and a driver's teleop into `teleop`; queries for the commands held and for the
+mission are answered. A payload that does not decode is counted as rejected and logged (rate
+limited). Who is alive comes from one `LivelinessWatcher`. Status goes out every
+STATUS_PERIOD_S, and the formation (and, until the fleet has started, the mission) is asked for
+again every SYNC_PERIOD_S, so a robot that missed a command or the start learns it.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import zenoh
+
+from fleet.config import FleetConfig
+from fleet.contract.bridge import Clock, MeasuredPose
+from fleet.contract.keys import Keys
+from fleet.contract.wire import (
+    FormationMsg,
+    Mission,
+    Pose,
+    Reference,
+    Status,
+    Teleop,
+    WireError,
+    decode,
+    encode,
+    reference_message,
+)
+from fleet.core.hierarchy import Label, Robot
+from fleet.runtime.commands import CommandRejected, FormationBook
+from fleet.runtime.liveliness import LivelinessWatcher
+from fleet.runtime.ratelimit import RateLimitedLog
+from fleet.runtime.references import Chosen, ReferenceSource
+from fleet.runtime.zenoh_session import Replies, get_all
+
+log = logging.getLogger(__name__)
+
+STATUS_PERIOD_S = 0.5
+SYNC_PERIOD_S = 3.0
+QUERY_TIMEOUT_S = 1.0
+
+Samples = zenoh.Subscriber[zenoh.handlers.Handler[zenoh.Sample]]
+Queries = zenoh.Queryable[zenoh.handlers.Handler[zenoh.Query]]
+
+
+@dataclass
+class Counters:
+    """What an agent counts over its life (its status carries `rejected` and `missed_periods`)."""
+
+    periods: int = 0
+    missed_periods: int = 0
+    rejected: int = 0
+    stale_periods: int = 0
+
+
+class FleetLink:
+    """The declarations of one robot on `session`, and the draining of what they receive."""
+
+    def __init__(
+        self,
+        config: FleetConfig,
+        robot: Robot,
+        session: zenoh.Session,
+        book: FormationBook,
+        source: ReferenceSource,
+        counters: Counters,
+        clock: Clock,
+        monotonic: Clock = time.monotonic,
+    ) -> None:
+        self.keys = Keys(config.fleet.name)
+        self.hierarchy = config.hierarchy
+        self.robot = robot
+        self.label = robot.label
+        self.session = session
+        self.book = book
+        self.source = source
+        self.counters = counters
+        self.clock = clock
+        self.monotonic = monotonic
+        self.is_leader = robot.reference is None
+        self.external = self.is_leader and config.leader.path == "external"
+        self.warnings = RateLimitedLog(log)
+        self.mission_t0: float | None = None
+        """When the leader set off: announced by the leader itself, heard by everyone else."""
+        self.teleop: Teleop | None = None
+        """The newest teleop heard (an external leader only)."""
+        self.status_phase_s = 0.0
+        """Delay of this robot's status and sync times, so that many agents in one host spread them."""
+        self._reference_subs: dict[int, Samples] = {}
+        self._parent_pose_sub: Samples | None = None
+        self._teleop_sub: Samples | None = None
+        self._ever_alive: set[int] = set()
+        self._pending_replies: list[tuple[float, Replies]] = []
+        self._next_status = 0.0
+        self._next_sync = 0.0
+
+    # ----- set-up -------------------------------------------------------------------------
+    def declare(self) -> None:
+        """Declare publishers, subscribers, queryables, ask for what was missed and, last, the token."""
+        s, k = self.session, self.keys
+        drop = zenoh.CongestionControl.DROP
+        self._pose_pub = s.declare_publisher(k.pose(self.label), congestion_control=drop, express=True)
+        self._reference_pub = s.declare_publisher(k.reference(self.label), congestion_control=drop, express=True)
+        self._status_pub = s.declare_publisher(k.status(self.label), congestion_control=drop)
+        self._formation_sub = s.declare_subscriber(k.every_formation, zenoh.handlers.FifoChannel(256))
+        # Queries wait in rings: a full FifoChannel would block whoever delivers, which can be
+        # this loop itself in a host (see `Replies`); a dropped query ends unanswered by this
+        # robot, and the asker has every other robot's answer and asks again.
+        self._formation_queryable = s.declare_queryable(k.every_formation, zenoh.handlers.RingChannel(64))
+        self.liveliness = LivelinessWatcher(s, k)
+        if self.is_leader:
+            self._mission_queryable = s.declare_queryable(k.mission, zenoh.handlers.RingChannel(64))
+            if self.external:
+                self._teleop_sub = s.declare_subscriber(k.teleop(self.label), zenoh.handlers.RingChannel(4))
+        else:
+            self._mission_sub = s.declare_subscriber(k.mission, zenoh.handlers.RingChannel(4))
+            robots = self.hierarchy.robots
+            for ancestor in self.source.ancestors:  # nearest first; any of them can stand in
+                self._reference_subs[ancestor] = s.declare_subscriber(
+                    k.reference(robots[ancestor].label), zenoh.handlers.RingChannel(4)
+                )
+            if self.book.formation.level_of(self.robot.number).reference == "actual":
+                parent = robots[self.source.parent]  # type: ignore[index]
+                self._parent_pose_sub = s.declare_subscriber(k.pose(parent.label), zenoh.handlers.RingChannel(4))
+        self._query(k.every_formation)
+        if not self.is_leader:
+            self._query(k.mission)
+        # Last, so that whoever sees this robot alive can also reach its subscribers.
+        self._token = s.liveliness().declare_token(k.alive(self.label))
+        tick = self.monotonic()
+        self._next_status = tick + self.status_phase_s
+        self._next_sync = tick + SYNC_PERIOD_S + self.status_phase_s
+
+    def close(self) -> None:
+        """Undeclare the liveliness token: the fleet sees this robot leave at once."""
+        self._token.undeclare()
+
+    def _query(self, selector: str) -> None:
+        replies = get_all(self.session, selector, QUERY_TIMEOUT_S)
+        self._pending_replies.append((self.clock() + QUERY_TIMEOUT_S, replies))
+
+    # ----- what goes out ------------------------------------------------------------------
+    def publish_pose(self, pose: MeasuredPose) -> None:
+        self._pose_pub.put(
+            encode(Pose(t=pose.t_s, x=pose.x_m, y=pose.y_m, theta=pose.theta_rad, v=pose.v_mps, omega=pose.omega_radps))
+        )
+
+    def publish_reference(self, now: float, chosen: Chosen) -> None:
+        self._reference_pub.put(encode(reference_message(now, chosen.point, chosen.pose, chosen.heading)))
+
+    def publish_status(self, status: Status) -> None:
+        self._status_pub.put(encode(status))
+
+    def announce_mission(self, t0: float) -> None:
+        """The leader's start: kept, published, and from now on the answer to mission queries."""
+        self.mission_t0 = t0
+        self.session.put(self.keys.mission, encode(Mission(t0=t0)))
+
+    def publish_command(self, level: int, message: FormationMsg, now: float) -> None:
+        """Publish a formation command as an operator would, and take it into this robot's own book."""
+        key = self.keys.formation(level)
+        self.session.put(key, encode(message), congestion_control=zenoh.CongestionControl.BLOCK)
+        self._accept_formation(key, encode(message), now)
+
+    def after_period(self, status: Callable[[], Status]) -> None:
+        """Publish `status()` and ask again for commands (and the mission) when each is due."""
+        tick = self.monotonic()
+        if tick >= self._next_status:
+            self.publish_status(status())
+            self._next_status = tick + STATUS_PERIOD_S
+        if tick >= self._next_sync:
+            self._query(self.keys.every_formation)
+            if self.mission_t0 is None and not self.is_leader:
+                self._query(self.keys.mission)
+            self._next_sync = tick + SYNC_PERIOD_S
+
+    # ----- what comes in ------------------------------------------------------------------
+    def drain(self, now: float) -> None:
+        """Take everything that arrived since the last period, and answer the queries waiting."""
+        while (sample := self._formation_sub.try_recv()) is not None:
+            self._accept_formation(str(sample.key_expr), sample.payload.to_bytes(), now)
+        if not self.is_leader:  # the leader owns the mission; nobody else may restart its clock
+            while (sample := self._mission_sub.try_recv()) is not None:
+                self._accept_mission(sample.payload.to_bytes(), now)
+        self._answer_queries()
+        for ancestor, subscriber in self._reference_subs.items():
+            while (sample := subscriber.try_recv()) is not None:
+                try:
+                    if not self.source.offer(ancestor, decode(Reference, sample.payload.to_bytes()), now):
+                        raise WireError("timestamp in the future")
+                except WireError as error:
+                    self._reject("reference", error, now)
+        while self._parent_pose_sub is not None and (sample := self._parent_pose_sub.try_recv()) is not None:
+            try:
+                if not self.source.offer_parent_pose(decode(Pose, sample.payload.to_bytes()), now):
+                    raise WireError("timestamp in the future")
+            except WireError as error:
+                self._reject("parent pose", error, now)
+        while self._teleop_sub is not None and (sample := self._teleop_sub.try_recv()) is not None:
+            try:
+                self.teleop = decode(Teleop, sample.payload.to_bytes())
+            except WireError as error:
+                self._reject("teleop", error, now)
+        alive = self.liveliness.take_change()
+        if alive is not None:
+            self._update_departed(alive)
+        self._pending_replies = [
+            (deadline, replies)
+            for deadline, replies in self._pending_replies
+            if self._drain_replies(replies, now) and now < deadline
+        ]
+
+    def _answer_queries(self) -> None:
+        while (query := self._formation_queryable.try_recv()) is not None:
+            with query:
+                for level in range(1, len(self.book.formation.levels) + 1):
+                    key = self.keys.formation(level)
+                    if query.key_expr.intersects(key):
+                        for message in self.book.history(level):
+                            query.reply(key, encode(message))
+        if self.is_leader:
+            while (query := self._mission_queryable.try_recv()) is not None:
+                with query:
+                    if self.mission_t0 is not None:
+                        query.reply(self.keys.mission, encode(Mission(t0=self.mission_t0)))
+
+    def _drain_replies(self, replies: Replies, now: float) -> bool:
+        """Take the replies that have arrived; False once the query is complete."""
+        complete = replies.complete  # read first: replies that land meanwhile are taken next time
+        for reply in replies.take():
+            if reply.ok is None:
+                continue
+            key = str(reply.ok.key_expr)
+            if key == self.keys.mission:
+                self._accept_mission(reply.ok.payload.to_bytes(), now)
+            else:
+                self._accept_formation(key, reply.ok.payload.to_bytes(), now)
+        return not complete
+
+    def _reject(self, what: str, error: Exception, now: float) -> None:
+        self.counters.rejected += 1
+        self.warnings.warning(what, f"rejected {what}: {error}", now)
+
+    def _accept_formation(self, key: str, payload: bytes, now: float) -> None:
+        try:
+            parsed = self.keys.parse(key)
+            if parsed is None or parsed.level is None:
+                raise ValueError("not a formation key of this fleet")
+            message = decode(FormationMsg, payload)
+            if self.book.accept(parsed.level, message):
+                log.info(
+                    "formation level %d -> phi=%.3f alpha=%.3f beta=%.3f gamma=%.3f from %+.2f s over %.2f s",
+                    parsed.level,
+                    message.phi,
+                    message.alpha,
+                    message.beta,
+                    message.gamma,
+                    message.start - now,
+                    message.duration,
+                )
+        except (WireError, CommandRejected, ValueError) as error:
+            self._reject(f"formation command on {key}", error, now)
+
+    def _accept_mission(self, payload: bytes, now: float) -> None:
+        try:
+            mission = decode(Mission, payload)
+        except WireError as error:
+            self._reject("mission", error, now)
+            return
+        if self.mission_t0 != mission.t0:
+            self.mission_t0 = mission.t0
+            log.info("fleet started at %.3f", mission.t0)
+
+    def _update_departed(self, alive: frozenset[Label]) -> None:
+        """Liveliness changed: a SIGKILLed robot is seen leaving in milliseconds, a frozen one after
+        about the lease. Only a robot seen alive can leave; one never seen has no fresh reference."""
+        robots = self.hierarchy.robots
+        present = {a for a in self.source.ancestors if robots[a].label in alive}
+        self._ever_alive |= present
+        departed = self._ever_alive - present
+        for number in departed - self.source.departed:
+            log.warning("robot %s left the fleet", robots[number].label)
+        for number in self.source.departed - departed:
+            log.info("robot %s is back", robots[number].label)
+        self.source.departed = departed

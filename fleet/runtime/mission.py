@@ -1,0 +1,140 @@
+"""The leader's mission: when the fleet sets off, its schedule, its pauses; and an external leader.
+
+The leader waits (bounded by `start_timeout_s`) until every robot of the config is alive, then
+sets off, announces the fleet's start on `mission` and carries out the config's schedule by
+publishing each formation command SCHEDULE_LEAD_S before it starts, on the same keys an operator
+would use. Its reference is its path at its own mission time, which only runs while it sees its
+fleet: cut off from every robot (its router gone, say), the leader stops too, and carries on
+from there when they return.
+
+An external leader (`[leader] path = "external"`) is driven by someone else: its own measured
+motion is the fleet's reference, and a driver's teleop is passed on to its vehicle.
+"""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+
+from fleet.config import FleetConfig
+from fleet.contract.bridge import MeasuredPose
+from fleet.contract.wire import SCHEDULE_LEAD_S, FormationMsg, RobotState
+from fleet.core.estimation import RateEstimator
+from fleet.core.formation import Heading
+from fleet.core.paths import LeaderState
+from fleet.core.virtual_leader import UnicyclePose
+from fleet.runtime.commands import to_message
+from fleet.runtime.control import Control, extrapolated_pose
+from fleet.runtime.link import FleetLink
+from fleet.runtime.references import Chosen
+
+log = logging.getLogger(__name__)
+
+
+def _chosen(state: LeaderState, paused: bool = False) -> Chosen:
+    """The leader's reference: a state of its path (or of its own motion) as a virtual leader."""
+    pose = UnicyclePose(
+        *(np.asarray(v) for v in (state.x_m, state.y_m, state.theta_rad, state.v_mps, state.omega_radps))
+    )
+    return Chosen(
+        state.kinematics(), pose, Heading(state.theta_rad, state.omega_radps, state.domega_radps2), paused=paused
+    )
+
+
+class LeaderMission:
+    """The leader's duties each period: set off when it may, publish the schedule when due."""
+
+    def __init__(self, config: FleetConfig, link: FleetLink) -> None:
+        self.config = config
+        self.link = link
+        self.hierarchy = config.hierarchy
+        self.path = config.leader.build()
+        self.started_s = 0.0
+        """When the leader came up (UNIX seconds): it waits for its fleet at most `start_timeout_s` from then."""
+        self.paused = False
+        self._paused_since = 0.0
+        self._paused_total_s = 0.0
+        self._schedule: list[tuple[int, FormationMsg]] = []
+
+    def tick(self, now: float) -> None:
+        if self.link.mission_t0 is None:
+            self._maybe_set_off(now)
+        self._publish_due_commands(now)
+
+    def _maybe_set_off(self, now: float) -> None:
+        alive = self.link.liveliness.alive()
+        missing = [str(r.label) for r in self.hierarchy.robots if r.label not in alive]
+        waited = now - self.started_s
+        if missing and waited < self.config.fleet.start_timeout_s:
+            return
+        if missing:
+            log.warning("setting off after %.0f s without %s", waited, ", ".join(missing))
+        self.link.announce_mission(now)
+        self._schedule = [(level, to_message(c)) for level, c in self.config.schedule_commands(now)]
+        log.info("fleet started at %.3f with %d robots", now, len(self.hierarchy) - len(missing))
+
+    def _publish_due_commands(self, now: float) -> None:
+        due = [(level, m) for level, m in self._schedule if m.start - SCHEDULE_LEAD_S <= now]
+        for level, message in due:
+            self.link.publish_command(level, message, now)
+        self._schedule = [item for item in self._schedule if item not in due]
+
+    def _fleet_in_sight(self) -> bool:
+        """Whether the leader still sees any other robot alive (or leads no one)."""
+        if len(self.hierarchy) == 1:
+            return True
+        return any(label != self.link.label for label in self.link.liveliness.alive())
+
+    def choose(self, now_s: float, pose: MeasuredPose | None = None) -> Chosen:
+        """The path at the leader's own mission time (0 until it sets off), held while paused."""
+        path_time = 0.0
+        t0 = self.link.mission_t0
+        if t0 is not None:
+            in_sight = self._fleet_in_sight()
+            if not in_sight and not self.paused:
+                log.warning("no robot of the fleet in sight; the leader stops")
+                self._paused_since = now_s
+            elif in_sight and self.paused:
+                log.info("the fleet is back in sight; carrying on")
+                self._paused_total_s += now_s - self._paused_since
+            self.paused = not in_sight
+            path_time = (self._paused_since if self.paused else now_s) - t0 - self._paused_total_s
+        state = self.path.at(path_time)
+        if self.paused:
+            state = LeaderState(state.x_m, state.y_m, state.theta_rad, 0.0, 0.0, 0.0, 0.0)
+        return _chosen(state, self.paused)
+
+
+class ExternalLeader:
+    """An external leader's reference: its own measured motion, with v̇ and ω̇ estimated."""
+
+    def __init__(self, config: FleetConfig) -> None:
+        self.stale_after_s = config.fleet.stale_after_s
+        self._dv = RateEstimator()
+        self._domega = RateEstimator()
+
+    def choose(self, now_s: float, pose: MeasuredPose | None) -> Chosen | None:
+        if pose is None or now_s - pose.t_s > self.stale_after_s:
+            return None
+        dv, domega = self._dv.update(pose.t_s, pose.v_mps), self._domega.update(pose.t_s, pose.omega_radps)
+        x, y, theta = extrapolated_pose(pose, now_s)
+        return _chosen(LeaderState(x, y, theta, pose.v_mps, pose.omega_radps, dv, domega))
+
+
+class TeleopControl(Control):
+    """An external leader's command: a fresh teleop passed on to its vehicle (a sim bridge; an
+    observing MAVLink bridge ignores it), else a stop; its motion is published as the reference."""
+
+    def command(self, now: float, pose: MeasuredPose | None, chosen: Chosen | None) -> None:
+        teleop = self.link.teleop
+        fresh = teleop is not None and -1.0 < now - teleop.t <= self.stale_after_s
+        if fresh and teleop is not None:
+            self.bridge.send(teleop.v, teleop.omega)
+        else:
+            self.bridge.send(0.0, 0.0)
+        if self.state != RobotState.EXTERNAL:
+            log.info("external: the leader is driven by someone else; its motion is the fleet's reference")
+        self.state, self.detail = RobotState.EXTERNAL, "" if fresh else "no driver"
+        if chosen is not None:
+            self.link.publish_reference(now, chosen)
