@@ -1,0 +1,367 @@
+"""Fleet time over zenoh: time servers answer on `fleet/<name>/time`, clients estimate from them.
+
+A client (every agent and tool) asks every `period_s` (every `fast_period_s` for its first
+`fast_count` questions), stamps each answer on arrival with its monotonic clock and feeds the
+estimator (`fleet.core.clock_sync.ClockSync`). Fleet time is read as monotonic + offset; the
+wall clock enters only in `clock_offset_s`, the robot's clock against fleet time.
+
+A time server (meant for every router process) answers with its fleet time. The first server
+of a fleet is the root: it serves its own wall clock as read when it started, carried on by its
+monotonic clock (so a step of its own wall clock does not step fleet time). A server that hears
+an older lineage follows it, serving its estimate of the root's time with its uncertainty; when
+its upstream falls silent for `holdover_s` it carries on from its last estimate as a root of its
+own, so fleet time stays continuous through the loss of a router. See docs/fleet-time.md.
+
+`SystemTime` is `[time] source = "system"`: the host clock is trusted (offset 0, uncertainty 0).
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections.abc import Callable
+from typing import Protocol
+
+import zenoh
+
+from fleet.contract.keys import Keys
+from fleet.contract.time_wire import TimeQuery, TimeReply
+from fleet.contract.wire import MIN_TIME_S, WireError, decode, encode
+from fleet.core.clock_sync import MAX_STRATUM, ClockSync, Estimate, Exchange, ServerInfo, choose_upstream
+
+log = logging.getLogger(__name__)
+
+Reading = Callable[[], float]
+
+
+def time_key(keys: Keys) -> str:
+    """`fleet/<name>/time`, where every time server answers (to become `Keys.time`)."""
+    return f"{keys.prefix}/time"
+
+
+class FleetClock(Protocol):
+    """What agents and tools read: fleet time now and how well it is known."""
+
+    def estimate(self) -> Estimate | None: ...
+
+    def fleet_time_s(self) -> float | None: ...
+
+
+class SystemTime:
+    """`source = "system"`: fleet time is this host's wall clock, trusted (PTP or chrony)."""
+
+    def __init__(self, monotonic: Reading = time.monotonic, wall: Reading = time.time) -> None:
+        self._monotonic, self._wall = monotonic, wall
+
+    def estimate(self) -> Estimate:
+        mono = self._monotonic()
+        return Estimate(self._wall() - mono, 0.0, 0.0, "system", 0, mono, 0.0)
+
+    def fleet_time_s(self) -> float:
+        return self._wall()
+
+    def clock_offset_s(self) -> float:
+        return 0.0
+
+
+class TimeClient:
+    """Asks the time servers and keeps the estimate; `start()` asks from a thread of its own."""
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        keys: Keys,
+        sync: ClockSync | None = None,
+        asker: str = "",
+        period_s: float = 0.5,
+        fast_period_s: float = 0.1,
+        fast_count: int = 10,
+        timeout_s: float = 1.0,
+        monotonic: Reading = time.monotonic,
+        wall: Reading = time.time,
+        accept: Callable[[TimeReply], bool] | None = None,
+    ) -> None:
+        self._session, self._key = session, time_key(keys)
+        self.sync = sync or ClockSync()
+        self.asker = asker
+        self.period_s, self.fast_period_s, self.fast_count, self.timeout_s = (
+            period_s,
+            fast_period_s,
+            fast_count,
+            timeout_s,
+        )
+        self._monotonic, self._wall = monotonic, wall
+        self.accept = accept
+        self._lock = threading.Lock()
+        self._pending: dict[float, None] = {}
+        self._heard: dict[str, tuple[TimeReply, float]] = {}
+        self._asked = 0
+        self.rejected = 0
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    # ----- asking -------------------------------------------------------------------------
+    def ask(self) -> None:
+        """One question to every time server; their answers arrive on zenoh's thread."""
+        t1 = self._monotonic()
+        with self._lock:
+            self._pending = {t: None for t in self._pending if t > t1 - self.timeout_s}
+            self._pending[t1] = None
+            self._asked += 1
+        handler = zenoh.handlers.Callback(self._on_reply, indirect=False)
+        self._session.get(
+            self._key,
+            handler,
+            payload=encode(TimeQuery(t1=t1, asker=self.asker)),
+            target=zenoh.QueryTarget.ALL,
+            consolidation=zenoh.ConsolidationMode.NONE,
+            timeout=self.timeout_s,
+        )
+
+    def _on_reply(self, reply: zenoh.Reply) -> None:
+        t4 = self._monotonic()  # first: the arrival is what the exchange measures
+        if reply.ok is None:
+            return
+        try:
+            answer = decode(TimeReply, reply.ok.payload.to_bytes())
+        except WireError:
+            with self._lock:
+                self.rejected += 1
+            return
+        if answer.server == self.asker:
+            return
+        with self._lock:
+            if answer.t1 not in self._pending:  # not one of ours, or too late
+                self.rejected += 1
+                return
+            self._heard[answer.server] = (answer, t4)
+            if self.accept is not None and not self.accept(answer):
+                return
+            exchange = Exchange(answer.t1, answer.t2, answer.t3, t4, answer.server, answer.uncertainty_s)
+            if not self.sync.add(exchange):
+                self.rejected += 1
+
+    def reset(self) -> None:
+        """Forget every exchange (the server followed changed lineage)."""
+        with self._lock:
+            self.sync.reset()
+
+    def start(self) -> TimeClient:
+        """Ask from a thread until `close()`: fast at first, then every `period_s`."""
+        self._thread = threading.Thread(target=self._run, name="fleet-time-client", daemon=True)
+        self._thread.start()
+        return self
+
+    def _run(self) -> None:
+        while True:
+            try:
+                self.ask()
+            except zenoh.ZError as error:  # the session closing under us
+                log.debug("time query failed: %s", error)
+            period = self.fast_period_s if self._asked < self.fast_count else self.period_s
+            if self._stop.wait(period):
+                return
+
+    def close(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
+
+    def __enter__(self) -> TimeClient:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # ----- reading ------------------------------------------------------------------------
+    def estimate(self, now_s: float | None = None) -> Estimate | None:
+        """The estimate at monotonic `now_s` (now by default), or None before any answer."""
+        now = self._monotonic() if now_s is None else now_s
+        with self._lock:
+            return self.sync.estimate(now)
+
+    def fleet_time_s(self) -> float | None:
+        now = self._monotonic()
+        estimate = self.estimate(now)
+        return None if estimate is None else estimate.fleet_time_s(now)
+
+    def clock_offset_s(self) -> float | None:
+        """How far this host's wall clock is ahead of fleet time (the status's `clock_offset_s`)."""
+        now, wall = self._monotonic(), self._wall()
+        estimate = self.estimate(now)
+        return None if estimate is None else estimate.clock_offset_s(now, wall)
+
+    def heard(self, now_s: float, within_s: float) -> list[ServerInfo]:
+        """The servers that answered in the last `within_s`, their lineages aged to `now_s`."""
+        with self._lock:
+            answers = list(self._heard.values())
+        return [
+            ServerInfo(a.server, a.root, a.stratum, a.lineage_s + (now_s - t4), a.uncertainty_s)
+            for a, t4 in answers
+            if now_s - t4 <= within_s
+        ]
+
+
+def root_epoch_s(wall_s: float) -> float:
+    """The fleet time a new root starts from: its wall clock, or 2000-01-01 for a clock never set
+    (fleet time must pass the wire's checks; it is then consistent but not UTC)."""
+    return wall_s if wall_s >= MIN_TIME_S else MIN_TIME_S
+
+
+class TimeServer:
+    """Answers `fleet/<name>/time` with this server's fleet time; follows an older lineage it hears."""
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        keys: Keys,
+        server_id: str | None = None,
+        period_s: float = 0.5,
+        listen_s: float = 1.0,
+        holdover_s: float = 3.0,
+        monotonic: Reading = time.monotonic,
+        wall: Reading = time.time,
+    ) -> None:
+        self._session, self._keys = session, keys
+        self.server_id = server_id or str(session.zid())
+        self.period_s, self.listen_s, self.holdover_s = period_s, listen_s, holdover_s
+        self._monotonic, self._wall = monotonic, wall
+        self._lock = threading.Lock()
+        self._served: Estimate | None = None  # None until the server knows what to serve
+        self._root = self.server_id
+        self._stratum = MAX_STRATUM
+        self._lineage: tuple[float, float] = (0.0, monotonic())  # (age then, monotonic then)
+        self._upstream = ClockSync()
+        self._client = TimeClient(
+            session,
+            keys,
+            sync=self._upstream,
+            asker=self.server_id,
+            period_s=period_s,
+            monotonic=monotonic,
+            wall=wall,
+            accept=lambda reply: reply.root == self._root and reply.root != self.server_id,
+        )
+        self._queryable: zenoh.Queryable[None] | None = None
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    # ----- what is served -----------------------------------------------------------------
+    def served(self, now_s: float | None = None) -> tuple[float, float] | None:
+        """(fleet time, its uncertainty) this server answers with at monotonic `now_s`, or None."""
+        now = self._monotonic() if now_s is None else now_s
+        with self._lock:
+            served, stratum = self._served, self._stratum
+        if served is None:
+            return None
+        return served.fleet_time_s(now), self._uncertainty_s(served, stratum, now)
+
+    def _uncertainty_s(self, served: Estimate, stratum: int, now_s: float) -> float:
+        """A root's time is fleet time by definition; a follower's bound grows since its estimate."""
+        return 0.0 if stratum == 0 else served.uncertainty_s + self._upstream.max_drift * (now_s - served.at_s)
+
+    def info(self, now_s: float) -> ServerInfo:
+        with self._lock:
+            age, since = self._lineage
+            return ServerInfo(self.server_id, self._root, self._stratum, age + (now_s - since))
+
+    # ----- answering ----------------------------------------------------------------------
+    def _on_query(self, query: zenoh.Query) -> None:
+        t2_mono = self._monotonic()
+        payload = query.payload
+        if payload is None:
+            return
+        try:
+            question = decode(TimeQuery, payload.to_bytes())
+        except WireError:
+            return
+        if question.asker == self.server_id:
+            return
+        with self._lock:
+            served, root, stratum = self._served, self._root, self._stratum
+            age, since = self._lineage
+        if served is None:
+            return
+        uncertainty = self._uncertainty_s(served, stratum, t2_mono)
+        t2 = served.fleet_time_s(t2_mono)
+        t3 = served.fleet_time_s(self._monotonic())
+        answer = TimeReply(
+            t1=question.t1,
+            t2=t2,
+            t3=t3,
+            server=self.server_id,
+            root=root,
+            stratum=stratum,
+            lineage_s=age + (t2_mono - since),
+            uncertainty_s=uncertainty,
+        )
+        query.reply(time_key(self._keys), encode(answer))
+
+    # ----- following ----------------------------------------------------------------------
+    def update(self, now_s: float) -> None:
+        """Decide whom to follow from what was heard, and what to serve (called every period)."""
+        started = self._lineage[1] if self._served is None else None
+        if started is not None and now_s - started < self.listen_s:
+            return
+        own = self.info(now_s)
+        upstream = choose_upstream(own, self._client.heard(now_s, self.holdover_s))
+        if upstream is not None:
+            if upstream.root != self._root:  # a new lineage: its exchanges come from the next question on
+                log.info("fleet time: following %s (root %s)", upstream.server, upstream.root)
+                with self._lock:
+                    self._root, self._stratum = upstream.root, MAX_STRATUM  # none follows it till it follows
+                self._client.reset()
+                return
+            estimate = self._client.estimate(now_s)
+            if estimate is not None:
+                with self._lock:
+                    self._served = estimate
+                    self._stratum = min(upstream.stratum + 1, MAX_STRATUM)
+                    self._lineage = (upstream.lineage_s, now_s)
+            return
+        if self._served is None:
+            offset, lineage_s = root_epoch_s(self._wall()) - now_s, 0.0
+            log.info("fleet time: no other time server heard; serving this host's clock as the root")
+        elif self._stratum != 0:
+            offset, lineage_s = self._served.fleet_time_s(now_s) - now_s, own.lineage_s
+            log.info("fleet time: no upstream for %.1f s; carrying on from its time as the root", self.holdover_s)
+        else:
+            return
+        with self._lock:
+            self._served = Estimate(offset, 0.0, 0.0, self.server_id, 0, now_s, 0.0)
+            self._root, self._stratum = self.server_id, 0
+            self._lineage = (lineage_s, now_s)
+
+    def start(self) -> TimeServer:
+        self._queryable = self._session.declare_queryable(
+            time_key(self._keys), zenoh.handlers.Callback(self._on_query, indirect=False)
+        )
+        self._thread = threading.Thread(target=self._run, name="fleet-time-server", daemon=True)
+        self._thread.start()
+        return self
+
+    def _run(self) -> None:
+        while True:
+            try:
+                self._client.ask()
+            except zenoh.ZError as error:
+                log.debug("time query failed: %s", error)
+            period = self._client.fast_period_s if self._served is None else self.period_s
+            if self._stop.wait(period):
+                return
+            self.update(self._monotonic())
+
+    def close(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
+        if self._queryable is not None:
+            self._queryable.undeclare()
+            self._queryable = None
+
+    def __enter__(self) -> TimeServer:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
