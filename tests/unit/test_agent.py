@@ -1,0 +1,272 @@
+"""One agent driven period by period on virtual time, over the in-memory zenoh and bridge.
+
+Each test plays the rest of the fleet by hand on another session of the same network: it
+publishes the references, missions, commands, teleops and liveliness tokens an agent would hear,
+and reads what the agent says back.
+"""
+
+from __future__ import annotations
+
+import logging
+
+import pytest
+from memory_bridge import MemoryBridge, VirtualClock
+from memory_zenoh import MemorySession, MemoryZenoh
+
+from fleet.config import FleetConfig, parse_config
+from fleet.contract.keys import Keys
+from fleet.contract.wire import (
+    SCHEDULE_LEAD_S,
+    FormationMsg,
+    Mission,
+    Reference,
+    RobotState,
+    Status,
+    Teleop,
+    decode,
+    encode,
+)
+from fleet.core.hierarchy import LEADER, Label
+from fleet.runtime.agent import STATUS_PERIOD_S, Agent
+
+FOLLOWER = Label(1, 0, 1)
+PERIOD_S = 0.1
+
+
+def config(leader: str = 'path = "circle"', fleet: str = "", extra: str = "") -> FleetConfig:
+    """Three robots: a leader and two followers 2 m to its left and right."""
+    return parse_config(
+        f"""
+[fleet]
+name = "mem"
+rate_hz = 10.0
+{fleet}
+
+[leader]
+{leader}
+speed_mps = 1.0
+radius_m = 10.0
+
+[[levels]]
+children = 2
+offsets = [[0.0, 2.0], [0.0, -2.0]]
+transform = {{ phi = 0.0, alpha = 1.0, beta = 1.0, gamma = 0.0 }}
+
+[bridge]
+kind = "sim"
+{extra}
+"""
+    )
+
+
+class Scene:
+    """One agent under test, and a second session from which the test plays everyone else."""
+
+    def __init__(self, cfg: FleetConfig, label: Label) -> None:
+        self.config = cfg
+        self.clock = VirtualClock()
+        self.network = MemoryZenoh()
+        self.bridge = MemoryBridge()
+        self.agent = Agent(cfg, label, self.network.session(), self.bridge, self.clock, self.clock)
+        self.fleet: MemorySession = self.network.session()
+        self.keys = Keys(cfg.fleet.name)
+
+    @property
+    def now(self) -> float:
+        return self.clock()
+
+    def period(self) -> None:
+        """One control period later: the vehicle moves along its command, then the agent ticks."""
+        self.clock.advance(PERIOD_S)
+        if self.bridge.pose is not None:
+            self.bridge.move_to(self.now)
+        self.agent.tick()
+
+    def publish_leader_reference(self, x_m: float = 0.0, y_m: float = 0.0, v_mps: float = 1.0) -> None:
+        """The leader's virtual leader at now, heading along +x."""
+        message = Reference(t=self.now, x=x_m, y=y_m, vx=v_mps, vy=0.0, ax=0.0, ay=0.0, theta=0.0, v=v_mps, omega=0.0)
+        self.fleet.put(self.keys.reference(LEADER), encode(message))
+
+    def published(self, key: str) -> list[bytes]:
+        return self.network.published(key)
+
+    def references(self, label: Label) -> list[Reference]:
+        return [decode(Reference, p) for p in self.published(self.keys.reference(label))]
+
+    def statuses(self, label: Label) -> list[Status]:
+        return [decode(Status, p) for p in self.published(self.keys.status(label))]
+
+
+def follower_scene() -> Scene:
+    scene = Scene(config(), FOLLOWER)
+    scene.agent.declare()
+    scene.fleet.put(scene.keys.mission, encode(Mission(t0=scene.now)))
+    scene.bridge.place(scene.now, 0.0, 2.0, 0.0)
+    return scene
+
+
+def test_a_follower_with_a_fresh_reference_tracks_it_and_publishes_its_own() -> None:
+    scene = follower_scene()
+    t0 = scene.now
+    for _ in range(5):
+        scene.publish_leader_reference(x_m=scene.now - t0)
+        scene.period()
+    agent = scene.agent
+    assert agent.state == RobotState.RUNNING
+    assert agent.reference_source == 0  # its own reference robot, the leader
+    assert len(scene.bridge.commands) == 5
+    v, _ = scene.bridge.commands[-1]
+    assert v == pytest.approx(1.0, abs=0.2), "it drives along with its leader"
+    own = scene.references(FOLLOWER)
+    assert len(own) == 5
+    assert own[-1].t == scene.now
+    assert own[-1].y == pytest.approx(2.0) and own[-1].v == pytest.approx(1.0), "its slot: 2 m left of the leader"
+    assert agent.counters.periods == 5 and agent.counters.stale_periods == 0
+
+
+def test_a_stale_reference_stops_the_robot_and_fresh_data_starts_it_again(caplog: pytest.LogCaptureFixture) -> None:
+    scene = follower_scene()
+    scene.publish_leader_reference()
+    scene.period()
+    assert scene.agent.state == RobotState.RUNNING
+    caplog.set_level(logging.INFO)
+    periods = 6  # 0.6 s without a word from the leader: past stale_after_s = 0.5 s
+    for _ in range(periods):
+        scene.period()
+    assert scene.agent.state == RobotState.STALE
+    assert scene.bridge.last_command == (0.0, 0.0)
+    assert scene.agent.counters.stale_periods >= 1
+    assert "stale: stopping the robot" in caplog.text
+    assert scene.statuses(FOLLOWER)[-1].state == "stale"
+    scene.publish_leader_reference(x_m=1.0)
+    scene.period()
+    assert scene.agent.state == RobotState.RUNNING
+    assert scene.bridge.last_command is not None and scene.bridge.last_command[0] > 0.5
+
+
+def test_a_rejected_formation_command_is_counted_and_changes_nothing() -> None:
+    scene = follower_scene()
+    keys, start = scene.keys, scene.now + 1.0
+    # Bounded on the wire but no pseudo-rigid transform (alpha*beta <= gamma^2), then not msgpack.
+    sheared = FormationMsg(phi=0.0, alpha=1.0, beta=1.0, gamma=2.0, start=start, duration=1.0)
+    scene.fleet.put(keys.formation(1), encode(sheared))
+    scene.fleet.put(keys.formation(1), b"\xc1 not msgpack")
+    scene.fleet.put(
+        keys.formation(7), encode(FormationMsg(phi=0.0, alpha=1.0, beta=2.0, gamma=0.0, start=start, duration=0.0))
+    )
+    scene.publish_leader_reference()
+    scene.period()
+    agent = scene.agent
+    assert agent.counters.rejected == 3
+    assert agent.formation.timeline(1).commands == ()
+    assert agent.state == RobotState.RUNNING
+    assert scene.references(FOLLOWER)[-1].y == pytest.approx(2.0), "the slot is the config's"
+    # A good command is taken, and every agent answers for it.
+    stretch = FormationMsg(phi=0.0, alpha=1.0, beta=2.0, gamma=0.0, start=scene.now, duration=0.0)
+    scene.fleet.put(keys.formation(1), encode(stretch))
+    scene.publish_leader_reference()
+    scene.period()
+    assert agent.counters.rejected == 3
+    assert [c.target.beta for c in agent.formation.timeline(1).commands] == [2.0]
+    assert scene.references(FOLLOWER)[-1].y == pytest.approx(4.0), "beta = 2 stretches the slot's sideways offset"
+    # Its status says how many it refused (statuses go out every STATUS_PERIOD_S).
+    asked = scene.now
+    for _ in range(round(STATUS_PERIOD_S / PERIOD_S) + 1):
+        scene.publish_leader_reference()
+        scene.period()
+    status = scene.statuses(FOLLOWER)[-1]
+    assert status.t > asked and status.rejected == 3 and status.state == "running"
+
+
+def test_teleop_drives_an_external_leader_and_a_stale_teleop_stops_it() -> None:
+    scene = Scene(config(leader='path = "external"'), LEADER)
+    scene.agent.declare()
+    scene.bridge.place(scene.now, 5.0, 1.0, 0.0)
+    teleop_key = scene.keys.teleop(LEADER)
+    for _ in range(5):
+        scene.fleet.put(teleop_key, encode(Teleop(t=scene.now, v=0.8, omega=0.1)))
+        scene.period()
+    agent = scene.agent
+    assert agent.state == RobotState.EXTERNAL and agent.detail == ""
+    assert scene.bridge.last_command == (0.8, 0.1)
+    reference = scene.references(LEADER)[-1]
+    pose = scene.bridge.pose
+    assert pose is not None and reference.x == pytest.approx(pose.x_m) and reference.y == pytest.approx(pose.y_m)
+    assert reference.x > 5.2, "the fleet's reference is the leader's own motion"
+    assert reference.v == pytest.approx(0.8)
+    for _ in range(6):  # the driver is silent for 0.6 s
+        scene.period()
+    assert scene.bridge.last_command == (0.0, 0.0)
+    assert agent.state == RobotState.EXTERNAL and agent.detail == "no driver"
+
+
+def test_the_leader_waits_for_every_robot_then_sets_off_and_says_so() -> None:
+    scene = Scene(config(extra="[[schedule]]\nat_s = 3.0\nlevel = 1\ntransform = { beta = 2.0 }"), LEADER)
+    scene.agent.declare()
+    scene.bridge.place(scene.now, 0.0, 0.0, 0.0)
+    for _ in range(5):
+        scene.period()
+    assert scene.agent.mission_t0 is None and scene.published(scene.keys.mission) == []
+    tokens = [scene.fleet.liveliness().declare_token(scene.keys.alive(label)) for label in (FOLLOWER, Label(1, 0, 2))]
+    scene.period()
+    t0 = scene.now
+    assert scene.agent.mission_t0 == t0
+    assert [decode(Mission, p).t0 for p in scene.published(scene.keys.mission)] == [t0]
+    assert scene.agent.state == RobotState.RUNNING
+    # A robot that comes up later asks for the mission, and the leader answers.
+    late = Agent(scene.config, Label(1, 0, 2), scene.network.session(), MemoryBridge(), scene.clock, scene.clock)
+    late.declare()
+    scene.period()
+    late.step(scene.now)
+    assert late.mission_t0 == t0
+    # The schedule: its command is published SCHEDULE_LEAD_S before it starts.
+    command_key = scene.keys.formation(1)
+    while scene.now < t0 + 3.0 - SCHEDULE_LEAD_S - PERIOD_S / 2:
+        assert scene.published(command_key) == []
+        scene.period()
+    scene.period()
+    (command,) = [decode(FormationMsg, p) for p in scene.published(command_key)]
+    assert command.beta == 2.0 and command.start == pytest.approx(t0 + 3.0)
+    assert len(tokens) == 2
+
+
+def test_the_leader_sets_off_without_the_missing_after_its_timeout(caplog: pytest.LogCaptureFixture) -> None:
+    scene = Scene(config(fleet="start_timeout_s = 1.0"), LEADER)
+    scene.agent.declare()
+    scene.bridge.place(scene.now, 0.0, 0.0, 0.0)
+    caplog.set_level(logging.INFO)
+    for _ in range(9):
+        scene.period()
+    assert scene.agent.mission_t0 is None
+    scene.period()
+    scene.period()
+    assert scene.agent.mission_t0 is not None
+    assert "setting off after 1 s without 1/0/1, 1/0/2" in caplog.text
+
+
+def test_the_leader_pauses_while_no_robot_is_in_sight_and_carries_on_after() -> None:
+    scene = Scene(config(), LEADER)
+    scene.agent.declare()
+    scene.bridge.place(scene.now, 0.0, 0.0, 0.0)
+    tokens = [scene.fleet.liveliness().declare_token(scene.keys.alive(label)) for label in (FOLLOWER, Label(1, 0, 2))]
+    for _ in range(10):
+        scene.period()
+    assert scene.agent.state == RobotState.RUNNING
+    moving = scene.references(LEADER)
+    assert moving[-1].x - moving[-5].x > 0.3, "the path runs"
+    for token in tokens:  # the fleet drops out of sight (its router gone, say)
+        token.undeclare()
+    for _ in range(10):
+        scene.period()
+    assert scene.agent.state == RobotState.PAUSED
+    held = scene.references(LEADER)[-9:]
+    assert {(r.x, r.y) for r in held} == {(held[0].x, held[0].y)} and held[-1].v == 0.0
+    scene.fleet.liveliness().declare_token(scene.keys.alive(FOLLOWER))
+    scene.period()
+    assert scene.agent.state == RobotState.RUNNING
+    resumed = scene.references(LEADER)[-1]
+    assert resumed.v == pytest.approx(1.0)
+    # The path carries on from where it stopped: 1 s of pause is not 1 s of path skipped.
+    assert (resumed.x, resumed.y) == pytest.approx((held[-1].x, held[-1].y))
+    scene.period()
+    assert scene.references(LEADER)[-1].x - resumed.x == pytest.approx(PERIOD_S, abs=0.01)

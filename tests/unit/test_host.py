@@ -1,0 +1,88 @@
+"""A host of several agents on one in-memory session, stepped period by period on virtual time."""
+
+from __future__ import annotations
+
+import pytest
+from memory_bridge import MemoryBridge, VirtualClock
+from memory_zenoh import MemoryZenoh
+from test_agent import PERIOD_S, config
+
+from fleet.contract.keys import Keys
+from fleet.contract.wire import Mission, Reference, RobotState, Status, Trace, decode
+from fleet.runtime.host import Host
+
+
+def hosted_fleet(trace: bool = False) -> tuple[Host, list[MemoryBridge], MemoryZenoh, VirtualClock]:
+    cfg = config()
+    clock, network = VirtualClock(), MemoryZenoh()
+    labels = cfg.robot_labels()
+    bridges = [MemoryBridge() for _ in labels]
+    for number, bridge in enumerate(bridges):
+        bridge.place(clock(), *cfg.start_pose(number))
+    host = Host(cfg, labels, network.session(), bridges, clock, trace=trace, monotonic=clock)
+    return host, bridges, network, clock
+
+
+def run_periods(host: Host, bridges: list[MemoryBridge], clock: VirtualClock, periods: int) -> None:
+    for _ in range(periods):
+        clock.advance(PERIOD_S)
+        for bridge in bridges:
+            bridge.move_to(clock())
+        host.tick()
+
+
+def test_a_host_steps_every_agent_and_its_robots_hear_each_other_through_the_session() -> None:
+    host, bridges, network, clock = hosted_fleet()
+    keys, start_s = Keys("mem"), clock()
+    host.declare()
+    run_periods(host, bridges, clock, 20)
+    agents = host.agents
+    leader, *followers = agents
+    # Every robot's token is on the one session: the leader saw them all and set off at once.
+    assert [decode(Mission, p).t0 for p in network.published(keys.mission)] == [leader.mission_t0]
+    assert all(agent.mission_t0 == leader.mission_t0 for agent in followers)
+    first_status_s = []
+    for agent, bridge in zip(agents, bridges, strict=True):
+        assert agent.counters.periods == 20
+        assert len(bridge.commands) == 20
+        assert agent.state == RobotState.RUNNING
+        statuses = [decode(Status, p) for p in network.published(keys.status(agent.label))]
+        assert 3 <= len(statuses) <= 4 and statuses[-1].state == "running"  # at most every 0.5 s, over 2 s
+        first_status_s.append(statuses[0].t - start_s)
+    # Statuses are spread over their period, a third of it apart (rounded up to the next period).
+    assert first_status_s == pytest.approx([0.1, 0.2, 0.4])
+    for agent in followers:
+        assert agent.reference_source == 0, "each follower built its reference on the leader's"
+        assert agent.source.latest[0].t == pytest.approx(clock()), "heard this very period (the leader steps first)"
+    # The followers keep their slots 2 m either side of the leader.
+    ys = [decode(Reference, network.published(keys.reference(a.label))[-1]).y for a in agents]
+    assert ys[1] - ys[0] == pytest.approx(2.0) and ys[0] - ys[2] == pytest.approx(2.0)
+
+
+def test_a_hosts_missed_periods_are_counted_by_each_robot_and_close_stops_them_all() -> None:
+    host, bridges, network, clock = hosted_fleet()
+    host.declare()
+    run_periods(host, bridges, clock, 2)
+    clock.advance(3 * PERIOD_S)
+    host.tick(missed=2)
+    assert [a.counters.missed_periods for a in host.agents] == [2, 2, 2]
+    assert len(network.tokens) == 3
+    host.close()
+    assert all(bridge.stopped for bridge in bridges)
+    assert network.tokens == [], "every robot's liveliness token is gone"
+    keys = Keys("mem")
+    for label in config().robot_labels():
+        assert decode(Status, network.published(keys.status(label))[-1]).state == "stopped"
+
+
+def test_a_tracing_host_says_which_reference_each_step_used() -> None:
+    host, bridges, network, clock = hosted_fleet(trace=True)
+    keys = Keys("mem")
+    host.declare()
+    run_periods(host, bridges, clock, 3)
+    leader_trace = [decode(Trace, p) for p in network.published(keys.trace(config().robot_labels()[0]))]
+    follower_trace = [decode(Trace, p) for p in network.published(keys.trace(config().robot_labels()[1]))]
+    assert len(leader_trace) == 3 and all(t.src == -1 for t in leader_trace), "the leader follows its own path"
+    last = follower_trace[-1]
+    assert last.src == 0 and last.t == clock() and last.src_t == pytest.approx(clock())
+    assert last.src_rx == clock(), "the arrival of the leader's reference, seen by the host's own subscriber"

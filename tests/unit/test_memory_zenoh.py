@@ -1,0 +1,113 @@
+"""The in-memory zenoh behaves as a real session does, for the calls the runtime makes.
+
+The same scenario runs on a real zenoh session (a router on loopback, as in test_zenoh_replies)
+and on the fake; what a subscriber, a liveliness subscriber and a query see must agree.
+"""
+
+from __future__ import annotations
+
+import json
+import socket
+import time
+from collections.abc import Callable
+from typing import Any
+
+import zenoh
+from memory_zenoh import MemoryZenoh
+
+from fleet.runtime.zenoh_session import get_all
+
+
+def local_router() -> zenoh.Session:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    config = zenoh.Config()
+    config.insert_json5("mode", json.dumps("router"))
+    config.insert_json5("scouting/multicast/enabled", "false")
+    config.insert_json5("listen/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
+    return zenoh.open(config)
+
+
+def eventually(done: Callable[[], bool], timeout_s: float = 3.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not done() and time.monotonic() < deadline:
+        time.sleep(0.01)
+
+
+def scenario(session: Any) -> dict[str, Any]:
+    """What the runtime relies on: wildcards, channels, liveliness with history, complete queries."""
+    seen: dict[str, Any] = {"alive": []}
+    commands = session.declare_subscriber("f/a/formation/*", zenoh.handlers.FifoChannel(16))
+    everything = session.declare_subscriber("f/a/**", zenoh.handlers.RingChannel(16))
+    token = session.liveliness().declare_token("f/a/alive/1/0/1")
+
+    def on_alive(sample: Any) -> None:
+        seen["alive"].append((str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT))
+
+    watcher = session.liveliness().declare_subscriber("f/a/alive/**", on_alive, history=True)
+    session.put("f/a/formation/1", b"one")
+    session.declare_publisher("f/a/pose/1/0/1").put(b"pose")
+    session.put("f/b/formation/1", b"another fleet")
+    queryable = session.declare_queryable("f/a/formation/*", zenoh.handlers.RingChannel(4))
+    replies = get_all(session, "f/a/formation/*", 2.0)
+    eventually(lambda: len(seen["alive"]) == 1)
+    token.undeclare()
+    eventually(lambda: len(seen["alive"]) == 2)
+    query = None
+    for _ in range(300):
+        if (query := queryable.try_recv()) is not None:
+            break
+        time.sleep(0.01)
+    assert query is not None, "the query reached the queryable"
+    with query:
+        seen["query_matches_2"] = query.key_expr.intersects("f/a/formation/2")
+        query.reply("f/a/formation/2", b"two")
+    eventually(lambda: replies.complete)
+    seen["replies"] = [(str(r.ok.key_expr), r.ok.payload.to_bytes()) for r in replies.take() if r.ok is not None]
+    seen["complete"] = replies.complete
+    eventually(lambda: False, 0.2)  # let the real session deliver the puts
+
+    def drained(subscriber: Any) -> list[tuple[str, bytes]]:
+        items = []
+        while (sample := subscriber.try_recv()) is not None:
+            items.append((str(sample.key_expr), sample.payload.to_bytes()))
+        return items
+
+    seen["commands"] = drained(commands)
+    seen["everything"] = drained(everything)
+    for declared in (commands, everything, watcher, queryable):
+        declared.undeclare()
+    return seen
+
+
+def test_the_fake_sees_what_a_real_session_sees() -> None:
+    with local_router() as session:
+        real = scenario(session)
+    fake = scenario(MemoryZenoh().session())
+    assert real == fake
+    assert fake == {
+        "alive": [("f/a/alive/1/0/1", True), ("f/a/alive/1/0/1", False)],
+        "query_matches_2": True,
+        "replies": [("f/a/formation/2", b"two")],
+        "complete": True,
+        "commands": [("f/a/formation/1", b"one")],
+        "everything": [("f/a/formation/1", b"one"), ("f/a/pose/1/0/1", b"pose")],
+    }
+
+
+def test_sessions_of_one_network_hear_each_other_and_a_closed_one_leaves() -> None:
+    network = MemoryZenoh()
+    robot, tool = network.session(), network.session()
+    robot.liveliness().declare_token("f/a/alive/0/0/0")
+    changes: list[tuple[str, bool]] = []
+    tool.liveliness().declare_subscriber(
+        "f/a/alive/**", lambda s: changes.append((str(s.key_expr), s.kind == zenoh.SampleKind.PUT)), history=True
+    )
+    heard = tool.declare_subscriber("f/a/pose/*/*/*", zenoh.handlers.RingChannel(4))
+    robot.put("f/a/pose/0/0/0", b"p")
+    assert heard.try_recv().payload.to_bytes() == b"p" and heard.try_recv() is None
+    nobody = get_all(tool, "f/a/mission", 1.0)
+    assert nobody.complete and nobody.take() == [], "a query no queryable matches completes at once"
+    robot.close()
+    assert changes == [("f/a/alive/0/0/0", True), ("f/a/alive/0/0/0", False)]
