@@ -1,1 +1,2 @@
-"""The robot's runtime: its agent (or a host of agents), where references come from, the formation book, pacing, the zenoh session."""
+"""The robot's runtime: its agent (or a host of agents), where references come from, the formation
+book, pacing, liveliness, the zenoh session."""
