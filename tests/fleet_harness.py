@@ -27,6 +27,7 @@ import tomli_w
 import zenoh
 
 from fleet.config import FleetConfig, load_config
+from fleet.contract.keys import Keys
 from fleet.contract.wire import Pose, Reference, Status, WireError, decode
 from fleet.core.hierarchy import Label
 from fleet.runtime.zenoh_session import open_session
@@ -161,23 +162,26 @@ class Watcher:
     rejected: int = 0
     lock: threading.Lock = field(default_factory=threading.Lock)
 
+    def __post_init__(self) -> None:
+        self.keys = Keys(self.config.fleet.name)
+
     def on_sample(self, sample: zenoh.Sample) -> None:
-        parts = str(sample.key_expr).split("/")
+        key = self.keys.parse(str(sample.key_expr))
         kinds = {
             "pose": (Pose, self.poses),
             "reference": (Reference, self.references),
             "status": (Status, self.statuses),
         }
-        if len(parts) != 6 or parts[2] not in kinds:
+        if key is None or key.label is None or key.kind not in kinds:
             return
-        model, store = kinds[parts[2]]
+        model, store = kinds[key.kind]
         try:
             message = decode(model, sample.payload.to_bytes())
         except WireError:
             self.rejected += 1
             return
         with self.lock:
-            store[Label.parse("/".join(parts[3:]))].append(message)  # type: ignore[arg-type]
+            store[key.label].append(message)  # type: ignore[arg-type]
 
     def latest(self, label: Label) -> tuple[Pose | None, Reference | None]:
         with self.lock:
@@ -217,5 +221,5 @@ def watching(config_path: Path, wait_s: float = 20.0) -> Iterator[Watcher]:
     config = load_config(config_path)
     watcher = Watcher(config)
     with open_session(config.zenoh, wait_s=wait_s) as session:
-        session.declare_subscriber(f"fleet/{config.fleet.name}/**", watcher.on_sample)
+        session.declare_subscriber(watcher.keys.everything, watcher.on_sample)
         yield watcher

@@ -14,6 +14,7 @@ import time
 import zenoh
 
 from fleet.config import load_config
+from fleet.contract.keys import Keys
 from fleet.contract.wire import Pose, Reference, Status, WireError, decode
 from fleet.ops.process import stop_on_signals
 
@@ -22,36 +23,35 @@ PERIOD_S = 0.2
 
 def main(config_path: str) -> int:
     config = load_config(config_path)
-    prefix = f"fleet/{config.fleet.name}"
+    keys = Keys(config.fleet.name)
     stop = stop_on_signals()
     lock = threading.Lock()
     latest: dict[str, dict[str, object]] = {}
 
     def on_sample(sample: zenoh.Sample) -> None:
-        parts = str(sample.key_expr).split("/")
-        if len(parts) != 6:
+        key = keys.parse(str(sample.key_expr))
+        if key is None or key.label is None:
             return
-        label = "/".join(parts[3:])
         try:
-            if parts[2] == "pose":
+            if key.kind == "pose":
                 p = decode(Pose, sample.payload.to_bytes())
                 entry: object = [p.t, p.x, p.y, p.v]
-            elif parts[2] == "reference":
+            elif key.kind == "reference":
                 r = decode(Reference, sample.payload.to_bytes())
                 entry = [r.t, r.x, r.y, r.vx, r.vy, r.ax, r.ay]
-            elif parts[2] == "status":
+            elif key.kind == "status":
                 entry = decode(Status, sample.payload.to_bytes()).state
             else:
                 return
         except WireError:
             return
         with lock:
-            latest.setdefault(label, {})[parts[2]] = entry
+            latest.setdefault(key.label.key(), {})[key.kind] = entry
 
     from fleet.runtime.zenoh_session import open_session
 
     with open_session(config.zenoh, wait_s=30.0) as session:
-        session.declare_subscriber(f"{prefix}/**", on_sample)
+        session.declare_subscriber(keys.everything, on_sample)
         while not stop.is_set():
             with lock:
                 line = json.dumps({"t": time.time(), "robots": latest})

@@ -74,6 +74,11 @@ class Keys:
     def tool(self, name: str) -> str:
         return f"{self.prefix}/tools/{name}"
 
+    @property
+    def recorder(self) -> str:
+        """The token a `fleet record` holds while it records (`fleet launch` waits for it)."""
+        return self.tool("record")
+
     # ----- wildcards ----------------------------------------------------------------------
     def every(self, kind: RobotKind) -> str:
         """Every robot's key of one family, e.g. `fleet/<name>/pose/**`."""
@@ -103,6 +108,13 @@ class Keys:
         if parsed is None or parsed.label is None:
             raise ValueError(f"not a per-robot key of fleet {self.fleet_name}: {key!r}")
         return parsed.label
+
+
+def fleet_of(key: str) -> str | None:
+    """The fleet a key is under (`fleet/<name>/...`), whether its family is known here or not
+    (a newer sender's), or None for a key outside every fleet."""
+    parts = key.split("/")
+    return parts[1] if len(parts) >= 3 and parts[0] == "fleet" and parts[1] else None
 
 
 def parse_key(key: str) -> ParsedKey | None:

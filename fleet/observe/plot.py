@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
+from fleet.contract.keys import parse_key
 from fleet.core.arrays import Array
 from fleet.core.hierarchy import Label
 from fleet.observe.recording_reader import read_recording
@@ -46,20 +47,19 @@ def load_run(path: str | Path) -> Run:
     contents = read_recording(path)
     run = Run(finished=contents.finished)
     for message in contents.messages:
-        parts = message.topic.split("/")
-        if len(parts) < 3 or parts[0] != "fleet" or message.message_encoding != "json":
+        key = parse_key(message.topic)
+        if key is None or message.message_encoding != "json":
             continue
         data = json.loads(message.data)
-        kind = parts[2]
-        if kind == "pose":
-            poses[Label.parse("/".join(parts[3:6]))].append((data["t"], data["x"], data["y"], data["theta"]))
-        elif kind == "reference":
-            slots[Label.parse("/".join(parts[3:6]))].append((data["t"], data["x"], data["y"], data["theta"]))
-        elif kind == "formation":
-            command = (int(parts[3]), data)
+        if key.kind == "pose" and key.label is not None:
+            poses[key.label].append((data["t"], data["x"], data["y"], data["theta"]))
+        elif key.kind == "reference" and key.label is not None:
+            slots[key.label].append((data["t"], data["x"], data["y"], data["theta"]))
+        elif key.kind == "formation" and key.level is not None:
+            command = (key.level, data)
             if command not in run.commands:  # agents answer queries too: a command may be heard twice
                 run.commands.append(command)
-        elif kind == "mission":
+        elif key.kind == "mission":
             run.t0_s = data["t0"]
     run.poses = {label: np.array(rows) for label, rows in poses.items()}
     run.slots = {label: np.array(rows) for label, rows in slots.items()}
@@ -75,7 +75,7 @@ def _parents_from_config(text: str) -> dict[Label, Label] | None:
     from fleet.observe.scene import hierarchy_links
 
     try:
-        hierarchy = parse_config(text, "recorded fleet-config").formation().hierarchy
+        hierarchy = parse_config(text, "recorded fleet-config").hierarchy
     except ConfigError:
         return None
     return {child: parent for parent, child in hierarchy_links(hierarchy)}

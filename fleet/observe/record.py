@@ -29,6 +29,7 @@ import zenoh
 from mcap.writer import CompressionType, Writer
 
 from fleet.config import FleetConfig
+from fleet.contract.keys import Keys
 from fleet.contract.wire import (
     Liveliness,
     Message,
@@ -36,6 +37,7 @@ from fleet.contract.wire import (
     decode,
     model_for_key,
 )
+from fleet.core.hierarchy import Label
 from fleet.observe.scene import SceneState, formation_error
 from fleet.observe.scene_foxglove import (
     ERROR_TOPIC,
@@ -47,6 +49,7 @@ from fleet.observe.scene_foxglove import (
     scene_update,
     schema_record,
 )
+from fleet.runtime.liveliness import LivelinessWatcher
 from fleet.runtime.zenoh_session import open_session
 
 log = logging.getLogger("fleet.observe.record")
@@ -87,7 +90,7 @@ class Recording:
         self._last_flush = time.monotonic()
         self.messages = 0
         self._closed = False
-        self._scene = SceneState(config.formation().hierarchy) if config is not None else None
+        self._scene = SceneState(config.hierarchy) if config is not None else None
         self._scene_period_s = scene_period_s
         self._next_scene_s = float("-inf")
         self._last_log_s: float | None = None
@@ -232,7 +235,7 @@ def record_fleet(config: FleetConfig, path: str | Path, stop: threading.Event, c
     """
     recording = Recording(path, config=config, config_text=config_text)
     rejected = 0
-    prefix = f"fleet/{config.fleet.name}"
+    keys = Keys(config.fleet.name)
 
     def on_sample(sample: zenoh.Sample) -> None:
         nonlocal rejected
@@ -253,17 +256,16 @@ def record_fleet(config: FleetConfig, path: str | Path, stop: threading.Event, c
         now = time.time()
         recording.write(key, message, log_time_s=now, publish_time_s=message_time(message, now))
 
-    def on_alive(sample: zenoh.Sample) -> None:
+    def on_alive(label: Label, alive: bool) -> None:
         now = time.time()
-        alive = sample.kind == zenoh.SampleKind.PUT
-        recording.write(str(sample.key_expr), Liveliness(t=now, alive=alive), log_time_s=now)
+        recording.write(keys.alive(label), Liveliness(t=now, alive=alive), log_time_s=now)
 
     try:
         with open_session(config.zenoh) as session:
-            session.declare_subscriber(f"{prefix}/**", on_sample)
-            session.liveliness().declare_subscriber(f"{prefix}/alive/**", on_alive, history=True)
-            token = session.liveliness().declare_token(f"{prefix}/tools/record")
-            log.info("recording fleet/%s/** to %s", config.fleet.name, path)
+            session.declare_subscriber(keys.everything, on_sample)
+            LivelinessWatcher(session, keys, on_change=on_alive)
+            token = session.liveliness().declare_token(keys.recorder)
+            log.info("recording %s to %s", keys.everything, path)
             while not stop.wait(FLUSH_PERIOD_S):
                 recording.flush()
             token.undeclare()

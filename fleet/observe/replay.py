@@ -25,6 +25,7 @@ import zenoh
 from pydantic import ValidationError
 
 from fleet.config import FleetConfig
+from fleet.contract.keys import Keys, fleet_of, parse_key
 from fleet.contract.wire import encode, model_for_key
 from fleet.observe.recording_reader import RecordedMessage, read_recording
 from fleet.runtime.zenoh_session import open_session
@@ -72,7 +73,7 @@ def replay(
     if not messages:
         log.warning("%s holds no fleet channels", path)
         return 0
-    names = {m.topic.split("/")[1] for m in messages}
+    names = {name for m in messages if (name := fleet_of(m.topic)) is not None}
     if config.fleet.name not in names:
         log.warning(
             "the recording is of fleet %s, the config names %s: replaying on the recording's keys",
@@ -101,7 +102,8 @@ def replay(
                 if stop.wait(max(0.0, due - time.monotonic())):
                     break
                 data = json.loads(message.data)
-                if message.topic.split("/")[2] == "alive":
+                parsed = parse_key(message.topic)
+                if parsed is not None and parsed.kind == "alive":
                     _liveliness(session, tokens, message.topic, bool(data.get("alive")))
                     published += 1
                     continue
@@ -136,7 +138,7 @@ def _refuse_live_fleets(session: zenoh.Session, names: set[str], timeout_s: floa
     for name in sorted(names):
         alive = [
             str(r.ok.key_expr)
-            for r in session.liveliness().get(f"fleet/{name}/alive/**", timeout=timeout_s)
+            for r in session.liveliness().get(Keys(name).every("alive"), timeout=timeout_s)
             if r.ok is not None
         ]
         if alive:

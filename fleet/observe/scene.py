@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 
 from pydantic import BaseModel, ConfigDict
 
+from fleet.contract.keys import parse_key
 from fleet.contract.wire import Pose, Reference
 from fleet.core.hierarchy import Hierarchy, Label
 
@@ -172,14 +173,10 @@ class SceneState:
 
 def _kind_and_label(key: str, labels: set[Label]) -> tuple[str, Label | None]:
     """("pose" or "reference", the robot) of a key, or a None label for any other key."""
-    parts = key.split("/")
-    if len(parts) != 6 or parts[2] not in ("pose", "reference"):
+    parsed = parse_key(key)
+    if parsed is None or parsed.kind not in ("pose", "reference") or parsed.label is None:
         return ("", None)
-    try:
-        label = Label.parse("/".join(parts[3:]))
-    except ValueError:
-        return ("", None)
-    return (parts[2], label if label in labels else None)
+    return (parsed.kind, parsed.label if parsed.label in labels else None)
 
 
 def _by_label(mark: Mark) -> tuple[int, int, int]:

@@ -17,6 +17,7 @@ import zenoh
 from foxglove.channels import FrameTransformsChannel, SceneUpdateChannel
 
 from fleet.config import FleetConfig
+from fleet.contract.keys import Keys
 from fleet.contract.wire import Pose, Reference, WireError, decode, model_for_key
 from fleet.observe.scene import SceneState, formation_error
 from fleet.observe.scene_foxglove import (
@@ -43,9 +44,9 @@ def serve_view(
     period_s: float = VIEW_PERIOD_S,
 ) -> int:
     """Serve the live scene until `stop`; returns the number of scenes sent."""
-    state = SceneState(config.formation().hierarchy)
+    state = SceneState(config.hierarchy)
     lock = threading.Lock()
-    prefix = f"fleet/{config.fleet.name}"
+    keys = Keys(config.fleet.name)
 
     def on_sample(sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)
@@ -66,8 +67,8 @@ def serve_view(
         tf_channel = FrameTransformsChannel(TF_TOPIC)
         error_channel = foxglove.Channel(ERROR_TOPIC, schema=error_json_schema())
         with open_session(config.zenoh, wait_s=30.0) as session:
-            session.declare_subscriber(f"{prefix}/pose/**", on_sample)
-            session.declare_subscriber(f"{prefix}/reference/**", on_sample)
+            session.declare_subscriber(keys.every("pose"), on_sample)
+            session.declare_subscriber(keys.every("reference"), on_sample)
             log.info("serving fleet %s on ws://%s:%d (Foxglove WebSocket)", config.fleet.name, host, server.port)
             while not stop.wait(period_s):
                 with lock:

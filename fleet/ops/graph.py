@@ -9,7 +9,7 @@ from fleet.core.hierarchy import Hierarchy
 
 def render_tree(config: FleetConfig) -> str:
     formation = config.formation()
-    hierarchy: Hierarchy = formation.hierarchy
+    hierarchy: Hierarchy = config.hierarchy
     keys = Keys(config.fleet.name)
     lines = [
         f"fleet {config.fleet.name}: {len(hierarchy)} robots in {len(formation.levels)} levels "
@@ -25,7 +25,8 @@ def render_tree(config: FleetConfig) -> str:
         options = (
             "" if (spec.frame, spec.reference) == ("world", "virtual") else f" [{spec.frame} frame, {spec.reference}]"
         )
-        return f"{robot.label}  #{number}  h=({hx:g}, {hy:g}) under F{robot.label.level}{options}  {keys.pose(robot.label)}"
+        slot = f"h=({hx:g}, {hy:g}) under F{robot.label.level}{options}"
+        return f"{robot.label}  #{number}  {slot}  {keys.pose(robot.label)}"
 
     def walk(number: int, prefix: str) -> None:
         children = hierarchy.children(number)

@@ -28,6 +28,7 @@ from fleet.contract.keys import Keys
 from fleet.contract.wire import Mission, WireError, decode
 from fleet.core.hierarchy import Label
 from fleet.ops.process import LAUNCHER_PID_ENV
+from fleet.runtime.liveliness import LivelinessWatcher
 from fleet.runtime.zenoh_session import open_session, reachable
 
 log = logging.getLogger("fleet.ops.launch")
@@ -158,17 +159,10 @@ def launch(
                     return 1
                 time.sleep(0.05)
         with open_session(config.zenoh) as session:
-            alive: set[str] = set()
-            alive_lock = threading.Lock()
-
-            def on_alive(sample: zenoh.Sample) -> None:
-                with alive_lock:
-                    (alive.add if sample.kind == zenoh.SampleKind.PUT else alive.discard)(str(sample.key_expr))
-
-            session.liveliness().declare_subscriber(f"{keys.prefix}/alive/**", on_alive, history=True)
+            alive = LivelinessWatcher(session, keys)
             if record_path:
                 supervisor.start("recorder", fleet_command("record", config_path, "-o", record_path))
-                _wait_for_token(session, f"{keys.prefix}/tools/record", 10.0, stop)
+                _wait_for_token(session, keys.recorder, 10.0, stop)
             if config.bridge.kind == "sitl" and not _start_rovers(config, config_path, supervisor, stop):
                 return 0 if stop.is_set() else 1
             per_process = config.fleet.robots_per_process
@@ -181,7 +175,7 @@ def launch(
                     supervisor.start(f"agent-{group[0]}", fleet_command("host", config_path, "--robots", robots))
             log.info("started %d agents; logs in %s", len(labels), supervisor.log_dir)
 
-            t0 = _wait_for_mission(session, keys, config, labels, alive, alive_lock, stop, supervisor, progress)
+            t0 = _wait_for_mission(session, keys, config, labels, alive, stop, supervisor, progress)
             if t0 is None:
                 return 0 if stop.is_set() else 1
             reported_exits: set[str] = set()
@@ -196,8 +190,7 @@ def launch(
                     elif child.name not in reported_exits:
                         reported_exits.add(child.name)
                         log.error("%s exited with %s:\n%s", child.name, child.process.returncode, child.tail())
-                with alive_lock:
-                    count = sum(1 for label in labels if keys.alive(label) in alive)
+                count = alive.count(labels)
                 total = f"/{duration_s:.0f}" if duration_s is not None else ""
                 progress.show(
                     f"fleet {config.fleet.name}: t = {elapsed:5.1f}{total} s, {count}/{len(labels)} robots alive"
@@ -232,7 +225,7 @@ def _accepts(address: tuple[str, int]) -> bool:
 
 def _start_rovers(config: FleetConfig, config_path: str, supervisor: Supervisor, stop: threading.Event) -> bool:
     """One `fleet sitl` per robot, then wait (bounded) until each one's port accepts connections."""
-    robots = config.formation().hierarchy.robots
+    robots = config.hierarchy.robots
     rovers = [
         (
             supervisor.start(f"sitl-{robot.label}", fleet_command("sitl", config_path, "--robot", str(robot.label))),
@@ -272,9 +265,8 @@ def _wait_for_mission(
     session: zenoh.Session,
     keys: Keys,
     config: FleetConfig,
-    labels: list,  # type: ignore[type-arg]
-    alive: set[str],
-    alive_lock: threading.Lock,
+    labels: list[Label],
+    alive: LivelinessWatcher,
     stop: threading.Event,
     supervisor: Supervisor,
     progress: Progress,
@@ -298,8 +290,8 @@ def _wait_for_mission(
                 except WireError as error:
                     log.warning("ignoring a malformed mission message: %s", error)
             waited = time.monotonic() - started
-            with alive_lock:
-                missing = [str(label) for label in labels if keys.alive(label) not in alive]
+            up = alive.alive()
+            missing = [str(label) for label in labels if label not in up]
             progress.show(
                 f"fleet {config.fleet.name}: waiting for robots, {len(labels) - len(missing)}/{len(labels)} up"
             )

@@ -59,15 +59,17 @@ def held_commands(
 ) -> dict[int, dict[FormationMsg, int]]:
     """Every formation command the living agents hold, per level, with how many hold it."""
     held: dict[int, dict[FormationMsg, int]] = defaultdict(lambda: defaultdict(int))
-    for reply in get_all(session, f"{keys.prefix}/formation/*", timeout_s).wait(timeout_s + 1.0):
+    for reply in get_all(session, keys.every_formation, timeout_s).wait(timeout_s + 1.0):
         if reply.ok is None:
             continue
-        try:
-            level = int(str(reply.ok.key_expr).rsplit("/", 1)[1])
-            message = decode(FormationMsg, reply.ok.payload.to_bytes())
-        except (ValueError, WireError):
+        parsed = keys.parse(str(reply.ok.key_expr))
+        if parsed is None or parsed.level is None:
             continue
-        held[level][message] += 1
+        try:
+            message = decode(FormationMsg, reply.ok.payload.to_bytes())
+        except WireError:
+            continue
+        held[parsed.level][message] += 1
     return held
 
 
@@ -122,7 +124,7 @@ def set_formation(
         )
     )
     session.put(keys.formation(level), encode(to_message(command)), congestion_control=zenoh.CongestionControl.BLOCK)
-    alive = sum(1 for reply in session.liveliness().get(f"{keys.prefix}/alive/**", timeout=1.0) if reply.ok is not None)
+    alive = sum(1 for reply in session.liveliness().get(keys.every("alive"), timeout=1.0) if reply.ok is not None)
     message = to_message(command)
     holders = 0
     deadline = time.monotonic() + QUERY_TIMEOUT_S + 3.0

@@ -20,15 +20,15 @@ from pydantic import BaseModel
 
 from fleet.config import FleetConfig
 from fleet.contract.keys import Keys
-from fleet.contract.wire import Pose, Status, WireError, decode
+from fleet.contract.wire import DEGRADED_STATES, Pose, Status, WireError, decode
 from fleet.core.hierarchy import Label
+from fleet.runtime.liveliness import LivelinessWatcher
 from fleet.runtime.zenoh_session import open_session
 
 log = logging.getLogger("fleet.ops.status")
 
 STATUS_STALE_S = 2.0
 """Agents publish status at 2 Hz: none for this long means the agent is not reporting."""
-DEGRADED_STATES = frozenset({"degraded", "stale", "no-pose"})
 DEGRADED_BRIDGE = frozenset({"degraded", "lost", "connecting"})
 
 
@@ -156,14 +156,13 @@ def _row(label: Label, heard: _Heard, now_s: float, window_s: float, stale_after
 
 
 # ----- the shell -------------------------------------------------------------------------------
-def _subscribe(session: zenoh.Session, config: FleetConfig, observations: Observations) -> None:
+def _subscribe(session: zenoh.Session, config: FleetConfig, observations: Observations) -> LivelinessWatcher:
+    """Feed `observations` from the fleet's poses, status messages and liveliness tokens."""
     keys = Keys(config.fleet.name)
 
     def label_of(key: str) -> Label | None:
-        try:
-            return keys.label_of(key)
-        except ValueError:
-            return None
+        parsed = keys.parse(key)
+        return None if parsed is None else parsed.label
 
     def on_pose(sample: zenoh.Sample) -> None:
         label = label_of(str(sample.key_expr))
@@ -183,14 +182,9 @@ def _subscribe(session: zenoh.Session, config: FleetConfig, observations: Observ
         if label is not None:
             observations.status(label, status, time.time())
 
-    def on_alive(sample: zenoh.Sample) -> None:
-        label = label_of(str(sample.key_expr))
-        if label is not None:
-            observations.liveliness(label, sample.kind == zenoh.SampleKind.PUT)
-
-    session.declare_subscriber(f"{keys.prefix}/pose/**", on_pose)
-    session.declare_subscriber(f"{keys.prefix}/status/**", on_status)
-    session.liveliness().declare_subscriber(f"{keys.prefix}/alive/**", on_alive, history=True)
+    session.declare_subscriber(keys.every("pose"), on_pose)
+    session.declare_subscriber(keys.every("status"), on_status)
+    return LivelinessWatcher(session, keys, on_change=observations.liveliness)
 
 
 def observe_once(config: FleetConfig, window_s: float, stop: threading.Event) -> FleetStatus:

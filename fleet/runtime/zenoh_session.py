@@ -23,7 +23,8 @@ from typing import Any
 import zenoh
 
 from fleet.config import ConfigError, FleetConfig, SecurityTable, ZenohTable
-from fleet.core.hierarchy import Label
+from fleet.contract.keys import Keys
+from fleet.core.hierarchy import LEADER, Label
 
 log = logging.getLogger(__name__)
 
@@ -51,6 +52,13 @@ def robot_identity(label: Label) -> str:
     return f"robot-{label.level}-{label.i}-{label.j}"
 
 
+def identity_robot(identity: str) -> Label:
+    """The robot of a `robot-L-I-J` identity (the inverse of `robot_identity`); ValueError otherwise."""
+    if not identity.startswith("robot-"):
+        raise ValueError(f"not a robot's identity: {identity!r}")
+    return Label.parse(identity.removeprefix("robot-").replace("-", "/"))
+
+
 def fleet_identities(config: FleetConfig) -> list[str]:
     """Every identity of a fleet: its router, operator, tools and one per robot of the config."""
     return [ROUTER, OPERATOR, TOOLS, *(robot_identity(label) for label in config.robot_labels())]
@@ -60,7 +68,7 @@ def open_router(config: FleetConfig, site: str | None = None) -> zenoh.Session:
     """The fleet's router session (for `fleet router`), with its access rules when `[security] acl`."""
     table = config.zenoh.at_site(site)
     return open_session(
-        table, wait_s=0.0, mode="router", prefix=f"fleet/{config.fleet.name}", acl_identities=fleet_identities(config)
+        table, wait_s=0.0, mode="router", keys=Keys(config.fleet.name), acl_identities=fleet_identities(config)
     )
 
 
@@ -93,7 +101,7 @@ def _insert(config: zenoh.Config, key: str, value: Any) -> None:
     config.insert_json5(key, json.dumps(value))
 
 
-def access_rules(prefix: str, identities: list[str], use_tls: bool, use_usrpwd: bool) -> dict[str, Any]:
+def access_rules(keys: Keys, identities: list[str], use_tls: bool, use_usrpwd: bool) -> dict[str, Any]:
     """The router's access control: deny by default; every identity may read the fleet and
     receive anything under it; each may publish only what it owns (docs/security.md)."""
     read = ["declare_subscriber", "query", "declare_liveliness_subscriber", "liveliness_query"]
@@ -104,43 +112,43 @@ def access_rules(prefix: str, identities: list[str], use_tls: bool, use_usrpwd: 
             "messages": everything,
             "flows": ["egress"],
             "permission": "allow",
-            "key_exprs": [f"{prefix}/**"],
+            "key_exprs": [keys.everything],
         },
-        {"id": "read", "messages": read, "flows": ["ingress"], "permission": "allow", "key_exprs": [f"{prefix}/**"]},
+        {"id": "read", "messages": read, "flows": ["ingress"], "permission": "allow", "key_exprs": [keys.everything]},
         {
             "id": "relay",
             "messages": everything,
             "flows": ["ingress"],
             "permission": "allow",
-            "key_exprs": [f"{prefix}/**"],
+            "key_exprs": [keys.everything],
         },
         {
             "id": "command",
             "messages": ["put"],
             "flows": ["ingress"],
             "permission": "allow",
-            "key_exprs": [f"{prefix}/formation/*"],
+            "key_exprs": [keys.every_formation],
         },
         {
             "id": "answer",
             "messages": ["declare_queryable", "reply"],
             "flows": ["ingress"],
             "permission": "allow",
-            "key_exprs": [f"{prefix}/formation/*"],
+            "key_exprs": [keys.every_formation],
         },
         {
             "id": "mission",
             "messages": ["put", "declare_queryable", "reply"],
             "flows": ["ingress"],
             "permission": "allow",
-            "key_exprs": [f"{prefix}/mission"],
+            "key_exprs": [keys.mission],
         },
         {
             "id": "tools",
             "messages": ["liveliness_token"],
             "flows": ["ingress"],
             "permission": "allow",
-            "key_exprs": [f"{prefix}/tools/**"],
+            "key_exprs": [keys.every_tool],
         },
     ]
     subjects: list[dict[str, Any]] = []
@@ -160,7 +168,7 @@ def access_rules(prefix: str, identities: list[str], use_tls: bool, use_usrpwd: 
         elif identity == TOOLS:
             granted += ["tools"]
         else:
-            own = identity.removeprefix("robot-").replace("-", "/")
+            own = identity_robot(identity)
             rule = f"own-{identity}"
             rules.append(
                 {
@@ -168,7 +176,7 @@ def access_rules(prefix: str, identities: list[str], use_tls: bool, use_usrpwd: 
                     "messages": ["put"],
                     "flows": ["ingress"],
                     "permission": "allow",
-                    "key_exprs": [f"{prefix}/{kind}/{own}" for kind in ("pose", "reference", "status")],
+                    "key_exprs": [keys.pose(own), keys.reference(own), keys.status(own)],
                 }
             )
             rules.append(
@@ -177,11 +185,11 @@ def access_rules(prefix: str, identities: list[str], use_tls: bool, use_usrpwd: 
                     "messages": ["liveliness_token"],
                     "flows": ["ingress"],
                     "permission": "allow",
-                    "key_exprs": [f"{prefix}/alive/{own}"],
+                    "key_exprs": [keys.alive(own)],
                 }
             )
             granted += [rule, f"alive-{identity}", "answer"]
-            if own == "0/0/0":  # the leader starts the mission and publishes the config's schedule
+            if own == LEADER:  # the leader starts the mission and publishes the config's schedule
                 granted += ["mission", "command"]
         policies.append({"id": f"policy-{identity}", "rules": granted, "subjects": [identity]})
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}
@@ -214,11 +222,11 @@ def build_config(
     mode: str = "client",
     identity: str | None = None,
     acl_identities: list[str] | None = None,
-    prefix: str | None = None,
+    keys: Keys | None = None,
 ) -> zenoh.Config:
     """The zenoh configuration of one process. `identity` picks its certificate and password when
     `[security]` is on (default: see `default_identity`); a router also gets the access rules for
-    `prefix` (fleet/<name>) and `acl_identities`."""
+    the fleet of `keys` and `acl_identities`."""
     config = zenoh.Config()
     config.insert_json5("mode", json.dumps(mode))
     config.insert_json5("scouting/multicast/enabled", "false")
@@ -238,9 +246,9 @@ def build_config(
         who = identity or default_identity(mode)
         acl = None
         if security.acl and mode == "router":
-            if prefix is None or acl_identities is None:
-                raise ValueError("a secured router needs the fleet's prefix and identities for its access rules")
-            acl = access_rules(prefix, acl_identities, security.tls, security.usrpwd)
+            if keys is None or acl_identities is None:
+                raise ValueError("a secured router needs the fleet's keys and identities for its access rules")
+            acl = access_rules(keys, acl_identities, security.tls, security.usrpwd)
         _secure(config, security, mode, who, acl)
     return config
 

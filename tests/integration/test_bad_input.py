@@ -79,7 +79,7 @@ def test_garbage_everywhere_is_rejected_counted_and_changes_nothing(tmp_path: Pa
                     # Queries with garbage in their payload and parameters are answered or ignored, never fatal.
                     list(
                         attacker.get(
-                            f"{keys.prefix}/formation/*?junk=\x01",
+                            f"{keys.every_formation}?junk=\x01",
                             payload=bytes(rng.getrandbits(8) for _ in range(32)),
                             timeout=0.5,
                         )

@@ -29,7 +29,7 @@ def _reference(t: float, x: float, y: float) -> Reference:
 
 
 def test_links_follow_reference_robots() -> None:
-    hierarchy = load_config(CONFIG).formation().hierarchy
+    hierarchy = load_config(CONFIG).hierarchy
     links = hierarchy_links(hierarchy)
     assert len(links) == len(hierarchy) - 1  # a tree: every robot but the leader has one parent
     assert (Label(0, 0, 0), Label(1, 0, 1)) in links
@@ -40,13 +40,13 @@ def test_links_follow_reference_robots() -> None:
 def test_snapshot_holds_robots_slots_links_and_errors() -> None:
     config = load_config(CONFIG)
     keys = Keys("example1")
-    state = SceneState(config.formation().hierarchy)
+    state = SceneState(config.hierarchy)
     assert state.observe(keys.pose(Label(0, 0, 0)), _pose(T0, 0.0, 0.0))
     assert state.observe(keys.pose(Label(1, 0, 1)), _pose(T0, 0.0, 4.0))
     assert state.observe(keys.reference(Label(1, 0, 1)), _reference(T0, 0.0, 3.0))
     assert state.observe(keys.reference(Label(2, 1, 1)), _reference(T0, -2.0, 4.0))
     assert not state.observe(keys.pose(Label(7, 0, 1)), _pose(T0, 0.0, 0.0))  # no such robot
-    assert not state.observe("fleet/example1/status/0/0/0", _pose(T0, 0.0, 0.0))
+    assert not state.observe(keys.status(Label(0, 0, 0)), _pose(T0, 0.0, 0.0))
     scene = state.snapshot(T0 + 0.1)
     assert [m.label for m in scene.robots] == [Label(0, 0, 0), Label(1, 0, 1)]
     assert [m.label for m in scene.slots] == [Label(1, 0, 1), Label(2, 1, 1)]
@@ -65,7 +65,7 @@ def test_snapshot_holds_robots_slots_links_and_errors() -> None:
 
 def test_foxglove_messages_encode() -> None:
     config = load_config(CONFIG)
-    state = SceneState(config.formation().hierarchy)
+    state = SceneState(config.hierarchy)
     keys = Keys("example1")
     for n, label in enumerate(config.robot_labels()):
         state.observe(keys.pose(label), _pose(T0, float(n), 0.0))
@@ -125,13 +125,13 @@ def test_truncated_recording_reads_up_to_its_last_flush(tmp_path: Path) -> None:
     cut.write_bytes(flushed + b"\x05\x00garbage")  # as if killed mid-way through the next record
     contents = read_recording(cut)
     assert not contents.finished
-    assert sum(1 for m in contents.messages if m.topic.endswith("/pose/0/0/0")) == 100
+    assert sum(1 for m in contents.messages if m.topic == keys.pose(Label(0, 0, 0))) == 100
 
 
 def test_a_robot_that_went_silent_leaves_the_scene() -> None:
     config = load_config(CONFIG)
     keys = Keys("example1")
-    state = SceneState(config.formation().hierarchy)
+    state = SceneState(config.hierarchy)
     state.observe(keys.pose(Label(0, 0, 0)), _pose(T0 + 5.0, 5.0, 0.0))
     state.observe(keys.pose(Label(1, 0, 1)), _pose(T0, 0.0, 4.0))  # five seconds older: gone
     state.observe(keys.reference(Label(1, 0, 1)), _reference(T0, 0.0, 3.0))

@@ -10,6 +10,7 @@ from cryptography import x509
 from cryptography.x509.oid import NameOID
 
 from fleet.config import ConfigError, parse_config
+from fleet.contract.keys import Keys
 from fleet.ops.credentials import generate
 from fleet.runtime.zenoh_session import KeyMaterialError, build_config
 
@@ -52,13 +53,13 @@ def test_security_is_off_by_default_and_dir_is_relative_to_the_config(tmp_path: 
     assert config.zenoh.security is not None and config.zenoh.security.dir == str(tmp_path / "keys")
     site = config.zenoh.at_site("a")
     assert site.security == config.zenoh.security and site.listen_endpoints()[1] == "tls/10.77.0.1:7447"
-    with pytest.raises(ConfigError, match="--site: no \\[zenoh.sites.b\\]"):
+    with pytest.raises(ConfigError, match=r"--site: no \[zenoh\.sites\.b\]"):
         config.zenoh.at_site("b")
 
 
 def test_each_identity_gets_its_own_credentials_and_only_the_router_gets_rules(tmp_path: Path) -> None:
     config = parse_config(SECURED, base_dir=tmp_path)
-    with pytest.raises(KeyMaterialError, match="ca.pem in .*: missing"):
+    with pytest.raises(KeyMaterialError, match=r"ca\.pem in .*: missing"):
         build_config(config.zenoh, identity="operator")
     written = generate(config, tmp_path / "keys")
     assert len(written) == 2 + 3 * 12 + 2
@@ -70,7 +71,7 @@ def test_each_identity_gets_its_own_credentials_and_only_the_router_gets_rules(t
     router = build_config(
         config.zenoh.at_site("a"),
         mode="router",
-        prefix="fleet/x",
+        keys=Keys("x"),
         acl_identities=["router", "operator", "robot-0-0-0", "robot-2-1-3"],
     )
     acl = json.loads(router.get_json("access_control"))
