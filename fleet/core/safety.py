@@ -1,0 +1,549 @@
+"""The collision-safety filter: the smallest change to (v, ω) that keeps robots apart and off obstacles.
+
+Model. A robot is a unicycle (x, y, θ) driven by (v, ω) with |v| ≤ V, |ω| ≤ W. The point a distance
+l ahead of its axle, p = (x + l cos θ, y + l sin θ), moves as ṗ = u with u = R(θ)·[v, l ω]: an
+invertible linear map (l > 0), under which |u − u_nom|² = (v − v_nom)² + l²(ω − ω_nom)² and the limits
+are four lines, |(cos θ, sin θ)·u| ≤ V and |(−sin θ, cos θ)·u| ≤ l W (a rectangle turned by θ).
+
+Barriers (control barrier functions; Wang, Ames and Egerstedt 2017; Robotarium's barrier
+certificates). For robots i, k: h = |p_i − p_k|² − D² with D = s + m + 2l (s = min_separation_m,
+m = margin_m). Since |c_i − c_k| ≥ |p_i − p_k| − 2l for the centres c, h ≥ 0 gives centres at least
+s + m apart. ḣ = 2 d·(u_i − u_k) with d = p_i − p_k, and ḣ ≥ −γ h keeps h ≥ 0 (and drives a negative h
+back up). Each robot takes half of each pair: −2 d·u_i ≤ γ h / 2; when k enforces its own half,
+−2 (p_k − p_i)·u_k ≤ γ h / 2, the two add up to ḣ ≥ −γ h whatever either commands, without knowing
+the other's command. With measured velocities (optional) the pair's halves are shifted by the
+pair's mean measured point velocity ū = (û_i + û_k)/2, the reciprocal form: −2 d·(u_i − ū) ≤ γ h / 2;
+the two halves still add up to ḣ ≥ −γ h exactly, for any ū both robots agree on, and when velocities
+persist each half allows all the pair allows: a ring of robots may turn as one, which the plain
+halves forbid (their symmetric swaps jam; docs/safety.md). Without velocities ū = 0. An obstacle
+(centre o, radius r) is taken wholly by the robot: h = |p − o|² − (r + (s + m)/2 + l)²,
+−2 (p − o)·u ≤ γ h, keeping the centre r + (s + m)/2 from o.
+Every row is normalised by |2 d|, so that it reads n·u ≤ b with a unit n and b in m/s.
+
+The QP, solved exactly: u* = argmin |u − u_nom|² subject to A u ≤ b, u ∈ R² (barrier rows and the four
+limit lines). Proof that u* is the nearest feasible one of the candidates {u_nom} ∪ {projection of
+u_nom onto each line} ∪ {intersection of each pair of non-parallel lines}: the objective is strictly
+convex and the constraints linear, so KKT is necessary and sufficient and u* is unique: u_nom − u* =
+Σ λ_j a_j over active rows, λ_j ≥ 0. By Carathéodory's theorem for cones, u_nom − u* lies in the cone
+of at most two linearly independent active a_j. None: u* = u_nom. One: u* = u_nom − λ a_j on line j,
+which is the projection of u_nom onto that line. Two independent: u* is on both lines, their
+intersection. So u* is a feasible candidate, and every other feasible candidate is farther from
+u_nom (u* is the unique minimiser over the feasible set). Checking every candidate costs O(m³) for m
+rows; rows no command within the limits can reach (b ≥ √(V² + l²W²)) are dropped first, as the
+limits already imply them.
+
+Pass-through. The vehicle saturates v and ω each to its limit (fleet.core.unicycle.saturate); that
+is the projection of u_nom onto the limit rectangle, because the metric is the (v, l ω) one. If that
+saturated nominal satisfies every barrier row, it is the QP's optimum, so the nominal (v, ω) is
+returned unchanged, the same floats, and `active` is False.
+
+Fallback. With every h ≥ 0 and ū = 0, u = 0 satisfies every row and the limits, so the QP is
+feasible. It can be infeasible only inside a barrier (h < 0: a start too close, a discretisation
+step past it, a poor pose) or when ū asks a boxed-in robot to make way. Then the command is the
+least violating one within the limits: t* = min over the rectangle of the largest row violation
+max_j (n_j·u − b_j) (a 3-variable LP solved exactly at its vertices), and among the commands
+violating no row by more than t*, the one nearest u_nom; `fallback` is True.
+
+Deadlock. Robots face to face (or a robot pushing straight into a standing one) slow to a stop on
+the barrier line, their nominal pointing straight at each other. When the filtered point speed is
+below `deadlock_fraction` of the saturated nominal's while some barrier row binds, the QP is solved
+again for the saturated nominal turned to the robot's right by `deadlock_turn_rad` (and, if it is
+still stalled, by a right angle): each robot slides to its right, so two robots face to face pass
+left side to left side (both turn the pair the same way round). The rule is deterministic, needs
+no communication and changes no constraint: the command stays safe; `deadlock` is True.
+
+Assumptions of the guarantee (docs/safety.md): the unicycle model with commands applied at once and
+held over a period short against 1/γ; every neighbour within `sensing_radius_m` known at its
+current pose (latency and pose error count against `margin_m`); each cooperative neighbour runs the
+same filter with the same γ; the sensing radius at least `minimum_sensing_radius_m`.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from dataclasses import dataclass
+from functools import lru_cache
+
+import numpy as np
+from numpy.typing import NDArray
+
+from fleet.core.arrays import Array
+
+NDArrayBool = NDArray[np.bool_]
+IndexArray = NDArray[np.intp]
+
+FEASIBILITY_TOL = 1e-9
+"""Row violation (m/s, rows are normalised) below which a candidate counts as feasible."""
+
+_DEADLOCK_MIN_SPEED_MPS = 1e-3
+"""A nominal point speed below this is a robot meaning to stand still, not one in a deadlock."""
+
+_PARALLEL_TOL = 1e-12
+_CHUNK_ROBOTS = 256
+
+
+@dataclass(frozen=True)
+class SafetyLimits:
+    """What the filter keeps and within what: separation, vehicle limits, lookahead l, gain γ (ḣ ≥ −γh)."""
+
+    min_separation_m: float
+    max_speed_mps: float
+    max_omega_radps: float
+    lookahead_m: float = 0.1
+    gain_per_s: float = 4.0
+    margin_m: float = 0.0
+    deadlock_fraction: float = 0.1
+    deadlock_turn_rad: float = 0.3
+
+    def __post_init__(self) -> None:
+        for name in ("max_speed_mps", "max_omega_radps", "lookahead_m", "gain_per_s"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0.0):
+                raise ValueError(f"{name} must be finite and > 0 (got {value})")
+        for name in ("min_separation_m", "margin_m", "deadlock_fraction", "deadlock_turn_rad"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0.0):
+                raise ValueError(f"{name} must be finite and >= 0 (got {value})")
+        if self.deadlock_fraction >= 1.0:
+            raise ValueError(f"deadlock_fraction must be < 1 (got {self.deadlock_fraction})")
+
+    @property
+    def robot_distance_m(self) -> float:
+        """D between two robots' lookahead points: the centres' separation plus 2 l."""
+        return self.min_separation_m + self.margin_m + 2.0 * self.lookahead_m
+
+    def obstacle_distance_m(self, radius_m: Array | float) -> Array:
+        """D between a robot's lookahead point and an obstacle's centre."""
+        return np.asarray(radius_m, dtype=np.float64) + 0.5 * (self.min_separation_m + self.margin_m) + self.lookahead_m
+
+    @property
+    def max_point_speed_mps(self) -> float:
+        """The fastest the lookahead point moves within the limits: the rectangle's corner."""
+        return math.hypot(self.max_speed_mps, self.lookahead_m * self.max_omega_radps)
+
+
+@dataclass(frozen=True)
+class SafeCommand:
+    """The filtered command of one robot and what the filter did.
+
+    `active`: a barrier changed the command (else v, ω are the nominal's own floats); `closest_m`:
+    from this robot's centre to the nearest neighbour's centre or obstacle's edge (inf if none);
+    `fallback`: no command satisfied every barrier, this is the least violating; `deadlock`: the
+    deadlock breaker turned the nominal to the right.
+    """
+
+    v_mps: float
+    omega_radps: float
+    active: bool
+    closest_m: float
+    fallback: bool
+    deadlock: bool = False
+
+
+@dataclass(frozen=True)
+class SafeFleetCommand:
+    """`SafeCommand` for N robots, each field an array of shape (N,)."""
+
+    v_mps: Array
+    omega_radps: Array
+    active: NDArrayBool
+    closest_m: Array
+    fallback: NDArrayBool
+    deadlock: NDArrayBool
+
+
+def minimum_sensing_radius_m(limits: SafetyLimits, period_s: float) -> float:
+    """The smallest sensing radius (between centres) that keeps the guarantee for cooperative robots.
+
+    A neighbour not sensed at one period has |p_i − p_k| > r − 2l; to be sensed before it can reach D
+    its lookahead points, closing at most 2·(max point speed), need r ≥ D + 2l + 2·speed·period.
+    """
+    return limits.robot_distance_m + 2.0 * limits.lookahead_m + 2.0 * limits.max_point_speed_mps * period_s
+
+
+def smooth_sensing_radius_m(limits: SafetyLimits) -> float:
+    """The sensing radius beyond which a cooperative neighbour's row cannot bind at full speed.
+
+    Robot i's row lets its point close at γ(ρ² − D²)/(4ρ) at lookahead distance ρ; that reaches the
+    point's top speed s at ρ = 2s/γ + √(4s²/γ² + D²); 2l more converts to centres. A neighbour entering
+    beyond it changes no command at once (the filter is safe with any radius above
+    `minimum_sensing_radius_m`; this one is also smooth).
+    """
+    s, g, d = limits.max_point_speed_mps, limits.gain_per_s, limits.robot_distance_m
+    return 2.0 * s / g + math.sqrt(4.0 * s * s / (g * g) + d * d) + 2.0 * limits.lookahead_m
+
+
+def lookahead_points(x_m: Array, y_m: Array, theta_rad: Array, lookahead_m: float) -> Array:
+    """p = (x + l cos θ, y + l sin θ) of each pose, shape (..., 2)."""
+    return np.stack(
+        (np.asarray(x_m) + lookahead_m * np.cos(theta_rad), np.asarray(y_m) + lookahead_m * np.sin(theta_rad)),
+        axis=-1,
+    )
+
+
+def to_point_velocity(
+    theta_rad: Array | float, v_mps: Array | float, omega_radps: Array | float, lookahead_m: float
+) -> Array:
+    """u = R(θ)·[v, l ω], shape (..., 2)."""
+    c, s = np.cos(theta_rad), np.sin(theta_rad)
+    lw = lookahead_m * np.asarray(omega_radps)
+    return np.stack((c * v_mps - s * lw, s * v_mps + c * lw), axis=-1)
+
+
+def from_point_velocity(theta_rad: Array, u: Array, lookahead_m: float) -> tuple[Array, Array]:
+    """(v, ω) from u: [v, l ω] = R(θ)ᵀ u."""
+    c, s = np.cos(theta_rad), np.sin(theta_rad)
+    return c * u[..., 0] + s * u[..., 1], (-s * u[..., 0] + c * u[..., 1]) / lookahead_m
+
+
+def limit_rows(theta_rad: Array, limits: SafetyLimits) -> tuple[Array, Array]:
+    """The four limit lines n·u ≤ b of each heading: shapes (..., 4, 2) and (..., 4)."""
+    c, s = np.cos(theta_rad), np.sin(theta_rad)
+    heading = np.stack((c, s), axis=-1)
+    side = np.stack((-s, c), axis=-1)
+    a = np.stack((heading, -heading, side, -side), axis=-2)
+    lw = limits.lookahead_m * limits.max_omega_radps
+    b = np.broadcast_to(np.array([limits.max_speed_mps, limits.max_speed_mps, lw, lw]), a.shape[:-1]).copy()
+    return a, b
+
+
+def solve_qp_2d(a: Array, b: Array, u_nom: Array, tol: float = FEASIBILITY_TOL) -> Array | None:
+    """argmin |u − u_nom|² subject to a·u ≤ b (a (m, 2), b (m,)), exactly; None when infeasible."""
+    a = np.asarray(a, dtype=np.float64).reshape(1, -1, 2)
+    b = np.asarray(b, dtype=np.float64).reshape(1, -1)
+    u, ok = _qp_batch(a, b, np.asarray(u_nom, dtype=np.float64).reshape(1, 2), tol)
+    return u[0] if ok[0] else None
+
+
+def _qp_batch(a: Array, b: Array, u_nom: Array, tol: float) -> tuple[Array, NDArrayBool]:
+    """n independent 2-D QPs (a (n, m, 2), b (n, m), u_nom (n, 2)) by their candidates (module docstring).
+
+    Rows with a = 0 are padding (they must have b ≥ 0). Returns u (n, 2) and whether each was feasible.
+    """
+    n, m, _ = a.shape
+    if n == 0:
+        return np.zeros((0, 2)), np.zeros(0, dtype=bool)
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        norm2 = np.einsum("nmk,nmk->nm", a, a)
+        excess = np.einsum("nmk,nk->nm", a, u_nom) - b
+        proj = u_nom[:, None, :] - (excess / np.where(norm2 > 0.0, norm2, np.nan))[..., None] * a
+        j, k = np.triu_indices(m, 1)
+        aj, ak, bj, bk = a[:, j], a[:, k], b[:, j], b[:, k]
+        det = aj[..., 0] * ak[..., 1] - aj[..., 1] * ak[..., 0]
+        det = np.where(np.abs(det) > _PARALLEL_TOL, det, np.nan)
+        vertex = np.stack(
+            ((bj * ak[..., 1] - bk * aj[..., 1]) / det, (aj[..., 0] * bk - ak[..., 0] * bj) / det), axis=-1
+        )
+        cand = np.concatenate((u_nom[:, None, :], proj, vertex), axis=1)
+        violation = np.einsum("nck,nmk->ncm", cand, a) - b[:, None, :]
+        ok = np.all(violation <= tol, axis=2)  # NaN candidates compare False
+        dist2 = np.where(ok, np.sum((cand - u_nom[:, None, :]) ** 2, axis=2), np.inf)
+    best = np.argmin(dist2, axis=1)
+    rows = np.arange(n)
+    return cand[rows, best], ok[rows, best]
+
+
+@lru_cache(maxsize=64)
+def _triples(rows: int, barrier_rows: int) -> IndexArray:
+    """Index triples of `rows` constraints with at least one of the first `barrier_rows` (the LP's vertices)."""
+    combos = np.array(list(itertools.combinations(range(rows), 3)), dtype=np.intp).reshape(-1, 3)
+    return combos[combos[:, 0] < barrier_rows]
+
+
+def least_violation(a: Array, b: Array, limit_a: Array, limit_b: Array) -> tuple[Array, float]:
+    """min over u within the limits of max_j (a_j·u − b_j), exactly: (u at the optimum, t*).
+
+    The LP in (u, t): a_j·u − t ≤ b_j, limit_a·u ≤ limit_b, minimise t. The limits bound u and every
+    barrier row bounds t below, so the polyhedron has vertices and the optimum is one: the feasible
+    solution of a 3 × 3 system of three of its rows with the least t.
+    """
+    m = len(b)
+    if m == 0:
+        return np.zeros(2), -math.inf
+    g = np.vstack((np.column_stack((a, -np.ones(m))), np.column_stack((limit_a, np.zeros(len(limit_b))))))
+    h = np.concatenate((b, limit_b))
+    idx = _triples(len(h), m)
+    mats, rhs = g[idx], h[idx]
+    det = np.linalg.det(mats)
+    good = np.abs(det) > _PARALLEL_TOL
+    z = np.linalg.solve(mats[good], rhs[good][..., None])[..., 0]
+    feasible = np.all(z @ g.T - h <= FEASIBILITY_TOL * (1.0 + np.abs(h)), axis=1)
+    if not np.any(feasible):  # cannot happen for a bounded, feasible LP; stop as the last resort
+        return np.zeros(2), float(np.max(-b))
+    z = z[feasible]
+    best = int(np.argmin(z[:, 2]))
+    return z[best, :2], float(z[best, 2])
+
+
+def _solve_rows(
+    a: Array, b: Array, theta_rad: Array, u_nom: Array, u_sat: Array, limits: SafetyLimits
+) -> tuple[Array, NDArrayBool, NDArrayBool]:
+    """Filtered u of n robots from their barrier rows (a (n, m, 2), b (n, m); a = 0 pads): u, fallback, deadlock."""
+    la, lb = limit_rows(theta_rad, limits)
+    # Rows no command within the limits can reach are implied by the limits: drop them (mark as padding).
+    reachable = b < limits.max_point_speed_mps
+    a = np.where(reachable[..., None], a, 0.0)
+    b = np.where(reachable, b, 1.0)
+    keep = np.any(reachable, axis=0)
+    a, b = a[:, keep], b[:, keep]
+    full_a, full_b = np.concatenate((a, la), axis=1), np.concatenate((b, lb), axis=1)
+    u = np.zeros_like(u_nom)
+    ok = np.zeros(len(u_nom), dtype=bool)
+    for start in range(0, len(u_nom), _CHUNK_ROBOTS):
+        part = slice(start, start + _CHUNK_ROBOTS)
+        u[part], ok[part] = _qp_batch(full_a[part], full_b[part], u_nom[part], FEASIBILITY_TOL)
+    fallback = ~ok
+    lost = np.flatnonzero(fallback)
+    if len(lost):
+        live = np.any(a[lost] != 0.0, axis=2)
+        u_lp = np.zeros((len(lost), 2))
+        t_star = np.zeros(len(lost))
+        for j, i in enumerate(lost):
+            u_lp[j], t_star[j] = least_violation(a[i][live[j]], b[i][live[j]], la[i], lb[i])
+        relaxed = np.where(live, b[lost] + np.maximum(t_star, 0.0)[:, None] + FEASIBILITY_TOL, 1.0)
+        u_fb, ok_fb = _qp_batch(full_a[lost], np.concatenate((relaxed, lb[lost]), axis=1), u_nom[lost], 2e-9)
+        u[lost] = np.where(ok_fb[:, None], u_fb, u_lp)
+    speed_nom = np.hypot(u_sat[:, 0], u_sat[:, 1])
+    speed = np.hypot(u[:, 0], u[:, 1])
+    stalled = ~fallback & (speed_nom > _DEADLOCK_MIN_SPEED_MPS) & (speed <= limits.deadlock_fraction * speed_nom)
+    still = stalled.copy()
+    for turn_rad in (limits.deadlock_turn_rad, 0.5 * math.pi):  # a little to the right; if boxed, square right
+        if not np.any(still):
+            break
+        c, s = math.cos(turn_rad), math.sin(turn_rad)
+        turned = np.column_stack(
+            (c * u_sat[still, 0] + s * u_sat[still, 1], -s * u_sat[still, 0] + c * u_sat[still, 1])
+        )
+        u_turn, ok_turn = _qp_batch(full_a[still], full_b[still], turned, FEASIBILITY_TOL)
+        u_still = u[still]
+        u_still[ok_turn] = u_turn[ok_turn]
+        u[still] = u_still
+        moved = np.hypot(u_still[:, 0], u_still[:, 1]) > limits.deadlock_fraction * speed_nom[still]
+        still[np.flatnonzero(still)[moved]] = False
+    return u, fallback, stalled
+
+
+def _to_command(theta_rad: Array, u: Array, limits: SafetyLimits) -> tuple[Array, Array]:
+    """(v, ω) of filtered u, clipped onto the limits (a candidate may sit FEASIBILITY_TOL outside)."""
+    v, omega = from_point_velocity(theta_rad, u, limits.lookahead_m)
+    return (
+        np.clip(v, -limits.max_speed_mps, limits.max_speed_mps),
+        np.clip(omega, -limits.max_omega_radps, limits.max_omega_radps),
+    )
+
+
+def _saturated(v_nom: Array | float, omega_nom: Array | float, limits: SafetyLimits) -> tuple[Array, Array]:
+    return (
+        np.clip(v_nom, -limits.max_speed_mps, limits.max_speed_mps),
+        np.clip(omega_nom, -limits.max_omega_radps, limits.max_omega_radps),
+    )
+
+
+def rows_from_offsets(
+    d: Array, reach_m: Array, share: Array, limits: SafetyLimits, mean_u: Array | None = None
+) -> tuple[Array, Array]:
+    """Barrier rows n·u ≤ b (unit n, b in m/s) from offsets d = p − (the other point), shape (R, 2).
+
+    Row: −2 d·u ≤ share·γ·(|d|² − reach²) − 2 d·ū, divided by 2|d|; ū (R, 2) is the pair's mean measured
+    point velocity (0 when None). A coincident pair (d = 0) gives 0·u ≤ ±1: unsatisfiable if inside.
+    """
+    dist = np.hypot(d[:, 0], d[:, 1])
+    rhs = share * limits.gain_per_s * (dist**2 - reach_m**2)
+    if mean_u is not None:
+        rhs = rhs - 2.0 * np.einsum("rk,rk->r", d, mean_u)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        a = np.where(dist[:, None] > 0.0, -d / dist[:, None], 0.0)
+        b = np.where(dist > 0.0, rhs / (2.0 * dist), np.where(rhs >= 0.0, 1.0, -1.0))
+    return a, b
+
+
+def barrier_rows(
+    point: Array,
+    neighbour_points: Array,
+    obstacles_xyr_m: Array,
+    limits: SafetyLimits,
+    mean_point_velocities: Array | None = None,
+) -> tuple[Array, Array]:
+    """One robot's barrier rows n·u ≤ b: its K neighbours (half each) first, then its M obstacles (whole).
+
+    `mean_point_velocities` (K, 2): ū = (û_i + û_k)/2 of each pair, from measured velocities (module
+    docstring); None for ū = 0.
+    """
+    k = len(neighbour_points)
+    d = np.concatenate((point - neighbour_points, point - obstacles_xyr_m[:, :2]))
+    reach = np.concatenate((np.full(k, limits.robot_distance_m), limits.obstacle_distance_m(obstacles_xyr_m[:, 2])))
+    share = np.concatenate((np.full(k, 0.5), np.ones(len(obstacles_xyr_m))))
+    mean_u = None
+    if mean_point_velocities is not None:
+        mean_u = np.concatenate((mean_point_velocities, np.zeros((len(obstacles_xyr_m), 2))))
+    return rows_from_offsets(d, reach, share, limits, mean_u)
+
+
+def filter_command(
+    x_m: float,
+    y_m: float,
+    theta_rad: float,
+    v_nom_mps: float,
+    omega_nom_radps: float,
+    neighbour_poses: Array | None,
+    obstacles_xyr_m: Array | None,
+    limits: SafetyLimits,
+    neighbour_velocities: Array | None = None,
+    own_velocity: tuple[float, float] | None = None,
+) -> SafeCommand:
+    """One robot's safe command nearest its nominal (v, ω).
+
+    `neighbour_poses` (K, 3): x_m, y_m, theta_rad of each neighbour (the heading places its lookahead
+    point, so both robots of a pair compute the same barrier); `obstacles_xyr_m` (M, 3): x_m, y_m,
+    radius_m. Optionally the measured velocities, (K, 2) v_mps, omega_radps of the neighbours and
+    (v_mps, omega_radps) of this robot, for the pairs' reciprocal form (module docstring): both or neither.
+    """
+    poses = (
+        np.zeros((0, 3)) if neighbour_poses is None else np.asarray(neighbour_poses, dtype=np.float64).reshape(-1, 3)
+    )
+    obstacles = (
+        np.zeros((0, 3)) if obstacles_xyr_m is None else np.asarray(obstacles_xyr_m, dtype=np.float64).reshape(-1, 3)
+    )
+    if (neighbour_velocities is None) != (own_velocity is None):
+        raise ValueError("neighbour_velocities and own_velocity go together: give both or neither")
+    centre_n = np.hypot(poses[:, 0] - x_m, poses[:, 1] - y_m)
+    edge_o = np.hypot(obstacles[:, 0] - x_m, obstacles[:, 1] - y_m) - obstacles[:, 2]
+    closest = float(min(np.min(centre_n, initial=math.inf), np.min(edge_o, initial=math.inf)))
+    if len(poses) == 0 and len(obstacles) == 0:
+        return SafeCommand(v_nom_mps, omega_nom_radps, False, closest, False)
+    look = limits.lookahead_m
+    point = np.array([x_m + look * math.cos(theta_rad), y_m + look * math.sin(theta_rad)])
+    neighbour_points = lookahead_points(poses[:, 0], poses[:, 1], poses[:, 2], look)
+    mean_u = None
+    if neighbour_velocities is not None and own_velocity is not None:
+        vel = np.asarray(neighbour_velocities, dtype=np.float64).reshape(-1, 2)
+        theirs = to_point_velocity(poses[:, 2], vel[:, 0], vel[:, 1], look)
+        mine = to_point_velocity(theta_rad, own_velocity[0], own_velocity[1], look)
+        mean_u = 0.5 * (theirs + mine)
+    a, b = barrier_rows(point, neighbour_points, obstacles, limits, mean_u)
+    v_sat, omega_sat = _saturated(np.float64(v_nom_mps), np.float64(omega_nom_radps), limits)
+    u_sat = to_point_velocity(theta_rad, v_sat, omega_sat, look)
+    if np.all(a @ u_sat <= b):
+        return SafeCommand(v_nom_mps, omega_nom_radps, False, closest, False)
+    u_nom = to_point_velocity(theta_rad, np.float64(v_nom_mps), np.float64(omega_nom_radps), look)
+    theta = np.array([theta_rad])
+    u, fallback, deadlock = _solve_rows(a[None], b[None], theta, u_nom[None], u_sat[None], limits)
+    v, omega = _to_command(theta, u, limits)
+    return SafeCommand(float(v[0]), float(omega[0]), True, closest, bool(fallback[0]), bool(deadlock[0]))
+
+
+def neighbour_pairs(xy_m: Array, radius_m: float) -> tuple[IndexArray, IndexArray]:
+    """Every ordered pair (i, k), i ≠ k, of points no farther apart than radius_m, sorted by (i, k).
+
+    A grid of cells radius_m wide: each point looks in its own cell and the eight around it, so the cost
+    grows with N times the density, not N².
+    """
+    xy = np.asarray(xy_m, dtype=np.float64).reshape(-1, 2)
+    n = len(xy)
+    if n < 2 or not radius_m > 0.0:
+        return np.zeros(0, dtype=np.intp), np.zeros(0, dtype=np.intp)
+    cell = np.floor((xy - xy.min(axis=0)) / radius_m).astype(np.int64) + 1
+    width = int(cell[:, 1].max()) + 2
+    key = cell[:, 0] * width + cell[:, 1]
+    order = np.argsort(key, kind="stable")
+    sorted_key = key[order]
+    firsts, seconds = [], []
+    for dx in (-1, 0, 1):
+        for dy in (-1, 0, 1):
+            wanted = key + dx * width + dy
+            lo = np.searchsorted(sorted_key, wanted, side="left")
+            hi = np.searchsorted(sorted_key, wanted, side="right")
+            count = hi - lo
+            total = int(count.sum())
+            if total == 0:
+                continue
+            owner = np.repeat(np.arange(n), count)
+            offset = np.arange(total) - np.repeat(np.cumsum(count) - count, count)
+            firsts.append(owner)
+            seconds.append(order[np.repeat(lo, count) + offset])
+    i, k = np.concatenate(firsts), np.concatenate(seconds)
+    near = (i != k) & (np.hypot(*(xy[i] - xy[k]).T) <= radius_m)
+    i, k = i[near], k[near]
+    by = np.lexsort((k, i))
+    return i[by], k[by]
+
+
+def filter_fleet(
+    states: Array,
+    nominal: Array,
+    limits: SafetyLimits,
+    sensing_radius_m: float,
+    obstacles_xyr_m: Array | None = None,
+    velocities: Array | None = None,
+) -> SafeFleetCommand:
+    """Every robot's `filter_command` at once, each with the robots within sensing_radius_m of its centre.
+
+    `states` (N, 3): x_m, y_m, theta_rad; `nominal` (N, 2): v_mps, omega_radps; `obstacles_xyr_m`
+    (M, 3); `velocities` (N, 2) optional: measured v_mps, omega_radps, for the reciprocal form. Every
+    robot filters (each takes half of each pair). Robots no barrier binds keep their nominal floats;
+    the others' QPs are solved together, vectorised.
+    """
+    states = np.asarray(states, dtype=np.float64).reshape(-1, 3)
+    nominal = np.asarray(nominal, dtype=np.float64).reshape(-1, 2)
+    obstacles = (
+        np.zeros((0, 3)) if obstacles_xyr_m is None else np.asarray(obstacles_xyr_m, dtype=np.float64).reshape(-1, 3)
+    )
+    n = len(states)
+    look = limits.lookahead_m
+    x, y, theta = states[:, 0], states[:, 1], states[:, 2]
+    v_out, omega_out = nominal[:, 0].copy(), nominal[:, 1].copy()
+    closest = np.full(n, math.inf)
+    active = np.zeros(n, dtype=bool)
+    fallback = np.zeros(n, dtype=bool)
+    deadlock = np.zeros(n, dtype=bool)
+
+    i_r, k_r = neighbour_pairs(states[:, :2], sensing_radius_m)
+    centre_r = np.hypot(x[i_r] - x[k_r], y[i_r] - y[k_r])
+    np.minimum.at(closest, i_r, centre_r)
+    if len(obstacles):
+        edge = np.hypot(x[:, None] - obstacles[None, :, 0], y[:, None] - obstacles[None, :, 1]) - obstacles[None, :, 2]
+        i_o, k_o = np.nonzero(edge <= sensing_radius_m)
+        np.minimum.at(closest, i_o, edge[i_o, k_o])
+    else:
+        i_o = k_o = np.zeros(0, dtype=np.intp)
+    if len(i_r) + len(i_o) == 0:
+        return SafeFleetCommand(v_out, omega_out, active, closest, fallback, deadlock)
+
+    points = lookahead_points(x, y, theta, look)
+    d = np.concatenate((points[i_r] - points[k_r], points[i_o] - obstacles[k_o, :2]))
+    reach = np.concatenate((np.full(len(i_r), limits.robot_distance_m), limits.obstacle_distance_m(obstacles[k_o, 2])))
+    share = np.concatenate((np.full(len(i_r), 0.5), np.ones(len(i_o))))
+    owner = np.concatenate((i_r, i_o))
+    mean_u = None
+    if velocities is not None:
+        vel = np.asarray(velocities, dtype=np.float64).reshape(-1, 2)
+        u_meas = to_point_velocity(theta, vel[:, 0], vel[:, 1], look)
+        mean_u = np.concatenate((0.5 * (u_meas[i_r] + u_meas[k_r]), np.zeros((len(i_o), 2))))
+    a, b = rows_from_offsets(d, reach, share, limits, mean_u)
+
+    v_sat, omega_sat = _saturated(nominal[:, 0], nominal[:, 1], limits)
+    u_sat = to_point_velocity(theta, v_sat, omega_sat, look)
+    binding = np.einsum("rk,rk->r", a, u_sat[owner]) > b
+    robots = np.unique(owner[binding])
+    if len(robots) == 0:
+        return SafeFleetCommand(v_out, omega_out, active, closest, fallback, deadlock)
+
+    # Pad each active robot's rows into (n, m_max) arrays; padding rows are 0·u ≤ 1.
+    mine = np.isin(owner, robots)
+    owner_m, a_m, b_m = owner[mine], a[mine], b[mine]
+    order = np.argsort(owner_m, kind="stable")
+    owner_m, a_m, b_m = owner_m[order], a_m[order], b_m[order]
+    slot_of = np.searchsorted(robots, owner_m)
+    counts = np.bincount(slot_of, minlength=len(robots))
+    column = np.arange(len(owner_m)) - np.repeat(np.cumsum(counts) - counts, counts)
+    a_pad = np.zeros((len(robots), int(counts.max()), 2))
+    b_pad = np.ones((len(robots), int(counts.max())))
+    a_pad[slot_of, column] = a_m
+    b_pad[slot_of, column] = b_m
+
+    u_nom = to_point_velocity(theta[robots], nominal[robots, 0], nominal[robots, 1], look)
+    u, fb, dl = _solve_rows(a_pad, b_pad, theta[robots], u_nom, u_sat[robots], limits)
+    v_out[robots], omega_out[robots] = _to_command(theta[robots], u, limits)
+    active[robots], fallback[robots], deadlock[robots] = True, fb, dl
+    return SafeFleetCommand(v_out, omega_out, active, closest, fallback, deadlock)
