@@ -29,7 +29,7 @@ from fleet.contract.wire import Mission, WireError, decode
 from fleet.core.hierarchy import Label
 from fleet.ops.process import LAUNCHER_PID_ENV
 from fleet.runtime.liveliness import LivelinessWatcher
-from fleet.runtime.zenoh_session import open_session, reachable
+from fleet.runtime.zenoh_session import answering, open_session, reachable
 
 log = logging.getLogger("fleet.ops.launch")
 
@@ -147,15 +147,17 @@ def launch(
     labels = config.robot_labels()
     progress = Progress()
     try:
-        if reachable(config.zenoh):
-            log.info("using the zenoh router that answers at %s", config.zenoh.router)
+        endpoint = answering(config.zenoh)
+        if endpoint is not None:
+            log.info("using the zenoh router that answers at %s", endpoint)
         else:
             supervisor.start("router", fleet_command("router", config_path))
             deadline = time.monotonic() + ROUTER_WAIT_S
             while not reachable(config.zenoh):
                 if supervisor.exited() or time.monotonic() > deadline:
                     tail = supervisor.children[0].tail()
-                    log.error("the router did not come up at %s:\n%s", config.zenoh.router, tail)
+                    where = ", ".join(config.zenoh.endpoints())
+                    log.error("the router did not come up at %s:\n%s", where, tail)
                     return 1
                 time.sleep(0.05)
         with open_session(config.zenoh) as session:

@@ -1,8 +1,9 @@
 """The one place that builds zenoh configuration and opens sessions.
 
-Agents and tools are clients of a router (see `../shared/notes/zenoh.md`: peers behind a router
-do not hear each other, clients do). Multicast scouting is always off; the link lease is short
-so that a frozen process or a cut link is noticed within about a second.
+Agents and tools are clients of a router: in zenoh, peers that reach each other only through a
+router do not hear each other, clients do (the router routes for them). Multicast scouting is
+always off; the link lease is short so that a frozen process or a cut link is noticed within
+about a second (measured in docs/faults.md).
 
 With `[security]` on, every process opens its session as one identity (see docs/security.md):
 `router`, `robot-L-I-J`, `operator` or `tools`. Its certificate and password come from the
@@ -277,16 +278,23 @@ def open_session(
             time.sleep(0.2)
 
 
+def answering(table: ZenohTable, timeout_s: float = 0.5) -> str | None:
+    """The first endpoint agents connect to (`connect`, else `router`) at which something accepts
+    a TCP connection (a plain connect, no session), or None."""
+    for endpoint in table.endpoints():
+        _, _, address = endpoint.partition("/")
+        host, _, port = address.split("#")[0].rpartition(":")
+        try:
+            with socket.create_connection((host.strip("[]"), int(port)), timeout=timeout_s):
+                return endpoint
+        except (OSError, ValueError):
+            continue
+    return None
+
+
 def reachable(table: ZenohTable, timeout_s: float = 0.5) -> bool:
-    """Whether a router answers at the configured endpoint (a plain TCP connect, no session)."""
-    endpoint = table.router
-    _, _, address = endpoint.partition("/")
-    host, _, port = address.rpartition(":")
-    try:
-        with socket.create_connection((host.strip("[]"), int(port.split("#")[0])), timeout=timeout_s):
-            return True
-    except (OSError, ValueError):
-        return False
+    """Whether a router answers where agents will connect: at one of `table.endpoints()`."""
+    return answering(table, timeout_s) is not None
 
 
 class Replies:
