@@ -6,9 +6,23 @@ import msgpack
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from fleet.contract.wire import FormationMsg, Mission, Pose, Reference, Status, WireError, decode, encode
+from fleet.contract import wire
+from fleet.contract.wire import (
+    FormationMsg,
+    Liveliness,
+    Mission,
+    Pose,
+    Reference,
+    Status,
+    Teleop,
+    Trace,
+    WireError,
+    decode,
+    encode,
+)
 
-MODELS = [Pose, Reference, FormationMsg, Mission, Status]
+MODELS = [Pose, Reference, FormationMsg, Mission, Status, Teleop, Trace, Liveliness]
+"""Every payload on the wire, and the liveliness message a recording holds."""
 NOW = 1_800_000_000.0
 
 leaves = st.one_of(
@@ -31,6 +45,10 @@ def fields_like(model: type) -> st.SearchStrategy[dict]:  # type: ignore[type-ar
     """Maps with the model's own field names and hostile values: the near misses."""
     names = list(model.model_fields)
     return st.dictionaries(st.sampled_from(names), leaves, min_size=max(0, len(names) - 2), max_size=len(names))
+
+
+def test_every_model_of_the_wire_is_fuzzed() -> None:
+    assert set(wire.MODELS.values()) <= set(MODELS)
 
 
 def check(model: type, payload: bytes) -> None:

@@ -4,7 +4,7 @@ import msgpack
 import pytest
 
 from fleet.contract.keys import Keys
-from fleet.contract.wire import FormationMsg, Pose, WireError, decode, encode
+from fleet.contract.wire import FormationMsg, Liveliness, Pose, Trace, WireError, decode, encode
 from fleet.core.hierarchy import Label
 
 NOW = 1_800_000_000.0
@@ -55,3 +55,21 @@ def test_keys_follow_the_contract() -> None:
     assert keys.alive(Label(0, 0, 0)) == "fleet/example1/alive/0/0/0"
     assert keys.formation(2) == "fleet/example1/formation/2"
     assert keys.label_of("fleet/example1/pose/2/1/3") == Label(2, 1, 3)
+
+
+TRACE = {"t": NOW, "cmd": NOW + 0.001, "src": 1, "src_t": NOW - 0.02, "src_rx": NOW - 0.01}
+
+
+@pytest.mark.parametrize("field", ["t", "cmd", "src_t", "src_rx"])
+@pytest.mark.parametrize("value", [math.nan, math.inf, -math.inf])
+def test_traces_refuse_nan_and_infinity(field: str, value: float) -> None:
+    assert decode(Trace, msgpack.packb(TRACE)).src == 1
+    with pytest.raises(WireError, match=field):
+        decode(Trace, msgpack.packb({**TRACE, field: value}))
+
+
+@pytest.mark.parametrize("value", [math.nan, math.inf, -math.inf])
+def test_recorded_liveliness_refuses_nan_and_infinity(value: float) -> None:
+    assert decode(Liveliness, msgpack.packb({"t": NOW, "alive": True})).alive
+    with pytest.raises(WireError, match="t"):
+        decode(Liveliness, msgpack.packb({"t": value, "alive": False}))
