@@ -368,10 +368,16 @@ def cmd_keys(args: argparse.Namespace) -> int:
 def cmd_check(args: argparse.Namespace) -> int:
     import json
 
-    from fleet.ops.preflight import check, render
+    from fleet.ops.preflight import CHECK_RATE_HZ, MIN_DURATION_S, check, render
 
     config = _config(args.config)
-    report = check(config, _positive("--duration", args.duration))
+    duration = _positive("--duration", args.duration)
+    if duration is not None and not duration >= MIN_DURATION_S:
+        raise UsageError(
+            f"--duration: must be at least {MIN_DURATION_S:g} s, one step of the check at {CHECK_RATE_HZ:g} Hz "
+            f"(got {duration:g})"
+        )
+    report = check(config, duration)
     print(json.dumps(report.as_dict(), indent=2) if args.json else render(report, config))
     return 0 if report.ok else 1
 

@@ -18,6 +18,8 @@ from fleet.core.steering import resting
 from fleet.core.tracking import linearisation
 
 CHECK_RATE_HZ = 20.0
+MIN_DURATION_S = 1.0 / CHECK_RATE_HZ
+"""The shortest walk: one step past t = 0, where every reference rests by design (the fleet sets off)."""
 
 
 @dataclass
@@ -32,11 +34,13 @@ class RobotReport:
         out = []
         if self.max_speed_mps > config.robot.max_speed_mps:
             out.append(
-                f"{self.label}: reference speed {self.max_speed_mps:.2f} m/s exceeds max_speed_mps {config.robot.max_speed_mps:g}"
+                f"{self.label}: reference speed {self.max_speed_mps:.2f} m/s "
+                f"exceeds max_speed_mps {config.robot.max_speed_mps:g}"
             )
         if self.max_omega_radps > config.robot.max_omega_radps:
             out.append(
-                f"{self.label}: reference turn rate {self.max_omega_radps:.2f} rad/s exceeds max_omega_radps {config.robot.max_omega_radps:g}"
+                f"{self.label}: reference turn rate {self.max_omega_radps:.2f} rad/s "
+                f"exceeds max_omega_radps {config.robot.max_omega_radps:g}"
             )
         return out
 
@@ -74,12 +78,16 @@ def planned_duration(config: FleetConfig) -> float:
 
 def check(config: FleetConfig, duration_s: float | None = None) -> Preflight:
     duration = duration_s if duration_s is not None else planned_duration(config)
+    if not duration >= MIN_DURATION_S:
+        raise ValueError(
+            f"the check walks at least {MIN_DURATION_S:g} s, one step at {CHECK_RATE_HZ:g} Hz (got {duration:g})"
+        )
     formation = config.formation()
     for level, command in config.schedule_commands(0.0):
         formation.timeline(level).add(command)
     path = config.leader.build()
     gains = config.gains.build()
-    labels = [str(r.label) for r in formation.hierarchy.robots]
+    labels = [str(label) for label in config.robot_labels()]
     times = np.arange(0.0, duration + 1e-9, 1.0 / CHECK_RATE_HZ)
     speeds, rates, positions = [], [], []
     for t in times:
@@ -92,7 +100,7 @@ def check(config: FleetConfig, duration_s: float | None = None) -> Preflight:
     robots = []
     for n, label in enumerate(labels):
         # From the first step on: at t = 0 every reference rests by design (the fleet sets off).
-        matrices = np.array([linearisation(vv, ww, gains) for vv, ww in zip(v[1:, n], w[1:, n])])
+        matrices = np.array([linearisation(vv, ww, gains) for vv, ww in zip(v[1:, n], w[1:, n], strict=True)])
         slowest = float(np.max(np.linalg.eigvals(matrices).real))
         robots.append(
             RobotReport(
@@ -126,7 +134,7 @@ def _intervals(times: np.ndarray, flags: np.ndarray, shortest_s: float = 0.5) ->
     """Stretches where `flags` holds for at least `shortest_s` (the first instants of a ramp from
     rest are not worth reporting)."""
     out, start = [], None
-    for t, flag in zip(times, flags):
+    for t, flag in zip(times, flags, strict=True):
         if flag and start is None:
             start = float(t)
         elif not flag and start is not None:
@@ -155,9 +163,10 @@ def render(report: Preflight, config: FleetConfig) -> str:
     )
     resting_robots = [r.label for r in report.robots if r.rest_intervals_s]
     if resting_robots:
+        what = "park on their slots" if config.rest.policy == "park" else "hold where they are"
         lines.append(
             f"references at rest for {', '.join(resting_robots)}: Theorem 2 does not hold there; "
-            f"the robots {'park on their slots' if config.rest.policy == 'park' else 'hold where they are'} ([rest] policy)"
+            f"the robots {what} ([rest] policy)"
         )
     lines.extend(f"FAIL {p}" for p in report.problems)
     lines.append("OK: every robot can follow its reference" if report.ok else f"{len(report.problems)} problem(s)")
