@@ -358,9 +358,9 @@ def cmd_keys(args: argparse.Namespace) -> int:
         written = generate(config, out, extra_router_names=args.router_name or [])
     except OSError as error:
         raise UsageError(f"keys: cannot write {out}: {error.strerror or error}") from None
-    count = (len(written) - 4) // 3  # CA pair, users.txt, mavlink.key; a certificate, key and password each
     print(
-        f"keys: {len(written)} files for fleet {config.fleet.name} in {out}: a CA, {count} identities, a MAVLink signing key"
+        f"keys: {len(written.files)} files for fleet {config.fleet.name} in {out}: "
+        f"a CA, {len(written.identities)} identities, a MAVLink signing key"
     )
     return 0
 

@@ -20,6 +20,7 @@ import ipaddress
 import os
 import secrets
 from collections.abc import Iterable
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from cryptography import x509
@@ -131,17 +132,25 @@ def issue(
     return key, cert
 
 
-def generate(config: FleetConfig, out: Path, extra_router_names: Iterable[str] = ()) -> list[Path]:
+@dataclass
+class Written:
+    """What `generate` wrote: every file, and the identities it issued credentials to."""
+
+    files: list[Path] = field(default_factory=list)
+    identities: list[str] = field(default_factory=list)
+
+
+def generate(config: FleetConfig, out: Path, extra_router_names: Iterable[str] = ()) -> Written:
     """Write a fresh CA, a certificate, key and password per identity, the router's user
-    dictionary and a MAVLink signing key into `out`; returns the files written."""
+    dictionary and a MAVLink signing key into `out`; returns what was written."""
     out.mkdir(parents=True, exist_ok=True)
     os.chmod(out, 0o700)
     now = datetime.datetime.now(datetime.UTC)
     fleet = config.fleet.name
     ca_key, ca_cert = make_ca(fleet, now)
-    written = [out / "ca.pem", out / "ca.key"]
-    _write(written[0], ca_cert.public_bytes(serialization.Encoding.PEM), secret=False)
-    _write(written[1], _key_pem(ca_key), secret=True)
+    written = Written(files=[out / "ca.pem", out / "ca.key"])
+    _write(written.files[0], ca_cert.public_bytes(serialization.Encoding.PEM), secret=False)
+    _write(written.files[1], _key_pem(ca_key), secret=True)
     users = []
     for identity in fleet_identities(config):
         names = [*router_names(config), *extra_router_names] if identity == ROUTER else [identity]
@@ -155,8 +164,9 @@ def generate(config: FleetConfig, out: Path, extra_router_names: Iterable[str] =
         ]:
             path = out / f"{identity}.{suffix}"
             _write(path, data, secret)
-            written.append(path)
+            written.files.append(path)
+        written.identities.append(identity)
     for name, data in [("users.txt", "".join(users).encode()), ("mavlink.key", secrets.token_hex(32).encode() + b"\n")]:
         _write(out / name, data, secret=True)
-        written.append(out / name)
+        written.files.append(out / name)
     return written

@@ -1,4 +1,4 @@
-"""The `fleet` command in-process: usage errors."""
+"""The `fleet` command in-process: usage errors, what `fleet keys` says."""
 
 from __future__ import annotations
 
@@ -7,9 +7,17 @@ from pathlib import Path
 import pytest
 
 from fleet.cli import EXIT_USAGE, main
+from fleet.config import load_config
+from fleet.runtime.zenoh_session import fleet_identities
 
 REPO = Path(__file__).resolve().parents[2]
 CONFIG = str(REPO / "configs" / "example1.toml")
+
+
+def _garbage_recording(tmp_path: Path) -> str:
+    path = tmp_path / "garbage.mcap"
+    path.write_bytes(b"not an mcap file\n")
+    return str(path)
 
 
 def test_check_with_a_duration_shorter_than_one_step_is_a_usage_error(capsys: pytest.CaptureFixture[str]) -> None:
@@ -21,3 +29,14 @@ def test_check_with_a_duration_shorter_than_one_step_is_a_usage_error(capsys: py
 def test_check_with_the_shortest_duration_works(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["check", CONFIG, "--duration", "0.05", "--json"]) in (0, 1)
     assert '"duration_s": 0.05' in capsys.readouterr().out
+
+
+def test_keys_counts_the_identities_it_wrote(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    identities = len(fleet_identities(load_config(CONFIG)))
+    assert main(["keys", CONFIG, "--out", str(tmp_path / "keys"), "--router-name", "fleet-router.local"]) == 0
+    files = len(list((tmp_path / "keys").iterdir()))
+    out = capsys.readouterr().out.strip()
+    assert out == (
+        f"keys: {files} files for fleet example1 in {tmp_path / 'keys'}: "
+        f"a CA, {identities} identities, a MAVLink signing key"
+    )

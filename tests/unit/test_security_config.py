@@ -62,7 +62,15 @@ def test_each_identity_gets_its_own_credentials_and_only_the_router_gets_rules(t
     with pytest.raises(KeyMaterialError, match=r"ca\.pem in .*: missing"):
         build_config(config.zenoh, identity="operator")
     written = generate(config, tmp_path / "keys")
-    assert len(written) == 2 + 3 * 12 + 2
+    assert len(written.files) == 2 + 3 * 12 + 2 and sorted(p.name for p in written.files) == sorted(
+        p.name for p in (tmp_path / "keys").iterdir()
+    )
+    assert written.identities == [
+        "router",
+        "operator",
+        "tools",
+        *(f"robot-{lab.key().replace('/', '-')}" for lab in config.robot_labels()),
+    ]
     robot = json.loads(build_config(config.zenoh, identity="robot-2-1-3").get_json("transport"))
     assert robot["link"]["tls"]["connect_certificate"].endswith("robot-2-1-3.pem")
     assert robot["auth"]["usrpwd"]["user"] == "robot-2-1-3"
