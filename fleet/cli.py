@@ -12,10 +12,13 @@ from typing import NoReturn
 
 from fleet.config import ConfigError, FleetConfig, load_config
 from fleet.core.hierarchy import Label
+from fleet.ops.process import setup_logging, stop_on_signals, supervised
 
 EXIT_USAGE = 2
 REPO_ROOT = Path(__file__).resolve().parents[1]
 DEMO_CONFIG = REPO_ROOT / "configs" / "example1.toml"
+
+log = logging.getLogger("fleet.cli")
 
 
 class UsageError(Exception):
@@ -51,18 +54,14 @@ def _positive(name: str, value: float | None) -> float | None:
 
 # ----- commands ---------------------------------------------------------------------------------
 def cmd_router(args: argparse.Namespace) -> int:
-    from fleet.ops.process import CHILD_SHUTDOWN_S, die_with_launcher, setup_logging, stop_on_signals
     from fleet.ops.router import run_router
 
     config = _config(args.config)
-    setup_logging("router", args.verbose)
-    die_with_launcher()
-    run_router(config, stop_on_signals(exit_after_s=CHILD_SHUTDOWN_S), site=args.site)
+    run_router(config, supervised(), site=args.site)
     return 0
 
 
 def cmd_agent(args: argparse.Namespace) -> int:
-    from fleet.ops.process import CHILD_SHUTDOWN_S, die_with_launcher, setup_logging, stop_on_signals
     from fleet.runtime.agent import Agent
     from fleet.runtime.bridge_factory import make_bridge
     from fleet.runtime.zenoh_session import open_session, robot_identity
@@ -70,9 +69,7 @@ def cmd_agent(args: argparse.Namespace) -> int:
     config = _config(args.config)
     label = _label(config, args.robot)
     _positive("--duration", args.duration)
-    log = setup_logging(f"agent {label}", args.verbose)
-    stop = stop_on_signals(exit_after_s=CHILD_SHUTDOWN_S)
-    die_with_launcher()
+    stop = supervised()
     bridge = make_bridge(config, label, time.time)
     table = config.zenoh.at_site(args.site)
     with open_session(table, wait_s=30.0, stop=stop, identity=args.identity or robot_identity(label)) as session:
@@ -98,7 +95,6 @@ def cmd_agent(args: argparse.Namespace) -> int:
 
 
 def cmd_host(args: argparse.Namespace) -> int:
-    from fleet.ops.process import CHILD_SHUTDOWN_S, die_with_launcher, setup_logging, stop_on_signals
     from fleet.runtime.bridge_factory import make_bridge
     from fleet.runtime.host import Host, parse_robots
     from fleet.runtime.zenoh_session import open_session, robot_identity
@@ -109,9 +105,7 @@ def cmd_host(args: argparse.Namespace) -> int:
     except ValueError as error:
         raise UsageError(f"--robots: {error}") from None
     _positive("--duration", args.duration)
-    log = setup_logging(f"host {labels[0]}+{len(labels) - 1}", args.verbose)
-    stop = stop_on_signals(exit_after_s=CHILD_SHUTDOWN_S)
-    die_with_launcher()
+    stop = supervised()
     bridges = [make_bridge(config, label, time.time) for label in labels]
     table = config.zenoh.at_site(args.site)
     with open_session(table, wait_s=30.0, stop=stop, identity=args.identity or robot_identity(labels[0])) as session:
@@ -132,11 +126,9 @@ def cmd_host(args: argparse.Namespace) -> int:
 
 def cmd_launch(args: argparse.Namespace) -> int:
     from fleet.ops.launch import launch
-    from fleet.ops.process import setup_logging, stop_on_signals
 
     config = _config(args.config)
     _positive("--duration", args.duration)
-    setup_logging("launch", args.verbose)
     stop = stop_on_signals()
     status = launch(config, args.config, stop, args.duration, args.record, Path(args.log_dir) if args.log_dir else None)
     if status == 0 and args.record:
@@ -185,12 +177,9 @@ def _interrupt_on_sigterm() -> None:
 
 def cmd_record(args: argparse.Namespace) -> int:
     from fleet.observe.record import record_fleet
-    from fleet.ops.process import CHILD_SHUTDOWN_S, die_with_launcher, setup_logging, stop_on_signals
 
     config = _config(args.config)
-    setup_logging("record", args.verbose)
-    stop = stop_on_signals(exit_after_s=CHILD_SHUTDOWN_S)
-    die_with_launcher()
+    stop = supervised()
     record_fleet(config, args.output, stop, config_text=Path(args.config).read_text())
     return 0
 
@@ -208,23 +197,16 @@ def _record_alive(recording: object, config: FleetConfig, t_s: float) -> None:
 
 
 def cmd_sitl(args: argparse.Namespace) -> int:
-    from fleet.ops.process import CHILD_SHUTDOWN_S, die_with_launcher, setup_logging, stop_on_signals
-
     config = _config(args.config)
     if args.robot is not None:
         from sim.sitl import run_rover
 
         label = _label(config, args.robot)
-        setup_logging(f"sitl {label}", args.verbose)
-        stop = stop_on_signals(exit_after_s=CHILD_SHUTDOWN_S)
-        die_with_launcher()
-        run_rover(config, label, stop)
+        run_rover(config, label, supervised())
         return 0
     from fleet.ops.sitl_fleet import run_sitl_fleet
 
-    setup_logging("sitl", args.verbose)
-    stop = stop_on_signals()
-    die_with_launcher()
+    stop = supervised(exit_after_s=None)
     return run_sitl_fleet(config, args.config, stop, Path(args.log_dir) if args.log_dir else None)
 
 
@@ -240,20 +222,16 @@ def cmd_plot(args: argparse.Namespace) -> int:
 
 def cmd_view(args: argparse.Namespace) -> int:
     from fleet.observe.view import serve_view
-    from fleet.ops.process import die_with_launcher, setup_logging, stop_on_signals
 
     config = _config(args.config)
     if not 0 <= args.port <= 65535:
         raise UsageError(f"--port: must be 0..65535 (got {args.port})")
-    setup_logging("view", args.verbose)
-    stop = stop_on_signals()
-    die_with_launcher()
+    stop = supervised(exit_after_s=None)
     serve_view(config, stop, host=args.host, port=args.port)
     return 0
 
 
 def cmd_status(args: argparse.Namespace) -> int:
-    from fleet.ops.process import stop_on_signals
     from fleet.ops.status import observe_once, render_table, to_json, watch
 
     config = _config(args.config)
@@ -276,13 +254,11 @@ def cmd_status(args: argparse.Namespace) -> int:
 
 def cmd_replay(args: argparse.Namespace) -> int:
     from fleet.observe.replay import replay
-    from fleet.ops.process import setup_logging, stop_on_signals
 
     config = _config(args.config)
     speed = _positive("--speed", args.speed) or 1.0
     if not Path(args.recording).is_file():
         raise UsageError(f"{args.recording}: no such recording")
-    setup_logging("replay", args.verbose)
     stop = stop_on_signals()
     count = replay(config, args.recording, stop, speed=speed, retime=args.retime)
     print(f"replayed {count} messages from {args.recording}")
@@ -385,7 +361,6 @@ def cmd_check(args: argparse.Namespace) -> int:
 def cmd_drive(args: argparse.Namespace) -> int:
     from fleet.contract.keys import Keys
     from fleet.contract.wire import Teleop, encode
-    from fleet.ops.process import stop_on_signals
     from fleet.runtime.zenoh_session import open_session
 
     config = _config(args.config)
@@ -418,14 +393,12 @@ def cmd_graph(args: argparse.Namespace) -> int:
 def cmd_demo(args: argparse.Namespace) -> int:
     from fleet.observe.plot import load_run, plot_run
     from fleet.ops.launch import launch
-    from fleet.ops.process import setup_logging, stop_on_signals
 
     if not DEMO_CONFIG.is_file():
         raise UsageError(f"the demo needs {DEMO_CONFIG} (run it from a clone of the repository)")
     config = _config(str(DEMO_CONFIG))
     out = Path(args.out)
     recording = out / "demo.mcap"
-    setup_logging("demo", args.verbose)
     stop = stop_on_signals()
     print(f"Example 1 of the paper: {len(config.robot_labels())} robots, each its own process, for {args.duration:g} s")
     status = launch(config, str(DEMO_CONFIG), stop, args.duration, str(recording), out / "logs")
@@ -584,9 +557,31 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _log_name(args: argparse.Namespace) -> str:
+    """How this process signs its log lines: the command, and for a robot's process its robots."""
+
+    def robot(text: str) -> str:
+        try:
+            return str(Label.parse(text))
+        except ValueError:
+            return text.strip()
+
+    if args.command == "agent":
+        return f"agent {robot(args.robot)}"
+    if args.command == "host":
+        robots = [robot(part) for part in args.robots.split(",") if part.strip()]
+        return f"host {robots[0]}+{len(robots) - 1}" if robots else "host"
+    if args.command == "sitl" and args.robot is not None:
+        return f"sitl {robot(args.robot)}"
+    return str(args.command)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
+    verbose = False
     try:
         args = build_parser().parse_args(argv)
+        verbose = bool(args.verbose)
+        setup_logging(_log_name(args), verbose)
         if args.identity:
             from fleet.runtime.zenoh_session import use_identity
 
@@ -598,7 +593,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         return 130
     except Exception as error:  # the shells report what failed in one line; -v shows the trace
-        if logging.getLogger().isEnabledFor(logging.DEBUG):
+        if verbose:
             raise
         print(f"fleet: {type(error).__name__}: {error}", file=sys.stderr)
         return 1

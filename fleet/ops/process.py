@@ -33,7 +33,7 @@ def stop_on_signals(exit_after_s: float | None = None) -> threading.Event:
             # Should a native call hold the interpreter so that not even the timer runs, the
             # kernel ends the process a second later (SIGALRM's default action).
             signal.signal(signal.SIGALRM, signal.SIG_DFL)
-            signal.alarm(int(math.ceil(exit_after_s)) + 1)
+            signal.alarm(math.ceil(exit_after_s) + 1)
         stop.set()
 
     signal.signal(signal.SIGTERM, handler)
@@ -74,7 +74,18 @@ def die_with_launcher() -> None:
     threading.Thread(target=watch, name="launcher watch", daemon=True).start()
 
 
+def supervised(exit_after_s: float | None = CHILD_SHUTDOWN_S) -> threading.Event:
+    """What a process that `fleet launch` may start does first: stop on SIGTERM or SIGINT (and,
+    with `exit_after_s`, end itself that long after should its shutdown hang), then follow the
+    launcher, so that nothing outlives it. Returns the stop event."""
+    stop = stop_on_signals(exit_after_s=exit_after_s)
+    die_with_launcher()
+    return stop
+
+
 def setup_logging(name: str, verbose: bool = False) -> logging.Logger:
+    """Log lines `HH:MM:SS NAME LEVEL message` on stderr, DEBUG with `verbose`, else INFO; the
+    name tells the processes of one fleet apart in a shared terminal. Once per process."""
     logging.basicConfig(
         level=logging.DEBUG if verbose else logging.INFO,
         format=f"%(asctime)s {name} %(levelname)s %(message)s",
@@ -82,23 +93,3 @@ def setup_logging(name: str, verbose: bool = False) -> logging.Logger:
         stream=sys.stderr,
     )
     return logging.getLogger(name)
-
-
-class RateLimitedLog:
-    """Log a recurring problem at most once per `period_s`, with the count of those suppressed."""
-
-    def __init__(self, log: logging.Logger, period_s: float = 5.0) -> None:
-        self._log = log
-        self._period_s = period_s
-        self._last: dict[str, float] = {}
-        self._suppressed: dict[str, int] = {}
-
-    def warning(self, topic: str, message: str, now_s: float) -> None:
-        last = self._last.get(topic)
-        if last is not None and now_s - last < self._period_s:
-            self._suppressed[topic] = self._suppressed.get(topic, 0) + 1
-            return
-        suppressed = self._suppressed.pop(topic, 0)
-        suffix = f" ({suppressed} more since last report)" if suppressed else ""
-        self._log.warning("%s%s", message, suffix)
-        self._last[topic] = now_s
