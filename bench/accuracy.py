@@ -30,8 +30,8 @@ from fleet_harness import CONFIGS, launched, write_config
 from fleet.config import FleetConfig, load_config
 from fleet.contract.wire import Mission, Pose, WireError, decode
 from fleet.core.hierarchy import Label
+from fleet.ops.simulate import simulate
 from fleet.runtime.zenoh_session import open_session
-from sim.world import simulate
 
 GRID_S = 0.02
 SCHEDULE = [
@@ -145,7 +145,8 @@ def main() -> None:
         for rate in (float(r) for r in args.rates.split(",")):
             rows.append(measure(rate, args.duration, Path(tmp)))
     summary = ", ".join(
-        f"{r['rate_hz']:g} Hz: ratio convergence {r['convergence']['ratio_mean']:.2f}, transition {r['transition']['ratio_mean']:.2f}, "
+        f"{r['rate_hz']:g} Hz: ratio convergence {r['convergence']['ratio_mean']:.2f}, "
+        f"transition {r['transition']['ratio_mean']:.2f}, "
         f"steady excess {r['steady']['excess_mean_mm']:.1f} mm"
         for r in rows
     )

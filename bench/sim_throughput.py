@@ -13,7 +13,7 @@ import time
 import benchlib
 
 from fleet.config import FleetConfig
-from sim.world import simulate
+from fleet.ops.simulate import simulate
 
 # 1 + 9 + 9·c2 (+ ...) robots: 10, 100, 1000, 10000.
 SIZES = {10: [9], 100: [9, 10], 1000: [9, 110], 10000: [9, 10, 110]}
@@ -23,12 +23,14 @@ def measure(robots: int, sim_s: float, rate_hz: float) -> dict[str, float]:
     children = SIZES[robots]
     assert benchlib.robots_of(children) == robots
     started = time.perf_counter()
-    config = FleetConfig.model_validate(benchlib.fleet_dict(children, rate_hz=rate_hz))
+    data = benchlib.fleet_dict(children, rate_hz=rate_hz)
+    config = FleetConfig.model_validate(data)
     config_s = time.perf_counter() - started
     # A tiny first run pays set-up (formation, start poses) and warms the caches.
     started = time.perf_counter()
     simulate(config, config.period_s, time.time())
     setup_s = time.perf_counter() - started
+    config = FleetConfig.model_validate(data)  # a config keeps its start poses: a fresh one pays them again
     started = time.perf_counter()
     result = simulate(config, sim_s, time.time())
     wall_s = time.perf_counter() - started - setup_s  # the set-up is paid again inside

@@ -138,7 +138,7 @@ def cmd_launch(args: argparse.Namespace) -> int:
 
 def cmd_sim(args: argparse.Namespace) -> int:
     from fleet.observe.record import Recording
-    from sim.world import simulate
+    from fleet.ops.simulate import simulate
 
     config = _config(args.config)
     duration = _positive("--duration", args.duration) or 60.0
@@ -199,7 +199,7 @@ def _record_alive(recording: object, config: FleetConfig, t_s: float) -> None:
 def cmd_sitl(args: argparse.Namespace) -> int:
     config = _config(args.config)
     if args.robot is not None:
-        from sim.sitl import run_rover
+        from fleet.ops.sitl_fleet import run_rover
 
         label = _label(config, args.robot)
         run_rover(config, label, supervised())

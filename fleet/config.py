@@ -4,17 +4,21 @@ The tables and keys of issue 2 are a contract; new keys extend it with defaults.
 are rejected, so a typo is named instead of silently ignored.
 """
 
+# The tables derive from fleet.contract.schema.Table, a pydantic model that ruff cannot see across
+# files: their list and dict defaults are copied per instance by pydantic, not shared (RUF012).
+# ruff: noqa: RUF012
+
 from __future__ import annotations
 
+import os
 import tomllib
+from collections.abc import Mapping
 from functools import cached_property
 from pathlib import Path
 from typing import Annotated, Literal
 
 import numpy as np
 from pydantic import (
-    BaseModel,
-    ConfigDict,
     Field,
     PrivateAttr,
     ValidationError,
@@ -23,6 +27,10 @@ from pydantic import (
     model_validator,
 )
 
+from bridges.mavlink.signing import KEY_FILE, resolve_key
+from bridges.schema import BridgeTable
+from fleet.contract.schema import FiniteFloat, NonNegativeFloat, PositiveFloat, Table
+from fleet.core.arrays import Array
 from fleet.core.formation import Formation, LevelSpec
 from fleet.core.hierarchy import Hierarchy, Label, LevelShape
 from fleet.core.paths import ArcLengthPath, Circle, CubicSpline, LeaderPath, Lemniscate, Line, SpeedProfile
@@ -30,21 +38,16 @@ from fleet.core.steering import RestPolicy
 from fleet.core.timeline import FormationCommand
 from fleet.core.tracking import Gains
 from fleet.core.transform import TransformParams, validation_error
-
-FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
-PositiveFloat = Annotated[float, Field(gt=0.0, allow_inf_nan=False)]
-NonNegativeFloat = Annotated[float, Field(ge=0.0, allow_inf_nan=False)]
+from fleet.core.unicycle import VehicleLimits
+from sim.schema import SimTable, SitlTable
+from sim.world import start_poses
 
 
 class ConfigError(Exception):
     """A config that cannot be used; the message is one line naming the field."""
 
 
-class _Table(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
-
-
-class FleetTable(_Table):
+class FleetTable(Table):
     name: str = Field(pattern=r"^[A-Za-z0-9_\-]+$")
     rate_hz: PositiveFloat = 50.0
     start_timeout_s: PositiveFloat = 30.0
@@ -65,7 +68,7 @@ class FleetTable(_Table):
         return value
 
 
-class LeaderTable(_Table):
+class LeaderTable(Table):
     path: Literal["line", "circle", "figure8", "waypoints", "external"] = "circle"
     """external: the leader is driven by someone else; its reference is its measured motion."""
     speed_mps: NonNegativeFloat = 1.0
@@ -111,7 +114,7 @@ class LeaderTable(_Table):
         return ArcLengthPath(spline, profile, closed=self.loop)
 
 
-class GainsTable(_Table):
+class GainsTable(Table):
     kx: PositiveFloat = 1.0
     ky: PositiveFloat = 1.0
     ktheta: PositiveFloat = 1.0
@@ -120,7 +123,7 @@ class GainsTable(_Table):
         return Gains(self.kx, self.ky, self.ktheta)
 
 
-class TransformTable(_Table):
+class TransformTable(Table):
     phi: FiniteFloat = 0.0
     alpha: FiniteFloat = 1.0
     beta: FiniteFloat = 1.0
@@ -137,7 +140,7 @@ class TransformTable(_Table):
         return TransformParams(self.phi, self.alpha, self.beta, self.gamma)
 
 
-class PartialTransformTable(_Table):
+class PartialTransformTable(Table):
     """Only the parameters named change."""
 
     phi: FiniteFloat | None = None
@@ -149,7 +152,7 @@ class PartialTransformTable(_Table):
         return base.with_changes(self.phi, self.alpha, self.beta, self.gamma)
 
 
-class LevelTable(_Table):
+class LevelTable(Table):
     children: Annotated[int, Field(ge=1, le=1000)]
     offsets: list[tuple[FiniteFloat, FiniteFloat]]
     transform: TransformTable = TransformTable()
@@ -174,14 +177,14 @@ class LevelTable(_Table):
         return LevelShape(self.children, None if self.parents is None else tuple(self.parents))
 
 
-class ScheduleEntry(_Table):
+class ScheduleEntry(Table):
     at_s: NonNegativeFloat
     level: Annotated[int, Field(ge=1)]
     transform: PartialTransformTable
     duration_s: NonNegativeFloat = 0.0
 
 
-class RestTable(_Table):
+class RestTable(Table):
     """What a robot does while its reference is at rest (v̄ = ω̄ = 0), where C cannot converge."""
 
     policy: Literal["park", "hold"] = "park"
@@ -200,12 +203,7 @@ class RestTable(_Table):
         return RestPolicy(self.policy, self.k_rho, self.k_alpha, self.h, self.tolerance_m)
 
 
-class SimTable(_Table):
-    start_error: tuple[FiniteFloat, FiniteFloat, FiniteFloat] = (0.0, 0.0, 0.0)
-    """Every follower starts this far (dx, dy, dθ) from its slot."""
-
-
-class RobotTable(_Table):
+class RobotTable(Table):
     """Vehicle limits, used by the simulated vehicles and by preflight checks."""
 
     max_speed_mps: PositiveFloat = 2.0
@@ -213,72 +211,12 @@ class RobotTable(_Table):
     min_separation_m: NonNegativeFloat = 0.5
     """`fleet check` fails when two slots come closer than this."""
 
-
-class BridgeRobotTable(_Table):
-    """Per-robot overrides of the MAVLink link, keyed by the robot's label "L/I/J"."""
-
-    url: str | None = None
-    system_id: Annotated[int, Field(ge=1, le=255)] | None = None
+    def limits(self) -> VehicleLimits:
+        """The vehicles' speed and turn-rate limits, as the simulated vehicles apply them."""
+        return VehicleLimits(self.max_speed_mps, self.max_omega_radps)
 
 
-SIGNING_KEY_ENV = "FLEET_MAVLINK_SIGNING_KEY"
-
-
-class BridgeTable(_Table):
-    """How agents reach their vehicles. `sim`: in-process unicycle; `sitl`: `fleet launch` also
-    starts SITL rovers; `mavlink`: existing vehicles (real rovers or any SITL) at `url`."""
-
-    kind: Literal["sim", "sitl", "mavlink"] = "sim"
-    url: str = "tcp:127.0.0.1:{port}"
-    """pymavlink connection string; {port} = base_port + 10 × robot number, {id} = robot number."""
-    base_port: Annotated[int, Field(ge=1, le=65535)] = 5760
-    system_id: Annotated[int, Field(ge=1, le=255)] = 1
-    """The vehicle's MAVLink system id (ArduPilot SITL uses 1 on every instance)."""
-    robots: dict[str, BridgeRobotTable] = {}
-    connect_timeout_s: PositiveFloat = 15.0
-    arm_timeout_s: PositiveFloat = 90.0
-    """How long to keep retrying to arm while the autopilot refuses (pre-arm checks)."""
-    silent_after_s: PositiveFloat = 2.0
-    """No heartbeat for this long: the vehicle is reported lost and the link is reopened."""
-    on_stop: Literal["hold", "disarm", "none"] = "hold"
-    telemetry_hz: PositiveFloat = 25.0
-    signing_key: str | None = Field(default=None, pattern=r"^[0-9a-fA-F]{64}$")
-    """MAVLink 2 signing key, 64 hex digits; else taken from $FLEET_MAVLINK_SIGNING_KEY if set."""
-
-    @field_validator("robots")
-    @classmethod
-    def _labels(cls, value: dict[str, BridgeRobotTable]) -> dict[str, BridgeRobotTable]:
-        for key in value:
-            Label.parse(key)
-        return value
-
-    def port_for(self, number: int) -> int:
-        return self.base_port + 10 * number
-
-    def url_for(self, number: int, label: Label) -> str:
-        override = self.robots.get(label.key())
-        template = override.url if override is not None and override.url else self.url
-        return template.format(port=self.port_for(number), id=number)
-
-
-class SitlTable(_Table):
-    """The SITL rover's vehicle model and the faults it can inject."""
-
-    max_accel_mps2: PositiveFloat = 2.0
-    time_constant_s: NonNegativeFloat = 0.15
-    """First-order response of speed and turn rate to their targets."""
-    position_noise_m: NonNegativeFloat = 0.0
-    latency_s: NonNegativeFloat = 0.0
-    packet_loss: Annotated[float, Field(ge=0.0, lt=1.0)] = 0.0
-    prearm_delay_s: NonNegativeFloat = 0.0
-    """Arming is refused (with a PreArm STATUSTEXT) for this long after start."""
-    require_signing: bool = False
-    """Refuse unsigned commands; the key is `[bridge] signing_key` or $FLEET_MAVLINK_SIGNING_KEY."""
-    physics_hz: PositiveFloat = 100.0
-    seed: int = 0
-
-
-class ZenohSiteTable(_Table):
+class ZenohSiteTable(Table):
     """One host's overrides of `[zenoh]`; keys left out keep the fleet-wide value."""
 
     router: str | None = None
@@ -287,7 +225,7 @@ class ZenohSiteTable(_Table):
     routers: list[str] | None = None
 
 
-class SecurityTable(_Table):
+class SecurityTable(Table):
     """Zenoh security for the whole fleet; everything off by default. See docs/security.md."""
 
     dir: str | None = None
@@ -320,7 +258,7 @@ class SecurityTable(_Table):
         return self.tls or self.usrpwd or self.acl
 
 
-class ZenohTable(_Table):
+class ZenohTable(Table):
     router: str = "tcp/127.0.0.1:7447"
     """Where `fleet router` listens, and what agents connect to unless `connect` says otherwise."""
     connect: list[str] | None = None
@@ -386,7 +324,7 @@ class ZenohTable(_Table):
         return self._security
 
 
-class FleetConfig(_Table):
+class FleetConfig(Table):
     fleet: FleetTable
     leader: LeaderTable = LeaderTable()
     gains: GainsTable = GainsTable()
@@ -416,14 +354,16 @@ class FleetConfig(_Table):
         object.__setattr__(self, "zenoh", zenoh_table)
         return self
 
+    def level_specs(self) -> tuple[LevelSpec, ...]:
+        """Every level as the core describes it, at its initial transform."""
+        return tuple(
+            LevelSpec(level.shape(), tuple(level.offsets), level.transform.build(), level.frame, level.reference)
+            for level in self.levels
+        )
+
     def formation(self) -> Formation:
         """A fresh pure formation with every level at its initial transform (no commands yet)."""
-        return Formation(
-            [
-                LevelSpec(level.shape(), tuple(level.offsets), level.transform.build(), level.frame, level.reference)
-                for level in self.levels
-            ]
-        )
+        return Formation(self.level_specs())
 
     def schedule_commands(self, fleet_start_s: float) -> list[tuple[int, FormationCommand]]:
         """The schedule as full-target commands (level, command), each merged onto the one before."""
@@ -442,14 +382,25 @@ class FleetConfig(_Table):
             commands.append((entry.level, FormationCommand(fleet_start_s + entry.at_s, target, entry.duration_s)))
         return commands
 
+    @cached_property
+    def start_poses(self) -> Array:
+        """Where the simulated robots start, (N, 3) read-only: each slot before the fleet moves,
+        each follower's moved by `[sim] start_error` (taken once, in one pass over the fleet)."""
+        poses = start_poses(self.formation(), self.leader.build().at(0.0), self.sim.start_error)
+        poses.flags.writeable = False
+        return poses
+
     def start_pose(self, number: int) -> tuple[float, float, float]:
-        """Where a simulated robot starts: its slot before the fleet moves, plus `[sim] start_error`."""
-        _, poses = self.formation().virtual_leaders(self.leader.build().at(0.0), t_s=0.0)
-        x, y, theta = float(poses.x_m[number]), float(poses.y_m[number]), float(poses.theta_rad[number])
-        if number == 0:
-            return x, y, theta
-        dx, dy, dtheta = self.sim.start_error
-        return x + dx, y + dy, theta + dtheta
+        """Where simulated robot `number` starts (x, y, θ); see `start_poses`."""
+        x, y, theta = self.start_poses[number]
+        return float(x), float(y), float(theta)
+
+    def mavlink_signing_key(self, environ: Mapping[str, str] = os.environ) -> bytes | None:
+        """The fleet's 32-byte MAVLink signing key: `[bridge] signing_key`, else $FLEET_MAVLINK_SIGNING_KEY,
+        else the key `fleet keys` wrote into `[security] dir`; None for unsigned links.
+        Raises `bridges.mavlink.signing.SigningKeyError` for a key that is not 64 hex digits."""
+        key_dir = self.security.dir
+        return resolve_key(self.bridge.signing_key, environ, Path(key_dir) / KEY_FILE if key_dir else None)
 
     @cached_property
     def hierarchy(self) -> Hierarchy:

@@ -1,5 +1,5 @@
-"""The MAVLink bridge (ArduPilot Rover in GUIDED): pymavlink lives in this package only."""
+"""The MAVLink bridge (ArduPilot Rover in GUIDED): pymavlink lives in this package only.
 
-from bridges.mavlink.bridge import MavlinkBridge
-
-__all__ = ["MavlinkBridge"]
+`bridge.MavlinkBridge` is the bridge; `signing` needs no pymavlink, so importing it (the config
+does, to find the signing key) does not load the bridge.
+"""

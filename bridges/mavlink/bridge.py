@@ -24,7 +24,7 @@ from typing import Any
 from bridges.mavlink import connection as mav
 from bridges.mavlink.frames import DEGE7, Datum, omega_to_yaw_rate
 from bridges.mavlink.telemetry import PoseTracker
-from fleet.config import BridgeTable
+from bridges.schema import BridgeTable
 from fleet.contract.bridge import Bridge, BridgeError, BridgeHealth, Clock, MeasuredPose
 
 log = logging.getLogger("bridges.mavlink")
@@ -327,9 +327,8 @@ class MavlinkBridge(Bridge):
         link.heartbeat()
         if not self._wait(lambda: self._last_heartbeat_mono is not None, self.settings.connect_timeout_s):
             hint = "; is the vehicle signing with another key?" if link.signed else ""
-            raise BridgeError(
-                f"{self.url}: no HEARTBEAT from system {self.system_id} within {self.settings.connect_timeout_s:g} s{hint}"
-            )
+            timeout_s = self.settings.connect_timeout_s
+            raise BridgeError(f"{self.url}: no HEARTBEAT from system {self.system_id} within {timeout_s:g} s{hint}")
         if self._vehicle_type != mav.MAV_TYPE_GROUND_ROVER:
             raise BridgeError(
                 f"{self.url}: system {self.system_id} is MAV_TYPE {self._vehicle_type}, not a ground rover (10)"

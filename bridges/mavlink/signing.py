@@ -1,6 +1,6 @@
 """Where the MAVLink 2 signing key comes from, for the bridge and the SITL rover alike:
 `[bridge] signing_key`, else $FLEET_MAVLINK_SIGNING_KEY, else the `mavlink.key` that
-`fleet keys` wrote into `[security] dir`."""
+`fleet keys` wrote into `[security] dir` (`FleetConfig.mavlink_signing_key` reads the config)."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import re
 from collections.abc import Mapping
 from pathlib import Path
 
-from fleet.config import SIGNING_KEY_ENV, FleetConfig
+from bridges.schema import SIGNING_KEY_ENV
 
 KEY_FILE = "mavlink.key"
 
@@ -44,9 +44,3 @@ def resolve_key(
         except OSError as error:
             raise SigningKeyError(f"{key_file}: cannot read the signing key: {error.strerror}") from None
     return None
-
-
-def fleet_key(config: FleetConfig, environ: Mapping[str, str] = os.environ) -> bytes | None:
-    """The fleet's signing key, from wherever its config says."""
-    key_dir = config.security.dir
-    return resolve_key(config.bridge.signing_key, environ, Path(key_dir) / KEY_FILE if key_dir else None)

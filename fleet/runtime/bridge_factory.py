@@ -10,15 +10,12 @@ from bridges.sim import SimBridge
 from fleet.config import FleetConfig
 from fleet.contract.bridge import Bridge, BridgeError, Clock
 from fleet.core.hierarchy import Label
-from fleet.core.unicycle import VehicleLimits
 
 
 def make_bridge(config: FleetConfig, label: Label, clock: Clock) -> Bridge:
-    robot = config.formation().hierarchy.by_label(label)
     kind = config.bridge.kind
     if kind == "sim":
-        limits = VehicleLimits(config.robot.max_speed_mps, config.robot.max_omega_radps)
-        return SimBridge(config.start_pose(robot.number), limits, clock)
+        return SimBridge(config.start_pose(config.hierarchy.by_label(label).number), config.robot.limits(), clock)
     if kind in ("sitl", "mavlink"):
         return make_mavlink_bridge(config, label, clock)
     raise NotImplementedError(f"bridge kind {kind!r} is not available")
@@ -26,20 +23,24 @@ def make_bridge(config: FleetConfig, label: Label, clock: Clock) -> Bridge:
 
 def make_mavlink_bridge(config: FleetConfig, label: Label, clock: Clock) -> Bridge:
     """The MAVLink bridge for one robot: its url, system id and signing key from `[bridge]`."""
-    from bridges.mavlink import MavlinkBridge
+    from bridges.mavlink.bridge import MavlinkBridge
     from bridges.mavlink.frames import Datum
-    from bridges.mavlink.signing import SigningKeyError, fleet_key
+    from bridges.mavlink.signing import SigningKeyError
 
     table = config.bridge
-    number = config.formation().hierarchy.by_label(label).number
-    override = table.robots.get(label.key())
-    system_id = override.system_id if override is not None and override.system_id is not None else table.system_id
+    number = config.hierarchy.by_label(label).number
     try:
-        key = fleet_key(config)
+        key = config.mavlink_signing_key()
     except SigningKeyError as error:
         raise BridgeError(str(error)) from None
     datum = Datum(*config.fleet.datum)
     external_leader = number == 0 and config.leader.path == "external"
     return MavlinkBridge(
-        table.url_for(number, label), system_id, table, datum, signing_key=key, clock=clock, drive=not external_leader
+        table.url_for(number, label),
+        table.system_id_for(label),
+        table,
+        datum,
+        signing_key=key,
+        clock=clock,
+        drive=not external_leader,
     )

@@ -169,7 +169,7 @@ def test_example1_converges_over_mavlink_on_rovers_started_apart(tmp_path: Path)
                 assert rovers.poll() is None, f"`fleet sitl` exited: {(tmp_path / 'sitl.log').read_text()[-2000:]}"
                 assert time.monotonic() < deadline, f"rover {number} not listening after 30 s"
                 time.sleep(0.1)
-        start_errors, errors, _ = run_and_measure(config_path, config, tmp_path)
+        _, errors, _ = run_and_measure(config_path, config, tmp_path)
         assert rovers.poll() is None, "the rovers must outlive the fleet that drove them"
     finally:
         terminate(rovers, 20.0)
@@ -223,6 +223,7 @@ def test_a_rover_that_goes_silent_mid_run_is_reported_and_rejoins(tmp_path: Path
         assert launcher.wait(timeout=60) == 0
     assert agents_alive, "every agent keeps publishing its status while one rover is silent"
     print(
-        f"{victim}: bridge lost {lost_s:.1f} s after SIGSTOP, ok {back_s:.1f} s after SIGCONT, {error:.3f} m off its slot 15 s later"
+        f"{victim}: bridge lost {lost_s:.1f} s after SIGSTOP, ok {back_s:.1f} s after SIGCONT, "
+        f"{error:.3f} m off its slot 15 s later"
     )
     assert error < SETTLED_M, f"{victim} did not return to its slot: {error:.3f} m"

@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 from fleet_harness import REPO, assert_no_processes, fleet_cmd, free_tcp_port, listening, run_fleet, write_config
 
-from bridges.mavlink import MavlinkBridge
+from bridges.mavlink.bridge import MavlinkBridge
 from bridges.mavlink.connection import Link
 from fleet.config import FleetConfig, load_config
 from fleet.contract.bridge import BridgeError, MeasuredPose
@@ -218,7 +218,8 @@ def test_a_silent_vehicle_is_lost_then_the_bridge_reconnects_and_drives(tmp_path
         finally:
             bridge.stop()
     print(
-        f"SIGSTOP: lost after {lost_s:.1f} s, ok {back_s:.1f} s after SIGCONT; SIGKILL: lost after {killed_lost_s:.1f} s, "
+        f"SIGSTOP: lost after {lost_s:.1f} s, ok {back_s:.1f} s after SIGCONT; "
+        f"SIGKILL: lost after {killed_lost_s:.1f} s, "
         f"ok {restarted_s:.1f} s after the new rover listened; reconnections took {bridge.reconnect_times_s}"
     )
 

@@ -82,7 +82,7 @@ def rover(tmp_path: Path, robot: str = "0/0/0", env: dict[str, str] | None = Non
     """One SITL rover as its own process; always stopped, and checked to leave nothing behind."""
     probe = load_config(write_config(tmp_path, **tables))
     label = Label.parse(robot)
-    number = next(r.number for r in probe.formation().hierarchy.robots if r.label == label)
+    number = next(r.number for r in probe.hierarchy.robots if r.label == label)
     bridge = {"base_port": free_base_port([number]), **tables.pop("bridge", {})}
     config_path = write_config(tmp_path, bridge=bridge, **tables)
     config = load_config(config_path)
@@ -470,7 +470,7 @@ def test_signing_refuses_unsigned_and_wrongly_signed_commands(tmp_path: Path) ->
 
 def test_fleet_sitl_supervises_one_rover_per_robot(tmp_path: Path) -> None:
     probe = load_config(write_config(tmp_path))
-    numbers = [r.number for r in probe.formation().hierarchy.robots]
+    numbers = [r.number for r in probe.hierarchy.robots]
     config_path = write_config(tmp_path, bridge={"base_port": free_base_port(numbers)})
     config = load_config(config_path)
     log = (tmp_path / "sitl-fleet.log").open("wb")

@@ -8,9 +8,9 @@ import time
 import pytest
 from fake_rover import FakeRover
 
-from bridges.mavlink import MavlinkBridge
+from bridges.mavlink.bridge import MavlinkBridge
 from bridges.mavlink.frames import Datum
-from fleet.config import BridgeTable
+from bridges.schema import BridgeTable
 from fleet.contract.bridge import BridgeError
 
 DATUM = Datum(-35.363261, 149.165230)
@@ -69,7 +69,7 @@ def test_arming_gives_up_after_arm_timeout() -> None:
     rover = FakeRover(DATUM.to_geodetic(0.0, 0.0), prearm_delay_s=30.0)
     bridge = bridge_for(rover, arm_timeout_s=1.5)
     try:
-        with pytest.raises(BridgeError, match="refused to arm.*PreArm: fake rover not ready"):
+        with pytest.raises(BridgeError, match=r"refused to arm.*PreArm: fake rover not ready"):
             bridge.start()
     finally:
         rover.close()

@@ -9,7 +9,7 @@ import pytest
 
 from fleet.config import FleetConfig, parse_config
 from fleet.core.angles import wrap_angle
-from sim.world import simulate
+from fleet.ops.simulate import simulate
 
 BASE = """
 [fleet]
@@ -65,7 +65,7 @@ def config(path: str = "circle", frame: str = "world", reference: str = "virtual
 def test_every_frame_and_reference_is_tracked_through_changes(frame: str, reference: str) -> None:
     result = simulate(config("circle", frame, reference), 30.0, time.time())
     error = result.formation_error_m()
-    steps_per_s = int(round(1 / (result.t_s[1] - result.t_s[0])))
+    steps_per_s = round(float(1 / (result.t_s[1] - result.t_s[0])))
     # Tracking the parent's measured position couples a follower's error to its parent's, so
     # the chain settles more slowly (measured: 0.14 m at 5 s against 0.01 m for "virtual").
     bound = 0.05 if reference == "virtual" else 0.2

@@ -1,0 +1,48 @@
+"""The `[sim]` and `[sitl]` tables, owned by the simulated vehicles."""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+from pydantic import Field
+
+from fleet.contract.schema import FiniteFloat, NonNegativeFloat, PositiveFloat, Table
+from fleet.core.unicycle import VehicleLimits
+from sim.autopilot import RoverSettings
+from sim.faults import FaultSettings
+
+
+class SimTable(Table):
+    start_error: tuple[FiniteFloat, FiniteFloat, FiniteFloat] = (0.0, 0.0, 0.0)
+    """Every follower starts this far (dx, dy, dθ) from its slot."""
+
+
+class SitlTable(Table):
+    """The SITL rover's vehicle model and the faults it can inject."""
+
+    max_accel_mps2: PositiveFloat = 2.0
+    time_constant_s: NonNegativeFloat = 0.15
+    """First-order response of speed and turn rate to their targets."""
+    position_noise_m: NonNegativeFloat = 0.0
+    latency_s: NonNegativeFloat = 0.0
+    packet_loss: Annotated[float, Field(ge=0.0, lt=1.0)] = 0.0
+    prearm_delay_s: NonNegativeFloat = 0.0
+    """Arming is refused (with a PreArm STATUSTEXT) for this long after start."""
+    require_signing: bool = False
+    """Refuse unsigned commands; the key is `[bridge] signing_key` or $FLEET_MAVLINK_SIGNING_KEY."""
+    physics_hz: PositiveFloat = 100.0
+    seed: int = 0
+
+    def rover_settings(self, limits: VehicleLimits) -> RoverSettings:
+        """The rover's autopilot settings: the vehicle's speed and turn-rate limits, this table's dynamics."""
+        return RoverSettings(
+            max_speed_mps=limits.max_speed_mps,
+            max_omega_radps=limits.max_omega_radps,
+            max_accel_mps2=self.max_accel_mps2,
+            time_constant_s=self.time_constant_s,
+            physics_hz=self.physics_hz,
+            prearm_delay_s=self.prearm_delay_s,
+        )
+
+    def fault_settings(self) -> FaultSettings:
+        return FaultSettings(self.position_noise_m, self.latency_s, self.packet_loss)
