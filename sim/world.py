@@ -117,9 +117,10 @@ def run(
         v, omega, _ = steer(state.x_m, state.y_m, state.theta_rad, targets, world.gains, world.rest)
         slots[k] = points.position_m
         if recorder is not None:
+            heading = Heading(leader.theta_rad, leader.omega_radps, leader.domega_radps2)
             for n, label in enumerate(labels):
                 recorder.write(keys.pose(label), _pose(t, state, n), t)
-                recorder.write(keys.reference(label), reference_message(t, points, targets, Heading(), n), t)
+                recorder.write(keys.reference(label), reference_message(t, points, targets, heading, n), t)
         if progress is not None and k % max(1, int(world.rate_hz)) == 0:
             progress(elapsed)
         if k < steps:
