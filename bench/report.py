@@ -34,13 +34,18 @@ def main() -> None:
             )
             if c.get("n"):
                 lines.append(
-                    f"| latency | level {level}: transport leader -> level {level} p50 / p99 / max | {c['p50']:.2f} / {c['p99']:.2f} / {c['max']:.2f} ms | {load_note(doc)} |"
+                    f"| latency | level {level}: transport leader -> level {level} p50 / p99 / max | "
+                    f"{c['p50']:.2f} / {c['p99']:.2f} / {c['max']:.2f} ms | "
+                    f"{load_note(doc)} |"
                 )
                 lines.append(
-                    f"| latency | level {level}: end to end (incl. tick waits) p50 / p99 / max | {e['p50']:.1f} / {e['p99']:.1f} / {e['max']:.1f} ms | {load_note(doc)} |"
+                    f"| latency | level {level}: end to end (incl. tick waits) p50 / p99 / max | "
+                    f"{e['p50']:.1f} / {e['p99']:.1f} / {e['max']:.1f} ms | "
+                    f"{load_note(doc)} |"
                 )
                 lines.append(
-                    f"| latency | level {level}: age of the parent reference at command p50 / p99 | {a['p50']:.1f} / {a['p99']:.1f} ms | {load_note(doc)} |"
+                    f"| latency | level {level}: age of the parent reference at command p50 / p99 | "
+                    f"{a['p50']:.1f} / {a['p99']:.1f} ms | {load_note(doc)} |"
                 )
     if doc := load("accuracy"):
         machine = machine or doc["machine"]
@@ -48,26 +53,31 @@ def main() -> None:
             lines.append(
                 f"| accuracy | {r['rate_hz']:g} Hz: live / ideal mean error, convergence; transition; steady excess | "
                 f"{r['convergence']['ratio_mean']:.2f}x; {r['transition']['ratio_mean']:.2f}x; "
-                f"+{r['steady']['excess_mean_mm']:.1f} mm (ideal {1e3 * r['steady']['ideal']['mean_m']:.1f} mm) | {load_note(doc)} |"
+                f"+{r['steady']['excess_mean_mm']:.1f} mm (ideal {1e3 * r['steady']['ideal']['mean_m']:.1f} mm) | "
+                f"{load_note(doc)} |"
             )
     if doc := load("scale"):
         machine = machine or doc["machine"]
         for r in doc["results"]["cases"]:
             if "error" in r:
                 lines.append(
-                    f"| scale | {r['robots']} robots, {r['robots_per_process']}/process | {r['error']} | {load_note(doc)} |"
+                    f"| scale | {r['robots']} robots, {r['robots_per_process']}/process | "
+                    f"{r['error']} | {load_note(doc)} |"
                 )
                 continue
             lines.append(
-                f"| scale | {r['robots']} robots, {r['robots_per_process']}/process: missed periods mean / worst; CPU; Pss/robot; start-up | "
-                f"{100 * r['missed_fraction_mean']:.2f} % / {100 * r['missed_fraction_worst']:.2f} %; {r['cpu_cores']:.2f} cores "
-                f"({r['cpu_percent_of_core_per_robot']:.1f} %/robot); {r['pss_mb_per_robot']:.1f} MB; {r['startup_s']:.1f} s | {load_note(doc)} |"
+                f"| scale | {r['robots']} robots, {r['robots_per_process']}/process: "
+                "missed periods mean / worst; CPU; Pss/robot; start-up | "
+                f"{100 * r['missed_fraction_mean']:.2f} % / {100 * r['missed_fraction_worst']:.2f} %; "
+                f"{r['cpu_cores']:.2f} cores ({r['cpu_percent_of_core_per_robot']:.1f} %/robot); "
+                f"{r['pss_mb_per_robot']:.1f} MB; {r['startup_s']:.1f} s | {load_note(doc)} |"
             )
     if doc := load("sim_throughput"):
         machine = machine or doc["machine"]
         for r in doc["results"]["sizes"]:
             lines.append(
-                f"| sim throughput | {r['robots']} robots at {r['rate_hz']:g} Hz | {r['robot_steps_per_s'] / 1e6:.3f} M robot-steps/s, "
+                f"| sim throughput | {r['robots']} robots at {r['rate_hz']:g} Hz | "
+                f"{r['robot_steps_per_s'] / 1e6:.3f} M robot-steps/s, "
                 f"{r['real_time_factor']:g}x real time (set-up {r['setup_s']:.2f} s) | {load_note(doc)} |"
             )
     if doc := load("wire_cost"):
@@ -75,14 +85,19 @@ def main() -> None:
         r = doc["results"]
         for name, c in r["codec"].items():
             lines.append(
-                f"| wire | {name}: bytes; encode; decode | {c['bytes']} B; {c['encode_us']:.1f} us; {c['decode_us']:.1f} us | {load_note(doc)} |"
+                f"| wire | {name}: bytes; encode; decode | "
+                f"{c['bytes']} B; {c['encode_us']:.1f} us; {c['decode_us']:.1f} us | {load_note(doc)} |"
             )
         z, t = r["zenoh_via_router_us"], r["raw_tcp_us"]
         lines.append(
-            f"| wire | pose publish -> deliver, zenoh via router, p50 / p99 / max | {z['p50']:.0f} / {z['p99']:.0f} / {z['max']:.0f} us | {load_note(doc)} |"
+            "| wire | pose publish -> deliver, zenoh via router, p50 / p99 / max | "
+            f"{z['p50']:.0f} / {z['p99']:.0f} / {z['max']:.0f} us | "
+            f"{load_note(doc)} |"
         )
         lines.append(
-            f"| wire | same payload over raw TCP loopback, p50 / p99 / max | {t['p50']:.0f} / {t['p99']:.0f} / {t['max']:.0f} us | {load_note(doc)} |"
+            "| wire | same payload over raw TCP loopback, p50 / p99 / max | "
+            f"{t['p50']:.0f} / {t['p99']:.0f} / {t['max']:.0f} us | "
+            f"{load_note(doc)} |"
         )
     if machine:
         lines.append("")

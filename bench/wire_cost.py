@@ -51,8 +51,8 @@ def codec() -> dict[str, object]:
         payload = encode(message)
         model = type(message)
         count = 20000
-        enc = min(timeit.repeat(lambda: encode(message), number=count, repeat=3)) / count
-        dec = min(timeit.repeat(lambda: decode(model, payload), number=count, repeat=3)) / count
+        enc = min(timeit.repeat(lambda m=message: encode(m), number=count, repeat=3)) / count
+        dec = min(timeit.repeat(lambda m=model, b=payload: decode(m, b), number=count, repeat=3)) / count
         rows[name] = {"bytes": len(payload), "encode_us": round(enc * 1e6, 2), "decode_us": round(dec * 1e6, 2)}
     return rows
 

@@ -146,7 +146,7 @@ class ArcLengthPath:
         self.profile = profile
         self.closed = closed
         self._u = np.linspace(0.0, curve.u_end, samples + 1)
-        pieces = [self._length(a, b) for a, b in zip(self._u[:-1], self._u[1:])]
+        pieces = [self._length(a, b) for a, b in zip(self._u[:-1], self._u[1:], strict=True)]
         self._s = np.concatenate([[0.0], np.cumsum(pieces)])
         self.length_m = float(self._s[-1])
 
@@ -155,7 +155,7 @@ class ArcLengthPath:
 
     def _length(self, a: float, b: float) -> float:
         mid, half = 0.5 * (a + b), 0.5 * (b - a)
-        return half * sum(w * self._speed_u(mid + half * x) for x, w in zip(_GAUSS_NODES, _GAUSS_WEIGHTS))
+        return half * sum(w * self._speed_u(mid + half * x) for x, w in zip(_GAUSS_NODES, _GAUSS_WEIGHTS, strict=True))
 
     def _u_at(self, s: float) -> float:
         k = int(np.clip(np.searchsorted(self._s, s) - 1, 0, len(self._s) - 2))

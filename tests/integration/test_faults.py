@@ -133,12 +133,12 @@ def test_when_the_leader_dies_every_robot_stops(tmp_path: Path) -> None:
             killed_at = time.time()
             kill(config_path, LEADER)
             w.wait_for(
-                lambda: all(w.latest(l)[0].v == 0.0 and w.latest(l)[0].t > killed_at for l in followers),
+                lambda: all(w.latest(lab)[0].v == 0.0 and w.latest(lab)[0].t > killed_at for lab in followers),
                 5,
                 "every robot to stop",
             )
             stopped_s = (
-                max(next(p.t for p in w.poses[l] if p.t > killed_at and p.v == 0.0) for l in followers) - killed_at
+                max(next(p.t for p in w.poses[lab] if p.t > killed_at and p.v == 0.0) for lab in followers) - killed_at
             )
             # The references go stale after stale_after_s; a killed leader's token goes at once.
             print(f"\nmeasured: every robot stopped {stopped_s:.3f} s after the leader died")
@@ -146,8 +146,8 @@ def test_when_the_leader_dies_every_robot_stops(tmp_path: Path) -> None:
                 f"robots stopped {stopped_s:.2f} s after the leader died"
             )
             time.sleep(2.0)
-            assert all(w.latest(l)[0].v == 0.0 for l in followers), "robots must stay stopped"
-            assert {w.statuses[l][-1].state for l in followers} == {"stale"}
+            assert all(w.latest(lab)[0].v == 0.0 for lab in followers), "robots must stay stopped"
+            assert {w.statuses[lab][-1].state for lab in followers} == {"stale"}
 
 
 def test_losing_the_router_stops_the_robots_and_they_resume_when_it_returns(tmp_path: Path) -> None:
@@ -163,7 +163,7 @@ def test_losing_the_router_stops_the_robots_and_they_resume_when_it_returns(tmp_
             cut_at = time.time()
             # The launcher brings the router back; every client reconnects by itself.
             w.wait_for(
-                lambda: all(w.latest(l)[0].t > cut_at + 1.0 for l in labels), 30, "poses after the router's return"
+                lambda: all(w.latest(lab)[0].t > cut_at + 1.0 for lab in labels), 30, "poses after the router's return"
             )
             after = {label: next(p for p in w.poses[label] if p.t > cut_at) for label in labels}
             gap_s = min(a.t for a in after.values()) - cut_at
@@ -175,14 +175,13 @@ def test_losing_the_router_stops_the_robots_and_they_resume_when_it_returns(tmp_
             # Measured: a gap of about 1 s (the launcher restarts the router, clients reconnect),
             # over which robots moved 4-6 cm: losing the router's links drops every liveliness
             # token at once, so the robots stop without waiting for stale references.
-            print(
-                f"\nmeasured: router gap {gap_s:.2f} s, worst travel {max(math.hypot(after[l].x - before[l].x, after[l].y - before[l].y) for l in labels):.3f} m"
-            )
+            worst_m = max(math.hypot(after[lab].x - before[lab].x, after[lab].y - before[lab].y) for lab in labels)
+            print(f"\nmeasured: router gap {gap_s:.2f} s, worst travel {worst_m:.3f} m")
             assert gap_s > 0.3, f"the router came back after only {gap_s:.2f} s; too short to tell stopped from moving"
             w.wait_for(
                 lambda: all(
-                    w.statuses[l] and w.statuses[l][-1].state == "running" and w.statuses[l][-1].t > cut_at
-                    for l in labels
+                    w.statuses[lab] and w.statuses[lab][-1].state == "running" and w.statuses[lab][-1].t > cut_at
+                    for lab in labels
                 ),
                 20,
                 "every robot running again",
@@ -251,15 +250,16 @@ def test_with_two_routers_listed_the_fleet_fails_over_when_one_dies(tmp_path: Pa
                 cut_at = time.time()
                 w.wait_for(
                     lambda: all(
-                        w.statuses[l] and w.statuses[l][-1].t > cut_at + 2.0 and w.statuses[l][-1].state == "running"
-                        for l in labels
+                        w.statuses[lab]
+                        and w.statuses[lab][-1].t > cut_at + 2.0
+                        and w.statuses[lab][-1].state == "running"
+                        for lab in labels
                     ),
                     30,
                     "every robot running again through router b",
                 )
-                print(
-                    f"\nmeasured: every robot running through the second router {max(w.statuses[l][-1].t for l in labels) - cut_at:.1f} s after the first died"
-                )
+                back_s = max(w.statuses[lab][-1].t for lab in labels) - cut_at
+                print(f"\nmeasured: every robot running through the second router {back_s:.1f} s after the first died")
                 time.sleep(8.0)
                 worst = max(slot_distance(w, label) for label in labels)
                 assert worst < 0.1, f"formation error 8 s after failing over: {worst:.3f} m"

@@ -126,9 +126,9 @@ def test_sim_and_launch_agree(tmp_path: Path) -> None:
     assert set(sim.poses) == set(live.poses)
     for label in sim.poses:
         # Compare on time since each run's start: the same path, the same change at 8 s.
-        s, l = sim.poses[label], live.poses[label]
+        s, lv = sim.poses[label], live.poses[label]
         for elapsed in (5.0, 12.0, 18.0):
             ps = [np.interp(sim.t0_s + elapsed, s[:, 0], s[:, k]) for k in (1, 2)]
-            pl = [np.interp(live.t0_s + elapsed, l[:, 0], l[:, k]) for k in (1, 2)]
+            pl = [np.interp(live.t0_s + elapsed, lv[:, 0], lv[:, k]) for k in (1, 2)]
             gap = math.dist(ps, pl)
             assert gap < 0.15, f"{label} at {elapsed} s: sim and launch differ by {gap:.3f} m"

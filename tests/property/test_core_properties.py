@@ -209,7 +209,7 @@ def test_a_settled_level_hands_out_its_last_transform_read_only() -> None:
     assert np.abs(moving[1]).max() > 0.0, "mid-command F must be changing"
     settled = formation.transform_at(1, 5.0)
     again = formation.transform_at(1, 9.0)
-    assert all(a is b for a, b in zip(settled, again)), "an unchanged F is computed once"
+    assert all(a is b for a, b in zip(settled, again, strict=True)), "an unchanged F is computed once"
     np.testing.assert_allclose(settled[0], matrix(target), atol=1e-12)
     assert not np.any(settled[1]) and not np.any(settled[2])
     assert not settled[0].flags.writeable
