@@ -34,6 +34,7 @@ from fleet.core.arrays import Array
 from fleet.core.formation import Formation, LevelSpec
 from fleet.core.hierarchy import Hierarchy, Label, LevelShape
 from fleet.core.paths import ArcLengthPath, Circle, CubicSpline, LeaderPath, Lemniscate, Line, SpeedProfile
+from fleet.core.safety import SafetyLimits, minimum_sensing_radius_m
 from fleet.core.steering import RestPolicy
 from fleet.core.timeline import FormationCommand
 from fleet.core.tracking import Gains
@@ -216,6 +217,36 @@ class RobotTable(Table):
         return VehicleLimits(self.max_speed_mps, self.max_omega_radps)
 
 
+class SafetyTable(Table):
+    """The collision-safety filter (`fleet.core.safety`, docs/safety.md) in every robot and the simulator."""
+
+    enabled: bool | None = None
+    """None (the default): on whenever `[robot] min_separation_m` > 0; 0 means no separation to keep."""
+    sensing_radius_m: PositiveFloat = 3.0
+    """Neighbours (robot centres) and obstacle edges within this distance are constrained against."""
+    gain_per_s: PositiveFloat = 4.0
+    """The barrier's γ (ḣ ≥ −γ h): how fast a robot may close in on the boundary."""
+    lookahead_m: PositiveFloat = 0.1
+    """The point ahead of the axle the barriers hold apart."""
+    margin_m: NonNegativeFloat = 0.0
+    """Added to the separation, for latency and pose error (docs/safety.md)."""
+
+    def on(self, robot: RobotTable) -> bool:
+        """Whether the filter runs: `enabled`, or by default whenever there is a separation to keep."""
+        return robot.min_separation_m > 0.0 if self.enabled is None else self.enabled
+
+    def limits(self, robot: RobotTable) -> SafetyLimits:
+        """The filter's limits: the robot's separation and vehicle limits with this table's barrier."""
+        return SafetyLimits(
+            min_separation_m=robot.min_separation_m,
+            max_speed_mps=robot.max_speed_mps,
+            max_omega_radps=robot.max_omega_radps,
+            lookahead_m=self.lookahead_m,
+            gain_per_s=self.gain_per_s,
+            margin_m=self.margin_m,
+        )
+
+
 class ZenohSiteTable(Table):
     """One host's overrides of `[zenoh]`; keys left out keep the fleet-wide value."""
 
@@ -333,6 +364,7 @@ class FleetConfig(Table):
     schedule: list[ScheduleEntry] = []
     sim: SimTable = SimTable()
     robot: RobotTable = RobotTable()
+    safety: SafetyTable = SafetyTable()
     bridge: BridgeTable = BridgeTable()
     sitl: SitlTable = SitlTable()
     zenoh: ZenohTable = ZenohTable()
@@ -352,6 +384,17 @@ class FleetConfig(Table):
         zenoh_table = self.zenoh.model_copy()  # never the shared default instance
         zenoh_table._security = self.security if self.security.enabled else None
         object.__setattr__(self, "zenoh", zenoh_table)
+        return self
+
+    @model_validator(mode="after")
+    def _sensing_reaches(self) -> FleetConfig:
+        if self.safety.on(self.robot):
+            needed_m = minimum_sensing_radius_m(self.safety.limits(self.robot), self.period_s)
+            if self.safety.sensing_radius_m < needed_m:
+                raise ValueError(
+                    f"safety.sensing_radius_m: {self.safety.sensing_radius_m:g} m is too short to keep the "
+                    f"separation at these limits and rate (at least {needed_m:.2f} m)"
+                )
         return self
 
     def level_specs(self) -> tuple[LevelSpec, ...]:
