@@ -221,7 +221,9 @@ class SafetyTable(Table):
     """The collision-safety filter (`fleet.core.safety`, docs/safety.md) in every robot and the simulator."""
 
     enabled: bool | None = None
-    """None (the default): on whenever `[robot] min_separation_m` > 0; 0 means no separation to keep."""
+    """None (the default): on when the config writes `[robot] min_separation_m` (> 0). Its default of
+    0.5 m predates the filter as a preflight threshold, and the filter does change transients (γ caps
+    how fast robots may close in even far from the boundary), so a config opts in by naming its separation."""
     sensing_radius_m: PositiveFloat = 3.0
     """Neighbours (robot centres) and obstacle edges within this distance are constrained against."""
     gain_per_s: PositiveFloat = 4.0
@@ -232,8 +234,10 @@ class SafetyTable(Table):
     """Added to the separation, for latency and pose error (docs/safety.md)."""
 
     def on(self, robot: RobotTable) -> bool:
-        """Whether the filter runs: `enabled`, or by default whenever there is a separation to keep."""
-        return robot.min_separation_m > 0.0 if self.enabled is None else self.enabled
+        """Whether the filter runs: `enabled`, or by default when the config names a separation to keep."""
+        if self.enabled is None:
+            return "min_separation_m" in robot.model_fields_set and robot.min_separation_m > 0.0
+        return self.enabled
 
     def limits(self, robot: RobotTable) -> SafetyLimits:
         """The filter's limits: the robot's separation and vehicle limits with this table's barrier."""
@@ -245,6 +249,15 @@ class SafetyTable(Table):
             gain_per_s=self.gain_per_s,
             margin_m=self.margin_m,
         )
+
+
+class TimeTable(Table):
+    """`[time]`: where fleet time comes from (docs/fleet-time.md). `fleet`: estimated over zenoh
+    from the routers' time servers; `system`: this host's clock, trusted (PTP or chrony). A robot
+    whose fleet time is unknown or looser than `max_uncertainty_s` holds still."""
+
+    source: Literal["fleet", "system"] = "fleet"
+    max_uncertainty_s: PositiveFloat = 0.1
 
 
 class ZenohSiteTable(Table):
@@ -369,6 +382,7 @@ class FleetConfig(Table):
     sitl: SitlTable = SitlTable()
     zenoh: ZenohTable = ZenohTable()
     security: SecurityTable = SecurityTable()
+    time: TimeTable = TimeTable()
 
     @model_validator(mode="after")
     def _schedule_fits(self) -> FleetConfig:

@@ -12,16 +12,18 @@ writes to a recorder it is given, so it stands on the core and the wire contract
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Protocol
 
 import numpy as np
+from numpy.typing import NDArray
 
 from fleet.contract.keys import Keys
 from fleet.contract.wire import Message, Pose, reference_message
 from fleet.core.arrays import Array
 from fleet.core.formation import Formation, Heading, LevelSpec
 from fleet.core.paths import LeaderPath, LeaderState
+from fleet.core.safety import SafetyLimits, filter_fleet
 from fleet.core.steering import RestPolicy, steer
 from fleet.core.timeline import FormationCommand
 from fleet.core.tracking import Gains
@@ -50,6 +52,11 @@ class World:
     schedule: tuple[tuple[int, FormationCommand], ...]
     """(level, command) pairs, each command's start in seconds after the fleet's start."""
     rate_hz: float
+    safety: SafetyLimits | None = None
+    """The collision-safety filter every robot applies between the law and its vehicle; None: off."""
+    sensing_radius_m: float = 3.0
+    obstacles_xyr_m: Array = field(default_factory=lambda: np.zeros((0, 3)))
+    """(M, 3): x, y, radius of obstacles standing for the whole run."""
 
     def commands(self, t0_s: float) -> list[tuple[int, FormationCommand]]:
         """The schedule on the run's clock, for a fleet that starts at `t0_s`."""
@@ -63,6 +70,14 @@ class SimResult:
     t_s: Array
     poses: Array
     slots: Array
+    closest_m: Array | None = None
+    """(T,): the closest pair of robot centres (or robot centre to obstacle edge) each step; with safety."""
+    pairs: NDArray[np.int64] | None = None
+    """(T, 2): the robots of the closest pair each step (−1 for an obstacle or none); with safety."""
+    deadlocks: NDArray[np.int64] | None = None
+    """(T,): robots whose deadlock breaker fired each step; with safety."""
+    fallbacks: NDArray[np.int64] | None = None
+    """(T,): robots in the filter's fallback each step; with safety."""
 
     def formation_error_m(self) -> Array:
         """Distance of every robot from its slot, shape (T, N)."""
@@ -107,6 +122,7 @@ def run(
     times = np.empty(steps + 1)
     poses = np.empty((steps + 1, len(hierarchy), 3))
     slots = np.empty((steps + 1, len(hierarchy), 2))
+    guard = None if world.safety is None else _Guard(steps + 1)
     for k in range(steps + 1):
         elapsed = k * period
         t = t0_s + elapsed
@@ -116,6 +132,8 @@ def run(
         points, targets = formation.virtual_leaders(leader, t, poses[k, :, 0:2])
         v, omega, _ = steer(state.x_m, state.y_m, state.theta_rad, targets, world.gains, world.rest)
         slots[k] = points.position_m
+        if world.safety is not None and guard is not None:
+            v, omega = guard.filter(k, world, poses[k], v, omega)
         if recorder is not None:
             heading = Heading(leader.theta_rad, leader.omega_radps, leader.domega_radps2)
             for n, label in enumerate(labels):
@@ -125,7 +143,36 @@ def run(
             progress(elapsed)
         if k < steps:
             step(state, v, omega, period, world.limits)
-    return SimResult(times, poses, slots)
+    if guard is None:
+        return SimResult(times, poses, slots)
+    return SimResult(times, poses, slots, guard.closest_m, guard.pairs, guard.deadlocks, guard.fallbacks)
+
+
+class _Guard:
+    """The batched safety filter of a run and what it saw each step."""
+
+    def __init__(self, steps: int) -> None:
+        self.closest_m = np.full(steps, np.inf)
+        self.pairs = np.full((steps, 2), -1, dtype=np.int64)
+        self.deadlocks = np.zeros(steps, dtype=np.int64)
+        self.fallbacks = np.zeros(steps, dtype=np.int64)
+
+    def filter(self, k: int, world: World, poses: Array, v: Array, omega: Array) -> tuple[Array, Array]:
+        """Every robot's safe (v, ω) at step k; the nominal's own floats where nothing binds."""
+        assert world.safety is not None
+        nominal = np.column_stack((np.asarray(v, dtype=np.float64), np.asarray(omega, dtype=np.float64)))
+        safe = filter_fleet(poses, nominal, world.safety, world.sensing_radius_m, world.obstacles_xyr_m)
+        self.deadlocks[k] = int(np.count_nonzero(safe.deadlock))
+        self.fallbacks[k] = int(np.count_nonzero(safe.fallback))
+        if len(safe.closest_m):
+            i = int(np.argmin(safe.closest_m))
+            self.closest_m[k] = safe.closest_m[i]
+            if np.isfinite(safe.closest_m[i]):
+                gaps = np.hypot(poses[:, 0] - poses[i, 0], poses[:, 1] - poses[i, 1])
+                gaps[i] = np.inf
+                j = int(np.argmin(gaps))
+                self.pairs[k] = (i, j) if abs(gaps[j] - safe.closest_m[i]) < 1e-9 else (i, -1)
+        return safe.v_mps, safe.omega_radps
 
 
 def _pose(t_s: float, state: VehicleState, n: int) -> Pose:

@@ -28,6 +28,8 @@ def world_of(config: FleetConfig) -> World:
         start_poses=config.start_poses,
         schedule=tuple(config.schedule_commands(0.0)),
         rate_hz=config.fleet.rate_hz,
+        safety=config.safety.limits(config.robot) if config.safety.on(config.robot) else None,
+        sensing_radius_m=config.safety.sensing_radius_m,
     )
 
 
