@@ -8,11 +8,14 @@ import sys
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import NoReturn
+from typing import TYPE_CHECKING, NoReturn
 
 from fleet.config import ConfigError, FleetConfig, load_config
 from fleet.core.hierarchy import Label
 from fleet.ops.process import setup_logging, stop_on_signals, supervised
+
+if TYPE_CHECKING:
+    from fleet.runtime.fleet_time import FleetTime
 
 EXIT_USAGE = 2
 REPO_ROOT = Path(__file__).resolve().parents[1]
@@ -52,6 +55,18 @@ def _positive(name: str, value: float | None) -> float | None:
     return value
 
 
+def _fleet_time(config: FleetConfig) -> FleetTime:
+    """`[time]`'s clock for an agent or host, on the wall clock the test hook may shift
+    ($FLEET_TEST_CLOCK_OFFSET_S, $FLEET_TEST_CLOCK_STEP: docs/fleet-time.md)."""
+    from fleet.runtime.fleet_time import fleet_time_for, injected_wall
+
+    try:
+        wall = injected_wall()
+    except ValueError as error:
+        raise UsageError(str(error)) from None
+    return fleet_time_for(config, wall)
+
+
 # ----- commands ---------------------------------------------------------------------------------
 def cmd_router(args: argparse.Namespace) -> int:
     from fleet.ops.router import run_router
@@ -64,17 +79,20 @@ def cmd_router(args: argparse.Namespace) -> int:
 def cmd_agent(args: argparse.Namespace) -> int:
     from fleet.runtime.agent import Agent
     from fleet.runtime.bridge_factory import make_bridge
+    from fleet.runtime.fleet_time import attach_source
     from fleet.runtime.zenoh_session import open_session, robot_identity
 
     config = _config(args.config)
     label = _label(config, args.robot)
     _positive("--duration", args.duration)
     stop = supervised()
-    bridge = make_bridge(config, label, time.time)
+    fleet_time = _fleet_time(config)
+    bridge = make_bridge(config, label, fleet_time)
     table = config.zenoh.at_site(args.site)
     with open_session(table, wait_s=30.0, stop=stop, identity=args.identity or robot_identity(label)) as session:
+        attach_source(fleet_time, config, session)
         bridge.start()
-        agent = Agent(config, label, session, bridge)
+        agent = Agent(config, label, session, bridge, fleet_time, fleet_time=fleet_time)
         log.info(
             "robot %s (number %d) up, %s bridge, %.0f Hz",
             label,
@@ -82,7 +100,10 @@ def cmd_agent(args: argparse.Namespace) -> int:
             config.bridge.kind,
             config.fleet.rate_hz,
         )
-        agent.run(stop, args.duration)
+        try:
+            agent.run(stop, args.duration)
+        finally:
+            fleet_time.close()
         c = agent.counters
         log.info(
             "stopped after %d periods (%d missed, %d stale, %d payloads rejected)",
@@ -96,6 +117,7 @@ def cmd_agent(args: argparse.Namespace) -> int:
 
 def cmd_host(args: argparse.Namespace) -> int:
     from fleet.runtime.bridge_factory import make_bridge
+    from fleet.runtime.fleet_time import attach_source
     from fleet.runtime.host import Host, parse_robots
     from fleet.runtime.zenoh_session import open_session, robot_identity
 
@@ -106,19 +128,24 @@ def cmd_host(args: argparse.Namespace) -> int:
         raise UsageError(f"--robots: {error}") from None
     _positive("--duration", args.duration)
     stop = supervised()
-    bridges = [make_bridge(config, label, time.time) for label in labels]
+    fleet_time = _fleet_time(config)
+    bridges = [make_bridge(config, label, fleet_time) for label in labels]
     table = config.zenoh.at_site(args.site)
     with open_session(table, wait_s=30.0, stop=stop, identity=args.identity or robot_identity(labels[0])) as session:
+        attach_source(fleet_time, config, session)
         for bridge in bridges:
             bridge.start()
-        host = Host(config, labels, session, bridges, trace=args.trace)
+        host = Host(config, labels, session, bridges, clock=fleet_time, trace=args.trace, fleet_time=fleet_time)
         log.info(
             "robots %s up in one process, %s bridges, %.0f Hz",
             ", ".join(map(str, labels)),
             config.bridge.kind,
             config.fleet.rate_hz,
         )
-        host.run(stop, args.duration)
+        try:
+            host.run(stop, args.duration)
+        finally:
+            fleet_time.close()
         missed = max(agent.counters.missed_periods for agent in host.agents)
         log.info("stopped after %d periods (%d missed)", host.agents[0].counters.periods, missed)
     return 0
@@ -271,6 +298,7 @@ def cmd_formation(args: argparse.Namespace) -> int:
     from fleet.contract.keys import Keys
     from fleet.ops.operator import book_from, held_commands, report, set_formation
     from fleet.runtime.commands import CommandRejected
+    from fleet.runtime.fleet_time import tool_clock
     from fleet.runtime.zenoh_session import open_session
 
     config = _config(args.config)
@@ -283,10 +311,13 @@ def cmd_formation(args: argparse.Namespace) -> int:
                 raise UsageError(f"{name}: must be between 0 and 86400 s (got {value:g})")
         if not 1 <= args.level <= len(config.levels):
             raise UsageError(f"--level: fleet {config.fleet.name} has levels 1..{len(config.levels)}, got {args.level}")
-        with open_session(config.zenoh, wait_s=5.0, identity=_identity(args, "operator")) as session:
+        with (
+            open_session(config.zenoh, wait_s=5.0, identity=_identity(args, "operator")) as session,
+            tool_clock(config, session) as clock,
+        ):
             try:
                 command, previous, holders = set_formation(
-                    config, session, args.level, changes, args.in_s, args.duration
+                    config, session, args.level, changes, args.in_s, args.duration, now_s=clock()
                 )
             except CommandRejected as error:
                 raise UsageError(f"formation set: {error}") from None

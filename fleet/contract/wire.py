@@ -156,11 +156,12 @@ class RobotState(StrEnum):
     DEGRADED = "degraded"  # tracking, but the bridge reports trouble
     STALE = "stale"  # its reference is too old: stopped
     NO_POSE = "no-pose"  # no pose from its vehicle: stopped
+    NO_TIME = "no-time"  # no fleet time, or looser than [time] max_uncertainty_s: stopped
     EXTERNAL = "external"  # an external leader, driven by someone else
     STOPPED = "stopped"
 
 
-DEGRADED_STATES = frozenset({RobotState.DEGRADED, RobotState.STALE, RobotState.NO_POSE})
+DEGRADED_STATES = frozenset({RobotState.DEGRADED, RobotState.STALE, RobotState.NO_POSE, RobotState.NO_TIME})
 """States in which a robot is not tracking as it should."""
 
 
@@ -179,6 +180,10 @@ class Status(Message):
     missed_periods: Annotated[int, Field(ge=0)] = 0
     reference_from: str = Field(default="", max_length=16)
     """The ancestor whose virtual leader this robot's is built on ("" for the leader or none)."""
+    clock_offset_s: Annotated[float, Field(ge=-1.0e10, le=1.0e10, allow_inf_nan=False)] = 0.0
+    """How far the robot's wall clock is ahead of fleet time (docs/fleet-time.md)."""
+    clock_uncertainty_s: Annotated[float, Field(ge=0.0, le=1.0e6, allow_inf_nan=False)] = 0.0
+    """The bound on the robot's fleet time error (0 with `[time] source = "system"`)."""
 
 
 class Liveliness(Message):

@@ -109,13 +109,15 @@ def set_formation(
     changes: dict[str, float | None],
     in_s: float,
     duration_s: float,
+    now_s: float | None = None,
 ) -> tuple[FormationCommand, TransformParams, int]:
-    """Publish one command; returns it, the target it replaced and how many agents now hold it."""
+    """Publish one command starting `in_s` after `now_s` (fleet time; this host's clock if None);
+    returns it, the target it replaced and how many agents now hold it."""
     keys = Keys(config.fleet.name)
     if not 1 <= level <= len(config.levels):
         raise CommandRejected(f"--level: the fleet has levels 1..{len(config.levels)}, got {level}")
     book = book_from(config, held_commands(session, keys))
-    start = time.time() + in_s
+    start = (time.time() if now_s is None else now_s) + in_s
     previous = book.formation.timeline(level).target_at(start)
     target = merged_target(previous, changes)
     command = to_command(

@@ -1,4 +1,5 @@
-"""`fleet router`: a zenoh router in a Python session, listening where the config says."""
+"""`fleet router`: a zenoh router in a Python session, listening where the config says, and the
+fleet's time server (every router serves fleet time: docs/fleet-time.md)."""
 
 from __future__ import annotations
 
@@ -7,6 +8,8 @@ import os
 import threading
 
 from fleet.config import FleetConfig
+from fleet.contract.keys import Keys
+from fleet.runtime.fleet_time import TimeServer
 from fleet.runtime.zenoh_session import open_router
 
 log = logging.getLogger("fleet.ops.router")
@@ -26,7 +29,9 @@ def run_router(config: FleetConfig, stop: threading.Event, site: str | None = No
     log.info("zenoh router %s listening on %s%s", session.zid(), ", ".join(table.listen_endpoints()), secured)
     if table.routers:
         log.info("connecting to routers %s", ", ".join(table.routers))
+    server = TimeServer(session, Keys(config.fleet.name)).start()
     stop.wait()
+    server.close()
     log.info("router stopped")
     logging.shutdown()
     os._exit(0)

@@ -11,7 +11,6 @@ from __future__ import annotations
 import json
 import logging
 import threading
-import time
 from collections import deque
 from dataclasses import dataclass, field
 
@@ -20,8 +19,9 @@ from pydantic import BaseModel
 
 from fleet.config import FleetConfig
 from fleet.contract.keys import Keys
-from fleet.contract.wire import DEGRADED_STATES, Pose, Status, WireError, decode
+from fleet.contract.wire import DEGRADED_STATES, Pose, RobotState, Status, WireError, decode
 from fleet.core.hierarchy import Label
+from fleet.runtime.fleet_time import FleetTime, tool_clock
 from fleet.runtime.liveliness import LivelinessWatcher
 from fleet.runtime.zenoh_session import open_session
 
@@ -50,6 +50,9 @@ class RobotStatus(BaseModel):
     stale: bool
     degraded: bool
     flags: list[str]
+    clock_offset_s: float | None = None
+    """How far the robot's wall clock is ahead of fleet time, as it says (None: no status)."""
+    clock_uncertainty_s: float | None = None
 
 
 class FleetStatus(BaseModel):
@@ -131,6 +134,8 @@ def _row(label: Label, heard: _Heard, now_s: float, window_s: float, stale_after
         flags.append("status silent")
     if status is not None and status.state in DEGRADED_STATES:
         flags.append(f"state {status.state}")
+    if status is not None and status.state == RobotState.NO_TIME:
+        flags.append(status.detail or "no fleet time")
     if status is not None and status.bridge in DEGRADED_BRIDGE:
         flags.append(f"bridge {status.bridge}")
     stale = pose_age is None or pose_age > stale_after_s
@@ -152,12 +157,16 @@ def _row(label: Label, heard: _Heard, now_s: float, window_s: float, stale_after
         stale=stale,
         degraded=degraded,
         flags=flags,
+        clock_offset_s=None if status is None else status.clock_offset_s,
+        clock_uncertainty_s=None if status is None else status.clock_uncertainty_s,
     )
 
 
 # ----- the shell -------------------------------------------------------------------------------
-def _subscribe(session: zenoh.Session, config: FleetConfig, observations: Observations) -> LivelinessWatcher:
-    """Feed `observations` from the fleet's poses, status messages and liveliness tokens."""
+def _subscribe(
+    session: zenoh.Session, config: FleetConfig, observations: Observations, clock: FleetTime
+) -> LivelinessWatcher:
+    """Feed `observations` from the fleet's poses, status messages and liveliness tokens, heard in fleet time."""
     keys = Keys(config.fleet.name)
 
     def label_of(key: str) -> Label | None:
@@ -171,7 +180,7 @@ def _subscribe(session: zenoh.Session, config: FleetConfig, observations: Observ
         except WireError:
             return
         if label is not None:
-            observations.pose(label, pose, time.time())
+            observations.pose(label, pose, clock())
 
     def on_status(sample: zenoh.Sample) -> None:
         label = label_of(str(sample.key_expr))
@@ -180,7 +189,7 @@ def _subscribe(session: zenoh.Session, config: FleetConfig, observations: Observ
         except WireError:
             return
         if label is not None:
-            observations.status(label, status, time.time())
+            observations.status(label, status, clock())
 
     session.declare_subscriber(keys.every("pose"), on_pose)
     session.declare_subscriber(keys.every("status"), on_status)
@@ -189,11 +198,11 @@ def _subscribe(session: zenoh.Session, config: FleetConfig, observations: Observ
 
 def observe_once(config: FleetConfig, window_s: float, stop: threading.Event) -> FleetStatus:
     """Listen for `window_s` seconds, then the fleet as it was heard."""
-    with open_session(config.zenoh) as session:
-        observations = Observations(config.robot_labels(), time.time())
-        _subscribe(session, config, observations)
+    with open_session(config.zenoh) as session, tool_clock(config, session) as clock:
+        observations = Observations(config.robot_labels(), clock())
+        _subscribe(session, config, observations, clock)
         stop.wait(window_s)
-        return observations.summarise(config.fleet.name, time.time(), window_s, config.fleet.stale_after_s)
+        return observations.summarise(config.fleet.name, clock(), window_s, config.fleet.stale_after_s)
 
 
 def watch(config: FleetConfig, stop: threading.Event, window_s: float = 2.0, refresh_hz: float = 2.0) -> None:
@@ -201,13 +210,13 @@ def watch(config: FleetConfig, stop: threading.Event, window_s: float = 2.0, ref
     from rich.console import Console
     from rich.live import Live
 
-    with open_session(config.zenoh) as session:
-        observations = Observations(config.robot_labels(), time.time())
-        _subscribe(session, config, observations)
+    with open_session(config.zenoh) as session, tool_clock(config, session) as clock:
+        observations = Observations(config.robot_labels(), clock())
+        _subscribe(session, config, observations, clock)
         console = Console()
 
         def current() -> FleetStatus:
-            return observations.summarise(config.fleet.name, time.time(), window_s, config.fleet.stale_after_s)
+            return observations.summarise(config.fleet.name, clock(), window_s, config.fleet.stale_after_s)
 
         with Live(render_table(current()), console=console, refresh_per_second=refresh_hz, transient=False) as live:
             while not stop.wait(1.0 / refresh_hz):
@@ -235,6 +244,7 @@ def render_table(status: FleetStatus):  # type: ignore[no-untyped-def]
         "armed",
         "mode",
         "link s",
+        "clock s",
         "flags",
     ):
         table.add_column(
@@ -255,10 +265,18 @@ def render_table(status: FleetStatus):  # type: ignore[no-untyped-def]
             "-" if robot.armed is None else ("yes" if robot.armed else "no"),
             robot.mode or "-",
             number(robot.link_age_s),
+            _clock_cell(robot),
             ", ".join(robot.flags) or "ok",
             style=style,
         )
     return table
+
+
+def _clock_cell(robot: RobotStatus) -> str:
+    """The robot's clock against fleet time, ± its bound in ms ("-" before a status)."""
+    if robot.clock_offset_s is None or robot.clock_uncertainty_s is None:
+        return "-"
+    return f"{robot.clock_offset_s:+.3f} ±{robot.clock_uncertainty_s * 1e3:.1f}ms"
 
 
 def to_json(status: FleetStatus) -> str:

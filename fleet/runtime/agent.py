@@ -6,6 +6,11 @@ by that message's timestamp) and its level's transform, tracks it with the law C
 publishes its own virtual leader for the robots below. It holds a liveliness token while it
 runs. A reference older than `stale_after_s` stops the robot until fresh data returns.
 
+Every time it puts on the wire and every age it judges is fleet time (`clock`, a `FleetTime`
+when given as `fleet_time`): a robot whose fleet time is unknown or looser than `[time]
+max_uncertainty_s` holds still, publishes nothing but its status, and says `no-time`. Periods,
+deadlines and timeouts run on `monotonic`.
+
 The agent is three parts and the loop that ties them: its link to the fleet (`link.py`: zenoh,
 what it hears and says), the leader's mission (`mission.py`: setting off, the schedule, pauses,
 an external leader) and the control step (`control.py`: pose → chosen reference → command).
@@ -21,10 +26,11 @@ import zenoh
 from fleet.config import FleetConfig
 from fleet.contract.bridge import Bridge, Clock
 from fleet.contract.keys import Keys
-from fleet.contract.wire import RobotState, Status
+from fleet.contract.wire import MAX_TIME_S, MIN_TIME_S, RobotState, Status
 from fleet.core.hierarchy import Label
 from fleet.runtime.commands import FormationBook
 from fleet.runtime.control import Control, FollowerReference
+from fleet.runtime.fleet_time import FleetTime, TimeCheck
 from fleet.runtime.link import STATUS_PERIOD_S, Counters, FleetLink
 from fleet.runtime.mission import ExternalLeader, LeaderMission, TeleopControl
 from fleet.runtime.pacing import Pacer
@@ -44,8 +50,13 @@ class Agent:
         bridge: Bridge,
         clock: Clock = time.time,
         monotonic: Clock = time.monotonic,
+        fleet_time: FleetTime | None = None,
     ) -> None:
         self.config = config
+        self.fleet_time = fleet_time
+        """Whether the robot may drive on its clock; None: the clock is trusted (tests, one machine)."""
+        self.time_check = TimeCheck(fleet_time is None, 0.0, 0.0, "")
+        self.monotonic = monotonic
         self.formation = config.formation()  # its own: the formation book changes its timelines
         self.robot = config.hierarchy.by_label(label)
         self.label = label
@@ -104,8 +115,9 @@ class Agent:
         now = self.clock()
         health = self.bridge.health()
         source = self.reference_source
+        check = self.time_check
         return Status(
-            t=now,
+            t=now if check.ok else min(max(now, MIN_TIME_S), MAX_TIME_S),  # its own clock, however wrong
             state=self.state.value,
             detail=self.detail[:200],
             tracking_error_m=self.control.last_error_m,
@@ -116,6 +128,8 @@ class Agent:
             link_age_s=max(0.0, health.link_age_s),
             missed_periods=self.counters.missed_periods,
             reference_from="" if source is None else str(self.config.hierarchy.robots[source].label),
+            clock_offset_s=check.clock_offset_s,
+            clock_uncertainty_s=check.uncertainty_s,
         )
 
     # ----- the loop -----------------------------------------------------------------------
@@ -123,7 +137,7 @@ class Agent:
         """Declare publishers, subscribers, queryables and, last, the liveliness token."""
         self.link.declare()
         if self.mission is not None:
-            self.mission.started_s = self.clock()
+            self.mission.started_s = self.monotonic()
 
     def step(self, now: float | None = None) -> None:
         """One control step at `now` (the clock's reading if not given)."""
@@ -135,10 +149,15 @@ class Agent:
 
     def tick(self) -> None:
         """One control period: the leader's duties, the control step, status and sync when due."""
-        now = self.clock()
-        if self.mission is not None:
-            self.mission.tick(now)
-        self.step(now)
+        if self.fleet_time is not None:
+            self.time_check = self.fleet_time.check()
+        if self.time_check.ok:
+            now = self.clock()
+            if self.mission is not None:
+                self.mission.tick(now)
+            self.step(now)
+        else:  # nothing it hears can be judged, nothing it says can be stamped: it holds still
+            self.control.hold_without_time(self.time_check.detail)
         self.counters.periods += 1
         self.link.after_period(self.status)
 

@@ -134,6 +134,10 @@ class Control:
             log.info("%s: tracking %s", state, "the leader's path" if self.link.is_leader else "its virtual leader")
         self.state, self.detail = state, "" if health.ok else health.detail
 
+    def hold_without_time(self, detail: str) -> None:
+        """No fleet time within its bound: hold still rather than drive on a guess."""
+        self._hold(RobotState.NO_TIME, detail, f"stopping the robot ({detail})")
+
     def _hold(self, state: RobotState, detail: str, message: str) -> None:
         self.bridge.send(0.0, 0.0)
         if state != self.state:

@@ -18,13 +18,18 @@ own, so fleet time stays continuous through the loss of a router. See docs/fleet
 from __future__ import annotations
 
 import logging
+import math
+import os
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator, Mapping
+from contextlib import contextmanager
+from dataclasses import dataclass
 from typing import Protocol
 
 import zenoh
 
+from fleet.config import FleetConfig
 from fleet.contract.keys import Keys
 from fleet.contract.time_wire import TimeQuery, TimeReply
 from fleet.contract.wire import MIN_TIME_S, WireError, decode, encode
@@ -365,3 +370,119 @@ class TimeServer:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+# ----- what agents and tools read -------------------------------------------------------------
+TEST_OFFSET_ENV = "FLEET_TEST_CLOCK_OFFSET_S"
+TEST_STEP_ENV = "FLEET_TEST_CLOCK_STEP"
+
+
+def injected_wall(
+    environ: Mapping[str, str] = os.environ, wall: Reading = time.time, monotonic: Reading = time.monotonic
+) -> Reading:
+    """A TEST HOOK: this host's wall clock shifted by $FLEET_TEST_CLOCK_OFFSET_S and stepped by
+    STEP_S at AT_S seconds from now by $FLEET_TEST_CLOCK_STEP="AT_S:STEP_S", as a badly set or
+    chrony-stepped clock would be; the monotonic clock is untouched. The plain clock without them."""
+    offset_text, step_text = environ.get(TEST_OFFSET_ENV, ""), environ.get(TEST_STEP_ENV, "")
+    if not offset_text and not step_text:
+        return wall
+    try:
+        offset_s = float(offset_text) if offset_text else 0.0
+        at_text, _, size_text = step_text.partition(":") if step_text else ("0", ":", "0")
+        at_s, step_s = float(at_text), float(size_text)
+    except ValueError:
+        raise ValueError(f"{TEST_OFFSET_ENV}={offset_text!r} {TEST_STEP_ENV}={step_text!r}: not numbers") from None
+    if not all(math.isfinite(v) for v in (offset_s, at_s, step_s)):
+        raise ValueError(f"{TEST_OFFSET_ENV}, {TEST_STEP_ENV}: must be finite")
+    step_at = monotonic() + at_s
+
+    def shifted() -> float:
+        return wall() + offset_s + (step_s if step_text and monotonic() >= step_at else 0.0)
+
+    return shifted
+
+
+@dataclass(frozen=True)
+class TimeCheck:
+    """Whether a robot may drive on its fleet time, and what its status says about it."""
+
+    ok: bool
+    clock_offset_s: float
+    uncertainty_s: float
+    detail: str
+
+
+class FleetTime:
+    """A process's clock on the wire: fleet time when known, else its own wall clock (while it
+    holds still: `check()` says whether fleet time is known within `max_uncertainty_s`). Its
+    source may be attached after it is handed out (a bridge is built before the session)."""
+
+    def __init__(
+        self,
+        max_uncertainty_s: float,
+        wall: Reading = time.time,
+        monotonic: Reading = time.monotonic,
+        source: FleetClock | None = None,
+    ) -> None:
+        self.source, self.max_uncertainty_s = source, max_uncertainty_s
+        self.wall, self._monotonic = wall, monotonic
+
+    def attach(self, source: FleetClock) -> FleetTime:
+        self.source = source
+        return self
+
+    def _estimate(self) -> Estimate | None:
+        return None if self.source is None else self.source.estimate()
+
+    def __call__(self) -> float:
+        """Fleet time now; this host's wall clock before fleet time is known."""
+        estimate = self._estimate()
+        return self.wall() if estimate is None else estimate.fleet_time_s(self._monotonic())
+
+    def check(self) -> TimeCheck:
+        estimate = self._estimate()
+        if estimate is None:
+            return TimeCheck(False, 0.0, 0.0, "no fleet time: no time server heard")
+        offset = estimate.clock_offset_s(self._monotonic(), self.wall())
+        if estimate.uncertainty_s > self.max_uncertainty_s:
+            detail = (
+                f"fleet time uncertain: ±{estimate.uncertainty_s * 1e3:.0f} ms > {self.max_uncertainty_s * 1e3:.0f} ms"
+            )
+            return TimeCheck(False, offset, estimate.uncertainty_s, detail)
+        return TimeCheck(True, offset, estimate.uncertainty_s, "")
+
+    def close(self) -> None:
+        close = getattr(self.source, "close", None)
+        if close is not None:
+            close()
+
+
+def fleet_time_for(config: FleetConfig, wall: Reading = time.time) -> FleetTime:
+    """`[time]`'s clock for an agent or tool, its source attached by `attach_source` (or now for
+    `source = "system"`)."""
+    table = config.time
+    fleet = FleetTime(table.max_uncertainty_s, wall)
+    return fleet.attach(SystemTime(wall=wall)) if table.source == "system" else fleet
+
+
+def attach_source(fleet: FleetTime, config: FleetConfig, session: zenoh.Session) -> FleetTime:
+    """Start asking the fleet's time servers on `session` (`source = "fleet"`)."""
+    if fleet.source is None:
+        fleet.attach(TimeClient(session, Keys(config.fleet.name), wall=fleet.wall).start())
+    return fleet
+
+
+@contextmanager
+def tool_clock(config: FleetConfig, session: zenoh.Session, wait_s: float = 1.0) -> Iterator[FleetTime]:
+    """Fleet time for a tool (`fleet status`, `fleet formation set`): waits up to `wait_s` for the
+    first answer (a fraction of a second), else reads this host's clock, as on one machine."""
+    clock = attach_source(fleet_time_for(config), config, session)
+    deadline = time.monotonic() + wait_s
+    while clock.source is not None and clock.source.estimate() is None and time.monotonic() < deadline:
+        time.sleep(0.02)
+    if clock.source is None or clock.source.estimate() is None:
+        log.warning("no fleet time heard within %.1f s: using this host's clock", wait_s)
+    try:
+        yield clock
+    finally:
+        clock.close()

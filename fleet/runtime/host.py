@@ -31,6 +31,7 @@ from fleet.contract.bridge import Bridge
 from fleet.contract.wire import Reference, Trace, WireError, decode, encode
 from fleet.core.hierarchy import Label
 from fleet.runtime.agent import STATUS_PERIOD_S, Agent
+from fleet.runtime.fleet_time import FleetTime
 from fleet.runtime.pacing import Pacer
 
 log = logging.getLogger("fleet.runtime.host")
@@ -108,6 +109,7 @@ class Host:
         clock: Callable[[], float] = time.time,
         trace: bool = False,
         monotonic: Callable[[], float] = time.monotonic,
+        fleet_time: FleetTime | None = None,
     ) -> None:
         if len(labels) != len(bridges) or not labels:
             raise ValueError("a host needs one bridge per robot and at least one robot")
@@ -118,7 +120,8 @@ class Host:
         self.hosted = []
         for label, bridge in zip(labels, bridges, strict=True):
             step_clock = _StepClock(clock)
-            self.hosted.append(_Hosted(Agent(config, label, session, bridge, step_clock, monotonic), step_clock))
+            agent = Agent(config, label, session, bridge, step_clock, monotonic, fleet_time)
+            self.hosted.append(_Hosted(agent, step_clock))
         self.agents = [h.agent for h in self.hosted]
         self._arrivals: _Arrivals | None = None
 

@@ -144,7 +144,7 @@ class FleetLink:
 
     def _query(self, selector: str) -> None:
         replies = get_all(self.session, selector, QUERY_TIMEOUT_S)
-        self._pending_replies.append((self.clock() + QUERY_TIMEOUT_S, replies))
+        self._pending_replies.append((self.monotonic() + QUERY_TIMEOUT_S, replies))
 
     # ----- what goes out ------------------------------------------------------------------
     def publish_pose(self, pose: MeasuredPose) -> None:
@@ -211,10 +211,11 @@ class FleetLink:
         alive = self.liveliness.take_change()
         if alive is not None:
             self._update_departed(alive)
+        tick = self.monotonic()
         self._pending_replies = [
             (deadline, replies)
             for deadline, replies in self._pending_replies
-            if self._drain_replies(replies, now) and now < deadline
+            if self._drain_replies(replies, now) and tick < deadline
         ]
 
     def _answer_queries(self) -> None:

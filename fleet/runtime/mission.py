@@ -51,7 +51,7 @@ class LeaderMission:
         self.hierarchy = config.hierarchy
         self.path = config.leader.build()
         self.started_s = 0.0
-        """When the leader came up (UNIX seconds): it waits for its fleet at most `start_timeout_s` from then."""
+        """When the leader came up (monotonic): it waits for its fleet at most `start_timeout_s` from then."""
         self.paused = False
         self._paused_since = 0.0
         self._paused_total_s = 0.0
@@ -65,7 +65,7 @@ class LeaderMission:
     def _maybe_set_off(self, now: float) -> None:
         alive = self.link.liveliness.alive()
         missing = [str(r.label) for r in self.hierarchy.robots if r.label not in alive]
-        waited = now - self.started_s
+        waited = self.link.monotonic() - self.started_s
         if missing and waited < self.config.fleet.start_timeout_s:
             return
         if missing:

@@ -26,8 +26,10 @@ from fleet.contract.wire import (
     decode,
     encode,
 )
+from fleet.core.clock_sync import Estimate
 from fleet.core.hierarchy import LEADER, Label
 from fleet.runtime.agent import STATUS_PERIOD_S, Agent
+from fleet.runtime.fleet_time import FleetTime
 
 FOLLOWER = Label(1, 0, 1)
 PERIOD_S = 0.1
@@ -270,3 +272,73 @@ def test_the_leader_pauses_while_no_robot_is_in_sight_and_carries_on_after() -> 
     assert (resumed.x, resumed.y) == pytest.approx((held[-1].x, held[-1].y))
     scene.period()
     assert scene.references(LEADER)[-1].x - resumed.x == pytest.approx(PERIOD_S, abs=0.01)
+
+
+# ----- fleet time --------------------------------------------------------------------------------
+class FixedSource:
+    """A fleet time source stating `offset_s` (fleet − monotonic) within `uncertainty_s`, or nothing."""
+
+    def __init__(self) -> None:
+        self.value: Estimate | None = None
+
+    def set(self, offset_s: float, uncertainty_s: float) -> None:
+        self.value = Estimate(offset_s, uncertainty_s, 0.0, "router", 8, 0.0, 0.0)
+
+    def estimate(self) -> Estimate | None:
+        return self.value
+
+
+FLEET_EPOCH_S = 1.7e9  # fleet time − the virtual monotonic clock
+AHEAD_S = 120.0  # the robot's wall clock against fleet time
+
+
+def timed_scene() -> tuple[Scene, FixedSource]:
+    """A follower whose clock is fleet time from `FixedSource`, its wall clock 120 s ahead."""
+    source = FixedSource()
+    scene = Scene(config(), FOLLOWER)
+    clock = scene.clock
+    fleet_time = FleetTime(0.1, wall=lambda: clock() + FLEET_EPOCH_S + AHEAD_S, monotonic=clock, source=source)
+    scene.agent = Agent(scene.config, FOLLOWER, scene.network.session(), scene.bridge, fleet_time, clock, fleet_time)
+    scene.agent.declare()
+    scene.bridge.place(clock(), 0.0, 2.0, 0.0)
+    return scene, source
+
+
+def test_a_robot_without_fleet_time_holds_still_publishes_only_its_status_and_says_why() -> None:
+    scene, _ = timed_scene()
+    for _ in range(6):
+        scene.period()
+    assert scene.agent.state == RobotState.NO_TIME
+    assert scene.bridge.commands and all(c == (0.0, 0.0) for c in scene.bridge.commands)
+    assert scene.references(FOLLOWER) == []
+    assert scene.published(scene.keys.pose(FOLLOWER)) == []
+    status = scene.statuses(FOLLOWER)[-1]
+    assert status.state == "no-time" and "no fleet time" in status.detail
+
+
+def test_with_fleet_time_a_robot_stamps_the_wire_in_it_and_reports_its_clock_offset() -> None:
+    scene, source = timed_scene()
+    scene.period()
+    source.set(FLEET_EPOCH_S, 0.002)
+    fleet_now = lambda: scene.clock() + FLEET_EPOCH_S  # noqa: E731
+    scene.fleet.put(scene.keys.mission, encode(Mission(t0=fleet_now())))
+    for _ in range(8):
+        message = Reference(t=fleet_now(), x=0.0, y=0.0, vx=1.0, vy=0.0, ax=0.0, ay=0.0, theta=0.0, v=1.0, omega=0.0)
+        scene.fleet.put(scene.keys.reference(LEADER), encode(message))
+        scene.period()
+    assert scene.agent.state == RobotState.RUNNING, scene.agent.detail
+    assert scene.references(FOLLOWER)[-1].t == pytest.approx(fleet_now(), abs=1e-9)
+    status = scene.statuses(FOLLOWER)[-1]
+    assert status.clock_offset_s == pytest.approx(AHEAD_S, abs=1e-6)
+    assert status.clock_uncertainty_s == pytest.approx(0.002)
+
+
+def test_fleet_time_looser_than_the_bound_holds_the_robot_still() -> None:
+    scene, source = timed_scene()
+    source.set(FLEET_EPOCH_S, 0.5)
+    for _ in range(6):
+        scene.period()
+    assert scene.agent.state == RobotState.NO_TIME
+    status = scene.statuses(FOLLOWER)[-1]
+    assert "500 ms > 100 ms" in status.detail
+    assert status.clock_uncertainty_s == pytest.approx(0.5)

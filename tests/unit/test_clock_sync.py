@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import random
+import time
 
 import pytest
 from clock_sim import Link, Server, exchange
@@ -15,6 +16,7 @@ from fleet.core.clock_sync import (
     WallClockWatch,
     choose_upstream,
 )
+from fleet.runtime.fleet_time import TEST_OFFSET_ENV, TEST_STEP_ENV, FleetTime, SystemTime, TimeCheck, injected_wall
 
 TOLERANCE_S = 1e-6  # float64 at 1.8e9 s resolves 0.24 µs
 
@@ -245,3 +247,48 @@ def test_two_roots_of_the_same_age_settle_on_the_smaller_id() -> None:
     a, b = ServerInfo("a", "a", 0, 50.0), ServerInfo("b", "b", 0, 50.5)
     assert choose_upstream(b, [a]) == a
     assert choose_upstream(a, [b]) is None
+
+
+# ----- the test hook and the agent's clock --------------------------------------------------------
+def test_the_injected_wall_clock_is_offset_and_steps_once_the_monotonic_clock_untouched() -> None:
+    mono = [100.0]
+    wall = injected_wall(
+        {TEST_OFFSET_ENV: "-0.4", TEST_STEP_ENV: "10:5"}, wall=lambda: 1.7e9 + mono[0], monotonic=lambda: mono[0]
+    )
+    assert wall() == pytest.approx(1.7e9 + 100.0 - 0.4)
+    mono[0] = 109.9
+    assert wall() == pytest.approx(1.7e9 + 109.9 - 0.4)
+    mono[0] = 110.0
+    assert wall() == pytest.approx(1.7e9 + 110.0 - 0.4 + 5.0)
+
+
+def test_without_the_hook_the_wall_clock_is_the_hosts_and_bad_values_are_refused() -> None:
+    assert injected_wall({}) is time.time
+    with pytest.raises(ValueError, match=TEST_STEP_ENV):
+        injected_wall({TEST_STEP_ENV: "soon"})
+    with pytest.raises(ValueError, match="finite"):
+        injected_wall({TEST_OFFSET_ENV: "nan"})
+
+
+def test_fleet_time_reads_the_wall_clock_until_known_then_the_estimate_and_checks_the_bound() -> None:
+    mono = [50.0]
+    fleet = FleetTime(0.05, wall=lambda: 2e9 + mono[0], monotonic=lambda: mono[0])
+    assert fleet() == 2e9 + 50.0 and not fleet.check().ok
+    system = FleetTime(
+        0.05, wall=lambda: 2e9, monotonic=lambda: mono[0], source=SystemTime(lambda: mono[0], lambda: 2e9)
+    )
+    assert system() == 2e9 and system.check() == TimeCheck(True, 0.0, 0.0, "")
+    fleet.attach(_Fixed(Estimate(1.7e9, 0.01, 0.0, "router", 4, 50.0, 0.0)))
+    assert fleet() == pytest.approx(1.7e9 + 50.0)
+    check = fleet.check()
+    assert check.ok and check.clock_offset_s == pytest.approx(2e9 - 1.7e9)
+    fleet.attach(_Fixed(Estimate(1.7e9, 0.06, 0.0, "router", 4, 50.0, 0.0)))
+    assert not fleet.check().ok and "60 ms > 50 ms" in fleet.check().detail
+
+
+class _Fixed:
+    def __init__(self, estimate: Estimate) -> None:
+        self.value = estimate
+
+    def estimate(self) -> Estimate:
+        return self.value
