@@ -9,6 +9,7 @@ Keys, under `fleet/<name>/`:
 - `trace/<level>/<i>/<j>`      Trace, per-step timing, only from `fleet host --trace` (benchmarks)
 - `formation/<level>`          FormationMsg, full target of a formation change (also queryable)
 - `mission`                    Mission, the fleet's start time, published by the leader (queryable)
+- `obstacle/<id>`              Obstacle, a disc robots keep clear of, repeated while it stands (`fleet obstacle`)
 - `tools/<name>`               liveliness tokens of tools (a recorder, a viewer)
 """
 
@@ -71,6 +72,12 @@ class Keys:
     def mission(self) -> str:
         return f"{self.prefix}/mission"
 
+    def obstacle(self, obstacle_id: str) -> str:
+        """One obstacle's key; `obstacle_id` is one key chunk (letters, digits, _ and -)."""
+        if not obstacle_id or not all(c.isalnum() or c in "_-" for c in obstacle_id):
+            raise ValueError(f"an obstacle id is letters, digits, _ and -, got {obstacle_id!r}")
+        return f"{self.prefix}/obstacle/{obstacle_id}"
+
     def tool(self, name: str) -> str:
         return f"{self.prefix}/tools/{name}"
 
@@ -87,6 +94,10 @@ class Keys:
     @property
     def every_formation(self) -> str:
         return f"{self.prefix}/formation/*"
+
+    @property
+    def every_obstacle(self) -> str:
+        return f"{self.prefix}/obstacle/*"
 
     @property
     def every_tool(self) -> str:
@@ -136,6 +147,8 @@ def parse_key(key: str) -> ParsedKey | None:
         return ParsedKey(fleet, kind, level=int(rest[0]))
     if kind == "mission":
         return ParsedKey(fleet, kind) if not rest else None
+    if kind == "obstacle":
+        return ParsedKey(fleet, kind) if len(rest) == 1 and rest[0] else None
     if kind == "tools":
         return ParsedKey(fleet, kind) if len(rest) == 1 and rest[0] else None
     return None

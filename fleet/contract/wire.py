@@ -115,6 +115,10 @@ class FormationMsg(Message):
     gamma: Annotated[float, _bounded(1.0e3)]
     start: Time
     duration: Annotated[float, Field(ge=0.0, le=86_400.0, allow_inf_nan=False)]
+    by: Annotated[str, Field(max_length=64)] = ""
+    """Who issued it (`operator`, `robot-0-0-0`); signed with `sig` when `[security]` is on."""
+    sig: Annotated[str, Field(max_length=128, pattern="^[0-9a-f]*$")] = ""
+    """Ed25519 signature (hex) of the commander key over the command (fleet.contract.command_signing)."""
 
 
 SCHEDULE_LEAD_S = 1.0
@@ -138,6 +142,22 @@ class Trace(Message):
     src: Annotated[int, Field(ge=-1)] = -1  # robot number whose reference was used (-1: none, or the leader's own path)
     src_t: TimeOrUnset = 0.0  # that reference's `t`
     src_rx: TimeOrUnset = 0.0  # when that reference reached this process (0: not seen by the tracer)
+
+
+class Obstacle(Message):
+    """Something not in the fleet that robots keep clear of: a disc at (x, y), world frame ENU, at time t.
+
+    Receivers keep it while it is younger than `OBSTACLE_KEEP_S` (publishers repeat it at 10 Hz).
+    """
+
+    t: Time
+    x: Position
+    y: Position
+    radius_m: Annotated[float, Field(ge=0.0, le=1.0e4, allow_inf_nan=False)]
+
+
+OBSTACLE_KEEP_S = 2.0
+"""An obstacle not heard for this long is gone."""
 
 
 class Mission(Message):
@@ -184,6 +204,10 @@ class Status(Message):
     """How far the robot's wall clock is ahead of fleet time (docs/fleet-time.md)."""
     clock_uncertainty_s: Annotated[float, Field(ge=0.0, le=1.0e6, allow_inf_nan=False)] = 0.0
     """The bound on the robot's fleet time error (0 with `[time] source = "system"`)."""
+    safety_active: bool = False
+    """The safety filter changed the robot's last command (docs/safety.md)."""
+    closest_m: Annotated[float, Field(ge=0.0, allow_inf_nan=False)] | None = None
+    """The nearest robot centre or obstacle edge the safety layer sees (None: none within its radius, or off)."""
 
 
 class Liveliness(Message):
@@ -199,6 +223,7 @@ MODELS: dict[str, type[Message]] = {
     "reference": Reference,
     "formation": FormationMsg,
     "mission": Mission,
+    "obstacle": Obstacle,
     "status": Status,
     "teleop": Teleop,
     "trace": Trace,

@@ -35,6 +35,7 @@ from fleet.runtime.link import STATUS_PERIOD_S, Counters, FleetLink
 from fleet.runtime.mission import ExternalLeader, LeaderMission, TeleopControl
 from fleet.runtime.pacing import Pacer
 from fleet.runtime.references import Chooser, ReferenceSource
+from fleet.runtime.safety_layer import Neighbourhood, SafetyLayer
 
 __all__ = ["STATUS_PERIOD_S", "Agent", "Counters"]
 
@@ -51,6 +52,7 @@ class Agent:
         clock: Clock = time.time,
         monotonic: Clock = time.monotonic,
         fleet_time: FleetTime | None = None,
+        neighbourhood: Neighbourhood | None = None,
     ) -> None:
         self.config = config
         self.fleet_time = fleet_time
@@ -81,6 +83,11 @@ class Agent:
             else:
                 self.chooser = self.follower = FollowerReference(self.source, config.hierarchy)
             self.control = Control(config, bridge, self.link, self.source, self.counters)
+        # The safety layer (docs/safety.md), on its own neighbourhood unless a host shares one.
+        self.owns_neighbourhood = neighbourhood is None
+        self.neighbourhood = Neighbourhood(config, self.counters) if neighbourhood is None else neighbourhood
+        if config.safety.on(config.robot):
+            self.control.safety = SafetyLayer(config, self.robot.number, self.neighbourhood)
 
     # ----- what the agent is doing --------------------------------------------------------
     @property
@@ -130,11 +137,15 @@ class Agent:
             reference_from="" if source is None else str(self.config.hierarchy.robots[source].label),
             clock_offset_s=check.clock_offset_s,
             clock_uncertainty_s=check.uncertainty_s,
+            safety_active=self.control.safety is not None and self.control.safety.active,
+            closest_m=None if self.control.safety is None else self.control.safety.closest_m,
         )
 
     # ----- the loop -----------------------------------------------------------------------
     def declare(self) -> None:
         """Declare publishers, subscribers, queryables and, last, the liveliness token."""
+        if self.control.safety is not None and self.owns_neighbourhood:
+            self.neighbourhood.declare(self.link.session)
         self.link.declare()
         if self.mission is not None:
             self.mission.started_s = self.monotonic()
@@ -169,6 +180,8 @@ class Agent:
         finally:
             self.link.publish_status(self.status())
             self.link.close()
+            if self.owns_neighbourhood:
+                self.neighbourhood.close()
 
     def run(self, stop: threading.Event, duration_s: float | None = None) -> None:
         """Run until `stop` is set (or for `duration_s`), then stop the vehicle and undeclare."""

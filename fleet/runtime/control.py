@@ -20,6 +20,7 @@ from fleet.core.steering import at_rest, steer
 from fleet.core.unicycle import arc
 from fleet.runtime.link import Counters, FleetLink
 from fleet.runtime.references import Chosen, ReferenceSource
+from fleet.runtime.safety_layer import SafetyLayer
 
 log = logging.getLogger(__name__)
 
@@ -96,6 +97,8 @@ class Control:
         self.state = RobotState.STARTING
         self.detail = ""
         self.last_error_m = 0.0
+        self.safety: SafetyLayer | None = None
+        """The collision-safety filter between the law and the vehicle (set by the agent when `[safety]` is on)."""
 
     def measure(self) -> MeasuredPose | None:
         """The vehicle's newest pose, published for whoever watches (and the robots below)."""
@@ -126,7 +129,10 @@ class Control:
             return
         x, y, theta = extrapolated_pose(pose, now)
         v, omega, error_m = steer(x, y, theta, chosen.pose, self.gains, self.rest)
-        self.bridge.send(float(v), float(omega))
+        v_mps, omega_radps = float(v), float(omega)
+        if self.safety is not None:  # the nominal's own floats when nothing conflicts
+            v_mps, omega_radps = self.safety.filter(now, x, y, theta, v_mps, omega_radps)
+        self.bridge.send(v_mps, omega_radps)
         self.last_error_m = float(error_m)
         health = self.bridge.health()
         state = RobotState.PAUSED if chosen.paused else RobotState.RUNNING if health.ok else RobotState.DEGRADED

@@ -32,7 +32,9 @@ from fleet.contract.wire import Reference, Trace, WireError, decode, encode
 from fleet.core.hierarchy import Label
 from fleet.runtime.agent import STATUS_PERIOD_S, Agent
 from fleet.runtime.fleet_time import FleetTime
+from fleet.runtime.link import Counters
 from fleet.runtime.pacing import Pacer
+from fleet.runtime.safety_layer import Neighbourhood
 
 log = logging.getLogger("fleet.runtime.host")
 
@@ -118,11 +120,14 @@ class Host:
         self.trace = trace
         self._clock = clock
         self.hosted = []
+        # One neighbourhood (every pose and obstacle heard once) for every hosted robot's safety layer.
+        self.neighbourhood = Neighbourhood(config, Counters())
         for label, bridge in zip(labels, bridges, strict=True):
             step_clock = _StepClock(clock)
-            agent = Agent(config, label, session, bridge, step_clock, monotonic, fleet_time)
+            agent = Agent(config, label, session, bridge, step_clock, monotonic, fleet_time, self.neighbourhood)
             self.hosted.append(_Hosted(agent, step_clock))
         self.agents = [h.agent for h in self.hosted]
+        self.neighbourhood.counters = self.agents[0].counters  # its rejections show in the first robot's status
         self._arrivals: _Arrivals | None = None
 
     def declare(self) -> None:
@@ -131,6 +136,8 @@ class Host:
         for k, hosted in enumerate(self.hosted):
             hosted.agent.status_phase_s = STATUS_PERIOD_S * k / count
             hosted.agent.declare()
+        if self.config.safety.on(self.config.robot):
+            self.neighbourhood.declare(self.session)
         if self.trace:
             robots = self.config.hierarchy.robots
             keys = self.agents[0].keys
@@ -159,6 +166,7 @@ class Host:
                 agent.close()
             except Exception as error:  # one robot's failing bridge must not keep the others going
                 log.error("robot %s: stopping it failed: %s", agent.label, error)
+        self.neighbourhood.close()
 
     def _publish_trace(self, hosted: _Hosted, command_s: float) -> None:
         agent = hosted.agent

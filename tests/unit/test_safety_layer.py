@@ -4,9 +4,18 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
 import pytest
+from memory_bridge import MemoryBridge, VirtualClock
+from memory_zenoh import MemoryZenoh
 
-from fleet.config import ConfigError, parse_config
+from fleet.config import ConfigError, FleetConfig, parse_config
+from fleet.contract.keys import Keys, ParsedKey, parse_key
+from fleet.contract.wire import Mission, Obstacle, Pose, Reference, WireError, decode, encode, model_for_key
+from fleet.core.hierarchy import LEADER, Label
+from fleet.runtime.agent import Agent
+from fleet.runtime.link import Counters
+from fleet.runtime.safety_layer import Neighbourhood
 
 REPO = Path(__file__).resolve().parents[2]
 EXAMPLE1 = (REPO / "configs" / "example1.toml").read_text()
@@ -44,3 +53,152 @@ def test_bad_safety_fields_are_named(table: str, field: str) -> None:
     with pytest.raises(ConfigError) as caught:
         parse_config(with_separation(0.5) + f"\n[safety]\n{table}\n", "x.toml")
     assert field in str(caught.value)
+
+
+# ----- neighbours and obstacles from the wire -------------------------------------------------
+MEM = """
+[fleet]
+name = "mem"
+rate_hz = 10.0
+[leader]
+path = "line"
+speed_mps = 1.0
+[[levels]]
+children = 2
+offsets = [[0.0, 2.0], [0.0, -2.0]]
+[robot]
+max_speed_mps = 2.0
+max_omega_radps = 2.0
+min_separation_m = 0.5
+[bridge]
+kind = "sim"
+"""
+FOLLOWER = Label(1, 0, 1)  # robot 1, slot 2 m left of the leader
+T0 = 1.8e9
+
+
+def neighbourhood(extra: str = "") -> tuple[FleetConfig, Neighbourhood, Counters, Keys]:
+    cfg = parse_config(MEM + extra)
+    counters = Counters()
+    return cfg, Neighbourhood(cfg, counters), counters, Keys("mem")
+
+
+def pose(t: float, x: float, y: float, theta: float = 0.0, v: float = 0.0) -> bytes:
+    return encode(Pose(t=t, x=x, y=y, theta=theta, v=v, omega=0.0))
+
+
+def test_fresh_neighbours_are_carried_to_now_and_stale_ones_stand_as_obstacles() -> None:
+    _, hood, _, keys = neighbourhood()
+    hood.offer_pose(keys.pose(LEADER), pose(T0, 1.0, 0.0, v=1.0), T0)
+    hood.offer_pose(keys.pose(Label(1, 0, 2)), pose(T0 - 1.0, 0.0, -1.0), T0)  # a second old: stale
+    hood.refresh(T0 + 0.2)
+    neighbours, obstacles = hood.around(1, 0.0, 0.0, T0 + 0.2)
+    assert neighbours.shape == (1, 3) and neighbours[0, 0] == pytest.approx(1.2)  # 0.2 s along at 1 m/s
+    assert obstacles.tolist() == [[0.0, -1.0, 0.25]]  # at its last pose, radius min_separation_m / 2
+    mine, _ = hood.around(0, 1.0, 0.0, T0 + 0.2)
+    assert len(mine) == 0, "a robot is not its own neighbour"
+    hood.offer_pose(keys.pose(Label(1, 0, 2)), pose(T0 + 0.2, 0.0, -1.0), T0 + 0.2)  # it is back
+    hood.refresh(T0 + 0.2)
+    neighbours, obstacles = hood.around(1, 0.0, 0.0, T0 + 0.2)
+    assert len(neighbours) == 2 and len(obstacles) == 0
+
+
+def test_beyond_the_sensing_radius_is_no_neighbour_and_far_poses_are_not_decoded() -> None:
+    _, hood, _, keys = neighbourhood()
+    hood.around(1, 0.0, 0.0, T0)  # where the process's robot is
+    hood.offer_pose(keys.pose(LEADER), pose(T0, 2.9, 0.0), T0)
+    hood.offer_pose(keys.pose(Label(1, 0, 2)), pose(T0, 3.5, 0.0), T0)  # outside 3 m, within reach
+    hood.refresh(T0)
+    neighbours, _ = hood.around(1, 0.0, 0.0, T0)
+    assert neighbours[:, 0].tolist() == [2.9]
+    hood.offer_pose(keys.pose(Label(1, 0, 2)), pose(T0, 500.0, 0.0), T0)  # far: unpacked, not validated
+    validated = hood.validated
+    hood.refresh(T0)
+    assert hood.validated == validated and 2 not in hood.known
+
+
+def test_obstacles_are_kept_two_seconds_and_bad_payloads_are_counted() -> None:
+    _, hood, counters, keys = neighbourhood()
+    hood.offer_obstacle(keys.obstacle("rock"), encode(Obstacle(t=T0, x=1.0, y=0.5, radius_m=0.3)), T0)
+    hood.offer_obstacle(keys.obstacle("bad"), b"\x93not an obstacle", T0)
+    hood.offer_pose(keys.pose(LEADER), encode(Obstacle(t=T0, x=1.0, y=0.5, radius_m=0.3)), T0)  # no pose
+    hood.offer_pose("fleet/mem/pose/9/9/9", pose(T0, 0.0, 0.0), T0)  # no such robot
+    hood.refresh(T0 + 1.9)
+    assert counters.rejected == 3
+    _, obstacles = hood.around(1, 0.0, 0.0, T0 + 1.9)
+    assert obstacles.tolist() == [[1.0, 0.5, 0.3]]
+    hood.refresh(T0 + 2.1)
+    _, obstacles = hood.around(1, 0.0, 0.0, T0 + 2.1)
+    assert len(obstacles) == 0, "not heard for 2 s: gone"
+
+
+class Follower:
+    """The follower's agent on the in-memory network, its slot straight ahead along +x."""
+
+    def __init__(self, extra: str = "") -> None:
+        self.clock = VirtualClock(T0)
+        self.network = MemoryZenoh()
+        self.bridge = MemoryBridge()
+        self.agent = Agent(parse_config(MEM + extra), FOLLOWER, self.network.session(), self.bridge, self.clock)
+        self.fleet = self.network.session()
+        self.keys = Keys("mem")
+        self.agent.declare()
+        self.fleet.put(self.keys.mission, encode(Mission(t0=T0)))
+        self.bridge.place(T0, 0.0, 2.0, 0.0)
+
+    def run(self, periods: int, obstacle: Obstacle | None = None) -> None:
+        for _ in range(periods):
+            self.clock.advance(0.1)
+            self.bridge.move_to(self.clock())
+            now, x = self.clock(), self.clock() - T0
+            leader = Reference(t=now, x=x, y=0.0, vx=1.0, vy=0.0, ax=0.0, ay=0.0, theta=0.0, v=1.0, omega=0.0)
+            self.fleet.put(self.keys.reference(LEADER), encode(leader))
+            self.fleet.put(self.keys.pose(LEADER), pose(now, x, 0.0, v=1.0))  # 2 m away: in sight, no conflict
+            if obstacle is not None:
+                self.fleet.put(self.keys.obstacle("box"), encode(obstacle.model_copy(update={"t": self.clock()})))
+            self.agent.tick()
+
+
+def test_with_no_conflict_the_agent_commands_exactly_as_with_safety_off() -> None:
+    on, off = Follower(), Follower("[safety]\nenabled = false\n")
+    assert on.agent.control.safety is not None and off.agent.control.safety is None
+    on.run(20)
+    off.run(20)
+    assert on.bridge.commands == off.bridge.commands  # the same floats
+    status = on.agent.status()
+    assert status.safety_active is False and status.closest_m == pytest.approx(2.0, abs=0.1)
+    assert off.agent.status().closest_m is None
+
+
+def test_an_obstacle_on_the_path_changes_the_command_and_the_status_says_so() -> None:
+    scene = Follower()
+    scene.run(10)
+    x, y = scene.bridge.pose.x_m, scene.bridge.pose.y_m  # type: ignore[union-attr]
+    wall = Obstacle(t=T0, x=x + 0.9, y=y, radius_m=0.3)
+    free = Follower()
+    free.run(10)
+    scene.run(1, wall)
+    free.run(1)
+    assert scene.bridge.commands[-1] != free.bridge.commands[-1]
+    status = scene.agent.status()
+    assert status.safety_active is True
+    assert status.closest_m == pytest.approx(0.6, abs=0.15)
+    for _ in range(30):
+        scene.run(1, wall)
+        p = scene.bridge.pose
+        assert p is not None and np.hypot(p.x_m - wall.x, p.y_m - wall.y) >= wall.radius_m + 0.9 * 0.25
+
+
+def test_obstacle_keys_and_payloads_are_part_of_the_contract() -> None:
+    keys = Keys("mem")
+    assert keys.obstacle("rock-1") == "fleet/mem/obstacle/rock-1"
+    assert keys.parse(keys.obstacle("rock-1")) == ParsedKey("mem", "obstacle")
+    assert keys.every_obstacle == "fleet/mem/obstacle/*"
+    assert model_for_key(keys.obstacle("x")) is Obstacle
+    assert parse_key("fleet/mem/obstacle/a/b") is None
+    with pytest.raises(ValueError, match="obstacle id"):
+        keys.obstacle("a/b")
+    with pytest.raises(WireError):
+        decode(Obstacle, encode(Pose(t=T0, x=0.0, y=0.0, theta=0.0, v=0.0, omega=0.0)))
+    with pytest.raises(WireError):
+        decode(Obstacle, encode(Obstacle(t=T0, x=0.0, y=0.0, radius_m=1.0)).replace(b"\xcb", b"\xcb", 1)[:-3])

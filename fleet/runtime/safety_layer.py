@@ -1,0 +1,227 @@
+"""The safety layer of the robots of one process: neighbours and obstacles from the wire, and the filter.
+
+`Neighbourhood` (one per process, shared by a host's robots) hears every robot's pose and every
+obstacle. A zenoh callback keeps only the newest payload of each key, undecoded; once a period the
+newest of each is unpacked, and only those near one of the process's robots are validated in full
+and kept (a pose far away costs one msgpack unpack; docs/safety.md has the figures). A robot whose
+poses went stale (its token gone, its process dead, its link cut) stays an obstacle at its last known
+pose until fresh poses return. Obstacles on the wire are kept while younger than `OBSTACLE_KEEP_S`.
+
+`SafetyLayer` (one per robot) filters the tracking law's (v, ω) with `fleet.core.safety.filter_command`
+against the fresh neighbours within `sensing_radius_m` (extrapolated to now), the stale robots and the
+obstacles, and remembers what it did for the robot's status.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+from dataclasses import dataclass
+
+import msgpack
+import numpy as np
+import zenoh
+
+from fleet.config import FleetConfig
+from fleet.contract.keys import Keys
+from fleet.contract.wire import OBSTACLE_KEEP_S, Obstacle, Pose, WireError, decode
+from fleet.core.safety import SafeCommand, filter_command
+from fleet.core.unicycle import arc
+from fleet.runtime.link import Counters
+from fleet.runtime.ratelimit import RateLimitedLog
+
+log = logging.getLogger(__name__)
+
+MAX_EXTRAPOLATION_S = 0.5
+"""A neighbour's pose is carried along its arc at most this far (fresher ones are within the stale bound)."""
+
+
+@dataclass(frozen=True)
+class Known:
+    """A robot's newest validated pose."""
+
+    number: int
+    pose: Pose
+
+
+class Neighbourhood:
+    """What one process knows of the fleet's poses and of the obstacles on the wire."""
+
+    def __init__(self, config: FleetConfig, counters: Counters) -> None:
+        self.keys = Keys(config.fleet.name)
+        self.hierarchy = config.hierarchy
+        self.counters = counters
+        self.stale_after_s = config.fleet.stale_after_s
+        self.sensing_radius_m = config.safety.sensing_radius_m
+        self.robot_radius_m = 0.5 * config.robot.min_separation_m
+        # A pose farther than this from every robot of the process cannot matter before the next one.
+        self.far_m = self.sensing_radius_m + 2.0 * config.robot.max_speed_mps * (self.stale_after_s + 1.0)
+        self.known: dict[int, Pose] = {}
+        self.obstacles: dict[str, Obstacle] = {}
+        self.centres: dict[int, tuple[float, float]] = {}
+        """The process's own robots' last centres, for the spatial filter."""
+        self.unpacked = 0
+        """Poses unpacked (cheap), against `validated` (decoded in full): the spatial filter's effect."""
+        self.validated = 0
+        self._numbers: dict[str, int | None] = {}
+        self._lock = threading.Lock()
+        self._pending_poses: dict[str, bytes] = {}
+        self._pending_obstacles: dict[str, bytes] = {}
+        self._subs: list[object] = []
+        self.warnings = RateLimitedLog(log)
+
+    # ----- the wire -------------------------------------------------------------------------
+    def declare(self, session: zenoh.Session) -> None:
+        """Subscribe to every pose and every obstacle (callbacks: keep the newest payload of each key)."""
+        self._subs = [
+            session.declare_subscriber(self.keys.every("pose"), self._on_pose),
+            session.declare_subscriber(self.keys.every_obstacle, self._on_obstacle),
+        ]
+
+    def close(self) -> None:
+        for sub in self._subs:
+            sub.undeclare()  # type: ignore[attr-defined]
+        self._subs = []
+
+    def _on_pose(self, sample: zenoh.Sample) -> None:
+        with self._lock:
+            self._pending_poses[str(sample.key_expr)] = sample.payload.to_bytes()
+
+    def _on_obstacle(self, sample: zenoh.Sample) -> None:
+        with self._lock:
+            self._pending_obstacles[str(sample.key_expr)] = sample.payload.to_bytes()
+
+    def offer_pose(self, key: str, payload: bytes, now: float) -> None:
+        """A pose payload as it came off the wire (also for tests)."""
+        with self._lock:
+            self._pending_poses[key] = payload
+
+    def offer_obstacle(self, key: str, payload: bytes, now: float) -> None:
+        """An obstacle payload as it came off the wire (also for tests)."""
+        with self._lock:
+            self._pending_obstacles[key] = payload
+
+    # ----- once a period --------------------------------------------------------------------
+    def refresh(self, now: float) -> None:
+        """Take the newest payload of every key that arrived since the last refresh."""
+        with self._lock:
+            poses, self._pending_poses = self._pending_poses, {}
+            obstacles, self._pending_obstacles = self._pending_obstacles, {}
+        centres = np.array(list(self.centres.values()), dtype=np.float64).reshape(-1, 2)
+        for key, payload in poses.items():
+            number = self._number(key)
+            if number is None:
+                self._reject("pose", WireError(f"not a robot of this fleet: {key}"), now)
+                continue
+            self.unpacked += 1
+            if self._far(payload, centres):  # out of reach: forgotten (a live robot far away is no obstacle)
+                self.known.pop(number, None)
+                continue
+            self.validated += 1
+            try:
+                self.known[number] = decode(Pose, payload)
+            except WireError as error:
+                self._reject("pose", error, now)
+        for key, payload in obstacles.items():
+            try:
+                self.obstacles[key] = decode(Obstacle, payload)
+            except WireError as error:
+                self._reject("obstacle", error, now)
+        for key in [k for k, o in self.obstacles.items() if now - o.t > OBSTACLE_KEEP_S]:
+            del self.obstacles[key]
+
+    def _far(self, payload: bytes, centres: np.ndarray) -> bool:
+        """Whether a pose is surely beyond every own robot's reach (an unreadable one is not: it is validated)."""
+        if len(centres) == 0:
+            return False
+        try:
+            raw = msgpack.unpackb(payload)
+            x, y = float(raw["x"]), float(raw["y"])
+        except Exception:  # any malformed payload goes to the full decode, which rejects it and counts it
+            return False
+        if not (math.isfinite(x) and math.isfinite(y)):
+            return False
+        return bool(np.min(np.hypot(centres[:, 0] - x, centres[:, 1] - y)) > self.far_m)
+
+    def _number(self, key: str) -> int | None:
+        if key not in self._numbers:
+            try:
+                self._numbers[key] = self.hierarchy.by_label(self.keys.label_of(key)).number
+            except (ValueError, KeyError):
+                self._numbers[key] = None
+        return self._numbers[key]
+
+    def _reject(self, what: str, error: Exception, now: float) -> None:
+        self.counters.rejected += 1
+        self.warnings.warning(what, f"safety layer rejected {what}: {error}", now)
+
+    # ----- what one robot sees --------------------------------------------------------------
+    def around(self, number: int, x_m: float, y_m: float, now: float) -> tuple[np.ndarray, np.ndarray]:
+        """Robot `number`'s neighbours (K, 3) x, y, θ carried to now, and obstacles (M, 3) x, y, radius.
+
+        A neighbour whose pose is older than the stale bound is an obstacle of radius
+        min_separation_m / 2 at its last pose: it may not be filtering, so this robot keeps the whole distance.
+        """
+        self.centres[number] = (x_m, y_m)
+        fresh, stale = [], []
+        for other, pose in self.known.items():
+            if other == number:
+                continue
+            age_s = now - pose.t
+            if age_s > self.stale_after_s:
+                stale.append((pose.x, pose.y, self.robot_radius_m))
+                continue
+            fresh.append((pose.t, pose.x, pose.y, pose.theta, pose.v, pose.omega))
+        neighbours = np.zeros((0, 3))
+        if fresh:
+            t, x, y, theta, v, omega = np.array(fresh, dtype=np.float64).T
+            dts = np.clip(now - t, 0.0, MAX_EXTRAPOLATION_S)
+            xs, ys, ths = np.empty_like(x), np.empty_like(y), np.empty_like(theta)
+            for dt_s in np.unique(dts):  # arc takes one dt; most poses of a period share one or few
+                sel = dts == dt_s
+                xs[sel], ys[sel], ths[sel] = arc(x[sel], y[sel], theta[sel], v[sel], omega[sel], float(dt_s))
+            near = np.hypot(xs - x_m, ys - y_m) <= self.sensing_radius_m
+            neighbours = np.column_stack((xs[near], ys[near], ths[near]))
+        walls = [(o.x, o.y, o.radius_m) for o in self.obstacles.values()] + stale
+        obstacles = np.array(walls, dtype=np.float64).reshape(-1, 3)
+        if len(obstacles):
+            edge = np.hypot(obstacles[:, 0] - x_m, obstacles[:, 1] - y_m) - obstacles[:, 2]
+            obstacles = obstacles[edge <= self.sensing_radius_m]
+        return neighbours, obstacles
+
+
+class SafetyLayer:
+    """One robot's filter between the tracking law and its vehicle (`fleet.core.safety`)."""
+
+    def __init__(self, config: FleetConfig, number: int, neighbourhood: Neighbourhood) -> None:
+        self.number = number
+        self.neighbourhood = neighbourhood
+        self.limits = config.safety.limits(config.robot)
+        self.last: SafeCommand | None = None
+
+    def filter(
+        self, now: float, x_m: float, y_m: float, theta_rad: float, v_mps: float, omega_radps: float
+    ) -> tuple[float, float]:
+        """The safe (v, ω) nearest the nominal; the nominal's own floats when nothing conflicts."""
+        self.neighbourhood.refresh(now)
+        neighbours, obstacles = self.neighbourhood.around(self.number, x_m, y_m, now)
+        self.last = filter_command(x_m, y_m, theta_rad, v_mps, omega_radps, neighbours, obstacles, self.limits)
+        if self.last.fallback or self.last.deadlock:
+            what = (
+                "no command keeps every distance: least violating" if self.last.fallback else "deadlock: turning right"
+            )
+            self.neighbourhood.warnings.warning(f"safety {self.number}", f"safety: {what}", now)
+        return self.last.v_mps, self.last.omega_radps
+
+    @property
+    def active(self) -> bool:
+        """Whether the filter changed the last command."""
+        return self.last is not None and self.last.active
+
+    @property
+    def closest_m(self) -> float | None:
+        """The nearest robot centre or obstacle edge in the last period, None when nothing is within the radius."""
+        if self.last is None or not math.isfinite(self.last.closest_m):
+            return None
+        return max(0.0, self.last.closest_m)
