@@ -119,7 +119,7 @@ def cmd_host(args: argparse.Namespace) -> int:
     from fleet.runtime.bridge_factory import make_bridge
     from fleet.runtime.fleet_time import attach_source
     from fleet.runtime.host import Host, parse_robots
-    from fleet.runtime.zenoh_session import open_session, robot_identity
+    from fleet.runtime.zenoh_session import identity_for_robots, open_session
 
     config = _config(args.config)
     try:
@@ -131,7 +131,8 @@ def cmd_host(args: argparse.Namespace) -> int:
     fleet_time = _fleet_time(config)
     bridges = [make_bridge(config, label, fleet_time) for label in labels]
     table = config.zenoh.at_site(args.site)
-    with open_session(table, wait_s=30.0, stop=stop, identity=args.identity or robot_identity(labels[0])) as session:
+    identity = args.identity or identity_for_robots(config, labels)  # a host speaks for its group only
+    with open_session(table, wait_s=30.0, stop=stop, identity=identity) as session:
         attach_source(fleet_time, config, session)
         for bridge in bridges:
             bridge.start()
@@ -414,6 +415,33 @@ def cmd_drive(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_obstacle(args: argparse.Namespace) -> int:
+    from fleet.contract.keys import Keys
+    from fleet.ops.obstacle import obstacle_message, publish_obstacle
+    from fleet.runtime.fleet_time import tool_clock
+    from fleet.runtime.zenoh_session import open_session
+
+    config = _config(args.config)
+    _positive("--duration", args.duration)
+    keys = Keys(config.fleet.name)
+    try:  # checked before anything is opened
+        keys.obstacle(args.id)
+        obstacle_message(time.time(), args.x, args.y, args.radius)
+    except ValueError as error:
+        raise UsageError(f"obstacle: {error}") from None
+    stop = stop_on_signals()
+    with (
+        open_session(config.zenoh, wait_s=5.0, identity=_identity(args, "operator")) as session,
+        tool_clock(config, session) as clock,
+    ):
+        message = obstacle_message(clock(), args.x, args.y, args.radius)
+        until = "Ctrl-C stops" if args.duration is None else f"for {args.duration:g} s"
+        print(f"obstacle {args.id} at ({args.x:g}, {args.y:g}) m, radius {args.radius:g} m, at 10 Hz ({until})")
+        sent = publish_obstacle(session, keys, args.id, message, stop, clock, args.duration)
+    print(f"obstacle {args.id}: published {sent} times; robots forget it 2 s after the last")
+    return 0
+
+
 def cmd_graph(args: argparse.Namespace) -> int:
     from fleet.ops.graph import render_tree
 
@@ -576,6 +604,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--omega", type=float, help="rad/s (default speed_mps / radius_m)")
     p.add_argument("--duration", type=float)
     p.set_defaults(func=cmd_drive)
+
+    p = sub.add_parser("obstacle", help="publish an obstacle robots keep clear of, at 10 Hz (docs/safety.md)")
+    p.add_argument("config")
+    p.add_argument("--id", required=True, help="the obstacle's name: letters, digits, _ and -")
+    p.add_argument("--x", type=float, required=True, help="centre, m (world frame ENU)")
+    p.add_argument("--y", type=float, required=True)
+    p.add_argument("--radius", type=float, required=True, help="m")
+    p.add_argument("--duration", type=float, help="stop after S seconds (default: until Ctrl-C)")
+    p.set_defaults(func=cmd_obstacle)
 
     p = sub.add_parser("graph", help="print the hierarchy and each robot's keys")
     p.add_argument("config")

@@ -53,6 +53,10 @@ class RobotStatus(BaseModel):
     clock_offset_s: float | None = None
     """How far the robot's wall clock is ahead of fleet time, as it says (None: no status)."""
     clock_uncertainty_s: float | None = None
+    safety_active: bool | None = None
+    """The safety filter changed the robot's last command, as it says (None: no status)."""
+    closest_m: float | None = None
+    """The nearest robot centre or obstacle edge its safety layer sees (None: none, off, or no status)."""
 
 
 class FleetStatus(BaseModel):
@@ -159,6 +163,8 @@ def _row(label: Label, heard: _Heard, now_s: float, window_s: float, stale_after
         flags=flags,
         clock_offset_s=None if status is None else status.clock_offset_s,
         clock_uncertainty_s=None if status is None else status.clock_uncertainty_s,
+        safety_active=None if status is None else status.safety_active,
+        closest_m=None if status is None else status.closest_m,
     )
 
 
@@ -245,11 +251,13 @@ def render_table(status: FleetStatus):  # type: ignore[no-untyped-def]
         "mode",
         "link s",
         "clock s",
+        "safety",
+        "closest m",
         "flags",
     ):
         table.add_column(
             column,
-            justify="right" if column in ("pose Hz", "pose age s", "error m", "link s") else "left",
+            justify="right" if column in ("pose Hz", "pose age s", "error m", "link s", "closest m") else "left",
             no_wrap=column in ("robot", "alive"),
         )
     for robot in status.robots:
@@ -266,6 +274,8 @@ def render_table(status: FleetStatus):  # type: ignore[no-untyped-def]
             robot.mode or "-",
             number(robot.link_age_s),
             _clock_cell(robot),
+            "-" if robot.safety_active is None else ("active" if robot.safety_active else "idle"),
+            number(robot.closest_m),
             ", ".join(robot.flags) or "ok",
             style=style,
         )

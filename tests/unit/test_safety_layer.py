@@ -2,17 +2,22 @@
 
 from __future__ import annotations
 
+import math
+import threading
 from pathlib import Path
 
 import numpy as np
 import pytest
 from memory_bridge import MemoryBridge, VirtualClock
 from memory_zenoh import MemoryZenoh
+from rich.console import Console
 
 from fleet.config import ConfigError, FleetConfig, parse_config
 from fleet.contract.keys import Keys, ParsedKey, parse_key
-from fleet.contract.wire import Mission, Obstacle, Pose, Reference, WireError, decode, encode, model_for_key
+from fleet.contract.wire import Mission, Obstacle, Pose, Reference, Status, WireError, decode, encode, model_for_key
 from fleet.core.hierarchy import LEADER, Label
+from fleet.ops.obstacle import obstacle_message, publish_obstacle
+from fleet.ops.status import Observations, render_table
 from fleet.runtime.agent import Agent
 from fleet.runtime.link import Counters
 from fleet.runtime.safety_layer import Neighbourhood
@@ -202,3 +207,31 @@ def test_obstacle_keys_and_payloads_are_part_of_the_contract() -> None:
         decode(Obstacle, encode(Pose(t=T0, x=0.0, y=0.0, theta=0.0, v=0.0, omega=0.0)))
     with pytest.raises(WireError):
         decode(Obstacle, encode(Obstacle(t=T0, x=0.0, y=0.0, radius_m=1.0)).replace(b"\xcb", b"\xcb", 1)[:-3])
+
+
+def test_fleet_status_shows_the_safety_layer() -> None:
+    observed = Observations([LEADER, FOLLOWER], T0)
+    observed.status(FOLLOWER, Status(t=T0, state="running", safety_active=True, closest_m=0.42), T0)
+    summary = observed.summarise("mem", T0 + 0.1, 1.0, 0.5)
+    follower = next(r for r in summary.robots if r.label == FOLLOWER.key())
+    leader = next(r for r in summary.robots if r.label == LEADER.key())
+    assert follower.safety_active is True and follower.closest_m == 0.42
+    assert leader.safety_active is None and leader.closest_m is None
+    console = Console(width=250, record=True)
+    console.print(render_table(summary))
+    row = next(line for line in console.export_text().splitlines() if FOLLOWER.key() in line)
+    assert "active" in row and "0.42" in row
+
+
+def test_fleet_obstacle_publishes_at_ten_hertz_on_fleet_time() -> None:
+    network = MemoryZenoh()
+    keys = Keys("mem")
+    message = obstacle_message(T0, 1.0, -2.0, 0.4)
+    stop = threading.Event()
+    sent = publish_obstacle(network.session(), keys, "box", message, stop, lambda: T0 + 5.0, duration_s=0.25)  # type: ignore[arg-type]
+    published = [decode(Obstacle, p) for p in network.published(keys.obstacle("box"))]
+    assert sent == len(published) and 2 <= sent <= 4
+    assert all(o == Obstacle(t=T0 + 5.0, x=1.0, y=-2.0, radius_m=0.4) for o in published)
+    for bad in [(math.nan, 0.0, 1.0), (0.0, 2e7, 1.0), (0.0, 0.0, -1.0)]:
+        with pytest.raises(ValueError, match="--"):
+            obstacle_message(T0, *bad)
