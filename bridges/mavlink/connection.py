@@ -5,6 +5,10 @@ handful of messages a ground control station needs. Writes come from several thr
 agent's control loop, the heartbeat, the link's own reader), so they share a lock: pymavlink's
 sequence numbers and signing timestamps are not thread-safe. The socket is non-blocking, so a
 write never waits for a stalled vehicle; a full send buffer drops the message.
+
+Urls are pymavlink's connection strings (`tcp:HOST:PORT`, `udpin:0.0.0.0:14550`,
+`udpout:HOST:PORT` as mavlink-router and MAVProxy forward, a device `/dev/ttyUSB0,57600`), and
+`serial:DEVICE[:BAUD]` for a serial device at a baud rate (pymavlink's default 115200 without).
 """
 
 from __future__ import annotations
@@ -78,6 +82,34 @@ class _BoundedTcp(mavutil.mavtcp):  # type: ignore[misc]
         self.peer_closed = True
 
 
+DEFAULT_BAUD = 115200
+
+
+def parse_serial_url(url: str) -> tuple[str, int]:
+    """`serial:DEVICE[:BAUD]` as (device, baud); ValueError naming the url if the baud is not a rate."""
+    device, _, baud_text = url.removeprefix("serial:").partition(":")
+    if not device:
+        raise ValueError(f"{url}: no device (serial:/dev/ttyUSB0:57600)")
+    try:
+        baud = int(baud_text) if baud_text else DEFAULT_BAUD
+    except ValueError:
+        raise ValueError(f"{url}: baud rate {baud_text!r} is not a number") from None
+    if not 50 <= baud <= 10_000_000:
+        raise ValueError(f"{url}: baud rate {baud} out of range")
+    return device, baud
+
+
+def _open_serial(url: str, source_system: int) -> Any:
+    """A serial link whose writes never block: a full output buffer drops the message, as on a socket."""
+    device, baud = parse_serial_url(url)
+    try:
+        connection = mavutil.mavserial(device, baud=baud, source_system=source_system, source_component=GCS_COMPONENT)
+    except Exception as error:  # pyserial's SerialException is an OSError only on some versions
+        raise OSError(str(error)) from None
+    connection.port.write_timeout = 0
+    return connection
+
+
 class Link:
     """An open MAVLink connection, as a GCS (system 255) would hold it."""
 
@@ -105,7 +137,9 @@ class Link:
         while True:
             remaining = deadline - time.monotonic()
             try:
-                if url.startswith("tcp:"):
+                if url.startswith("serial:"):
+                    connection = _open_serial(url, source_system)
+                elif url.startswith("tcp:"):
                     connection = _BoundedTcp(
                         url[4:],
                         max(0.1, min(remaining, 5.0)),
