@@ -9,6 +9,7 @@ Keys, under `fleet/<name>/`:
 - `trace/<level>/<i>/<j>`      Trace, per-step timing, only from `fleet host --trace` (benchmarks)
 - `formation/<level>`          FormationMsg, full target of a formation change (also queryable)
 - `mission`                    Mission, the fleet's start time, published by the leader (queryable)
+- `time`                       TimeQuery/TimeReply, fleet time, answered by every router (queryable)
 - `obstacle/<id>`              Obstacle, a disc robots keep clear of, repeated while it stands (`fleet obstacle`)
 - `tools/<name>`               liveliness tokens of tools (a recorder, a viewer)
 """
@@ -71,6 +72,11 @@ class Keys:
     @property
     def mission(self) -> str:
         return f"{self.prefix}/mission"
+
+    @property
+    def time(self) -> str:
+        """Where every time server answers (docs/fleet-time.md)."""
+        return f"{self.prefix}/time"
 
     def obstacle(self, obstacle_id: str) -> str:
         """One obstacle's key; `obstacle_id` is one key chunk (letters, digits, _ and -)."""
@@ -145,7 +151,7 @@ def parse_key(key: str) -> ParsedKey | None:
         if len(rest) != 1 or not rest[0].isdigit():
             return None
         return ParsedKey(fleet, kind, level=int(rest[0]))
-    if kind == "mission":
+    if kind in ("mission", "time"):
         return ParsedKey(fleet, kind) if not rest else None
     if kind == "obstacle":
         return ParsedKey(fleet, kind) if len(rest) == 1 and rest[0] else None

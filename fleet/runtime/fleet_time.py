@@ -41,8 +41,8 @@ Reading = Callable[[], float]
 
 
 def time_key(keys: Keys) -> str:
-    """`fleet/<name>/time`, where every time server answers (to become `Keys.time`)."""
-    return f"{keys.prefix}/time"
+    """`fleet/<name>/time`, where every time server answers (`Keys.time`)."""
+    return keys.time
 
 
 class FleetClock(Protocol):

@@ -8,6 +8,7 @@ import time
 import pytest
 from clock_sim import Link, Server, exchange
 
+from fleet.contract.keys import Keys, ParsedKey
 from fleet.core.clock_sync import (
     ClockSync,
     Estimate,
@@ -16,7 +17,15 @@ from fleet.core.clock_sync import (
     WallClockWatch,
     choose_upstream,
 )
-from fleet.runtime.fleet_time import TEST_OFFSET_ENV, TEST_STEP_ENV, FleetTime, SystemTime, TimeCheck, injected_wall
+from fleet.runtime.fleet_time import (
+    TEST_OFFSET_ENV,
+    TEST_STEP_ENV,
+    FleetTime,
+    SystemTime,
+    TimeCheck,
+    injected_wall,
+    time_key,
+)
 
 TOLERANCE_S = 1e-6  # float64 at 1.8e9 s resolves 0.24 µs
 
@@ -292,3 +301,10 @@ class _Fixed:
 
     def estimate(self) -> Estimate:
         return self.value
+
+
+def test_the_time_key_is_a_key_of_the_fleet() -> None:
+    keys = Keys("example1")
+    assert time_key(keys) == keys.time == "fleet/example1/time"
+    assert keys.parse(keys.time) == ParsedKey("example1", "time")
+    assert keys.parse(keys.time + "/extra") is None
