@@ -119,7 +119,7 @@ def cmd_host(args: argparse.Namespace) -> int:
     from fleet.runtime.bridge_factory import make_bridge
     from fleet.runtime.fleet_time import attach_source
     from fleet.runtime.host import Host, parse_robots
-    from fleet.runtime.zenoh_session import open_session, robot_identity
+    from fleet.runtime.zenoh_session import identity_for_robots, open_session
 
     config = _config(args.config)
     try:
@@ -131,7 +131,8 @@ def cmd_host(args: argparse.Namespace) -> int:
     fleet_time = _fleet_time(config)
     bridges = [make_bridge(config, label, fleet_time) for label in labels]
     table = config.zenoh.at_site(args.site)
-    with open_session(table, wait_s=30.0, stop=stop, identity=args.identity or robot_identity(labels[0])) as session:
+    identity = args.identity or identity_for_robots(config, labels)  # a host speaks for its group only
+    with open_session(table, wait_s=30.0, stop=stop, identity=identity) as session:
         attach_source(fleet_time, config, session)
         for bridge in bridges:
             bridge.start()

@@ -65,14 +65,27 @@ class ParamsState:
 _ZERO = TransformParams(0.0, 0.0, 0.0, 0.0)
 
 
+MAX_COMMANDS = 64
+"""Commands one timeline holds at most: beyond, the latest-starting ones are refused."""
+
+
 @dataclass
 class Timeline:
-    """One level's transform as a function of time."""
+    """One level's transform as a function of time, from a bounded, compacted list of commands.
+
+    A command that has finished before its successor starts (an anchor) makes everything before
+    it irrelevant from its end on: its target is the value then, whatever came before. `compact`
+    drops what precedes the latest anchor that ended by `now_s`, keeping the anchor's origin, so
+    the parameters at every t >= the anchor's start are unchanged; a command ordered before the
+    anchor is refused from then on. Origins are computed lazily: an insertion only marks those
+    after it stale, and the lookups are bisections.
+    """
 
     initial: TransformParams
     _commands: list[FormationCommand] = field(default_factory=list)
     _origins: list[NDArray[np.float64]] = field(default_factory=list)
     _starts: list[float] = field(default_factory=list)
+    _floor: FormationCommand | None = None
 
     def __post_init__(self) -> None:
         validate(self.initial)
@@ -81,21 +94,60 @@ class Timeline:
     def commands(self) -> tuple[FormationCommand, ...]:
         return tuple(self._commands)
 
-    def add(self, command: FormationCommand) -> bool:
-        """Insert a command; False when the same command is already held."""
+    def holds(self, command: FormationCommand) -> bool:
+        index = bisect.bisect_left(self._commands, command)
+        return index < len(self._commands) and self._commands[index] == command
+
+    def obsolete(self, command: FormationCommand) -> bool:
+        """Whether `command` orders before the anchor kept by `compact`: it can no longer matter."""
+        return self._floor is not None and command < self._floor
+
+    def add(self, command: FormationCommand, now_s: float | None = None) -> bool:
+        """Insert a command (then compact at `now_s` if given); False when it is already held,
+        obsolete, or would be the latest of more than MAX_COMMANDS."""
+        if self.obsolete(command):
+            return False
         index = bisect.bisect_left(self._commands, command)
         if index < len(self._commands) and self._commands[index] == command:
             return False
+        if len(self._commands) >= MAX_COMMANDS and index == len(self._commands):
+            return False
         self._commands.insert(index, command)
         self._starts.insert(index, command.start_s)
-        self._recompute_origins(index)
+        del self._origins[max(index, 1 if self._floor is not None else 0) :]
+        if len(self._commands) > MAX_COMMANDS:
+            self._commands.pop()
+            self._starts.pop()
+            del self._origins[len(self._commands) :]
+        if now_s is not None:
+            self.compact(now_s)
         return True
 
-    def _recompute_origins(self, first: int) -> None:
-        del self._origins[first:]
-        for k in range(first, len(self._commands)):
-            start = self._commands[k].start_s
-            self._origins.append(self._value_with(k, start))
+    def compact(self, now_s: float) -> int:
+        """Drop the commands before the latest anchor that ended by `now_s`; how many were dropped."""
+        commands = self._commands
+        anchor = None
+        for k in range(len(commands) - 1, -1, -1):
+            end = commands[k].start_s + commands[k].duration_s
+            if end <= now_s and (k + 1 == len(commands) or commands[k + 1].start_s >= end):
+                anchor = k
+                break
+        if not anchor:  # None, or already the first
+            if anchor == 0:
+                self._floor = commands[0]
+            return 0
+        origin = self._origin(anchor)
+        del commands[:anchor], self._starts[:anchor]
+        self._origins = [origin]
+        self._floor = commands[0]
+        return anchor
+
+    def _origin(self, k: int) -> NDArray[np.float64]:
+        """Where command k starts from: the value of the commands before it at its start."""
+        while len(self._origins) <= k:
+            n = len(self._origins)
+            self._origins.append(self._value_with(n, self._commands[n].start_s))
+        return self._origins[k]
 
     def _value_with(self, count: int, t: float) -> NDArray[np.float64]:
         """Parameters at t using only the first `count` commands."""
@@ -107,7 +159,7 @@ class Timeline:
 
     def _evaluate(self, k: int, t: float) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
         command = self._commands[k]
-        origin = self._origins[k]
+        origin = self._origin(k)
         delta = command.target.as_array() - origin
         if command.duration_s <= 0.0:
             zero = np.zeros(4)

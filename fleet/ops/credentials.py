@@ -11,6 +11,8 @@ Layout of the directory (`[security] dir`):
     <identity>.password               the identity's zenoh password
     users.txt                         the router's dictionary: one `user:password` a line
     mavlink.key                       64 hex digits, the MAVLink 2 signing key
+    commander.key, commander.pub      the Ed25519 key that signs formation commands: deploy the
+                                      private key only with the operator and the leader
 """
 
 from __future__ import annotations
@@ -26,9 +28,11 @@ from pathlib import Path
 from cryptography import x509
 from cryptography.hazmat.primitives import hashes, serialization
 from cryptography.hazmat.primitives.asymmetric import ec
+from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
 from fleet.config import FleetConfig
+from fleet.runtime.authority import COMMANDER_KEY, COMMANDER_PUB
 from fleet.runtime.zenoh_session import ROUTER, fleet_identities
 
 VALIDITY_DAYS = 825
@@ -58,10 +62,11 @@ def _write(path: Path, data: bytes, secret: bool) -> None:
         path.write_bytes(data)
 
 
+_PKCS8 = (serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8, serialization.NoEncryption())
+
+
 def _key_pem(key: ec.EllipticCurvePrivateKey) -> bytes:
-    return key.private_bytes(
-        serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8, serialization.NoEncryption()
-    )
+    return key.private_bytes(*_PKCS8)
 
 
 def _subject_alt_names(names: Iterable[str]) -> x509.SubjectAlternativeName:
@@ -166,7 +171,16 @@ def generate(config: FleetConfig, out: Path, extra_router_names: Iterable[str] =
             _write(path, data, secret)
             written.files.append(path)
         written.identities.append(identity)
-    for name, data in [("users.txt", "".join(users).encode()), ("mavlink.key", secrets.token_hex(32).encode() + b"\n")]:
-        _write(out / name, data, secret=True)
+    commander = Ed25519PrivateKey.generate()
+    public = commander.public_key().public_bytes(
+        serialization.Encoding.PEM, serialization.PublicFormat.SubjectPublicKeyInfo
+    )
+    for name, data, secret in [
+        ("users.txt", "".join(users).encode(), True),
+        ("mavlink.key", secrets.token_hex(32).encode() + b"\n", True),
+        (COMMANDER_KEY, commander.private_bytes(*_PKCS8), True),
+        (COMMANDER_PUB, public, False),
+    ]:
+        _write(out / name, data, secret)
         written.files.append(out / name)
     return written

@@ -29,7 +29,7 @@ from fleet.contract.wire import Mission, WireError, decode
 from fleet.core.hierarchy import Label
 from fleet.ops.process import LAUNCHER_PID_ENV
 from fleet.runtime.liveliness import LivelinessWatcher
-from fleet.runtime.zenoh_session import answering, open_session, reachable
+from fleet.runtime.zenoh_session import answering, host_groups, open_session, reachable
 
 log = logging.getLogger("fleet.ops.launch")
 
@@ -168,8 +168,7 @@ def launch(
             if config.bridge.kind == "sitl" and not _start_rovers(config, config_path, supervisor, stop):
                 return 0 if stop.is_set() else 1
             per_process = config.fleet.robots_per_process
-            for first in range(0, len(labels), per_process):
-                group = labels[first : first + per_process]
+            for group in host_groups(config):  # the groups `fleet keys` issued host identities for
                 if per_process == 1:
                     supervisor.start(f"agent-{group[0]}", fleet_command("agent", config_path, "--robot", str(group[0])))
                 else:  # named for its first robot, so the leader's host is still "agent-0/0/0"

@@ -20,8 +20,9 @@ from fleet.contract.wire import FormationMsg, WireError, decode, encode
 from fleet.core.formation import Formation
 from fleet.core.timeline import FormationCommand
 from fleet.core.transform import TransformParams, derivatives, validation_error
+from fleet.runtime.authority import authority_for, commander_for
 from fleet.runtime.commands import CommandRejected, FormationBook, to_command, to_message
-from fleet.runtime.zenoh_session import get_all
+from fleet.runtime.zenoh_session import OPERATOR, get_all
 
 QUERY_TIMEOUT_S = 2.0
 
@@ -74,7 +75,9 @@ def held_commands(
 
 
 def book_from(config: FleetConfig, held: dict[int, dict[FormationMsg, int]]) -> FormationBook:
-    book = FormationBook(config.formation())
+    """The fleet's formation as the agents hold it; with `[security]` on, only commands the
+    commander key signed count (whoever relayed them)."""
+    book = FormationBook(config.formation(), authority_for(config))
     for level, messages in held.items():
         for message in messages:
             try:
@@ -125,9 +128,12 @@ def set_formation(
             phi=target.phi, alpha=target.alpha, beta=target.beta, gamma=target.gamma, start=start, duration=duration_s
         )
     )
-    session.put(keys.formation(level), encode(to_message(command)), congestion_control=zenoh.CongestionControl.BLOCK)
-    alive = sum(1 for reply in session.liveliness().get(keys.every("alive"), timeout=1.0) if reply.ok is not None)
     message = to_message(command)
+    commander = commander_for(config, OPERATOR)  # with [security] on, the agents take signed commands only
+    if commander is not None:
+        message = commander.sign(level, message)
+    session.put(keys.formation(level), encode(message), congestion_control=zenoh.CongestionControl.BLOCK)
+    alive = sum(1 for reply in session.liveliness().get(keys.every("alive"), timeout=1.0) if reply.ok is not None)
     holders = 0
     deadline = time.monotonic() + QUERY_TIMEOUT_S + 3.0
     while time.monotonic() < deadline:

@@ -9,15 +9,15 @@ command from whoever is alive, not from luck.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 from fleet.contract.wire import FormationMsg
 from fleet.core.formation import Formation
-from fleet.core.timeline import FormationCommand
+from fleet.core.timeline import MAX_COMMANDS, FormationCommand
 from fleet.core.transform import TransformParams, validation_error
+from fleet.runtime.authority import Authority
 
-# Commands kept per level for late joiners; older ones no longer shape the transform once a
-# later command has finished its transition, but the latest few are enough to rebuild it.
+# Commands a level answers queries with: its bounded timeline holds at most MAX_COMMANDS.
 HISTORY_PER_LEVEL = 32
 
 
@@ -42,16 +42,46 @@ def to_message(command: FormationCommand) -> FormationMsg:
 
 @dataclass
 class FormationBook:
-    """The formation commands one process has accepted, applied to its formation's timelines."""
+    """The formation commands one process has accepted, applied to its formation's timelines.
+
+    With an `authority` (`[security]` on), a command counts only if the commander key signed it,
+    however it arrived; the book keeps each command's signed message, so that the history it
+    relays verifies everywhere. Each level holds a bounded, compacted list (`Timeline`): a command
+    already held or too old to matter is dropped before its signature is checked.
+    """
 
     formation: Formation
+    authority: Authority | None = None
+    _messages: dict[tuple[int, FormationCommand], FormationMsg] = field(default_factory=dict)
 
-    def accept(self, level: int, message: FormationMsg) -> bool:
-        """Apply a command; True if it was new. Raises CommandRejected with the reason."""
+    def accept(self, level: int, message: FormationMsg, now_s: float | None = None) -> bool:
+        """Apply a command (compacting at `now_s`); True if it was new. Raises CommandRejected with
+        the reason, including an unsigned or forged command when the book has an authority."""
         if not 1 <= level <= len(self.formation.levels):
             raise CommandRejected(f"level {level} does not exist (levels 1..{len(self.formation.levels)})")
-        return self.formation.timeline(level).add(to_command(message))
+        command = to_command(message)
+        timeline = self.formation.timeline(level)
+        if timeline.holds(command) or timeline.obsolete(command):
+            return False
+        if self.authority is not None:
+            refusal = self.authority.refusal(level, message)
+            if refusal is not None:
+                raise CommandRejected(refusal)
+        if not timeline.add(command, now_s):
+            return False
+        self._messages[(level, command)] = message
+        if len(self._messages) > len(self.formation.levels) * MAX_COMMANDS:
+            self._forget_dropped()
+        return True
+
+    def _forget_dropped(self) -> None:
+        held = {
+            (level, c)
+            for level in range(1, len(self.formation.levels) + 1)
+            for c in self.formation.timeline(level).commands
+        }
+        self._messages = {key: m for key, m in self._messages.items() if key in held}
 
     def history(self, level: int) -> list[FormationMsg]:
         commands = self.formation.timeline(level).commands[-HISTORY_PER_LEVEL:]
-        return [to_message(c) for c in commands]
+        return [self._messages.get((level, c)) or to_message(c) for c in commands]

@@ -34,17 +34,20 @@ from fleet.contract.wire import (
     reference_message,
 )
 from fleet.core.hierarchy import Label, Robot
+from fleet.runtime.authority import authority_for, commander_for
 from fleet.runtime.commands import CommandRejected, FormationBook
 from fleet.runtime.liveliness import LivelinessWatcher
 from fleet.runtime.ratelimit import RateLimitedLog
 from fleet.runtime.references import Chosen, ReferenceSource
-from fleet.runtime.zenoh_session import Replies, get_all
+from fleet.runtime.zenoh_session import Replies, get_all, robot_identity
 
 log = logging.getLogger(__name__)
 
 STATUS_PERIOD_S = 0.5
 SYNC_PERIOD_S = 3.0
 QUERY_TIMEOUT_S = 1.0
+REPLIES_PER_PERIOD = 32
+"""Query replies taken per period at most: a flood of replies waits (and expires), the loop keeps its period."""
 
 Samples = zenoh.Subscriber[zenoh.handlers.Handler[zenoh.Sample]]
 Queries = zenoh.Queryable[zenoh.handlers.Handler[zenoh.Query]]
@@ -80,11 +83,14 @@ class FleetLink:
         self.label = robot.label
         self.session = session
         self.book = book
+        if book.authority is None:  # with [security] on, only commands signed by the commander key count
+            book.authority = authority_for(config)
         self.source = source
         self.counters = counters
         self.clock = clock
         self.monotonic = monotonic
         self.is_leader = robot.reference is None
+        self.commander = commander_for(config, robot_identity(robot.label)) if self.is_leader else None
         self.external = self.is_leader and config.leader.path == "external"
         self.warnings = RateLimitedLog(log)
         self.mission_t0: float | None = None
@@ -166,6 +172,8 @@ class FleetLink:
     def publish_command(self, level: int, message: FormationMsg, now: float) -> None:
         """Publish a formation command as an operator would, and take it into this robot's own book."""
         key = self.keys.formation(level)
+        if self.commander is not None:
+            message = self.commander.sign(level, message)
         self.session.put(key, encode(message), congestion_control=zenoh.CongestionControl.BLOCK)
         self._accept_formation(key, encode(message), now)
 
@@ -212,10 +220,11 @@ class FleetLink:
         if alive is not None:
             self._update_departed(alive)
         tick = self.monotonic()
+        budget = [REPLIES_PER_PERIOD]
         self._pending_replies = [
             (deadline, replies)
             for deadline, replies in self._pending_replies
-            if self._drain_replies(replies, now) and tick < deadline
+            if self._drain_replies(replies, now, budget) and tick < deadline
         ]
 
     def _answer_queries(self) -> None:
@@ -232,10 +241,13 @@ class FleetLink:
                     if self.mission_t0 is not None:
                         query.reply(self.keys.mission, encode(Mission(t0=self.mission_t0)))
 
-    def _drain_replies(self, replies: Replies, now: float) -> bool:
-        """Take the replies that have arrived; False once the query is complete."""
+    def _drain_replies(self, replies: Replies, now: float, budget: list[int]) -> bool:
+        """Take the replies that have arrived, at most budget[0] (decremented); False once the
+        query is complete and every reply taken."""
         complete = replies.complete  # read first: replies that land meanwhile are taken next time
-        for reply in replies.take():
+        taken = replies.take(budget[0])
+        budget[0] -= len(taken)
+        for reply in taken:
             if reply.ok is None:
                 continue
             key = str(reply.ok.key_expr)
@@ -243,7 +255,7 @@ class FleetLink:
                 self._accept_mission(reply.ok.payload.to_bytes(), now)
             else:
                 self._accept_formation(key, reply.ok.payload.to_bytes(), now)
-        return not complete
+        return not complete or replies.waiting > 0
 
     def _reject(self, what: str, error: Exception, now: float) -> None:
         self.counters.rejected += 1
@@ -255,7 +267,7 @@ class FleetLink:
             if parsed is None or parsed.level is None:
                 raise ValueError("not a formation key of this fleet")
             message = decode(FormationMsg, payload)
-            if self.book.accept(parsed.level, message):
+            if self.book.accept(parsed.level, message, now):
                 log.info(
                     "formation level %d -> phi=%.3f alpha=%.3f beta=%.3f gamma=%.3f from %+.2f s over %.2f s",
                     parsed.level,

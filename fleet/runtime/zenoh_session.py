@@ -60,16 +60,54 @@ def identity_robot(identity: str) -> Label:
     return Label.parse(identity.removeprefix("robot-").replace("-", "/"))
 
 
+def host_groups(config: FleetConfig) -> list[list[Label]]:
+    """The robots of each `fleet host` process `fleet launch` starts: the config's robots in order,
+    `[fleet] robots_per_process` at a time (one group per robot when it is 1)."""
+    labels, size = config.robot_labels(), config.fleet.robots_per_process
+    return [labels[first : first + size] for first in range(0, len(labels), size)]
+
+
+def host_identity(group: list[Label]) -> str:
+    """The identity of a host process, named for its first robot: `host-L-I-J`."""
+    return "host-" + robot_identity(group[0]).removeprefix("robot-")
+
+
+def hosted_identities(config: FleetConfig) -> dict[str, list[Label]]:
+    """Each host identity of the config and the robots it may speak for (none when
+    `robots_per_process` is 1: every agent is then its own robot)."""
+    if config.fleet.robots_per_process == 1:
+        return {}
+    return {host_identity(group): group for group in host_groups(config) if len(group) > 1}
+
+
+def identity_for_robots(config: FleetConfig, labels: list[Label]) -> str:
+    """The identity a process running `labels` opens as: its robot's for one robot, its host's
+    when `labels` is one of the config's host groups, else its first robot's."""
+    if len(labels) > 1:
+        for identity, group in hosted_identities(config).items():
+            if group == labels:
+                return identity
+        log.warning("robots %s are not one host group of the config: opening as the first", labels)
+    return robot_identity(labels[0])
+
+
 def fleet_identities(config: FleetConfig) -> list[str]:
-    """Every identity of a fleet: its router, operator, tools and one per robot of the config."""
-    return [ROUTER, OPERATOR, TOOLS, *(robot_identity(label) for label in config.robot_labels())]
+    """Every identity of a fleet: its router, operator, tools, one per robot of the config and
+    one per host group when `robots_per_process` > 1."""
+    robots = [robot_identity(label) for label in config.robot_labels()]
+    return [ROUTER, OPERATOR, TOOLS, *robots, *hosted_identities(config)]
 
 
 def open_router(config: FleetConfig, site: str | None = None) -> zenoh.Session:
     """The fleet's router session (for `fleet router`), with its access rules when `[security] acl`."""
     table = config.zenoh.at_site(site)
     return open_session(
-        table, wait_s=0.0, mode="router", keys=Keys(config.fleet.name), acl_identities=fleet_identities(config)
+        table,
+        wait_s=0.0,
+        mode="router",
+        keys=Keys(config.fleet.name),
+        acl_identities=fleet_identities(config),
+        acl_hosts=hosted_identities(config),
     )
 
 
@@ -94,6 +132,11 @@ def _key_file(security: SecurityTable, name: str) -> str:
     return str(path)
 
 
+def key_file(security: SecurityTable, name: str) -> str:
+    """The path of one file of the fleet's key directory; KeyMaterialError (one line) if unreadable."""
+    return _key_file(security, name)
+
+
 def _password(security: SecurityTable, identity: str) -> str:
     return Path(_key_file(security, f"{identity}.password")).read_text().strip()
 
@@ -102,9 +145,16 @@ def _insert(config: zenoh.Config, key: str, value: Any) -> None:
     config.insert_json5(key, json.dumps(value))
 
 
-def access_rules(keys: Keys, identities: list[str], use_tls: bool, use_usrpwd: bool) -> dict[str, Any]:
+def access_rules(
+    keys: Keys,
+    identities: list[str],
+    use_tls: bool,
+    use_usrpwd: bool,
+    hosts: dict[str, list[Label]] | None = None,
+) -> dict[str, Any]:
     """The router's access control: deny by default; every identity may read the fleet and
-    receive anything under it; each may publish only what it owns (docs/security.md)."""
+    receive anything under it; each may publish only what it owns (docs/security.md). A host
+    identity (`hosts`) owns what each of its robots owns."""
     read = ["declare_subscriber", "query", "declare_liveliness_subscriber", "liveliness_query"]
     everything = [*read, "put", "delete", "declare_queryable", "reply", "liveliness_token"]
     rules: list[dict[str, Any]] = [
@@ -169,7 +219,7 @@ def access_rules(keys: Keys, identities: list[str], use_tls: bool, use_usrpwd: b
         elif identity == TOOLS:
             granted += ["tools"]
         else:
-            own = identity_robot(identity)
+            owned = (hosts or {}).get(identity) or [identity_robot(identity)]
             rule = f"own-{identity}"
             rules.append(
                 {
@@ -177,7 +227,7 @@ def access_rules(keys: Keys, identities: list[str], use_tls: bool, use_usrpwd: b
                     "messages": ["put"],
                     "flows": ["ingress"],
                     "permission": "allow",
-                    "key_exprs": [keys.pose(own), keys.reference(own), keys.status(own)],
+                    "key_exprs": [k for own in owned for k in (keys.pose(own), keys.reference(own), keys.status(own))],
                 }
             )
             rules.append(
@@ -186,11 +236,11 @@ def access_rules(keys: Keys, identities: list[str], use_tls: bool, use_usrpwd: b
                     "messages": ["liveliness_token"],
                     "flows": ["ingress"],
                     "permission": "allow",
-                    "key_exprs": [keys.alive(own)],
+                    "key_exprs": [keys.alive(own) for own in owned],
                 }
             )
             granted += [rule, f"alive-{identity}", "answer"]
-            if own == LEADER:  # the leader starts the mission and publishes the config's schedule
+            if LEADER in owned:  # the leader starts the mission and publishes the config's schedule
                 granted += ["mission", "command"]
         policies.append({"id": f"policy-{identity}", "rules": granted, "subjects": [identity]})
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}
@@ -224,6 +274,7 @@ def build_config(
     identity: str | None = None,
     acl_identities: list[str] | None = None,
     keys: Keys | None = None,
+    acl_hosts: dict[str, list[Label]] | None = None,
 ) -> zenoh.Config:
     """The zenoh configuration of one process. `identity` picks its certificate and password when
     `[security]` is on (default: see `default_identity`); a router also gets the access rules for
@@ -249,7 +300,7 @@ def build_config(
         if security.acl and mode == "router":
             if keys is None or acl_identities is None:
                 raise ValueError("a secured router needs the fleet's keys and identities for its access rules")
-            acl = access_rules(keys, acl_identities, security.tls, security.usrpwd)
+            acl = access_rules(keys, acl_identities, security.tls, security.usrpwd, acl_hosts)
         _secure(config, security, mode, who, acl)
     return config
 
@@ -297,6 +348,10 @@ def reachable(table: ZenohTable, timeout_s: float = 0.5) -> bool:
     return answering(table, timeout_s) is not None
 
 
+MAX_REPLIES = 2048
+"""Replies one query keeps at most (every robot answers with up to HISTORY_PER_LEVEL per level)."""
+
+
 class Replies:
     """Every reply to one query, gathered into a list as zenoh delivers them.
 
@@ -307,14 +362,20 @@ class Replies:
     on zenoh's thread or the answerer's (`indirect=False`: no thread per query).
     """
 
-    def __init__(self) -> None:
+    def __init__(self, limit: int = MAX_REPLIES) -> None:
         self._lock = threading.Lock()
         self._replies: list[zenoh.Reply] = []
         self._done = threading.Event()
+        self.limit = limit
+        self.dropped = 0
+        """Replies beyond `limit` waiting: a flood is cut here, not in the asker's loop."""
 
     def _add(self, reply: zenoh.Reply) -> None:
         with self._lock:
-            self._replies.append(reply)
+            if len(self._replies) >= self.limit:
+                self.dropped += 1
+            else:
+                self._replies.append(reply)
 
     def handler(self) -> zenoh.handlers.Callback[zenoh.Reply]:
         return zenoh.handlers.Callback(self._add, self._done.set, indirect=False)
@@ -324,10 +385,19 @@ class Replies:
         """Whether every reply is in (all answered, or the query timed out)."""
         return self._done.is_set()
 
-    def take(self) -> list[zenoh.Reply]:
-        """The replies that arrived since the last call."""
+    @property
+    def waiting(self) -> int:
+        """Replies arrived and not yet taken."""
         with self._lock:
-            replies, self._replies = self._replies, []
+            return len(self._replies)
+
+    def take(self, limit: int | None = None) -> list[zenoh.Reply]:
+        """The replies that arrived since the last call, the oldest `limit` of them if given."""
+        with self._lock:
+            if limit is None or limit >= len(self._replies):
+                replies, self._replies = self._replies, []
+            else:
+                replies, self._replies = self._replies[:limit], self._replies[limit:]
         return replies
 
     def wait(self, timeout_s: float) -> list[zenoh.Reply]:

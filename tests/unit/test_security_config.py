@@ -11,8 +11,16 @@ from cryptography.x509.oid import NameOID
 
 from fleet.config import ConfigError, parse_config
 from fleet.contract.keys import Keys
+from fleet.core.hierarchy import LEADER
 from fleet.ops.credentials import generate
-from fleet.runtime.zenoh_session import KeyMaterialError, build_config
+from fleet.runtime.authority import authority_for, commander_for
+from fleet.runtime.zenoh_session import (
+    KeyMaterialError,
+    build_config,
+    fleet_identities,
+    hosted_identities,
+    identity_for_robots,
+)
 
 BASE = (Path(__file__).resolve().parents[2] / "configs" / "example1.toml").read_text()
 SECURED = (
@@ -62,7 +70,7 @@ def test_each_identity_gets_its_own_credentials_and_only_the_router_gets_rules(t
     with pytest.raises(KeyMaterialError, match=r"ca\.pem in .*: missing"):
         build_config(config.zenoh, identity="operator")
     written = generate(config, tmp_path / "keys")
-    assert len(written.files) == 2 + 3 * 12 + 2 and sorted(p.name for p in written.files) == sorted(
+    assert len(written.files) == 2 + 3 * 12 + 4 and sorted(p.name for p in written.files) == sorted(
         p.name for p in (tmp_path / "keys").iterdir()
     )
     assert written.identities == [
@@ -109,3 +117,50 @@ def test_router_certificate_names_every_router_address(tmp_path: Path) -> None:
     assert "fleet-router.local" in names.get_values_for_type(x509.DNSName)
     robot = x509.load_pem_x509_certificate((tmp_path / "keys" / "robot-1-0-2.pem").read_bytes())
     assert robot.subject.get_attributes_for_oid(NameOID.COMMON_NAME)[0].value == "robot-1-0-2"
+
+
+def test_hosts_get_identities_speaking_for_exactly_their_robots(tmp_path: Path) -> None:
+    config = parse_config(SECURED.replace("[fleet]\n", "[fleet]\nrobots_per_process = 4\n"), base_dir=tmp_path)
+    labels = config.robot_labels()
+    hosts = hosted_identities(config)
+    assert hosts == {"host-0-0-0": labels[:4], "host-2-1-2": labels[4:8]}  # the last group is one robot
+    assert identity_for_robots(config, labels[:4]) == "host-0-0-0"
+    assert identity_for_robots(config, labels[8:]) == "robot-2-2-3"
+    assert identity_for_robots(config, labels[1:3]) == "robot-1-0-1"  # not a group: its first robot, as before
+    written = generate(config, tmp_path / "keys")
+    assert {"host-0-0-0", "host-2-1-2"} <= set(written.identities) == set(fleet_identities(config))
+    router = build_config(
+        config.zenoh, mode="router", keys=Keys("x"), acl_identities=fleet_identities(config), acl_hosts=hosts
+    )
+    acl = json.loads(router.get_json("access_control"))
+    rules = {rule["id"]: rule for rule in acl["rules"]}
+    granted = {policy["subjects"][0]: set(policy["rules"]) for policy in acl["policies"]}
+    own = rules["own-host-2-1-2"]["key_exprs"]
+    assert len(own) == 12 and "fleet/x/pose/2/2/1" in own and "fleet/x/pose/2/2/3" not in own
+    assert rules["alive-host-0-0-0"]["key_exprs"] == [f"fleet/x/alive/{label}" for label in labels[:4]]
+    assert LEADER in labels[:4] and "command" in granted["host-0-0-0"] and "command" not in granted["host-2-1-2"]
+
+
+def test_commander_key_signs_and_every_identity_verifies(tmp_path: Path) -> None:
+    from fleet.contract.wire import FormationMsg
+
+    config = parse_config(SECURED, base_dir=tmp_path)
+    assert authority_for(parse_config(BASE)) is None and commander_for(parse_config(BASE), "operator") is None
+    with pytest.raises(KeyMaterialError, match=r"commander\.pub in .*: missing"):
+        authority_for(config)
+    generate(config, tmp_path / "keys")
+    assert (tmp_path / "keys" / "commander.key").stat().st_mode & 0o777 == 0o600
+    authority, commander = authority_for(config), commander_for(config, "operator")
+    assert authority is not None and commander is not None
+    message = FormationMsg(phi=0.0, alpha=1.0, beta=4.0, gamma=0.0, start=1.0e9, duration=1.0)
+    signed = commander.sign(1, message)
+    assert signed.by == "operator" and authority.refusal(1, signed) is None
+    assert "unsigned" in (authority.refusal(1, message) or "")
+    assert "bad commander signature" in (authority.refusal(2, signed) or "")  # not valid on another level
+    forged = signed.model_copy(update={"beta": 4.5})
+    assert "bad commander signature" in (authority.refusal(1, forged) or "")
+    other = tmp_path / "other"
+    generate(config, other)  # another fleet's commander key does not verify here
+    config_other = parse_config(SECURED.replace('dir = "keys"', 'dir = "other"'), base_dir=tmp_path)
+    stranger = commander_for(config_other, "operator")
+    assert stranger is not None and authority.refusal(1, stranger.sign(1, message)) is not None
