@@ -318,7 +318,7 @@ def cmd_formation(args: argparse.Namespace) -> int:
         ):
             try:
                 command, previous, holders = set_formation(
-                    config, session, args.level, changes, args.in_s, args.duration, now_s=clock()
+                    config, session, args.level, changes, args.in_s, args.duration, now_s=clock(), force=args.force
                 )
             except CommandRejected as error:
                 raise UsageError(f"formation set: {error}") from None
@@ -585,6 +585,9 @@ def build_parser() -> argparse.ArgumentParser:
         q.add_argument(f"--{name}", type=float, help="only the parameters named change")
     q.add_argument("--in", dest="in_s", type=float, default=1.0, metavar="S", help="start in S seconds (default 1)")
     q.add_argument("--duration", type=float, default=3.0, metavar="S", help="min-jerk transition time (default 3)")
+    q.add_argument(
+        "--force", action="store_true", help="send it even if two slots come closer than [robot] min_separation_m"
+    )
     q.set_defaults(func=cmd_formation)
     q = fsub.add_parser("get", help="print every level's current F and parameters")
     q.add_argument("config")

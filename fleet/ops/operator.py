@@ -20,6 +20,7 @@ from fleet.contract.wire import FormationMsg, WireError, decode, encode
 from fleet.core.formation import Formation
 from fleet.core.timeline import FormationCommand
 from fleet.core.transform import TransformParams, derivatives, validation_error
+from fleet.ops.separation import closest_approach
 from fleet.runtime.authority import authority_for, commander_for
 from fleet.runtime.commands import CommandRejected, FormationBook, to_command, to_message
 from fleet.runtime.zenoh_session import OPERATOR, get_all
@@ -113,9 +114,12 @@ def set_formation(
     in_s: float,
     duration_s: float,
     now_s: float | None = None,
+    force: bool = False,
 ) -> tuple[FormationCommand, TransformParams, int]:
     """Publish one command starting `in_s` after `now_s` (fleet time; this host's clock if None);
-    returns it, the target it replaced and how many agents now hold it."""
+    returns it, the target it replaced and how many agents now hold it. A command that brings two
+    slots closer than `[robot] min_separation_m` along its transition or at its target is refused
+    (CommandRejected naming the robots and the distance) unless `force`."""
     keys = Keys(config.fleet.name)
     if not 1 <= level <= len(config.levels):
         raise CommandRejected(f"--level: the fleet has levels 1..{len(config.levels)}, got {level}")
@@ -128,6 +132,10 @@ def set_formation(
             phi=target.phi, alpha=target.alpha, beta=target.beta, gamma=target.gamma, start=start, duration=duration_s
         )
     )
+    if not force and config.robot.min_separation_m > 0.0:
+        refusal = separation_refusal(config, book.formation, level, command, start - in_s)
+        if refusal is not None:
+            raise CommandRejected(refusal)
     message = to_message(command)
     commander = commander_for(config, OPERATOR)  # with [security] on, the agents take signed commands only
     if commander is not None:
@@ -142,3 +150,19 @@ def set_formation(
             break
         time.sleep(0.2)
     return command, previous, holders
+
+
+def separation_refusal(
+    config: FleetConfig, formation: Formation, level: int, command: FormationCommand, now_s: float
+) -> str | None:
+    """Why `command` on `level` must not be sent (two slots closer than min_separation_m from now to
+    its target), or None; `formation` (a scratch copy: the command is added to it) holds the fleet's commands."""
+    formation.timeline(level).add(command)
+    approach = closest_approach(formation, now_s, command.start_s + command.duration_s)
+    if approach.distance_m >= config.robot.min_separation_m:
+        return None
+    return (
+        f"{approach.describe()} {approach.at_s - now_s:.1f} s from now, under [robot] min_separation_m = "
+        f"{config.robot.min_separation_m:g} m (--force sends it anyway: the robots' safety layers keep them apart "
+        "and the formation is not reached)"
+    )
