@@ -20,7 +20,7 @@ from fleet.contract.wire import FormationMsg, WireError, decode, encode
 from fleet.core.formation import Formation
 from fleet.core.timeline import FormationCommand
 from fleet.core.transform import TransformParams, derivatives, validation_error
-from fleet.ops.separation import closest_approach
+from fleet.ops.separation import new_conflict
 from fleet.runtime.authority import authority_for, commander_for
 from fleet.runtime.commands import CommandRejected, FormationBook, to_command, to_message
 from fleet.runtime.zenoh_session import OPERATOR, get_all
@@ -155,11 +155,11 @@ def set_formation(
 def separation_refusal(
     config: FleetConfig, formation: Formation, level: int, command: FormationCommand, now_s: float
 ) -> str | None:
-    """Why `command` on `level` must not be sent (two slots closer than min_separation_m from now to
-    its target), or None; `formation` (a scratch copy: the command is added to it) holds the fleet's commands."""
-    formation.timeline(level).add(command)
-    approach = closest_approach(formation, now_s, command.start_s + command.duration_s)
-    if approach.distance_m >= config.robot.min_separation_m:
+    """Why `command` on `level` must not be sent (it brings two slots closer than min_separation_m, and
+    closer than they would come without it, from now to its target), or None. `formation` is a scratch
+    copy holding the fleet's commands; the command is added to it."""
+    approach = new_conflict(formation, level, command, now_s, config.robot.min_separation_m)
+    if approach is None:
         return None
     return (
         f"{approach.describe()} {approach.at_s - now_s:.1f} s from now, under [robot] min_separation_m = "

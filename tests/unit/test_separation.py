@@ -9,6 +9,7 @@ from memory_zenoh import MemoryZenoh
 
 from fleet.config import parse_config
 from fleet.contract.keys import Keys
+from fleet.core.formation import Formation
 from fleet.core.hierarchy import LEADER, Label
 from fleet.core.timeline import FormationCommand
 from fleet.ops.operator import separation_refusal, set_formation
@@ -64,3 +65,20 @@ def test_the_refusal_names_the_robots_and_only_comes_below_the_separation() -> N
         refusal = separation_refusal(config, formation, 1, FormationCommand(T0 + 1.0, target, 3.0), T0)
         assert (refusal is not None) == refused, (beta, refusal)
     assert refusal is None
+
+
+def test_undoing_a_conflict_is_no_conflict_and_a_new_one_beside_it_is() -> None:
+    config = parse_config(EXAMPLE1.replace("max_omega_radps = 2.0", "max_omega_radps = 2.0\nmin_separation_m = 0.5"))
+
+    def held() -> Formation:  # the fleet already holds level 1 β = 0.2 (forced, or sent straight on the wire)
+        formation = config.formation()
+        squeezed = formation.timeline(1).target_at(T0).with_changes(beta=0.2)
+        formation.timeline(1).add(FormationCommand(T0 - 10.0, squeezed, 2.0))
+        return formation
+
+    restore = held().timeline(1).target_at(T0).with_changes(beta=2.0)
+    assert separation_refusal(config, held(), 1, FormationCommand(T0 + 1.0, restore, 3.0), T0) is None
+    squeeze2 = held().timeline(2).target_at(T0).with_changes(beta=0.3)
+    refusal = separation_refusal(config, held(), 2, FormationCommand(T0 + 1.0, squeeze2, 3.0), T0)
+    # Level 2's β alone would bring 2/1/1 and 2/1/2 0.45 m apart; with level 1 squeezed, 2/1/3 and 2/2/1 meet.
+    assert refusal is not None and "2/1/3 and 2/2/1 come 0.400 m apart" in refusal
