@@ -1,22 +1,21 @@
-"""Fleet time over real zenoh sessions through `fleet router`: a client whose wall clock is 120 s
+"""Fleet time over real zenoh sessions through a zenoh router: a client whose wall clock is 120 s
 ahead learns fleet time within 1 ms on loopback; when the server it follows goes, another
 (following the first) answers on and fleet time does not jump."""
 
 from __future__ import annotations
 
-import subprocess
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
 import pytest
-from fleet_harness import REPO, assert_no_processes, fleet_cmd, listening, terminate, write_config
+from fleet_harness import write_config
 
 from fleet.config import FleetConfig, load_config
 from fleet.contract.keys import Keys
 from fleet.runtime.fleet_time import TimeClient, TimeServer
-from fleet.runtime.zenoh_session import open_session
+from fleet.runtime.zenoh_session import open_router, open_session
 
 pytestmark = pytest.mark.integration
 AHEAD_S = 120.0
@@ -24,21 +23,14 @@ AHEAD_S = 120.0
 
 @contextmanager
 def router(tmp_path: Path) -> Iterator[FleetConfig]:
-    path = write_config(tmp_path)
-    config = load_config(path)
-    process = subprocess.Popen(
-        fleet_cmd("router", str(path)), cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
-    )
+    """A zenoh router as `fleet router` opens it, without the time server `fleet router` runs, so
+    that the servers under test are the only ones (test_clock_offsets.py runs `fleet router`)."""
+    config = load_config(write_config(tmp_path))
+    session = open_router(config)
     try:
-        port = int(config.zenoh.router.rsplit(":", 1)[1])
-        deadline = time.monotonic() + 10.0
-        while not listening(port):
-            assert process.poll() is None and time.monotonic() < deadline, "fleet router did not start listening"
-            time.sleep(0.1)
         yield config
     finally:
-        terminate(process, 10.0)
-        assert_no_processes(str(path))
+        session.close()
 
 
 def wait_for(predicate: object, timeout_s: float, what: str) -> None:
