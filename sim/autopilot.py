@@ -4,8 +4,10 @@ No sockets, no MAVLink encoding: the endpoint (`sim.sitl`) decodes messages into
 encodes this state into telemetry. Numbers that the wire shares (custom modes, MAV_RESULT,
 MAV_SEVERITY, POSITION_TARGET_TYPEMASK bits, MAV_FRAME) keep their MAVLink values so the shell
 passes them through unchanged. The semantics follow /work/shared/notes/mavlink-rover.md:
-targets count only armed in GUIDED, a target older than 3 s stops the rover once with a warning,
-and the vehicle itself is `fleet.core.unicycle`'s unicycle (ENU, fleet frame) stepped at a fixed rate.
+velocity targets count only armed in GUIDED, a target older than 3 s stops the rover once with a
+warning, position targets (`sim.guidance`) are driven to and held without a timeout, arming and
+GUIDED wait for the estimator (`sim.ekf`), and the vehicle itself is `fleet.core.unicycle`'s
+unicycle (ENU, fleet frame) stepped at a fixed rate.
 """
 
 from __future__ import annotations
@@ -18,6 +20,8 @@ import numpy as np
 
 from fleet.core.angles import wrap_pi
 from fleet.core.unicycle import VehicleLimits, VehicleState, step
+from sim import ekf
+from sim.guidance import PositionTarget, Steering, steer_to
 
 TARGET_TIMEOUT_S = 3.0
 """Rover/mode_guided.cpp: no target for this long and GUIDED stops the vehicle."""
@@ -120,13 +124,17 @@ class RoverSettings:
     physics_hz: float = 100.0
     prearm_delay_s: float = 0.0
     initial_mode: Mode = Mode.MANUAL
+    ekf_ready_s: float = ekf.DEFAULT_READY_S
+    """Seconds after boot until the EKF uses GPS; arming and GUIDED are refused until then."""
+    wp_radius_m: float = 2.0
+    """WP_RADIUS: a position target counts as reached this close."""
 
     def __post_init__(self) -> None:
-        for name in ("max_speed_mps", "max_omega_radps", "max_accel_mps2", "physics_hz"):
+        for name in ("max_speed_mps", "max_omega_radps", "max_accel_mps2", "physics_hz", "wp_radius_m"):
             if not getattr(self, name) > 0.0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)!r}")
-        if self.time_constant_s < 0.0 or self.prearm_delay_s < 0.0:
-            raise ValueError("time_constant_s and prearm_delay_s must be >= 0")
+        if self.time_constant_s < 0.0 or self.prearm_delay_s < 0.0 or self.ekf_ready_s < 0.0:
+            raise ValueError("time_constant_s, prearm_delay_s and ekf_ready_s must be >= 0")
 
 
 class RoverAutopilot:
@@ -140,6 +148,13 @@ class RoverAutopilot:
         self.mode = settings.initial_mode
         self.armed = False
         self.target: GuidedTarget | None = None
+        self.goal: PositionTarget | None = None
+        """A position target (ENU); it does not time out, and it is held once reached."""
+        self.steering: Steering | None = None
+        """The latest step toward `goal`, for NAV_CONTROLLER_OUTPUT."""
+        self.ekf = ekf.EkfModel(now_s, settings.ekf_ready_s)
+        self._ekf_announced = False
+        self._next_prearm_text_s = now_s + ekf.PREARM_DISPLAY_PERIOD_S / 2.0
         self.vehicle = VehicleState.at(np.array([x_m]), np.array([y_m]), np.array([theta_rad]))
         self._physics_s = now_s
         self._limits = self._vehicle_limits()
@@ -165,7 +180,8 @@ class RoverAutopilot:
         return max(0, int((now_s - self.boot_s) * 1000.0)) & 0xFFFFFFFF
 
     def prearm_ok(self, now_s: float) -> bool:
-        return now_s - self.boot_s >= self.settings.prearm_delay_s
+        """Every pre-arm check passes: the estimator uses GPS and the configured delay is over."""
+        return self.ekf.position_ok(now_s) and now_s - self.boot_s >= self.settings.prearm_delay_s
 
     def drain_texts(self) -> list[StatusText]:
         """STATUSTEXTs raised since the last call, oldest first; every link gets them."""
@@ -178,6 +194,9 @@ class RoverAutopilot:
         the estimator is ready, unless forced; arming an armed rover is accepted."""
         if self.armed:
             return Result.ACCEPTED
+        if not force and not self.ekf.position_ok(now_s):
+            self._say(Severity.CRITICAL, ekf.ARM_REFUSED_TEXT)
+            return Result.FAILED
         if not force and not self.prearm_ok(now_s):
             self._say(Severity.CRITICAL, "PreArm: AHRS: waiting for home")
             return Result.FAILED
@@ -190,6 +209,7 @@ class RoverAutopilot:
             return Result.ACCEPTED
         self.armed = False
         self.target = None
+        self.goal = None
         self._say(Severity.INFO, "Throttle disarmed")
         return Result.ACCEPTED
 
@@ -200,13 +220,31 @@ class RoverAutopilot:
         except ValueError:
             self._say(Severity.WARNING, f"No such mode {custom_mode}")
             return Result.FAILED
-        if mode not in SIMULATED_MODES:
-            self._say(Severity.WARNING, "Flight mode change failed")
+        if mode not in SIMULATED_MODES or (mode == Mode.GUIDED and not self.ekf.position_ok(now_s)):
+            self._say(Severity.WARNING, "Flight mode change failed")  # GUIDED needs a position
             return Result.FAILED
         if mode != self.mode:
             self.mode = mode
             self.target = None  # GUIDED starts by holding where it is
+            self.goal = None
         return Result.ACCEPTED
+
+    def set_goal(self, now_s: float, x_m: float, y_m: float, speed_mps: float | None = None) -> bool:
+        """Drive to (x_m, y_m) ENU and stop within WP_RADIUS (DO_REPOSITION, a guided mission item,
+        a position target); False unless in GUIDED. Taken while disarmed, driven once armed."""
+        if self.mode != Mode.GUIDED or not (math.isfinite(x_m) and math.isfinite(y_m)):
+            return False
+        if speed_mps is not None and not (math.isfinite(speed_mps) and speed_mps > 0.0):
+            speed_mps = None
+        self.goal = PositionTarget(x_m, y_m, speed_mps)
+        self.target = None
+        self.steering = None
+        return True
+
+    def set_wp_radius(self, radius_m: float) -> None:
+        """WP_RADIUS changed by PARAM_SET."""
+        if math.isfinite(radius_m) and radius_m > 0.0:
+            self.settings = RoverSettings(**{**self.settings.__dict__, "wp_radius_m": radius_m})
 
     def set_position_target(
         self,
@@ -217,20 +255,24 @@ class RoverAutopilot:
         vy_mps: float,
         yaw_rad: float,
         yaw_rate_radps: float,
+        north_m: float = 0.0,
+        east_m: float = 0.0,
     ) -> bool:
-        """SET_POSITION_TARGET_LOCAL_NED, never acknowledged. Velocities and yaw are NED
+        """SET_POSITION_TARGET_LOCAL_NED, never acknowledged. Positions, velocities and yaw are NED
         (yaw_rate positive clockwise). Returns whether it became the GUIDED target."""
-        if self.mode != Mode.GUIDED or not self.armed:
-            return False
         if frame not in Frame._value2member_map_:
             return False
         use_position = (type_mask & IGNORE_POSITION) != IGNORE_POSITION
+        if use_position:
+            return self._position_target(now_s, frame, type_mask, north_m, east_m, vx_mps, vy_mps)
+        if self.mode != Mode.GUIDED or not self.armed:
+            return False
         use_velocity = not type_mask & (IGNORE_VX | IGNORE_VY)  # either ignore bit drops the velocity
         accel_ignored = bool(type_mask & IGNORE_ACCEL)  # every accel bit clear: rejected
         use_yaw = not type_mask & IGNORE_YAW
         use_yaw_rate = not type_mask & IGNORE_YAW_RATE
         if use_position or not accel_ignored:
-            return False  # position targets are not simulated; accelerations Rover rejects
+            return False  # accelerations Rover rejects
         _, _, theta = self.pose_enu
         speed, heading = 0.0, None
         if use_velocity:
@@ -254,7 +296,31 @@ class RoverAutopilot:
             self.target = GuidedTarget(speed, None, heading, now_s)
         else:
             return False
+        self.goal = None
         return True
+
+    def _position_target(
+        self, now_s: float, frame: int, type_mask: int, north_m: float, east_m: float, vx_mps: float, vy_mps: float
+    ) -> bool:
+        """A position (and optionally a speed, the norm of the velocity) to drive to. Like Rover,
+        the point is from the EKF origin (LOCAL_NED), from the vehicle (LOCAL_OFFSET_NED) or from
+        the vehicle turned by its heading (BODY_NED, BODY_OFFSET_NED); accelerations, yaw and yaw
+        rate must be ignored."""
+        if (type_mask & IGNORE_ACCEL) != IGNORE_ACCEL or not type_mask & IGNORE_YAW or not type_mask & IGNORE_YAW_RATE:
+            return False
+        x_m, y_m, theta = self.pose_enu
+        if frame == Frame.LOCAL_NED:
+            x_m, y_m = east_m, north_m
+        elif frame == Frame.LOCAL_OFFSET_NED:
+            x_m, y_m = x_m + east_m, y_m + north_m
+        else:  # body frames: x forward, y right
+            yaw_ned = math.pi / 2.0 - theta
+            ne_north = north_m * math.cos(yaw_ned) - east_m * math.sin(yaw_ned)
+            ne_east = north_m * math.sin(yaw_ned) + east_m * math.cos(yaw_ned)
+            x_m, y_m = x_m + ne_east, y_m + ne_north
+        use_velocity = not type_mask & (IGNORE_VX | IGNORE_VY)
+        speed = math.hypot(vx_mps, vy_mps) if use_velocity else None
+        return self.set_goal(now_s, x_m, y_m, speed)
 
     def set_limits(self, max_speed_mps: float | None = None, max_omega_radps: float | None = None) -> None:
         """WP_SPEED / ATC_STR_RAT_MAX changed by PARAM_SET."""
@@ -270,6 +336,7 @@ class RoverAutopilot:
     # ----- time ---------------------------------------------------------------------------------
     def advance(self, now_s: float) -> None:
         """Integrate the vehicle up to `now_s` in fixed steps of 1 / physics_hz."""
+        self._estimator_texts(now_s)
         dt_s = 1.0 / self.settings.physics_hz
         if now_s - self._physics_s > MAX_CATCH_UP_S:
             self._physics_s = now_s - MAX_CATCH_UP_S
@@ -279,7 +346,30 @@ class RoverAutopilot:
             self.commanded_mps, self.commanded_radps = v_mps, omega_radps
             step(self.vehicle, np.array([v_mps]), np.array([omega_radps]), dt_s, self._limits)
 
+    def _estimator_texts(self, now_s: float) -> None:
+        """ "EKF3 IMU0 is using GPS" once, and the failing pre-arm check every 30 s until then."""
+        if self._ekf_announced:
+            return
+        if self.ekf.position_ok(now_s):
+            self._ekf_announced = True
+            for text in ekf.READY_TEXTS:
+                self._say(Severity.INFO, text)
+        elif now_s >= self._next_prearm_text_s and not self.armed:
+            self._next_prearm_text_s = now_s + ekf.PREARM_DISPLAY_PERIOD_S
+            self._say(Severity.CRITICAL, ekf.PREARM_TEXT)
+
     def _command(self, t_s: float) -> tuple[float, float]:
+        if self.mode == Mode.GUIDED and self.goal is not None:
+            s = self.settings
+            steering = steer_to(
+                self.pose_enu, self.goal, s.max_speed_mps, s.wp_radius_m, s.max_accel_mps2, s.max_omega_radps
+            )
+            if self.steering is not None and self.steering.reached:  # Rover holds once it has arrived
+                steering = Steering(0.0, 0.0, steering.distance_m, steering.bearing_rad, True)
+            self.steering = steering
+            if not self.armed:
+                return 0.0, 0.0
+            return steering.speed_mps, steering.omega_radps
         if not self.armed or self.mode != Mode.GUIDED or self.target is None:
             return 0.0, 0.0
         if t_s - self.target.received_s > TARGET_TIMEOUT_S:

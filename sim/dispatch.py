@@ -1,8 +1,10 @@
 """The SITL rover's MAVLink side: what each message asks of `RoverAutopilot`, and the telemetry
 it answers with. Sockets, signing and link faults are the endpoint's (`sim.endpoint`).
 
-`Dispatch` reads (commands, modes, targets, parameters, rates, missions, time sync, signing set-up);
-`Telemetry` writes (heartbeat, status, positions, attitude, parameters) from the autopilot's state.
+`Dispatch` reads (commands, modes, velocity and position targets, fly-to commands, parameters,
+rates, missions, MAVFTP, time sync, signing set-up); `Telemetry` writes (heartbeat, status,
+estimator, positions, attitude, navigation, RC and servos, parameters, home as mission item 0)
+from the autopilot's state, as ArduRover 4.7 does; see /work/shared/notes/mavlink-rover.md.
 """
 
 from __future__ import annotations
@@ -16,10 +18,11 @@ from typing import Any
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from fleet.core.angles import wrap_pi
-from sim.autopilot import FORCE_MAGIC, Mode, Result, RoverAutopilot, Severity
+from sim import ftp
+from sim.autopilot import FORCE_MAGIC, Frame, Mode, Result, RoverAutopilot, Severity
 from sim.endpoint import COMPONENT_ID, Client, Endpoint
 from sim.faults import Faults
-from sim.geo import offset_to_latlon
+from sim.geo import latlon_to_offset, offset_to_latlon
 from sim.rover_params import ParamTable
 
 log = logging.getLogger("sim.dispatch")
@@ -50,20 +53,57 @@ DEFAULT_RATES_S: dict[int, float | None] = {
     mavlink.MAVLINK_MSG_ID_VFR_HUD: None,
     mavlink.MAVLINK_MSG_ID_BATTERY_STATUS: None,
     mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: None,
+    mavlink.MAVLINK_MSG_ID_EKF_STATUS_REPORT: None,
+    mavlink.MAVLINK_MSG_ID_NAV_CONTROLLER_OUTPUT: None,
+    mavlink.MAVLINK_MSG_ID_MISSION_CURRENT: None,
+    mavlink.MAVLINK_MSG_ID_RC_CHANNELS: None,
+    mavlink.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW: None,
+    mavlink.MAVLINK_MSG_ID_POSITION_TARGET_GLOBAL_INT: None,
+    mavlink.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED: None,
 }
 """Every client's telemetry rates (seconds between messages; None: off) until it asks otherwise."""
-# REQUEST_DATA_STREAM (MAVProxy's way of asking for rates): stream id -> messages
+# REQUEST_DATA_STREAM (MAVProxy's way of asking for rates): stream id -> messages, grouped as
+# Rover/GCS_Mavlink.cpp groups them (less what a simulated unicycle has no use for: IMU, pressure,
+# vibration, AHRS2, SIMSTATE, power and memory)
 DATA_STREAMS: dict[int, tuple[int, ...]] = {
-    mavlink.MAV_DATA_STREAM_EXTENDED_STATUS: (mavlink.MAVLINK_MSG_ID_SYS_STATUS, mavlink.MAVLINK_MSG_ID_GPS_RAW_INT),
+    mavlink.MAV_DATA_STREAM_EXTENDED_STATUS: (
+        mavlink.MAVLINK_MSG_ID_SYS_STATUS,
+        mavlink.MAVLINK_MSG_ID_GPS_RAW_INT,
+        mavlink.MAVLINK_MSG_ID_MISSION_CURRENT,
+        mavlink.MAVLINK_MSG_ID_NAV_CONTROLLER_OUTPUT,
+        mavlink.MAVLINK_MSG_ID_POSITION_TARGET_GLOBAL_INT,
+    ),
     mavlink.MAV_DATA_STREAM_POSITION: (
         mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,
         mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED,
     ),
+    mavlink.MAV_DATA_STREAM_RC_CHANNELS: (mavlink.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW, mavlink.MAVLINK_MSG_ID_RC_CHANNELS),
     mavlink.MAV_DATA_STREAM_EXTRA1: (mavlink.MAVLINK_MSG_ID_ATTITUDE,),
     mavlink.MAV_DATA_STREAM_EXTRA2: (mavlink.MAVLINK_MSG_ID_VFR_HUD,),
-    mavlink.MAV_DATA_STREAM_EXTRA3: (mavlink.MAVLINK_MSG_ID_SYSTEM_TIME, mavlink.MAVLINK_MSG_ID_BATTERY_STATUS),
+    mavlink.MAV_DATA_STREAM_EXTRA3: (
+        mavlink.MAVLINK_MSG_ID_SYSTEM_TIME,
+        mavlink.MAVLINK_MSG_ID_BATTERY_STATUS,
+        mavlink.MAVLINK_MSG_ID_EKF_STATUS_REPORT,
+    ),
 }
 DATA_STREAMS[mavlink.MAV_DATA_STREAM_ALL] = tuple(m for ids in DATA_STREAMS.values() for m in ids)
+POSITION_MESSAGES = frozenset(
+    {
+        mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED,
+        mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,
+        mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN,
+        mavlink.MAVLINK_MSG_ID_HOME_POSITION,
+    }
+)
+"""Not sent until the EKF has a position (ArduPilot has no origin, home or location before)."""
+AUTOPILOT_MODES = frozenset({Mode.AUTO, Mode.GUIDED, Mode.RTL, Mode.SMART_RTL, Mode.LOITER, Mode.FOLLOW})
+"""Rover's modes whose HEARTBEAT carries MAV_MODE_FLAG_GUIDED_ENABLED (`is_autopilot_mode`)."""
+MANUAL_INPUT_MODES = frozenset({Mode.MANUAL, Mode.ACRO, Mode.STEERING})
+"""Rover's modes whose HEARTBEAT carries MAV_MODE_FLAG_MANUAL_INPUT_ENABLED (`has_manual_input`)."""
+GLOBAL_FRAMES = frozenset({0, 3, 5, 6, 10, 11})
+"""MAV_FRAME_GLOBAL(_INT), _RELATIVE_ALT(_INT), _TERRAIN_ALT(_INT): latitude and longitude."""
+PWM_NEUTRAL = 1500
+PWM_SPAN = 400
 
 
 class Telemetry:
@@ -86,15 +126,17 @@ class Telemetry:
         self.wall_clock = wall_clock
 
     def heartbeat(self) -> Any:
+        """As Rover's GCS_Mavlink.cpp: custom mode enabled, manual input or guided by mode, the
+        armed bit; system status STANDBY in HOLD, ACTIVE otherwise (it follows the mode)."""
         ap = self.autopilot
-        base_mode = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mavlink.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED
-        if ap.mode != Mode.MANUAL:
-            base_mode |= mavlink.MAV_MODE_FLAG_STABILIZE_ENABLED
-        if ap.mode == Mode.GUIDED:
+        base_mode = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+        if ap.mode in MANUAL_INPUT_MODES:
+            base_mode |= mavlink.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED
+        if ap.mode in AUTOPILOT_MODES:
             base_mode |= mavlink.MAV_MODE_FLAG_GUIDED_ENABLED
         if ap.armed:
             base_mode |= mavlink.MAV_MODE_FLAG_SAFETY_ARMED
-        state = mavlink.MAV_STATE_ACTIVE if ap.armed else mavlink.MAV_STATE_STANDBY
+        state = mavlink.MAV_STATE_STANDBY if ap.mode == Mode.HOLD else mavlink.MAV_STATE_ACTIVE
         return mavlink.MAVLink_heartbeat_message(
             mavlink.MAV_TYPE_GROUND_ROVER, mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, base_mode, int(ap.mode), state, 3
         )
@@ -126,6 +168,15 @@ class Telemetry:
             int(self.wall_clock() * 1e6),
         )
 
+    def home_item(self, client: Client, to: tuple[int, int], as_int: bool) -> Any:
+        """Mission item 0, which ArduPilot keeps for home (a NAV_WAYPOINT in the global frame),
+        for the ground station `to` (system, component)."""
+        lat, lon = self._latlon_e7(0.0, 0.0)
+        fields = (*to, 0, mavlink.MAV_FRAME_GLOBAL, mavlink.MAV_CMD_NAV_WAYPOINT, 0, 1, 0.0, 0.0, 0.0, 0.0)
+        if as_int:
+            return client.mav.mission_item_int_encode(*fields, lat, lon, ALTITUDE_AMSL_M)
+        return client.mav.mission_item_encode(*fields, lat / 1e7, lon / 1e7, ALTITUDE_AMSL_M)
+
     def autopilot_version(self, client: Client) -> Any:
         return client.mav.autopilot_version_encode(
             CAPABILITIES, FLIGHT_SW_VERSION, 0, 0, 0, list(b"fleetsim"), [0] * 8, [0] * 8, 0, 0, self.uid
@@ -138,17 +189,26 @@ class Telemetry:
         mav = client.mav
         if msg_id == mavlink.MAVLINK_MSG_ID_HEARTBEAT:
             return self.heartbeat()
+        if msg_id in POSITION_MESSAGES and not ap.ekf.position_ok(now_s):
+            return None
         if msg_id == mavlink.MAVLINK_MSG_ID_SYS_STATUS:
-            sensors = (
-                mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO
-                | mavlink.MAV_SYS_STATUS_SENSOR_3D_ACCEL
-                | mavlink.MAV_SYS_STATUS_SENSOR_3D_MAG
-                | mavlink.MAV_SYS_STATUS_SENSOR_GPS
-                | mavlink.MAV_SYS_STATUS_AHRS
-                | mavlink.MAV_SYS_STATUS_SENSOR_BATTERY
-            )
-            healthy = sensors if ap.prearm_ok(now_s) else sensors & ~mavlink.MAV_SYS_STATUS_AHRS
-            return mav.sys_status_encode(sensors, sensors, healthy, 100, 12600, 0, 100, 0, 0, 0, 0, 0, 0)
+            return self._sys_status(client, now_s)
+        if msg_id == mavlink.MAVLINK_MSG_ID_EKF_STATUS_REPORT:
+            return mav.ekf_status_report_encode(ap.ekf.flags(now_s), *ap.ekf.variances(now_s))
+        if msg_id == mavlink.MAVLINK_MSG_ID_MISSION_CURRENT:
+            return mav.mission_current_encode(0, 0, mavlink.MISSION_STATE_NO_MISSION, 0)
+        if msg_id == mavlink.MAVLINK_MSG_ID_RC_CHANNELS:
+            return mav.rc_channels_encode(boot_ms, 16, *([PWM_NEUTRAL] * 8), *([0] * 10), 255)
+        if msg_id == mavlink.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW:
+            left, right = self._skid_pwm()
+            return mav.servo_output_raw_encode(int(now_s * 1e6) & 0xFFFFFFFF, 0, left, 0, right, 0, 0, 0, 0, 0)
+        if msg_id == mavlink.MAVLINK_MSG_ID_NAV_CONTROLLER_OUTPUT:
+            return self._nav_controller_output(client)
+        if msg_id in (
+            mavlink.MAVLINK_MSG_ID_POSITION_TARGET_GLOBAL_INT,
+            mavlink.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED,
+        ):
+            return self._position_target(client, msg_id, boot_ms)
         if msg_id == mavlink.MAVLINK_MSG_ID_SYSTEM_TIME:
             return mav.system_time_encode(int(self.wall_clock() * 1e6), boot_ms)
         if msg_id == mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN:
@@ -203,6 +263,82 @@ class Telemetry:
             return mav.vfr_hud_encode(0.0, abs(ap.speed_mps), heading_cdeg // 100, throttle, ALTITUDE_AMSL_M, 0.0)
         return None
 
+    def _sys_status(self, client: Client, now_s: float) -> Any:
+        """Sensors present, enabled and healthy as ArduRover reports them: the geofence present and
+        healthy (not enabled: FENCE_ENABLE 0), AHRS and the pre-arm check healthy once they pass."""
+        ap = self.autopilot
+        sensors = (
+            mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO
+            | mavlink.MAV_SYS_STATUS_SENSOR_3D_ACCEL
+            | mavlink.MAV_SYS_STATUS_SENSOR_3D_MAG
+            | mavlink.MAV_SYS_STATUS_SENSOR_GPS
+            | mavlink.MAV_SYS_STATUS_AHRS
+            | mavlink.MAV_SYS_STATUS_SENSOR_BATTERY
+            | mavlink.MAV_SYS_STATUS_PREARM_CHECK
+        )
+        present = sensors | mavlink.MAV_SYS_STATUS_GEOFENCE
+        healthy = present
+        if not ap.ekf.position_ok(now_s):
+            healthy &= ~mavlink.MAV_SYS_STATUS_AHRS
+        if not (ap.armed or ap.prearm_ok(now_s)):
+            healthy &= ~mavlink.MAV_SYS_STATUS_PREARM_CHECK
+        return client.mav.sys_status_encode(present, sensors, healthy, 100, 12600, 0, 100, 0, 0, 0, 0, 0, 0)
+
+    def _skid_pwm(self) -> tuple[int, int]:
+        """SERVO1 (throttle left) and SERVO3 (throttle right) of a skid-steered rover."""
+        ap = self.autopilot
+        throttle = ap.commanded_mps / ap.settings.max_speed_mps
+        turn = ap.commanded_radps / ap.settings.max_omega_radps
+        left = max(-1.0, min(1.0, throttle - turn))
+        right = max(-1.0, min(1.0, throttle + turn))
+        return round(PWM_NEUTRAL + PWM_SPAN * left), round(PWM_NEUTRAL + PWM_SPAN * right)
+
+    def _nav_controller_output(self, client: Client) -> Any:
+        """Where GUIDED steers: the bearing to the goal and its distance, or the heading a velocity
+        target holds (distance 0); zeros outside GUIDED."""
+        ap = self.autopilot
+        _, _, theta = ap.pose_enu
+        bearing_deg = target_deg = _ned_degrees(theta)
+        distance_m = 0
+        if ap.mode == Mode.GUIDED and ap.goal is not None and ap.steering is not None:
+            target_deg = _ned_degrees(ap.steering.bearing_rad)
+            bearing_deg = target_deg if not ap.steering.reached else bearing_deg
+            distance_m = min(65535, round(ap.steering.distance_m))
+        elif ap.mode == Mode.GUIDED and ap.target is not None and ap.target.heading_rad is not None:
+            bearing_deg = target_deg = _ned_degrees(ap.target.heading_rad)
+        speed_error = (ap.commanded_mps - ap.speed_mps) if ap.mode == Mode.GUIDED else 0.0
+        return client.mav.nav_controller_output_encode(
+            0.0, 0.0, bearing_deg, target_deg, distance_m, 0.0, speed_error, 0.0
+        )
+
+    def _position_target(self, client: Client, msg_id: int, boot_ms: int) -> Any | None:
+        """GUIDED's target: the goal's position, or the velocity target's speed and turn rate;
+        None when GUIDED has no target (Rover sends nothing then)."""
+        ap = self.autopilot
+        if ap.mode != Mode.GUIDED or (ap.goal is None and ap.target is None):
+            return None
+        mav = client.mav
+        ignore_all_but_position = 0x0DF8
+        if ap.goal is not None:
+            north_m, east_m = ap.goal.y_m, ap.goal.x_m
+            if msg_id == mavlink.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED:
+                frame = mavlink.MAV_FRAME_LOCAL_NED
+                return mav.position_target_local_ned_encode(
+                    boot_ms, frame, ignore_all_but_position, north_m, east_m, 0, 0, 0, 0, 0, 0, 0, 0, 0
+                )
+            lat, lon = self._latlon_e7(north_m, east_m)
+            frame = mavlink.MAV_FRAME_GLOBAL_INT
+            return mav.position_target_global_int_encode(
+                boot_ms, frame, ignore_all_but_position, lat, lon, 0, 0, 0, 0, 0, 0, 0, 0, 0
+            )
+        target = ap.target
+        if target is None or msg_id != mavlink.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED:
+            return None
+        yaw_rate = -target.omega_radps if target.omega_radps is not None else 0.0
+        return mav.position_target_local_ned_encode(
+            boot_ms, Frame.BODY_NED, 1511, 0, 0, 0, target.speed_mps, 0, 0, 0, 0, 0, 0, yaw_rate
+        )
+
     def _ned(self, noisy: bool) -> tuple[float, float, float, float, float, float]:
         """(north_m, east_m, vn_mps, ve_mps, yaw_rad, yawspeed_radps) in NED from the datum."""
         ap = self.autopilot
@@ -218,6 +354,11 @@ class Telemetry:
     def _latlon_e7(self, north_m: float, east_m: float) -> tuple[int, int]:
         lat_deg, lon_deg = offset_to_latlon(self.datum_deg, north_m, east_m)
         return round(lat_deg * 1e7), round(lon_deg * 1e7)
+
+
+def _ned_degrees(theta_enu_rad: float) -> int:
+    """An ENU angle (counter-clockwise from east) as a compass bearing, degrees 0 to 359."""
+    return round(math.degrees(math.pi / 2.0 - theta_enu_rad)) % 360
 
 
 class Dispatch:
@@ -264,11 +405,18 @@ class Dispatch:
         send = self.endpoint.send
         if kind in ("COMMAND_LONG", "COMMAND_INT"):
             params = [message.param1, message.param2, message.param3, message.param4]
+            frame: int | None = None
             if kind == "COMMAND_LONG":
                 params += [message.param5, message.param6, message.param7]
             else:
                 params += [float(message.x), float(message.y), message.z]
-            result, replies = self._command(client, int(message.command), params, now_s)
+                frame = int(message.frame)
+            mode_before = self.autopilot.mode
+            replies: list[Any] = []
+            if int(message.command) == mavlink.MAV_CMD_DO_REPOSITION:
+                result = self._reposition(params, frame, now_s)
+            else:
+                result, replies = self._command(client, int(message.command), params, now_s)
             log.debug("client %s: command %d %s -> %s", client.peer, message.command, params[:3], result.name)
             ack = client.mav.command_ack_encode(
                 message.command, int(result), 0, 0, message.get_srcSystem(), message.get_srcComponent()
@@ -276,12 +424,15 @@ class Dispatch:
             send(client, ack, now_s)
             for reply in replies:
                 send(client, reply, now_s)
+            self._announce_mode(mode_before, now_s)
         elif kind == "SET_MODE":
+            mode_before = self.autopilot.mode
             result = self._set_mode(int(message.base_mode), int(message.custom_mode), now_s)
             ack = client.mav.command_ack_encode(
                 mavlink.MAVLINK_MSG_ID_SET_MODE, int(result), 0, 0, message.get_srcSystem(), message.get_srcComponent()
             )
             send(client, ack, now_s)
+            self._announce_mode(mode_before, now_s)
         elif kind == "SET_POSITION_TARGET_LOCAL_NED":
             self.autopilot.set_position_target(
                 now_s,
@@ -291,7 +442,22 @@ class Dispatch:
                 message.vy,
                 message.yaw,
                 message.yaw_rate,
+                message.x,
+                message.y,
             )
+        elif kind == "SET_POSITION_TARGET_GLOBAL_INT":
+            self._global_target(message, now_s)
+        elif kind in ("MISSION_ITEM_INT", "MISSION_ITEM"):
+            self._mission_item(client, message, now_s)
+        elif kind in ("MISSION_REQUEST_INT", "MISSION_REQUEST"):
+            self._mission_request(client, message, now_s)
+        elif kind == "FILE_TRANSFER_PROTOCOL":
+            answer = ftp.reply(message.payload)
+            if answer is not None:
+                reply = client.mav.file_transfer_protocol_encode(
+                    0, message.get_srcSystem(), message.get_srcComponent(), answer
+                )
+                send(client, reply, now_s)
         elif kind == "PARAM_REQUEST_LIST":
             for index in range(len(self.params)):
                 send(client, self.telemetry.param_value(index), now_s)
@@ -300,8 +466,9 @@ class Dispatch:
         elif kind == "PARAM_SET":
             self._param_set(message, now_s)
         elif kind == "MISSION_REQUEST_LIST":
+            items = 1 if message.mission_type == mavlink.MAV_MISSION_TYPE_MISSION else 0  # home is item 0
             count = client.mav.mission_count_encode(
-                message.get_srcSystem(), message.get_srcComponent(), 0, message.mission_type
+                message.get_srcSystem(), message.get_srcComponent(), items, message.mission_type
             )
             send(client, count, now_s)
         elif kind in ("MISSION_COUNT", "MISSION_CLEAR_ALL"):
@@ -366,6 +533,81 @@ class Dispatch:
             return Result.ACCEPTED, [self.telemetry.autopilot_version(client)]
         return Result.UNSUPPORTED, []
 
+    def _announce_mode(self, before: Mode, now_s: float) -> None:
+        """A HEARTBEAT to every client at once when the mode changed, as ArduPilot sends one."""
+        if self.autopilot.mode != before:
+            for other in self.endpoint.clients:
+                self.endpoint.send(other, self.telemetry.heartbeat(), now_s)
+
+    def _fly_to(self, lat_deg: float, lon_deg: float, speed_mps: float | None, now_s: float) -> bool:
+        north_m, east_m = latlon_to_offset(self.telemetry.datum_deg, lat_deg, lon_deg)
+        return self.autopilot.set_goal(now_s, east_m, north_m, speed_mps)
+
+    def _reposition(self, p: list[float], frame: int | None, now_s: float) -> Result:
+        """MAV_CMD_DO_REPOSITION as Rover takes it: denied outside GUIDED unless param2 asks for
+        the mode change, denied for a frame or a latitude/longitude it cannot use; param1 > 0 is a
+        speed. COMMAND_INT carries 1e7 degrees, COMMAND_LONG degrees."""
+        if frame is not None and frame not in GLOBAL_FRAMES:
+            return Result.DENIED
+        lat_deg, lon_deg = (p[4] / 1e7, p[5] / 1e7) if frame is not None else (p[4], p[5])
+        if not (math.isfinite(lat_deg) and math.isfinite(lon_deg) and abs(lat_deg) <= 90 and abs(lon_deg) <= 180):
+            return Result.DENIED
+        change_mode = int(p[1]) & mavlink.MAV_DO_REPOSITION_FLAGS_CHANGE_MODE if math.isfinite(p[1]) else 0
+        if self.autopilot.mode != Mode.GUIDED:
+            if not change_mode:
+                return Result.DENIED
+            if self.autopilot.set_mode(Mode.GUIDED, now_s) != Result.ACCEPTED:
+                return Result.FAILED
+        speed = p[0] if math.isfinite(p[0]) and p[0] > 0.0 else None
+        return Result.ACCEPTED if self._fly_to(lat_deg, lon_deg, speed, now_s) else Result.FAILED
+
+    def _global_target(self, message: Any, now_s: float) -> None:
+        """SET_POSITION_TARGET_GLOBAL_INT: a latitude/longitude (or NED velocities) in GUIDED,
+        handled as the local target at that point from the origin."""
+        if int(message.coordinate_frame) not in GLOBAL_FRAMES:
+            return
+        north_m, east_m = latlon_to_offset(self.telemetry.datum_deg, message.lat_int / 1e7, message.lon_int / 1e7)
+        self.autopilot.set_position_target(
+            now_s,
+            Frame.LOCAL_NED,
+            int(message.type_mask),
+            message.vx,
+            message.vy,
+            message.yaw,
+            message.yaw_rate,
+            north_m,
+            east_m,
+        )
+
+    def _mission_item(self, client: Client, message: Any, now_s: float) -> None:
+        """current = 2 is a guided fly-to (MISSION_ACK ACCEPTED, or ERROR outside GUIDED, as
+        Rover's handle_guided_request); anything else would be a mission upload, which this rover
+        does not take."""
+        result = mavlink.MAV_MISSION_UNSUPPORTED
+        if int(message.current) == 2 and int(message.command) == mavlink.MAV_CMD_NAV_WAYPOINT:
+            scale = 1e7 if message.get_type() == "MISSION_ITEM_INT" else 1.0
+            lat_deg, lon_deg = message.x / scale, message.y / scale
+            accepted = int(message.frame) in GLOBAL_FRAMES and self._fly_to(lat_deg, lon_deg, None, now_s)
+            result = mavlink.MAV_MISSION_ACCEPTED if accepted else mavlink.MAV_MISSION_ERROR
+        ack = client.mav.mission_ack_encode(
+            message.get_srcSystem(), message.get_srcComponent(), result, message.mission_type
+        )
+        self.endpoint.send(client, ack, now_s)
+
+    def _mission_request(self, client: Client, message: Any, now_s: float) -> None:
+        """Item 0 of the mission is home; there is no other."""
+        if message.seq == 0 and message.mission_type == mavlink.MAV_MISSION_TYPE_MISSION:
+            to = (message.get_srcSystem(), message.get_srcComponent())
+            reply = self.telemetry.home_item(client, to, as_int=message.get_type() == "MISSION_REQUEST_INT")
+        else:
+            reply = client.mav.mission_ack_encode(
+                message.get_srcSystem(),
+                message.get_srcComponent(),
+                mavlink.MAV_MISSION_INVALID_SEQUENCE,
+                message.mission_type,
+            )
+        self.endpoint.send(client, reply, now_s)
+
     def _set_mode(self, base_mode: int, custom_mode: int, now_s: float) -> Result:
         if not base_mode & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
             return Result.DENIED  # Rover takes custom modes only
@@ -393,6 +635,8 @@ class Dispatch:
             self.autopilot.set_limits(max_speed_mps=param.value)
         elif name == "ATC_STR_RAT_MAX":
             self.autopilot.set_limits(max_omega_radps=math.radians(param.value))
+        elif name == "WP_RADIUS":
+            self.autopilot.set_wp_radius(param.value)
         for other in self.endpoint.clients:  # every ground station learns of the change
             self.endpoint.send(other, self.telemetry.param_value(index), now_s)
 

@@ -1,13 +1,16 @@
 """The SITL rover's socket side: one TCP port, any number of MAVLink 2 clients at once.
 
 A single-threaded selector loop accepts clients (a bridge and a ground station, say), each with
-its own pymavlink encoder/decoder, telemetry schedule, signing state and delay line. What the
-messages mean is the handler's business (`sim.dispatch`); this module moves bytes, signs them,
-and injects the link faults (loss and latency).
+its own pymavlink encoder/decoder, telemetry schedule and delay line; the signing state is the
+vehicle's (`sim.signing_state`), one for every client, as in ArduPilot: a signed frame replayed on
+any connection is refused. With a key, a client hears nothing until it has sent a validly signed
+frame. What the messages mean is the handler's business (`sim.dispatch`); this module moves
+bytes, signs them, and injects the link faults (loss and latency).
 """
 
 from __future__ import annotations
 
+import hashlib
 import logging
 import selectors
 import socket
@@ -19,6 +22,7 @@ from typing import Any, Protocol
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from sim.faults import DelayLine, Faults
+from sim.signing_state import SigningState
 from sim.streams import MessageSchedule
 
 log = logging.getLogger("sim.endpoint")
@@ -29,11 +33,41 @@ SIGNING_EPOCH_UNIX_S = 1420070400  # 2015-01-01, the origin of MAVLink 2 signing
 MAX_BACKLOG_BYTES = 1 << 20
 """A client that lets this much pile up unread is dropped rather than allowed to stall the rover."""
 MAX_WAIT_S = 0.05
+NEW_STREAM_WINDOW = 6000 * 1000
+"""A stream never seen is accepted if at most 60 s (in 10 µs units) older than the vehicle's time."""
 
 
 def signing_timestamp(unix_s: float) -> int:
     """MAVLink 2 signing time: 10 µs units since 2015-01-01."""
     return max(0, int((unix_s - SIGNING_EPOCH_UNIX_S) * 100_000))
+
+
+class _VehicleMavlink(mavlink.MAVLink):  # type: ignore[misc]
+    """pymavlink's codec with ArduPilot's order of signature checks: the signature first, then the
+    timestamp against the vehicle's shared stream table, which only a valid frame advances
+    (pymavlink's own check records a stream's timestamp before the signature is verified)."""
+
+    state: SigningState
+
+    def check_signature(self, msgbuf: bytearray, srcSystem: int, srcComponent: int) -> bool:
+        key = self.signing.secret_key
+        if key is None:
+            return False
+        digest = hashlib.sha256(key + bytes(msgbuf[:-6])).digest()[:6]
+        if digest != bytes(msgbuf[-6:]):
+            return False
+        low, high = self.mav_sign_unpacker.unpack(msgbuf[-12:-6])
+        timestamp = low + (high << 32)
+        stream = (msgbuf[-13], srcSystem, srcComponent)
+        last = self.state.streams.get(stream)
+        if last is not None and timestamp <= last:
+            return False  # a replay, or an old frame, on whichever connection it arrives
+        if last is None and timestamp + NEW_STREAM_WINDOW < self.state.newest():
+            return False
+        self.state.streams[stream] = timestamp
+        self.state.timestamp = max(self.state.timestamp, timestamp)
+        self.signing.timestamp = max(self.signing.timestamp, timestamp)
+        return True
 
 
 class _Outbox:
@@ -57,13 +91,17 @@ class Client:
         system_id: int,
         schedule: MessageSchedule,
         latency_s: float,
+        signing_state: SigningState,
     ) -> None:
         self.sock = sock
         self.peer = peer
         self.link_id = link_id
         self.outbox = _Outbox()
-        self.mav = mavlink.MAVLink(self.outbox, srcSystem=system_id, srcComponent=COMPONENT_ID)
+        self.mav = _VehicleMavlink(self.outbox, srcSystem=system_id, srcComponent=COMPONENT_ID)
+        self.mav.state = signing_state
         self.mav.robust_parsing = True
+        self.authenticated = False
+        """It has sent a validly signed frame; with a key, nothing is sent to a client before."""
         self.schedule = schedule
         self.delay: DelayLine[bytes] = DelayLine(latency_s)
         self.pending = bytearray()
@@ -97,6 +135,7 @@ class Endpoint:
         signing_key: bytes | None = None,
         clock: Callable[[], float] = time.monotonic,
         wall_clock: Callable[[], float] = time.time,
+        signing_state: SigningState | None = None,
     ) -> None:
         self.name = name
         self.port = port
@@ -106,6 +145,7 @@ class Endpoint:
         self.signing_key = signing_key
         self.clock = clock
         self.wall_clock = wall_clock
+        self.signing_state = signing_state if signing_state is not None else SigningState(None)
         self.clients: list[Client] = []
         self._next_link_id = 0
         self._selector = selectors.DefaultSelector()
@@ -150,10 +190,12 @@ class Endpoint:
         handler.tick(now_s)
         for client in list(self.clients):
             self._release(client, now_s)
+        self.signing_state.save(now_s)
 
     def close(self) -> None:
         for client in list(self.clients):
             self._drop(client, "rover stopping")
+        self.signing_state.save(self.clock(), force=True)
         if self._server is not None:
             self._selector.unregister(self._server)
             self._server.close()
@@ -186,6 +228,7 @@ class Endpoint:
             self.system_id,
             MessageSchedule(self.rates_s, now),
             self.faults.settings.latency_s,
+            self.signing_state,
         )
         self._next_link_id = (self._next_link_id + 1) % 256
         self._apply_signing(client)
@@ -219,15 +262,24 @@ class Endpoint:
                 continue
             if self.faults.lose_incoming():
                 continue
+            if self.signing_key is not None and message.get_signed() and not client.authenticated:
+                client.authenticated = True
+                log.info("client %s signs with the vehicle's key", client.peer)
+                handler.connected(client, now)  # its first heartbeat, now that it may hear one
             handler.received(client, message, now)
 
     def send(self, client: Client, message: Any, now_s: float) -> None:
         """Encode (and sign) `message` for `client`; it leaves through the client's delay line."""
-        if client.closed:
+        if client.closed or (self.signing_key is not None and not client.authenticated):
             return
-        if client.mav.signing.sign_outgoing:
-            client.mav.signing.timestamp = max(client.mav.signing.timestamp, signing_timestamp(self.wall_clock()))
-        client.mav.send(message)
+        signing = client.mav.signing
+        if signing.sign_outgoing:
+            state = self.signing_state
+            signing.timestamp = max(signing.timestamp, state.timestamp, signing_timestamp(self.wall_clock()))
+            client.mav.send(message)
+            state.timestamp = max(state.timestamp, signing.timestamp)
+        else:
+            client.mav.send(message)
         for frame in client.outbox.frames:
             if not self.faults.lose_outgoing():
                 client.delay.put(frame, now_s)
@@ -274,9 +326,10 @@ class Endpoint:
     def set_signing_key(self, key: bytes | None, initial_timestamp: int = 0) -> None:
         """Sign with `key` from now on (None: sign nothing, take unsigned) on every client."""
         self.signing_key = key
+        if key is not None:
+            self.signing_state.timestamp = max(self.signing_state.timestamp, initial_timestamp)
         for client in self.clients:
-            if key is not None:
-                client.mav.signing.timestamp = max(client.mav.signing.timestamp, initial_timestamp)
+            client.authenticated = False  # each proves the new key before it hears anything
             self._apply_signing(client)
         log.info("signing %s", "off" if key is None else "on with a new key")
 
@@ -290,6 +343,6 @@ class Endpoint:
         signing.secret_key = self.signing_key
         signing.sign_outgoing = True
         signing.link_id = client.link_id
-        signing.timestamp = max(signing.timestamp, signing_timestamp(self.wall_clock()))
+        signing.timestamp = max(signing.timestamp, self.signing_state.newest(), signing_timestamp(self.wall_clock()))
         # like ArduPilot, only RADIO_STATUS (from a radio, which cannot sign) passes unsigned
         signing.allow_unsigned_callback = lambda _mav, msg_id: msg_id == mavlink.MAVLINK_MSG_ID_RADIO_STATUS

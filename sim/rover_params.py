@@ -1,7 +1,9 @@
-"""The few parameters a SITL rover shows a ground station: real Rover names, fleet values.
+"""The few parameters a SITL rover shows a ground station: Rover 4.7 names, fleet values.
 
-Enough for MAVProxy, QGroundControl and MAVSDK to finish their parameter download. WP_SPEED and
-ATC_STR_RAT_MAX are live: the endpoint hands changes to the autopilot's limits.
+Enough for MAVProxy, QGroundControl and MAVSDK to finish their parameter download, named as the
+4.7 the rover reports in AUTOPILOT_VERSION (4.7 renamed SYSID_THISMAV to MAV_SYSID and SYSID_MYGCS
+to MAV_GCS_SYSID). WP_SPEED, ATC_STR_RAT_MAX and WP_RADIUS are live: the dispatch hands changes
+to the autopilot.
 """
 
 from __future__ import annotations
@@ -56,12 +58,14 @@ class ParamTable:
         return index, stored
 
 
-def rover_params(system_id: int, max_speed_mps: float, max_omega_radps: float, max_accel_mps2: float) -> ParamTable:
+def rover_params(
+    system_id: int, max_speed_mps: float, max_omega_radps: float, max_accel_mps2: float, wp_radius_m: float = 2.0
+) -> ParamTable:
     return ParamTable(
         [
             Param("FORMAT_VERSION", 16, INT16),
-            Param("SYSID_THISMAV", system_id, INT16),
-            Param("SYSID_MYGCS", 255, INT16),
+            Param("MAV_SYSID", system_id, INT16),
+            Param("MAV_GCS_SYSID", 255, INT16),
             Param("FRAME_CLASS", 1, INT8),
             Param("FRAME_TYPE", 0, INT8),
             Param("INITIAL_MODE", 0, INT8),
@@ -77,18 +81,18 @@ def rover_params(system_id: int, max_speed_mps: float, max_omega_radps: float, m
             Param("CRUISE_SPEED", min(2.0, max_speed_mps), REAL32),
             Param("CRUISE_THROTTLE", 50, INT8),
             Param("WP_SPEED", max_speed_mps, REAL32),
-            Param("WP_RADIUS", 2.0, REAL32),
+            Param("WP_RADIUS", wp_radius_m, REAL32),
+            Param("WP_PIVOT_ANGLE", 60, INT16),
             Param("ATC_STR_RAT_MAX", math.degrees(max_omega_radps), REAL32),
             Param("ATC_ACCEL_MAX", max_accel_mps2, REAL32),
             Param("ATC_DECEL_MAX", max_accel_mps2, REAL32),
             Param("FS_ACTION", 2, INT8),
             Param("FS_TIMEOUT", 1.5, REAL32),
             Param("FS_GCS_ENABLE", 0, INT8),
+            Param("FENCE_ENABLE", 0, INT8),
             Param("GPS_TYPE", 1, INT8),
             Param("BATT_MONITOR", 4, INT8),
             Param("SERIAL0_PROTOCOL", 2, INT8),
             Param("SERIAL0_BAUD", 115, INT32),
-            Param("SR0_POSITION", 1, INT16),
-            Param("SR0_EXTRA1", 1, INT16),
         ]
     )

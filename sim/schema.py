@@ -9,6 +9,7 @@ from pydantic import Field
 from fleet.contract.schema import FiniteFloat, NonNegativeFloat, PositiveFloat, Table
 from fleet.core.unicycle import VehicleLimits
 from sim.autopilot import RoverSettings
+from sim.ekf import DEFAULT_READY_S
 from sim.faults import FaultSettings
 
 
@@ -28,6 +29,11 @@ class SitlTable(Table):
     packet_loss: Annotated[float, Field(ge=0.0, lt=1.0)] = 0.0
     prearm_delay_s: NonNegativeFloat = 0.0
     """Arming is refused (with a PreArm STATUSTEXT) for this long after start."""
+    ekf_ready_s: NonNegativeFloat = DEFAULT_READY_S
+    """Seconds after start until the EKF uses GPS ("EKF3 IMU0 is using GPS"), as ArduRover's about
+    40 s: arming and GUIDED are refused until then. Tests and quick runs set a small value."""
+    wp_radius_m: PositiveFloat = 2.0
+    """WP_RADIUS: a fly-to or position target counts as reached this close."""
     require_signing: bool = False
     """Refuse unsigned commands; the key is `[bridge] signing_key` or $FLEET_MAVLINK_SIGNING_KEY."""
     physics_hz: PositiveFloat = 100.0
@@ -42,6 +48,8 @@ class SitlTable(Table):
             time_constant_s=self.time_constant_s,
             physics_hz=self.physics_hz,
             prearm_delay_s=self.prearm_delay_s,
+            ekf_ready_s=self.ekf_ready_s,
+            wp_radius_m=self.wp_radius_m,
         )
 
     def fault_settings(self) -> FaultSettings:

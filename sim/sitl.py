@@ -13,6 +13,7 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 
 from fleet.core.hierarchy import Label
 from sim.autopilot import RoverAutopilot, RoverSettings
@@ -20,6 +21,7 @@ from sim.dispatch import DEFAULT_RATES_S, Dispatch, Telemetry
 from sim.endpoint import HOST, Endpoint
 from sim.faults import Faults, FaultSettings
 from sim.rover_params import ParamTable, rover_params
+from sim.signing_state import SigningState
 
 log = logging.getLogger("sim.sitl")
 
@@ -38,6 +40,12 @@ class SitlSpec:
     faults: FaultSettings
     seed: int
     signing_key: bytes | None
+    signing_state_path: Path | None = None
+    """Where the vehicle keeps its signing timestamps across restarts; None: `default_state_path`."""
+
+    def default_state_path(self) -> Path:
+        """out/sitl-state/<robot>-<port>.signing.json, beside the rovers' default log folders."""
+        return Path("out") / "sitl-state" / f"{self.label.key().replace('/', '-')}-{self.port}.signing.json"
 
 
 class SitlRover:
@@ -49,9 +57,15 @@ class SitlRover:
         self.spec = spec
         self.autopilot = RoverAutopilot(spec.start_pose_enu, spec.settings, clock())
         self.faults = Faults(spec.faults, spec.seed, spec.number)
+        settings = spec.settings
         self.params: ParamTable = rover_params(
-            spec.system_id, spec.settings.max_speed_mps, spec.settings.max_omega_radps, spec.settings.max_accel_mps2
+            spec.system_id,
+            settings.max_speed_mps,
+            settings.max_omega_radps,
+            settings.max_accel_mps2,
+            settings.wp_radius_m,
         )
+        self.signing_state = SigningState(spec.signing_state_path or spec.default_state_path())
         self.endpoint = Endpoint(
             str(spec.label),
             spec.port,
@@ -61,6 +75,7 @@ class SitlRover:
             spec.signing_key,
             clock,
             wall_clock,
+            self.signing_state,
         )
         telemetry = Telemetry(
             self.autopilot, self.params, self.faults, spec.datum_deg, f"{spec.label}:{spec.port}", wall_clock

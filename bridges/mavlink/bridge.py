@@ -1,12 +1,12 @@
 """The MAVLink bridge: drive an ArduPilot Rover (real or SITL) in GUIDED mode with (v, ω).
 
 A reader thread owns the link's life: open it (bounded), wait for the rover's HEARTBEAT, ask
-for telemetry, switch to GUIDED, arm (retrying while pre-arm checks refuse, with their reasons
-logged), then read and watch the heartbeat. A vehicle silent for `silent_after_s` is reported
-lost and the thread reopens the link and redoes mode and arming, for as long as the bridge
-runs. A second thread sends the GCS heartbeat at 1 Hz. `send` only writes one non-blocking
-message, so the agent's control loop never waits on the vehicle; the rover itself stops if
-targets stop for 3 s.
+for telemetry, switch to GUIDED and arm (each retried while the autopilot refuses, as ArduRover
+does until its EKF uses GPS, with the reasons logged), then read and watch the heartbeat. A
+vehicle silent for `silent_after_s` is reported lost and the thread reopens the link and redoes
+mode and arming, for as long as the bridge runs. A second thread sends the GCS heartbeat at
+1 Hz. `send` only writes one non-blocking message, so the agent's control loop never waits on
+the vehicle; the rover itself stops if targets stop for 3 s.
 
 Frames are converted at this edge (see `frames`, `telemetry`): the agent sees ENU poses in the
 fleet frame anchored at `[fleet] datum`, and its ω (left positive) is sent as yaw_rate = −ω.
@@ -102,7 +102,8 @@ class MavlinkBridge(Bridge):
         self._heartbeat = threading.Thread(target=self._beat, name=f"mavlink heartbeat {self.url}", daemon=True)
         self._worker.start()
         self._heartbeat.start()
-        bound_s = 2 * self.settings.connect_timeout_s + MODE_TIMEOUT_S + self.settings.arm_timeout_s + 5.0
+        # connecting, GUIDED (refused for up to arm_timeout_s while the EKF starts) and arming
+        bound_s = 2 * self.settings.connect_timeout_s + MODE_TIMEOUT_S + 2 * self.settings.arm_timeout_s + 5.0
         if not self._started.wait(bound_s):
             self._start_error = BridgeError(f"{self.url}: the vehicle was not ready within {bound_s:.0f} s")
         if self._start_error is not None:
@@ -326,7 +327,11 @@ class MavlinkBridge(Bridge):
             self._acks.clear()
         link.heartbeat()
         if not self._wait(lambda: self._last_heartbeat_mono is not None, self.settings.connect_timeout_s):
-            hint = "; is the vehicle signing with another key?" if link.signed else ""
+            hint = (
+                "; is the vehicle signing with another key?"
+                if link.signed
+                else "; does the vehicle require signed MAVLink (a signing vehicle answers only signed senders)?"
+            )
             timeout_s = self.settings.connect_timeout_s
             raise BridgeError(f"{self.url}: no HEARTBEAT from system {self.system_id} within {timeout_s:g} s{hint}")
         if self._vehicle_type != mav.MAV_TYPE_GROUND_ROVER:
@@ -367,9 +372,17 @@ class MavlinkBridge(Bridge):
             return self._acks.get(command)
 
     def _set_guided(self, link: mav.Link) -> None:
-        timeout_s = min(MODE_TIMEOUT_S, self.settings.connect_timeout_s)
-        deadline = time.monotonic() + timeout_s
+        """Switch to GUIDED. A vehicle that refuses (ArduRover does, with "Flight mode change
+        failed", until its EKF has a position) is asked again every second for up to
+        arm_timeout_s, its reasons logged; one that never answers, for min(10 s, connect_timeout_s)."""
+        started = time.monotonic()
+        silent_s = min(MODE_TIMEOUT_S, self.settings.connect_timeout_s)
+        refused_s = max(silent_s, self.settings.arm_timeout_s)
         result: int | None = None
+        refused = False
+        reported: set[str] = set()
+        with self._lock:
+            seen = self._text_count
         while True:
             with self._lock:
                 if self._custom_mode == GUIDED:
@@ -378,12 +391,30 @@ class MavlinkBridge(Bridge):
             if self._wait(lambda: self._custom_mode == GUIDED, COMMAND_RETRY_S):
                 if result is None:
                     log.info("%s: in GUIDED (its COMMAND_ACK was lost)", self.url)
+                elif refused:
+                    log.info("%s: in GUIDED after %.1f s of retries", self.url, time.monotonic() - started)
                 return
-            if time.monotonic() > deadline:
-                answer = "no COMMAND_ACK" if result is None else f"COMMAND_ACK {mav.result_name(result)}"
+            answer = "no COMMAND_ACK" if result is None else f"COMMAND_ACK {mav.result_name(result)}"
+            if result is not None and result != mav.MAV_RESULT_ACCEPTED:
+                refused = True
+                reason = self._fresh_text(seen) or answer
+                if reason not in reported:
+                    reported.add(reason)
+                    log.warning("%s: GUIDED refused (%s); retrying for up to %.0f s", self.url, reason, refused_s)
+                self._set_state("connecting", f"GUIDED refused: {reason}")
+            timeout_s = refused_s if refused else silent_s
+            if time.monotonic() - started > timeout_s:
                 raise BridgeError(
                     f"{self.url}: the vehicle did not enter GUIDED within {timeout_s:g} s ({answer}{self._last_text()})"
                 )
+
+    def _fresh_text(self, seen: int) -> str:
+        """The newest STATUSTEXT about a mode change ("Flight mode change failed") among those that
+        came after the `seen`-th, or ""."""
+        with self._lock:
+            fresh = min(self._text_count - seen, len(self._texts))
+            recent = list(self._texts)[len(self._texts) - fresh :]
+        return next((t for t in reversed(recent) if "mode" in t.lower()), "")
 
     def _last_text(self) -> str:
         with self._lock:

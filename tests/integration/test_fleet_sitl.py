@@ -41,6 +41,9 @@ SETTLE_S = 20.0
 # kind "sitl" and kind "mavlink". The bound leaves a wide margin for a loaded machine, whose
 # scheduling delays add lag; the ideal `sim` run settles below 1 mm.
 SETTLED_M = 0.15
+FAST_SITL = {"ekf_ready_s": 1.0}
+"""The rovers' EKF uses GPS 1 s after start (ArduRover's 40 s default would eat the test's time);
+the bridges still meet the refused GUIDED and arming of the start-up."""
 
 
 def require_sitl() -> None:
@@ -108,7 +111,7 @@ def run_and_measure(
 
 def test_example1_converges_on_sitl_rovers_started_by_launch(tmp_path: Path) -> None:
     require_sitl()
-    config_path = write_config(tmp_path, bridge={"kind": "sitl", "base_port": free_port_block(9)})
+    config_path = write_config(tmp_path, bridge={"kind": "sitl", "base_port": free_port_block(9)}, sitl=FAST_SITL)
     config = load_config(config_path)
     labels = config.robot_labels()
     seen: list[tuple[int, str]] = []
@@ -147,7 +150,7 @@ def run_and_measure_with(config_path: Path, config: FleetConfig, tmp_path: Path,
 
 def test_example1_converges_over_mavlink_on_rovers_started_apart(tmp_path: Path) -> None:
     require_sitl()
-    config_path = write_config(tmp_path, bridge={"kind": "mavlink", "base_port": free_port_block(9)})
+    config_path = write_config(tmp_path, bridge={"kind": "mavlink", "base_port": free_port_block(9)}, sitl=FAST_SITL)
     config = load_config(config_path)
     # The rovers read a copy of the config, so that `launched` (which checks that nothing started
     # with the fleet's config outlives it) tells the rovers, which must outlive it, from the fleet.
@@ -183,7 +186,7 @@ def test_a_rover_that_goes_silent_mid_run_is_reported_and_rejoins(tmp_path: Path
     lost, and once the rover continues the bridge reconnects and the robot returns to its slot."""
     require_sitl()
     config_path = write_config(
-        tmp_path, bridge={"kind": "sitl", "base_port": free_port_block(9), "silent_after_s": 1.5}
+        tmp_path, bridge={"kind": "sitl", "base_port": free_port_block(9), "silent_after_s": 1.5}, sitl=FAST_SITL
     )
     config = load_config(config_path)
     labels = config.robot_labels()

@@ -32,6 +32,9 @@ pytestmark = pytest.mark.integration
 LEADER = Label(0, 0, 0)
 KEY = "5e" * 32
 FAST = {"connect_timeout_s": 5.0, "arm_timeout_s": 20.0, "silent_after_s": 1.5, "telemetry_hz": 25.0}
+EKF_READY_S = 1.0
+"""The rover's EKF uses GPS this long after start (ArduRover: about 40 s): every bridge test
+meets a refused GUIDED and arming first, as on a real rover, without waiting 40 s."""
 
 
 def require_sitl() -> None:
@@ -45,7 +48,9 @@ def config_for(
     tmp_path: Path, bridge: dict[str, Any] | None = None, sitl: dict[str, Any] | None = None
 ) -> tuple[Path, FleetConfig]:
     path = write_config(
-        tmp_path, bridge={"kind": "mavlink", "base_port": free_tcp_port(), **FAST, **(bridge or {})}, sitl=sitl or {}
+        tmp_path,
+        bridge={"kind": "mavlink", "base_port": free_tcp_port(), **FAST, **(bridge or {})},
+        sitl={"ekf_ready_s": EKF_READY_S, **(sitl or {})},
     )
     return path, load_config(path)
 
@@ -236,7 +241,9 @@ def test_stop_leaves_the_vehicle_in_hold_at_zero_speed(tmp_path: Path) -> None:
     heartbeats = [m for m in heard if m.get_type() == "HEARTBEAT" and m.get_srcSystem() == 1]
     assert heartbeats and all(m.custom_mode == 4 for m in heartbeats), [m.custom_mode for m in heartbeats]
     speeds = [math.hypot(m.vx, m.vy) for m in heard if m.get_type() == "LOCAL_POSITION_NED"]
-    assert speeds and max(speeds[-3:]) < 0.05, f"still moving after stop: {speeds[-5:]}"
+    # the first report comes as the observer connects, while the rover may still be braking at its
+    # 2 m/s² limit (HOLD is confirmed by the immediate HEARTBEAT of a mode change); 1 s on it is still
+    assert len(speeds) >= 2 and max(speeds[1:]) < 0.05, f"still moving after stop: {speeds}"
 
 
 def test_signing_works_when_both_sides_have_the_key(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
@@ -256,5 +263,5 @@ def test_signing_works_when_both_sides_have_the_key(tmp_path: Path, monkeypatch:
         assert extra["signed_received"] > 10 and extra["unsigned_received"] == 0, extra
         bridge_table = config.bridge.model_copy(update={"signing_key": None, "connect_timeout_s": 3.0})
         unsigned = config.model_copy(update={"bridge": bridge_table})
-        with pytest.raises(BridgeError, match="GUIDED"):
-            bridge_of(unsigned).start()  # the rover ignores unsigned commands
+        with pytest.raises(BridgeError, match="no HEARTBEAT"):
+            bridge_of(unsigned).start()  # the rover ignores unsigned commands and says nothing to their sender

@@ -79,7 +79,9 @@ class Rover:
 
 @contextmanager
 def rover(tmp_path: Path, robot: str = "0/0/0", env: dict[str, str] | None = None, **tables: Any) -> Iterator[Rover]:
-    """One SITL rover as its own process; always stopped, and checked to leave nothing behind."""
+    """One SITL rover as its own process; always stopped, and checked to leave nothing behind.
+    Its EKF is ready at once unless the test sets `ekf_ready_s` (ArduRover's default is 40 s)."""
+    tables["sitl"] = {"ekf_ready_s": 0.0, **tables.get("sitl", {})}
     probe = load_config(write_config(tmp_path, **tables))
     label = Label.parse(robot)
     number = next(r.number for r in probe.hierarchy.robots if r.label == label)
@@ -125,6 +127,8 @@ class Client:
         conn = mavutil.mavlink_connection(f"tcp:127.0.0.1:{port}", source_system=255, source_component=190)
         if key is not None:
             conn.setup_signing(key, sign_outgoing=True)
+            # a signing rover says nothing to a client until it has heard a validly signed frame
+            conn.mav.heartbeat_send(mav.MAV_TYPE_GCS, mav.MAV_AUTOPILOT_INVALID, 0, 0, 0)
         client = cls(conn)
         if expect_heartbeat:
             assert client.wait("HEARTBEAT", timeout_s=5.0) is not None, f"no HEARTBEAT on port {port}"
@@ -270,14 +274,23 @@ def test_ground_station_handshake_and_two_clients(tmp_path: Path) -> None:
         ):
             gcs.pump(0.1)
         names = {m.param_id for _, m in gcs.heard["PARAM_VALUE"]}
-        assert {"SYSID_THISMAV", "WP_SPEED", "ATC_STR_RAT_MAX"} <= names and len(names) == first.param_count
+        assert {"MAV_SYSID", "MAV_GCS_SYSID", "WP_SPEED", "ATC_STR_RAT_MAX"} <= names and len(
+            names
+        ) == first.param_count
         gcs.conn.mav.param_request_read_send(1, 1, b"WP_SPEED", -1)
         wp_speed = gcs.wait("PARAM_VALUE", lambda m: m.param_id == "WP_SPEED")
         assert wp_speed is not None and wp_speed.param_value == pytest.approx(r.config.robot.max_speed_mps)
 
         gcs.conn.mav.mission_request_list_send(1, 1)
         count = gcs.wait("MISSION_COUNT")
-        assert count is not None and count.count == 0
+        assert count is not None and count.count == 1, "home is item 0 of the mission, as in ArduPilot"
+        gcs.conn.mav.mission_request_int_send(1, 1, 0)
+        home = gcs.wait("MISSION_ITEM_INT", lambda m: m.seq == 0)
+        assert home is not None and home.command == mav.MAV_CMD_NAV_WAYPOINT
+        assert (home.target_system, home.target_component) == (255, 190)
+        gcs.conn.mav.mission_request_int_send(1, 1, 1)
+        assert gcs.wait("MISSION_ACK", lambda m: m.type == mav.MAV_MISSION_INVALID_SEQUENCE) is not None
+        gcs.conn.mav.mission_ack_send(1, 1, mav.MAV_MISSION_ACCEPTED)
 
         # a second client at the same time is answered too; the first one leaving harms nobody
         with client(r.port) as bridge:
@@ -435,12 +448,14 @@ def test_signing_refuses_unsigned_and_wrongly_signed_commands(tmp_path: Path) ->
     key = bytes.fromhex(KEY_HEX)
     with rover(tmp_path, sitl={"require_signing": True}, env={"FLEET_MAVLINK_SIGNING_KEY": KEY_HEX}) as r:
         with (
-            client(r.port) as unsigned,
+            client(r.port, expect_heartbeat=False) as unsigned,
             client(r.port, bytes(32 * [1]), expect_heartbeat=False) as wrong,
             client(r.port, key=key) as signed,
         ):
             hb = signed.heartbeat()
             assert hb is not None and hb.get_signed(), "the rover signs what it sends"
+            unsigned.pump(1.5)
+            assert not unsigned.heard, f"an unsigned client hears nothing: {sorted(unsigned.heard)}"
             # (the wrong-key client cannot check the rover's signatures, so it could not read an
             # answer either: whether it armed is read from the signed client's heartbeats)
             assert unsigned.arm(force=True, timeout_s=1.5) is None, "an unsigned command must get no answer"
@@ -471,7 +486,7 @@ def test_signing_refuses_unsigned_and_wrongly_signed_commands(tmp_path: Path) ->
 def test_fleet_sitl_supervises_one_rover_per_robot(tmp_path: Path) -> None:
     probe = load_config(write_config(tmp_path))
     numbers = [r.number for r in probe.hierarchy.robots]
-    config_path = write_config(tmp_path, bridge={"base_port": free_base_port(numbers)})
+    config_path = write_config(tmp_path, bridge={"base_port": free_base_port(numbers)}, sitl={"ekf_ready_s": 0.0})
     config = load_config(config_path)
     log = (tmp_path / "sitl-fleet.log").open("wb")
     process = subprocess.Popen(
@@ -526,3 +541,171 @@ def test_faults_latency_loss_and_position_noise(tmp_path: Path) -> None:
         assert 0.3 < float(np.std(errors)) < 0.8, "position noise of 0.5 m"
         assert abs(float(np.mean(errors))) < 0.3
         assert c.heard["HEARTBEAT"], "heartbeats still arrive through the loss"
+
+
+def test_arming_and_guided_refused_until_the_ekf_uses_gps(tmp_path: Path) -> None:
+    with rover(tmp_path, sitl={"ekf_ready_s": 5.0}) as r, client(r.port) as c:
+        assert c.arm() == mav.MAV_RESULT_FAILED
+        assert c.wait("STATUSTEXT", lambda m: m.text.startswith("Arm: "), timeout_s=2.0) is not None
+        assert c.set_mode(GUIDED) == mav.MAV_RESULT_FAILED
+        assert c.wait("STATUSTEXT", lambda m: m.text == "Flight mode change failed", timeout_s=2.0) is not None
+        assert c.set_mode(HOLD) == mav.MAV_RESULT_ACCEPTED, "HOLD needs no position"
+        assert c.command(mav.MAV_CMD_SET_MESSAGE_INTERVAL, mav.MAVLINK_MSG_ID_EKF_STATUS_REPORT, 200_000) == 0
+        early = c.wait("EKF_STATUS_REPORT", timeout_s=2.0)
+        assert early is not None and not early.flags & mav.EKF_POS_HORIZ_ABS
+        assert "LOCAL_POSITION_NED" not in c.heard, "no position before the EKF has one"
+        using_gps = c.wait("STATUSTEXT", lambda m: m.text == "EKF3 IMU0 is using GPS", timeout_s=10.0)
+        assert using_gps is not None and time.monotonic() - r.started_s >= 5.0
+        ready = c.wait("EKF_STATUS_REPORT", lambda m: m.flags & mav.EKF_POS_HORIZ_ABS, timeout_s=2.0)
+        assert ready is not None and ready.flags == 0x33F
+        assert c.wait("LOCAL_POSITION_NED", timeout_s=2.0) is not None
+        assert c.set_mode(GUIDED) == mav.MAV_RESULT_ACCEPTED
+        assert c.arm() == mav.MAV_RESULT_ACCEPTED
+
+
+def test_heartbeat_fence_ftp_and_streams_as_ardurover(tmp_path: Path) -> None:
+    with rover(tmp_path) as r, client(r.port) as c:
+        assert c.set_mode(HOLD) == mav.MAV_RESULT_ACCEPTED
+        hold = c.heartbeat(lambda m: m.custom_mode == HOLD)
+        assert hold is not None and (hold.base_mode, hold.system_status) == (0x01, mav.MAV_STATE_STANDBY)
+        c.conn.mav.command_long_send(1, 1, mav.MAV_CMD_DO_SET_MODE, 0, 1, GUIDED, 0, 0, 0, 0, 0)
+        sent = time.monotonic()
+        guided = c.heartbeat(lambda m: m.custom_mode == GUIDED)
+        assert guided is not None and time.monotonic() - sent < 0.5, "the mode change is announced at once"
+        assert (guided.base_mode, guided.system_status) == (0x09, mav.MAV_STATE_ACTIVE)
+        assert c.arm() == mav.MAV_RESULT_ACCEPTED
+        assert c.heartbeat(lambda m: m.base_mode == 0x89) is not None
+
+        status = c.wait("SYS_STATUS")
+        fence = mav.MAV_SYS_STATUS_GEOFENCE
+        assert status is not None and status.onboard_control_sensors_present & fence
+        assert status.onboard_control_sensors_health & fence, "present and healthy: a GCS says 'fence present'"
+
+        # MAVFTP: answered at once with a NAK, so a ground station falls back to PARAM_REQUEST_LIST
+        request = bytes([3, 0, 0, 4, 16, 0, 0, 0, 0, 0, 0, 0]) + b"@PARAM/param.pck"
+        c.conn.mav.file_transfer_protocol_send(0, 1, 1, list(request.ljust(251, b"\0")))
+        sent = time.monotonic()
+        nak = c.wait("FILE_TRANSFER_PROTOCOL", timeout_s=2.0)
+        assert nak is not None and time.monotonic() - sent < 1.0
+        assert (nak.target_system, nak.target_component) == (255, 190)
+        assert list(nak.payload[:6]) == [4, 0, 0, 129, 1, 4] and nak.payload[12] == 10  # NAK FileNotFound
+
+        c.conn.mav.request_data_stream_send(1, 1, mav.MAV_DATA_STREAM_ALL, 4, 1)
+        c.conn.mav.command_int_send(1, 1, 5, mav.MAV_CMD_DO_REPOSITION, 0, 0, -1, 1, 0, 0, *latlon(r, 0, 30), 0)
+        start = time.monotonic()
+        c.pump(3.0)
+        wanted = {
+            "EKF_STATUS_REPORT",
+            "NAV_CONTROLLER_OUTPUT",
+            "MISSION_CURRENT",
+            "RC_CHANNELS",
+            "SERVO_OUTPUT_RAW",
+            "POSITION_TARGET_GLOBAL_INT",
+            "SYS_STATUS",
+            "GPS_RAW_INT",
+            "VFR_HUD",
+            "SYSTEM_TIME",
+            "ATTITUDE",
+            "GLOBAL_POSITION_INT",
+        }
+        missing = {kind for kind in wanted if c.rate_hz(kind, start + 0.5, start + 3.0) < 2.0}
+        assert not missing, f"streams below MAVProxy's 4 Hz: {sorted(missing)}"
+
+
+def latlon(r: Rover, north_m: float, east_m: float) -> tuple[int, int]:
+    """1e7 degrees of the point `north_m`, `east_m` from the rover's datum."""
+    lat, lon = offset_to_latlon(r.config.fleet.datum, north_m, east_m)
+    return round(lat * 1e7), round(lon * 1e7)
+
+
+def wait_still_near(c: Client, north_m: float, east_m: float, within_m: float, timeout_s: float) -> tuple[float, float]:
+    """The position once the rover has stopped (two reports 0.5 s apart within 2 cm)."""
+    deadline = time.monotonic() + timeout_s
+    last = c.position()
+    while time.monotonic() < deadline:
+        c.pump(0.5)
+        now = c.position()
+        if math.dist(now, last) < 0.02 and math.dist(now, (north_m, east_m)) <= within_m:
+            return now
+        last = now
+    raise AssertionError(f"not stopped within {within_m} m of ({north_m}, {east_m}): at {last}")
+
+
+def test_fly_to_by_reposition_mission_item_and_position_targets(tmp_path: Path) -> None:
+    with rover(tmp_path) as r, client(r.port) as c:  # starts at the datum facing east
+        ready_to_drive(c, telemetry_hz=10.0)
+        north0, east0 = c.position()
+        radius = 2.0  # WP_RADIUS
+        c.conn.mav.param_request_read_send(1, 1, b"WP_RADIUS", -1)
+        assert c.wait("PARAM_VALUE", lambda m: m.param_id == "WP_RADIUS").param_value == radius
+
+        # MAV_CMD_DO_REPOSITION (COMMAND_INT, 1e7 degrees), as MAVProxy's `guided LAT LON ALT` sends it
+        c.conn.mav.command_int_send(
+            1, 1, 6, mav.MAV_CMD_DO_REPOSITION, 0, 0, -1, 1, 0, 0, *latlon(r, north0, east0 + 10.0), 0
+        )
+        ack = c.wait("COMMAND_ACK", lambda m: m.command == mav.MAV_CMD_DO_REPOSITION)
+        assert ack is not None and ack.result == mav.MAV_RESULT_ACCEPTED
+        assert c.command(mav.MAV_CMD_SET_MESSAGE_INTERVAL, mav.MAVLINK_MSG_ID_NAV_CONTROLLER_OUTPUT, 200_000) == 0
+        nav = c.wait("NAV_CONTROLLER_OUTPUT", lambda m: m.wp_dist > 3)
+        assert nav is not None and nav.target_bearing % 360 == pytest.approx(90, abs=3)
+        assert c.command(mav.MAV_CMD_SET_MESSAGE_INTERVAL, mav.MAVLINK_MSG_ID_POSITION_TARGET_GLOBAL_INT, 200_000) == 0
+        target = c.wait("POSITION_TARGET_GLOBAL_INT")
+        assert target is not None and (target.lat_int, target.lon_int) == latlon(r, north0, east0 + 10.0)
+        north, east = wait_still_near(c, north0, east0 + 10.0, radius + 0.3, 20.0)
+        assert east - east0 >= 10.0 - radius - 0.3, "it drove to the point and stopped within WP_RADIUS"
+
+        # a guided mission item (current = 2): MISSION_ACK ACCEPTED, drives there
+        lat, lon = latlon(r, north + 6.0, east)
+        c.conn.mav.mission_item_int_send(1, 1, 0, 3, mav.MAV_CMD_NAV_WAYPOINT, 2, 0, 0, 0, 0, 0, lat, lon, 0)
+        ack = c.wait("MISSION_ACK")
+        assert ack is not None and ack.type == mav.MAV_MISSION_ACCEPTED
+        north, east = wait_still_near(c, north + 6.0, east, radius + 0.3, 20.0)
+
+        # SET_POSITION_TARGET_LOCAL_NED with a body-frame position (MAVProxy's `position 5 0 0`)
+        heading = c.wait("ATTITUDE").yaw
+        c.conn.mav.set_position_target_local_ned_send(
+            0, 1, 1, mav.MAV_FRAME_BODY_NED, 0x0DF8, 5, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0
+        )
+        goal = (north + 5.0 * math.cos(heading), east + 5.0 * math.sin(heading))
+        wait_still_near(c, *goal, radius + 0.3, 20.0)
+
+        # outside GUIDED, a reposition without the mode-change flag is denied
+        assert c.set_mode(HOLD) == mav.MAV_RESULT_ACCEPTED
+        c.conn.mav.command_int_send(1, 1, 6, mav.MAV_CMD_DO_REPOSITION, 0, 0, -1, 0, 0, 0, lat, lon, 0)
+        ack = c.wait("COMMAND_ACK", lambda m: m.command == mav.MAV_CMD_DO_REPOSITION)
+        assert ack is not None and ack.result == mav.MAV_RESULT_DENIED
+
+
+def test_a_signed_frame_replayed_on_a_new_connection_or_after_a_restart_is_refused(tmp_path: Path) -> None:
+    key = bytes.fromhex(KEY_HEX)
+    env = {"FLEET_MAVLINK_SIGNING_KEY": KEY_HEX}
+    with rover(tmp_path, sitl={"require_signing": True}, env=env) as r:
+        with client(r.port, key=key) as gcs:
+            assert gcs.set_mode(GUIDED) == mav.MAV_RESULT_ACCEPTED
+            # what a sniffer on the ground station's link captures: a signed HOLD
+            sniffed = gcs.conn.mav.command_long_encode(1, 1, mav.MAV_CMD_DO_SET_MODE, 0, 1, HOLD, 0, 0, 0, 0, 0)
+            frame = bytes(sniffed.pack(gcs.conn.mav))
+            gcs.conn.write(frame)
+            assert gcs.heartbeat(lambda m: m.custom_mode == HOLD) is not None
+            assert gcs.set_mode(GUIDED) == mav.MAV_RESULT_ACCEPTED
+            with socket.create_connection(("127.0.0.1", r.port), timeout=2.0) as attacker:
+                attacker.sendall(frame)
+                gcs.pump(1.5)
+                attacker.setblocking(False)
+                with pytest.raises(BlockingIOError):
+                    attacker.recv(4096)  # and an unsigned listener hears nothing
+            latest = gcs.heartbeat()
+            assert latest is not None and latest.custom_mode == GUIDED, "the replay on a new connection was refused"
+        port = r.port
+    state = REPO / "out" / "sitl-state" / f"0-0-0-{port}.signing.json"
+    assert state.is_file(), "the rover keeps its signing state"
+    # the same rover again (same port, so the same signing state file): the replay is still refused
+    restart = rover(tmp_path, sitl={"require_signing": True}, env=env, bridge={"base_port": port})
+    with restart as r2, client(r2.port, key=key) as gcs:
+        assert gcs.set_mode(GUIDED) == mav.MAV_RESULT_ACCEPTED
+        with socket.create_connection(("127.0.0.1", r2.port), timeout=2.0) as attacker:
+            attacker.sendall(frame)
+            gcs.pump(1.5)
+        latest = gcs.heartbeat()
+        assert latest is not None and latest.custom_mode == GUIDED, "the replay after a restart was refused"
+    state.unlink()

@@ -19,7 +19,7 @@ from sim.autopilot import (
 )
 
 SETTINGS = RoverSettings(
-    max_speed_mps=2.0, max_omega_radps=2.0, max_accel_mps2=100.0, time_constant_s=0.0, physics_hz=200.0
+    max_speed_mps=2.0, max_omega_radps=2.0, max_accel_mps2=100.0, time_constant_s=0.0, physics_hz=200.0, ekf_ready_s=0.0
 )
 
 
@@ -49,7 +49,7 @@ def test_starts_disarmed_in_manual_and_holds_still() -> None:
 
 
 def test_arming_refused_during_prearm_delay_unless_forced() -> None:
-    ap = RoverAutopilot((0.0, 0.0, 0.0), RoverSettings(prearm_delay_s=5.0), now_s=100.0)
+    ap = RoverAutopilot((0.0, 0.0, 0.0), RoverSettings(prearm_delay_s=5.0, ekf_ready_s=0.0), now_s=100.0)
     assert ap.arm(101.0) == Result.FAILED
     texts = ap.drain_texts()
     assert texts and texts[0].text.startswith("PreArm: ")
@@ -57,7 +57,7 @@ def test_arming_refused_during_prearm_delay_unless_forced() -> None:
     assert ap.arm(105.5) == Result.ACCEPTED and ap.armed
     assert ap.disarm(106.0) == Result.ACCEPTED and not ap.armed
 
-    forced = RoverAutopilot((0.0, 0.0, 0.0), RoverSettings(prearm_delay_s=5.0), now_s=0.0)
+    forced = RoverAutopilot((0.0, 0.0, 0.0), RoverSettings(prearm_delay_s=5.0, ekf_ready_s=0.0), now_s=0.0)
     assert forced.arm(0.1, force=True) == Result.ACCEPTED and forced.armed
     assert FORCE_MAGIC == 21196
 
@@ -147,7 +147,9 @@ def test_disarm_or_hold_stops_and_forgets_the_target() -> None:
 
 
 def test_first_order_response_and_accel_limit_come_from_sim_vehicle() -> None:
-    ap = guided_armed(RoverSettings(max_speed_mps=2.0, max_accel_mps2=1.0, time_constant_s=0.0, physics_hz=100.0))
+    ap = guided_armed(
+        RoverSettings(max_speed_mps=2.0, max_accel_mps2=1.0, time_constant_s=0.0, physics_hz=100.0, ekf_ready_s=0.0)
+    )
     drive(ap, 2.0, 0.0, 0.0, 1.0, period_s=0.01)
     assert ap.speed_mps == pytest.approx(1.0, abs=0.02)  # 1 m/s² for 1 s
 

@@ -86,7 +86,8 @@ def test_params() -> None:
     params = rover_params(3, 2.0, 1.0, 2.0)
     found = params.find("WP_SPEED")
     assert found is not None and found[1].value == 2.0 and found[1].type == REAL32
-    assert params.find("SYSID_THISMAV")[1].value == 3  # type: ignore[index]
+    assert params.find("MAV_SYSID")[1].value == 3  # type: ignore[index]
+    assert params.find("SYSID_THISMAV") is None, "4.7 names, as AUTOPILOT_VERSION reports 4.7"
     index, param = params.set("INITIAL_MODE", 4.4)  # type: ignore[misc]
     assert param.value == 4.0 and param.type == INT8 and params.at(index) == param
     assert params.set("NO_SUCH_PARAM", 1.0) is None
