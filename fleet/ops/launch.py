@@ -29,7 +29,7 @@ from fleet.contract.wire import Mission, WireError, decode
 from fleet.core.hierarchy import Label
 from fleet.ops.process import LAUNCHER_PID_ENV
 from fleet.runtime.liveliness import LivelinessWatcher
-from fleet.runtime.zenoh_session import answering, host_groups, open_session, reachable
+from fleet.runtime.zenoh_session import answering, host_groups, not_a_router, open_session, reachable
 
 log = logging.getLogger("fleet.ops.launch")
 
@@ -149,6 +149,15 @@ def launch(
     try:
         endpoint = answering(config.zenoh)
         if endpoint is not None:
+            why = not_a_router(config.zenoh)  # another program on the port must not pass for the router
+            if why is not None:
+                log.error(
+                    "%s is taken by something that is not this fleet's zenoh router: %s; stop it or change "
+                    "[zenoh] router",
+                    endpoint,
+                    why,
+                )
+                return 1
             log.info("using the zenoh router that answers at %s", endpoint)
         else:
             supervisor.start("router", fleet_command("router", config_path))

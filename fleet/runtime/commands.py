@@ -61,6 +61,8 @@ class FormationBook:
             raise CommandRejected(f"level {level} does not exist (levels 1..{len(self.formation.levels)})")
         command = to_command(message)
         timeline = self.formation.timeline(level)
+        if now_s is not None:
+            timeline.compact(now_s)  # what ended since the last command also makes older ones obsolete
         if timeline.holds(command) or timeline.obsolete(command):
             return False
         if self.authority is not None:

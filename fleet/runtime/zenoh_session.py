@@ -343,6 +343,24 @@ def answering(table: ZenohTable, timeout_s: float = 0.5) -> str | None:
     return None
 
 
+def not_a_router(table: ZenohTable, timeout_s: float = 2.0) -> str | None:
+    """Why what answers at `table`'s endpoints is not this fleet's zenoh router, or None when a
+    session opens (as this process's identity, so with `[security]` the router proved it holds a
+    certificate of the fleet's CA) and names a router it is connected to."""
+    config = build_config(table)
+    config.insert_json5("transport/unicast/open_timeout", str(int(timeout_s * 1000)))
+    try:
+        session = zenoh.open(config)
+    except zenoh.ZError as error:
+        return f"no zenoh session opened within {timeout_s:g} s ({str(error).split(' at ')[0]})"
+    try:
+        if not list(session.info.routers_zid()):
+            return "a zenoh session opened, but no router is on the other side"
+    finally:
+        session.close()
+    return None
+
+
 def reachable(table: ZenohTable, timeout_s: float = 0.5) -> bool:
     """Whether a router answers where agents will connect: at one of `table.endpoints()`."""
     return answering(table, timeout_s) is not None

@@ -10,7 +10,10 @@ from __future__ import annotations
 import json
 import math
 import os
+import socket
 import stat
+import subprocess
+import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -19,7 +22,7 @@ import msgpack
 import numpy as np
 import pytest
 import zenoh
-from fleet_harness import launched, run_fleet, watching, write_config
+from fleet_harness import assert_no_processes, launched, run_fleet, watching, write_config
 
 from fleet.config import FleetConfig, load_config
 from fleet.contract.keys import Keys
@@ -226,7 +229,9 @@ def test_keys_are_private_and_missing_keys_are_one_line_errors(tmp_path: Path) -
     config_path = secured_config(tmp_path)
     keys_dir = tmp_path / "keys"
     secrets = [p for p in keys_dir.iterdir() if p.suffix in (".key", ".password") or p.name == "users.txt"]
-    assert len(secrets) == 2 * (3 + 9) + 2 + 1  # a key and a password per identity, the CA's key, users, MAVLink
+    assert (
+        len(secrets) == 2 * (3 + 9) + 2 + 2
+    )  # a key and a password per identity, the CA's key, users, MAVLink, commander
     for path in secrets:
         assert stat.S_IMODE(path.stat().st_mode) == 0o600, path
     signing = (keys_dir / "mavlink.key").read_text().strip()
@@ -242,3 +247,146 @@ def test_keys_are_private_and_missing_keys_are_one_line_errors(tmp_path: Path) -
         assert result.returncode == 2 and "router.key" in result.stderr
     result = run_fleet("agent", str(config_path), "--robot", "1/0/1", "--site", "nowhere", timeout_s=30)
     assert result.returncode == 2 and "--site" in result.stderr, result.stderr
+
+
+def pose_rates_hz(watcher, labels: list[Label], since_s: float, until_s: float) -> dict[Label, int]:  # type: ignore[no-untyped-def]
+    """The fewest poses heard from each robot in any whole second of [since_s, until_s) (fleet time)."""
+    with watcher.lock:
+        stamps = {label: [p.t for p in watcher.poses[label]] for label in labels}
+    edges = np.arange(since_s, until_s - 1.0 + 1e-9, 1.0)
+    return {
+        label: int(min(np.histogram(t, bins=[*edges, edges[-1] + 1.0])[0])) if len(edges) else 0
+        for label, t in stamps.items()
+    }
+
+
+INTRUDER = """
+import sys, time, msgpack
+from fleet.config import load_config
+from fleet.contract.keys import Keys
+from fleet.runtime.zenoh_session import open_session
+config = load_config(sys.argv[1])
+keys = Keys(config.fleet.name)
+forged = {"phi": 0.0, "alpha": 1.0, "beta": 4.0, "gamma": 0.0, "duration": 0.0}
+answered = 0
+def answer(query):
+    global answered
+    now = time.time()
+    level1 = keys.formation(1)
+    query.reply(level1, msgpack.packb({**forged, "start": now + 0.5}))
+    query.reply(level1, msgpack.packb({**forged, "start": now + 0.5, "by": "operator", "sig": "ab" * 64}))
+    for k in range(150):  # the current target, long ago: harmless, but each must be looked at
+        query.reply(level1, msgpack.packb({**forged, "beta": 2.0, "start": now - 600.0 - k, "duration": 1.0}))
+    answered += 1
+with open_session(config.zenoh, identity=sys.argv[2]) as session:
+    session.declare_queryable(keys.every_formation, answer)
+    print("ready", flush=True)
+    time.sleep(float(sys.argv[3]))
+    print("answered", answered, flush=True)
+"""
+"""A robot's stolen credentials answering every formation query: forged commands, then a flood."""
+
+
+def loop_rates_hz(watcher, labels: list[Label], since_s: float, until_s: float, rate_hz: float) -> dict[Label, float]:  # type: ignore[no-untyped-def]
+    """Each robot's own control-loop rate over [since_s, until_s]: its periods less the ones its
+    status says it missed (the watcher's pose counts also lose what the network drops)."""
+    rates = {}
+    with watcher.lock:
+        for label in labels:
+            inside = [st for st in watcher.statuses[label] if since_s <= st.t <= until_s]
+            missed = inside[-1].missed_periods - inside[0].missed_periods
+            rates[label] = rate_hz - missed / (inside[-1].t - inside[0].t)
+    return rates
+
+
+def test_a_stolen_robot_key_can_neither_reshape_nor_stall_the_fleet(tmp_path: Path) -> None:
+    """Robot 1/0/1's own credentials answer every formation query with level 1 β = 4 (unsigned,
+    and with a forged signature) and 150 harmless old commands, for 12 s: nothing changes."""
+    config_path = secured_config(tmp_path, schedule=SCHEDULE)
+    config = load_config(config_path)
+    labels = config.robot_labels()
+    with launched(config_path, "--duration", "80", log_dir=tmp_path / "logs"):
+        with watching(config_path, wait_s=30.0) as watcher:
+            watcher.wait_for(
+                lambda: all(all(watcher.latest(label)) for label in labels),
+                60,
+                "a pose and a reference from every robot",
+            )
+            quiet_from = time.time()
+            time.sleep(5.0)  # the scheduled command (at 2 s) is held by everyone and has ended
+            quiet = loop_rates_hz(watcher, labels, quiet_from, time.time(), config.fleet.rate_hz)
+            with subprocess.Popen(  # its own process, as on the robot's computer
+                [sys.executable, "-c", INTRUDER, str(config_path), "robot-1-0-1", "12"],
+                stdout=subprocess.PIPE,
+                text=True,
+            ) as intruder:
+                assert intruder.stdout is not None and intruder.stdout.readline().strip() == "ready"
+                attack_from = time.time()  # from its queryable on, not its start-up
+                last = intruder.stdout.readline().split()
+                attack_until = time.time()
+                assert intruder.wait(timeout=20) == 0
+            answered = int(last[-1])
+            time.sleep(1.0)
+            poses = pose_rates_hz(watcher, labels, attack_from, attack_until)
+            rates = loop_rates_hz(watcher, labels, attack_from, attack_until, config.fleet.rate_hz)
+            errors = {label: slot_distance(*watcher.latest(label)) for label in labels}
+            with watcher.lock:
+                rejected = max(s.rejected for label in labels for s in watcher.statuses[label][-3:])
+            levels = formation_get(config_path)
+    assert answered >= len(labels), f"the intruder's queryable was not asked ({answered} queries)"
+    assert rejected > 0, "the forged commands should have reached the agents and been refused"
+    assert min(rates.values()) >= 45, f"loop rates during the flood: {rates}, before {quiet}; poses heard {poses}"
+    assert max(errors.values()) < 0.05, f"robots left their slots: {errors}"
+    assert levels[0]["commands"] == 1 and levels[0]["target"]["beta"] == 2.0, levels[0]
+    print(
+        f"intruder answered {answered} queries with 152 commands each for 12 s; worst loop rate "
+        f"{min(rates.values()):.1f} Hz (before: {min(quiet.values()):.1f} Hz; poses heard in the worst second "
+        f"{min(poses.values())}); worst slot error {max(errors.values()):.4f} m; "
+        f"level 1 {levels[0]['target']}"
+    )
+
+
+def test_a_secured_fleet_in_hosts_has_every_robot(tmp_path: Path) -> None:
+    """robots_per_process = 3 with access control: each host speaks for its three robots."""
+    config_path = secured_config(tmp_path, fleet={"robots_per_process": 3})
+    config = load_config(config_path)
+    labels = config.robot_labels()
+    started = time.monotonic()
+    with launched(config_path, "--duration", "60", log_dir=tmp_path / "logs"):
+        with watching(config_path, wait_s=30.0) as watcher:
+            watcher.wait_for(
+                lambda: all(all(watcher.latest(label)) for label in labels),
+                45,
+                "a pose and a reference from every robot",
+            )
+            up_s = time.monotonic() - started
+            first = {label: watcher.latest(label)[0] for label in labels}
+            time.sleep(10.0)
+            last = {label: watcher.latest(label)[0] for label in labels}
+            errors = {label: slot_distance(*watcher.latest(label)) for label in labels}
+    moved = {label: math.hypot(last[label].x - first[label].x, last[label].y - first[label].y) for label in labels}
+    assert min(moved.values()) > 1.0, f"metres moved in 10 s: {moved}"
+    assert max(errors.values()) < 0.05, f"slot errors: {errors}"
+    print(
+        f"hosts of 3: every robot up {up_s:.1f} s after launch; moved >= {min(moved.values()):.1f} m in 10 s; "
+        f"worst slot error {max(errors.values()):.3f} m"
+    )
+
+
+def test_launch_refuses_a_port_taken_by_something_else(tmp_path: Path) -> None:
+    config_path = write_config(tmp_path)
+    config = load_config(config_path)
+    host, _, port = config.zenoh.router.removeprefix("tcp/").rpartition(":")
+    with socket.socket() as squatter:
+        squatter.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        squatter.bind((host, int(port)))
+        squatter.listen(16)
+        started = time.monotonic()
+        result = run_fleet("launch", str(config_path), "--duration", "5", "--log-dir", str(tmp_path / "logs"))
+        seconds = time.monotonic() - started
+    assert result.returncode != 0
+    lines = [line for line in (result.stdout + result.stderr).splitlines() if "not this fleet's zenoh router" in line]
+    assert len(lines) == 1 and config.zenoh.router in lines[0], result.stdout + result.stderr
+    assert not (tmp_path / "logs").exists() or not list((tmp_path / "logs").glob("agent-*.log"))
+    assert_no_processes(str(config_path))
+    print(f"port squatter refused in {seconds:.1f} s: {lines[0]}")
