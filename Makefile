@@ -26,7 +26,7 @@ test: lint
 	$(PY) -m pytest -q
 
 # Benchmarks report, they do not judge: each writes bench/results/<name>.json and one line;
-# report.py turns them into the table of docs/benchmarks.md. About 6 minutes on 2 cores.
+# report.py turns them into the table of docs/benchmarks.md. About 11 minutes on 2 cores.
 bench: $(VENV)/.installed
 	cat /proc/loadavg
 	$(PY) bench/sim_throughput.py
@@ -34,6 +34,8 @@ bench: $(VENV)/.installed
 	$(PY) bench/latency.py
 	$(PY) bench/accuracy.py
 	$(PY) bench/scale.py
+	$(PY) bench/fleet_time.py
+	$(PY) bench/links.py
 	$(PY) bench/report.py
 
 clean:

@@ -99,6 +99,23 @@ def main() -> None:
             f"{t['p50']:.0f} / {t['p99']:.0f} / {t['max']:.0f} us | "
             f"{load_note(doc)} |"
         )
+    if doc := load("fleet_time"):
+        machine = machine or doc["machine"]
+        for name, r in doc["results"].get("links", {}).items():
+            e, u = r["error_us"], r["uncertainty_us"]
+            lines.append(
+                f"| fleet time | {name}: error p50 / max; stated bound p50; readings outside it | "
+                f"{e['p50'] / 1e3:.2f} / {e['max'] / 1e3:.2f} ms; {u['p50'] / 1e3:.2f} ms; "
+                f"{r['outside_uncertainty']} | {load_note(doc)} |"
+            )
+    if doc := load("links"):
+        machine = machine or doc["machine"]
+        for name, r in doc["results"]["profiles"].items():
+            lines.append(
+                f"| links | {name}: error RMS / worst; stale; periods without a reference | "
+                f"{r['robot']['rms_mm']:.2f} / {r['robot']['worst_mm']:.2f} mm; "
+                f"{100 * r['stale_fraction']:.1f} %; {100 * r['missing_fraction']:.1f} % | {load_note(doc)} |"
+            )
     if machine:
         lines.append("")
         lines.append(
