@@ -81,6 +81,9 @@ _DEADLOCK_MIN_SPEED_MPS = 1e-3
 
 _PARALLEL_TOL = 1e-12
 _CHUNK_ROBOTS = 256
+_CHUNK_ELEMENTS = 2_000_000
+"""Robots per batch of QPs shrink so that a batch's candidates × rows stay below this (16 MB of floats):
+a dense crowd (hundreds of rows each) must not take the machine's memory."""
 
 
 @dataclass(frozen=True)
@@ -244,6 +247,19 @@ def _qp_batch(a: Array, b: Array, u_nom: Array, tol: float) -> tuple[Array, NDAr
     return cand[rows, best], ok[rows, best]
 
 
+def _qp_chunked(a: Array, b: Array, u_nom: Array, tol: float) -> tuple[Array, NDArrayBool]:
+    """`_qp_batch` in batches of robots small enough that candidates × rows stay below `_CHUNK_ELEMENTS`."""
+    rows = a.shape[1]
+    per_robot = (1 + rows + rows * (rows - 1) // 2) * rows
+    chunk = max(1, min(_CHUNK_ROBOTS, _CHUNK_ELEMENTS // per_robot))
+    u = np.zeros_like(u_nom)
+    ok = np.zeros(len(u_nom), dtype=bool)
+    for start in range(0, len(u_nom), chunk):
+        part = slice(start, start + chunk)
+        u[part], ok[part] = _qp_batch(a[part], b[part], u_nom[part], tol)
+    return u, ok
+
+
 @lru_cache(maxsize=64)
 def _triples(rows: int, barrier_rows: int) -> IndexArray:
     """Index triples of `rows` constraints with at least one of the first `barrier_rows` (the LP's vertices)."""
@@ -288,11 +304,7 @@ def _solve_rows(
     keep = np.any(reachable, axis=0)
     a, b = a[:, keep], b[:, keep]
     full_a, full_b = np.concatenate((a, la), axis=1), np.concatenate((b, lb), axis=1)
-    u = np.zeros_like(u_nom)
-    ok = np.zeros(len(u_nom), dtype=bool)
-    for start in range(0, len(u_nom), _CHUNK_ROBOTS):
-        part = slice(start, start + _CHUNK_ROBOTS)
-        u[part], ok[part] = _qp_batch(full_a[part], full_b[part], u_nom[part], FEASIBILITY_TOL)
+    u, ok = _qp_chunked(full_a, full_b, u_nom, FEASIBILITY_TOL)
     fallback = ~ok
     lost = np.flatnonzero(fallback)
     if len(lost):
@@ -302,7 +314,7 @@ def _solve_rows(
         for j, i in enumerate(lost):
             u_lp[j], t_star[j] = least_violation(a[i][live[j]], b[i][live[j]], la[i], lb[i])
         relaxed = np.where(live, b[lost] + np.maximum(t_star, 0.0)[:, None] + FEASIBILITY_TOL, 1.0)
-        u_fb, ok_fb = _qp_batch(full_a[lost], np.concatenate((relaxed, lb[lost]), axis=1), u_nom[lost], 2e-9)
+        u_fb, ok_fb = _qp_chunked(full_a[lost], np.concatenate((relaxed, lb[lost]), axis=1), u_nom[lost], 2e-9)
         u[lost] = np.where(ok_fb[:, None], u_fb, u_lp)
     speed_nom = np.hypot(u_sat[:, 0], u_sat[:, 1])
     speed = np.hypot(u[:, 0], u[:, 1])
@@ -315,7 +327,7 @@ def _solve_rows(
         turned = np.column_stack(
             (c * u_sat[still, 0] + s * u_sat[still, 1], -s * u_sat[still, 0] + c * u_sat[still, 1])
         )
-        u_turn, ok_turn = _qp_batch(full_a[still], full_b[still], turned, FEASIBILITY_TOL)
+        u_turn, ok_turn = _qp_chunked(full_a[still], full_b[still], turned, FEASIBILITY_TOL)
         u_still = u[still]
         u_still[ok_turn] = u_turn[ok_turn]
         u[still] = u_still
