@@ -191,6 +191,34 @@ def test_arming_gives_up_after_arm_timeout_with_the_reason(tmp_path: Path) -> No
             bridge_of(config).start()
 
 
+def test_guided_and_arming_retried_until_the_ekf_uses_gps(tmp_path: Path) -> None:
+    path, config = config_for(tmp_path, sitl={"ekf_ready_s": 5.0})
+    with rover(tmp_path, path, config):
+        started = time.monotonic()
+        bridge = bridge_of(config)
+        bridge.start()
+        took_s = time.monotonic() - started
+        try:
+            health = bridge.health()
+            assert health.armed and health.mode == "GUIDED"
+            texts = bridge.status_texts()
+            assert "Flight mode change failed" in texts and "EKF3 IMU0 is using GPS" in texts, texts
+        finally:
+            bridge.stop()
+    assert 2.0 < took_s < 12.0, f"start took {took_s:.1f} s against a 5 s EKF start-up"
+
+
+def test_guided_gives_up_after_arm_timeout_with_the_reason(tmp_path: Path) -> None:
+    path, config = config_for(tmp_path, bridge={"arm_timeout_s": 6.0}, sitl={"ekf_ready_s": 60.0})
+    with rover(tmp_path, path, config):
+        started = time.monotonic()
+        with pytest.raises(
+            BridgeError, match=r"did not enter GUIDED within 6 s \(COMMAND_ACK FAILED.*mode change failed"
+        ):
+            bridge_of(config).start()
+        assert time.monotonic() - started >= 6.0, "a refused GUIDED is retried for arm_timeout_s"
+
+
 def test_a_silent_vehicle_is_lost_then_the_bridge_reconnects_and_drives(tmp_path: Path) -> None:
     path, config = config_for(tmp_path)
     silent_after_s = config.bridge.silent_after_s
