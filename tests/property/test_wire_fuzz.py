@@ -11,6 +11,7 @@ from fleet.contract.wire import (
     FormationMsg,
     Liveliness,
     Mission,
+    Obstacle,
     Pose,
     Reference,
     Status,
@@ -21,7 +22,7 @@ from fleet.contract.wire import (
     encode,
 )
 
-MODELS = [Pose, Reference, FormationMsg, Mission, Status, Teleop, Trace, Liveliness]
+MODELS = [Pose, Reference, FormationMsg, Mission, Status, Teleop, Trace, Liveliness, Obstacle]
 """Every payload on the wire, and the liveliness message a recording holds."""
 NOW = 1_800_000_000.0
 
