@@ -9,6 +9,9 @@ $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet -e '.[test]'
+	# MAVProxy, the ground station tests/integration/test_ground_station.py drives, without the
+	# GUI stack (vtk, opencv) its wheel pulls in: headless it needs only these.
+	$(PY) -m pip install --quiet --no-deps MAVProxy==1.8.75 pynmeagps defusedxml pyserial
 	touch $@
 
 demo: $(VENV)/.installed
