@@ -17,8 +17,9 @@ from fleet.core.timeline import MAX_COMMANDS, FormationCommand
 from fleet.core.transform import TransformParams, validation_error
 from fleet.runtime.authority import Authority
 
-# Commands a level answers queries with: its bounded timeline holds at most MAX_COMMANDS.
-HISTORY_PER_LEVEL = 32
+# Commands a level answers queries with: all it holds (its compacted timeline keeps at most
+# MAX_COMMANDS), so that whoever asks rebuilds the same transform from the same anchor.
+HISTORY_PER_LEVEL = MAX_COMMANDS
 
 
 class CommandRejected(ValueError):
