@@ -38,7 +38,7 @@ from fleet.contract.wire import (
     model_for_key,
 )
 from fleet.core.hierarchy import Label
-from fleet.observe.scene import SceneState, formation_error
+from fleet.observe.scene import SafetySummary, SceneState, formation_error, safety_summary
 from fleet.observe.scene_foxglove import (
     ERROR_TOPIC,
     SCENE_TOPIC,
@@ -68,6 +68,9 @@ def redacted_config(text: str) -> tuple[str, list[str]]:
     blanked, count = _SIGNING_KEY.subn(lambda m: m.group(1) + "0" * 64 + m.group(3), text)
     return blanked, (["bridge.signing_key"] if count else [])
 
+
+SAFETY_TOPIC = "/safety"
+"""The closest pair of robots and the closest approach to an obstacle, with every scene (`SafetySummary`)."""
 
 class Recording:
     """An MCAP file being written; thread-safe, finished by `close()`."""
@@ -163,6 +166,9 @@ class Recording:
             )
         channel = self._json_channel(ERROR_TOPIC, "FormationError", error_json_schema())
         self._writer.add_message(channel, log_time=log_ns, data=encode_error(error), publish_time=log_ns)
+        safety = safety_summary(scene)
+        channel = self._json_channel(SAFETY_TOPIC, "SafetySummary", SafetySummary.model_json_schema())
+        self._writer.add_message(channel, log_time=log_ns, data=safety.model_dump_json().encode(), publish_time=log_ns)
 
     def flush(self) -> None:
         """Finish the chunk in progress and hand it to the OS: a SIGKILL loses nothing before this."""

@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 from pydantic import BaseModel, ConfigDict
 
 from fleet.contract.keys import parse_key
-from fleet.contract.wire import Pose, Reference
+from fleet.contract.wire import OBSTACLE_KEEP_S, Obstacle, Pose, Reference
 from fleet.core.hierarchy import Hierarchy, Label
 
 Colour = tuple[float, float, float, float]
@@ -80,6 +80,8 @@ class Scene:
     slots: tuple[Mark, ...]
     links: tuple[Link, ...]
     error_m: dict[Label, float]
+    obstacles: tuple[tuple[float, float, float], ...] = ()
+    """x_m, y_m, radius_m of every obstacle heard within `OBSTACLE_KEEP_S` of the newest pose."""
 
     def worst_error_by_level_m(self) -> dict[int, float]:
         worst: dict[int, float] = {}
@@ -103,6 +105,47 @@ class FormationError(BaseModel):
     levels_m: list[float]
 
 
+class SafetySummary(BaseModel):
+    """Recorded on `/safety`: the closest two robots (centres) and the closest robot to an obstacle's edge.
+
+    None when fewer than two robots (or no obstacle) are in the scene.
+    """
+
+    model_config = ConfigDict(frozen=True)
+
+    t: float
+    closest_m: float | None
+    first: str
+    second: str
+    obstacle_m: float | None
+    obstacle_robot: str
+
+
+def safety_summary(scene: Scene) -> SafetySummary:
+    """The scene's closest pair of robots and closest approach to an obstacle."""
+    best, pair = math.inf, ("", "")
+    robots = scene.robots
+    for k, a in enumerate(robots):
+        for b in robots[k + 1 :]:
+            gap = math.hypot(a.x_m - b.x_m, a.y_m - b.y_m)
+            if gap < best:
+                best, pair = gap, (str(a.label), str(b.label))
+    edge, near = math.inf, ""
+    for x, y, radius in scene.obstacles:
+        for mark in robots:
+            gap = math.hypot(mark.x_m - x, mark.y_m - y) - radius
+            if gap < edge:
+                edge, near = gap, str(mark.label)
+    return SafetySummary(
+        t=scene.t_s,
+        closest_m=best if math.isfinite(best) else None,
+        first=pair[0],
+        second=pair[1],
+        obstacle_m=edge if math.isfinite(edge) else None,
+        obstacle_robot=near,
+    )
+
+
 def formation_error(scene: Scene, levels: int) -> FormationError:
     """The scene's error summary for a hierarchy of `levels` levels below the leader."""
     followers = [e for label, e in scene.error_m.items() if label.level > 0]
@@ -122,6 +165,7 @@ class SceneState:
     hierarchy: Hierarchy
     poses: dict[Label, Pose] = field(default_factory=dict)
     references: dict[Label, Reference] = field(default_factory=dict)
+    obstacles: dict[str, Obstacle] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         self._links = hierarchy_links(self.hierarchy)
@@ -133,7 +177,14 @@ class SceneState:
         return len(self.hierarchy.levels)
 
     def observe(self, key: str, message: object) -> bool:
-        """Take a pose or reference published on `key` (`fleet/<name>/<kind>/L/I/J`); True if used."""
+        """Take a pose or reference published on `key` (`fleet/<name>/<kind>/L/I/J`), or an obstacle
+        (`fleet/<name>/obstacle/<id>`); True if used."""
+        if isinstance(message, Obstacle):
+            parsed = parse_key(key)
+            if parsed is None or parsed.kind != "obstacle":
+                return False
+            self.obstacles[key] = message
+            return True
         if key not in self._keys:
             self._keys[key] = _kind_and_label(key, self._labels)
         kind, label = self._keys[key]
@@ -155,6 +206,10 @@ class SceneState:
             newest = max(p.t for p in poses.values())
             poses = {label: p for label, p in poses.items() if newest - p.t <= forget_after_s}
             references = {label: r for label, r in references.items() if newest - r.t <= forget_after_s}
+        newest_s = max((p.t for p in poses.values()), default=t_s)
+        obstacles = tuple(
+            (o.x, o.y, o.radius_m) for o in self.obstacles.values() if abs(newest_s - o.t) <= OBSTACLE_KEEP_S
+        )
         robots = tuple(Mark(label, p.x, p.y, p.theta) for label, p in poses.items())
         slots = tuple(Mark(label, r.x, r.y, r.theta) for label, r in references.items())
         links = []
@@ -168,7 +223,9 @@ class SceneState:
             if label in references
         }
         order = _by_label
-        return Scene(t_s, tuple(sorted(robots, key=order)), tuple(sorted(slots, key=order)), tuple(links), error)
+        return Scene(
+            t_s, tuple(sorted(robots, key=order)), tuple(sorted(slots, key=order)), tuple(links), error, obstacles
+        )
 
 
 def _kind_and_label(key: str, labels: set[Label]) -> tuple[str, Label | None]:

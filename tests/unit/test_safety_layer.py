@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 import threading
 from pathlib import Path
@@ -16,6 +17,8 @@ from fleet.config import ConfigError, FleetConfig, parse_config
 from fleet.contract.keys import Keys, ParsedKey, parse_key
 from fleet.contract.wire import Mission, Obstacle, Pose, Reference, Status, WireError, decode, encode, model_for_key
 from fleet.core.hierarchy import LEADER, Label
+from fleet.observe.record import SAFETY_TOPIC, Recording
+from fleet.observe.recording_reader import read_recording
 from fleet.ops.obstacle import obstacle_message, publish_obstacle
 from fleet.ops.status import Observations, render_table
 from fleet.runtime.agent import Agent
@@ -235,3 +238,20 @@ def test_fleet_obstacle_publishes_at_ten_hertz_on_fleet_time() -> None:
     for bad in [(math.nan, 0.0, 1.0), (0.0, 2e7, 1.0), (0.0, 0.0, -1.0)]:
         with pytest.raises(ValueError, match="--"):
             obstacle_message(T0, *bad)
+
+
+def test_recordings_get_obstacles_and_a_safety_channel(tmp_path: Path) -> None:
+    config = parse_config(MEM)
+    keys = Keys("mem")
+    recording = Recording(tmp_path / "run.mcap", config=config)
+    for k in range(5):
+        t = T0 + 0.05 * k
+        recording.write(keys.pose(LEADER), Pose(t=t, x=0.0, y=0.0, theta=0.0, v=0.0, omega=0.0), t)
+        recording.write(keys.pose(FOLLOWER), Pose(t=t, x=0.6, y=0.0, theta=0.0, v=0.0, omega=0.0), t)
+        recording.write(keys.obstacle("rock"), Obstacle(t=t, x=0.0, y=1.5, radius_m=0.5), t)
+    recording.close()
+    contents = read_recording(tmp_path / "run.mcap")
+    assert keys.obstacle("rock") in contents.topics()
+    [safety, *_] = [json.loads(m.data) for m in contents.messages if m.topic == SAFETY_TOPIC]
+    assert safety["closest_m"] == pytest.approx(0.6) and {safety["first"], safety["second"]} == {"0/0/0", "1/0/1"}
+    assert safety["obstacle_m"] == pytest.approx(1.0) and safety["obstacle_robot"] == "0/0/0"
