@@ -66,7 +66,8 @@ _ZERO = TransformParams(0.0, 0.0, 0.0, 0.0)
 
 
 MAX_COMMANDS = 64
-"""Commands one timeline holds at most: beyond, the latest-starting ones are refused."""
+"""Commands one timeline holds at most when fed from the wire (`add` with `now_s`): beyond, the
+latest-starting ones are refused. A config's own schedule, added without `now_s`, is not capped."""
 
 
 @dataclass
@@ -103,19 +104,21 @@ class Timeline:
         return self._floor is not None and command < self._floor
 
     def add(self, command: FormationCommand, now_s: float | None = None) -> bool:
-        """Insert a command (then compact at `now_s` if given); False when it is already held,
-        obsolete, or would be the latest of more than MAX_COMMANDS."""
+        """Insert a command; False when it is already held or obsolete. With `now_s` (commands from
+        the wire), compact at `now_s` and hold at most MAX_COMMANDS: False for what would be the
+        latest beyond them."""
         if self.obsolete(command):
             return False
         index = bisect.bisect_left(self._commands, command)
         if index < len(self._commands) and self._commands[index] == command:
             return False
-        if len(self._commands) >= MAX_COMMANDS and index == len(self._commands):
+        capped = now_s is not None
+        if capped and len(self._commands) >= MAX_COMMANDS and index == len(self._commands):
             return False
         self._commands.insert(index, command)
         self._starts.insert(index, command.start_s)
         del self._origins[max(index, 1 if self._floor is not None else 0) :]
-        if len(self._commands) > MAX_COMMANDS:
+        if capped and len(self._commands) > MAX_COMMANDS:
             self._commands.pop()
             self._starts.pop()
             del self._origins[len(self._commands) :]
