@@ -82,6 +82,8 @@ class Scene:
     error_m: dict[Label, float]
     obstacles: tuple[tuple[float, float, float], ...] = ()
     """x_m, y_m, radius_m of every obstacle heard within `OBSTACLE_KEEP_S` of the newest pose."""
+    separation_m: float = 0.0
+    """Drawn as a disc of this diameter round each robot (discs touching: robots at the separation); 0: none."""
 
     def worst_error_by_level_m(self) -> dict[int, float]:
         worst: dict[int, float] = {}
@@ -166,6 +168,8 @@ class SceneState:
     poses: dict[Label, Pose] = field(default_factory=dict)
     references: dict[Label, Reference] = field(default_factory=dict)
     obstacles: dict[str, Obstacle] = field(default_factory=dict)
+    separation_m: float = 0.0
+    """The safety layer's min_separation_m when it is on (separation discs), else 0."""
 
     def __post_init__(self) -> None:
         self._links = hierarchy_links(self.hierarchy)
@@ -224,7 +228,13 @@ class SceneState:
         }
         order = _by_label
         return Scene(
-            t_s, tuple(sorted(robots, key=order)), tuple(sorted(slots, key=order)), tuple(links), error, obstacles
+            t_s,
+            tuple(sorted(robots, key=order)),
+            tuple(sorted(slots, key=order)),
+            tuple(links),
+            error,
+            obstacles,
+            self.separation_m,
         )
 
 

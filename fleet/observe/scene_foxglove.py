@@ -44,6 +44,8 @@ ROBOT_LENGTH_M = 0.8
 SLOT_DIAMETER_M = 0.6
 LINK_COLOUR: Colour = (0.35, 0.35, 0.35, 0.9)
 LIFETIME_S = 1.0
+SEPARATION_ALPHA = 0.15
+OBSTACLE_COLOUR: Colour = (0.45, 0.45, 0.45, 0.8)
 """Entities not refreshed for this long vanish: a robot that has gone leaves the picture."""
 
 
@@ -137,6 +139,33 @@ def scene_update(scene: Scene) -> SceneUpdate:
             Point3(x=link.start_m[0], y=link.start_m[1], z=0.05),
             Point3(x=link.end_m[0], y=link.end_m[1], z=0.05),
         ]
+    if scene.separation_m > 0.0:  # discs touching: two robots exactly min_separation_m apart
+        discs = [
+            CylinderPrimitive(
+                pose=_pose(mark.x_m, mark.y_m, 0.0, 0.005),
+                size=Vector3(x=scene.separation_m, y=scene.separation_m, z=0.01),
+                bottom_scale=1.0,
+                top_scale=1.0,
+                color=_colour(level_colour(mark.level, SEPARATION_ALPHA)),
+            )
+            for mark in scene.robots
+        ]
+        entities.append(
+            SceneEntity(timestamp=stamp, frame_id=WORLD_FRAME, id="separation", lifetime=lifetime, cylinders=discs)
+        )
+    walls = [
+        CylinderPrimitive(
+            pose=_pose(x, y, 0.0, 0.25),
+            size=Vector3(x=2.0 * radius, y=2.0 * radius, z=0.5),
+            bottom_scale=1.0,
+            top_scale=1.0,
+            color=_colour(OBSTACLE_COLOUR),
+        )
+        for x, y, radius in scene.obstacles
+    ]
+    entities.append(
+        SceneEntity(timestamp=stamp, frame_id=WORLD_FRAME, id="obstacles", lifetime=lifetime, cylinders=walls)
+    )
     line = LinePrimitive(type=LinePrimitiveLineType.LineList, thickness=0.05, points=points, color=_colour(LINK_COLOUR))
     entities.append(SceneEntity(timestamp=stamp, frame_id=WORLD_FRAME, id="links", lifetime=lifetime, lines=[line]))
     return SceneUpdate(entities=entities)

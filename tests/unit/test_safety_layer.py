@@ -19,6 +19,8 @@ from fleet.contract.wire import Mission, Obstacle, Pose, Reference, Status, Wire
 from fleet.core.hierarchy import LEADER, Label
 from fleet.observe.record import SAFETY_TOPIC, Recording
 from fleet.observe.recording_reader import read_recording
+from fleet.observe.scene import SceneState
+from fleet.observe.scene_foxglove import scene_update
 from fleet.ops.obstacle import obstacle_message, publish_obstacle
 from fleet.ops.status import Observations, render_table
 from fleet.runtime.agent import Agent
@@ -255,3 +257,18 @@ def test_recordings_get_obstacles_and_a_safety_channel(tmp_path: Path) -> None:
     [safety, *_] = [json.loads(m.data) for m in contents.messages if m.topic == SAFETY_TOPIC]
     assert safety["closest_m"] == pytest.approx(0.6) and {safety["first"], safety["second"]} == {"0/0/0", "1/0/1"}
     assert safety["obstacle_m"] == pytest.approx(1.0) and safety["obstacle_robot"] == "0/0/0"
+
+
+def test_the_scene_draws_separation_discs_and_obstacles() -> None:
+    config = parse_config(MEM)
+    keys = Keys("mem")
+    plain, drawn = SceneState(config.hierarchy), SceneState(config.hierarchy, separation_m=0.5)
+    for state in (plain, drawn):
+        assert state.observe(keys.pose(LEADER), Pose(t=T0, x=1.0, y=2.0, theta=0.0, v=0.0, omega=0.0))
+    assert drawn.observe(keys.obstacle("rock"), Obstacle(t=T0, x=4.0, y=0.0, radius_m=0.7))
+    assert not drawn.observe("fleet/mem/pose/0/0/0", Obstacle(t=T0, x=4.0, y=0.0, radius_m=0.7))
+    scene = drawn.snapshot(T0)
+    assert scene.obstacles == ((4.0, 0.0, 0.7),) and scene.separation_m == 0.5
+    assert len(scene_update(scene).encode()) > len(scene_update(plain.snapshot(T0)).encode()) + 40
+    drawn.observe(keys.pose(LEADER), Pose(t=T0 + 3.0, x=1.0, y=2.0, theta=0.0, v=0.0, omega=0.0))
+    assert drawn.snapshot(T0 + 3.0).obstacles == (), "not heard for 2 s: gone from the scene"
