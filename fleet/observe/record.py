@@ -72,6 +72,7 @@ def redacted_config(text: str) -> tuple[str, list[str]]:
 SAFETY_TOPIC = "/safety"
 """The closest pair of robots and the closest approach to an obstacle, with every scene (`SafetySummary`)."""
 
+
 class Recording:
     """An MCAP file being written; thread-safe, finished by `close()`."""
 
