@@ -122,6 +122,11 @@ class TimeClient:
             target=zenoh.QueryTarget.ALL,
             consolidation=zenoh.ConsolidationMode.NONE,
             timeout=self.timeout_s,
+            # DROP, and the replies with it (they take the query's QoS): a question routed towards a
+            # dead link must never block a router's routing while the link's queue is full; it is
+            # asked again in half a second anyway.
+            congestion_control=zenoh.CongestionControl.DROP,
+            express=True,
         )
 
     def _on_reply(self, reply: zenoh.Reply) -> None:
