@@ -124,13 +124,17 @@ def test_robots_with_offset_and_stepped_clocks_hold_formation_and_report_their_o
         time.sleep(max(0.0, step_done - time.monotonic()))
         since = truth.fleet_time_s()
         assert since is not None, "the test's own client has no fleet time"
+        # Statuses are taken by arrival, not by their `t`: a robot that had no fleet time yet
+        # stamped its status with its own (wrong) wall clock, which may lie anywhere.
+        with watcher.lock:
+            heard_before = {label: len(watcher.statuses[label]) for label in labels}
         time.sleep(WINDOW_S)
         base = truth.estimate()
         host_offset_s = truth.clock_offset_s()
         t0 = mission_t0(session, keys)
         rms = rms_from_ideal_slot_m(config, watcher, t0, since)
         with watcher.lock:
-            statuses = {label: [s for s in watcher.statuses[label] if s.t >= since] for label in labels}
+            statuses = {label: list(watcher.statuses[label][heard_before[label] :]) for label in labels}
 
     assert base is not None and host_offset_s is not None
     assert set(rms) == set(labels), f"poses heard from {sorted(map(str, rms))}"
