@@ -17,11 +17,12 @@ from pathlib import Path
 
 from fleet.core.hierarchy import Label
 from sim.autopilot import RoverAutopilot, RoverSettings
-from sim.dispatch import DEFAULT_RATES_S, Dispatch, Telemetry
+from sim.dispatch import Dispatch
 from sim.endpoint import HOST, Endpoint
 from sim.faults import Faults, FaultSettings
 from sim.rover_params import ParamTable, rover_params
 from sim.signing_state import SigningState
+from sim.telemetry import DEFAULT_RATES_S, Telemetry
 
 log = logging.getLogger("sim.sitl")
 
