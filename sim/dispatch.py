@@ -2,9 +2,9 @@
 telemetry `sim.telemetry` builds. Sockets, signing and link faults are the endpoint's
 (`sim.endpoint`).
 
-`Dispatch` reads (commands, modes, velocity and position targets, fly-to commands, parameters,
-rates, missions, MAVFTP, time sync, signing set-up) as ArduRover 4.7 does; see
-/work/shared/notes/mavlink-rover.md.
+`Dispatch` reads (commands, modes, velocity and position targets, fly-to commands, rates, time
+sync, signing set-up) as ArduRover 4.7 does, and hands parameters, missions and MAVFTP to
+`sim.microservices`; see /work/shared/notes/mavlink-rover.md.
 """
 
 from __future__ import annotations
@@ -16,10 +16,10 @@ from typing import Any
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from sim import ftp
 from sim.autopilot import FORCE_MAGIC, Frame, Mode, Result, RoverAutopilot
 from sim.endpoint import COMPONENT_ID, Client, Endpoint
 from sim.geo import latlon_to_offset
+from sim.microservices import GLOBAL_FRAMES, KINDS, Microservices
 from sim.rover_params import ParamTable
 from sim.telemetry import Telemetry
 
@@ -51,9 +51,6 @@ DATA_STREAMS: dict[int, tuple[int, ...]] = {
 }
 DATA_STREAMS[mavlink.MAV_DATA_STREAM_ALL] = tuple(m for ids in DATA_STREAMS.values() for m in ids)
 
-GLOBAL_FRAMES = frozenset({0, 3, 5, 6, 10, 11})
-"""MAV_FRAME_GLOBAL(_INT), _RELATIVE_ALT(_INT), _TERRAIN_ALT(_INT): latitude and longitude."""
-
 
 class Dispatch:
     """The rover's side of every conversation: each message a client sends, applied to the
@@ -72,6 +69,7 @@ class Dispatch:
         self.telemetry = telemetry
         self.endpoint = endpoint
         self.wall_clock = wall_clock
+        self.microservices = Microservices(autopilot, params, telemetry, endpoint, self._fly_to)
 
     # ----- the endpoint's handler ---------------------------------------------------------------
     def connected(self, client: Client, now_s: float) -> None:
@@ -141,37 +139,8 @@ class Dispatch:
             )
         elif kind == "SET_POSITION_TARGET_GLOBAL_INT":
             self._global_target(message, now_s)
-        elif kind in ("MISSION_ITEM_INT", "MISSION_ITEM"):
-            self._mission_item(client, message, now_s)
-        elif kind in ("MISSION_REQUEST_INT", "MISSION_REQUEST"):
-            self._mission_request(client, message, now_s)
-        elif kind == "FILE_TRANSFER_PROTOCOL":
-            answer = ftp.reply(message.payload)
-            if answer is not None:
-                reply = client.mav.file_transfer_protocol_encode(
-                    0, message.get_srcSystem(), message.get_srcComponent(), answer
-                )
-                send(client, reply, now_s)
-        elif kind == "PARAM_REQUEST_LIST":
-            for index in range(len(self.params)):
-                send(client, self.telemetry.param_value(index), now_s)
-        elif kind == "PARAM_REQUEST_READ":
-            self._param_read(client, message, now_s)
-        elif kind == "PARAM_SET":
-            self._param_set(message, now_s)
-        elif kind == "MISSION_REQUEST_LIST":
-            items = 1 if message.mission_type == mavlink.MAV_MISSION_TYPE_MISSION else 0  # home is item 0
-            count = client.mav.mission_count_encode(
-                message.get_srcSystem(), message.get_srcComponent(), items, message.mission_type
-            )
-            send(client, count, now_s)
-        elif kind in ("MISSION_COUNT", "MISSION_CLEAR_ALL"):
-            empty = kind == "MISSION_CLEAR_ALL" or message.count == 0
-            result = mavlink.MAV_MISSION_ACCEPTED if empty else mavlink.MAV_MISSION_UNSUPPORTED
-            ack = client.mav.mission_ack_encode(
-                message.get_srcSystem(), message.get_srcComponent(), result, message.mission_type
-            )
-            send(client, ack, now_s)
+        elif kind in KINDS:
+            self.microservices.received(client, message, now_s)
         elif kind == "REQUEST_DATA_STREAM":
             for msg_id in DATA_STREAMS.get(int(message.req_stream_id), ()):
                 rate = float(message.req_message_rate) if message.start_stop else 0.0
@@ -273,66 +242,10 @@ class Dispatch:
             east_m,
         )
 
-    def _mission_item(self, client: Client, message: Any, now_s: float) -> None:
-        """current = 2 is a guided fly-to (MISSION_ACK ACCEPTED, or ERROR outside GUIDED, as
-        Rover's handle_guided_request); anything else would be a mission upload, which this rover
-        does not take."""
-        result = mavlink.MAV_MISSION_UNSUPPORTED
-        if int(message.current) == 2 and int(message.command) == mavlink.MAV_CMD_NAV_WAYPOINT:
-            scale = 1e7 if message.get_type() == "MISSION_ITEM_INT" else 1.0
-            lat_deg, lon_deg = message.x / scale, message.y / scale
-            accepted = int(message.frame) in GLOBAL_FRAMES and self._fly_to(lat_deg, lon_deg, None, now_s)
-            result = mavlink.MAV_MISSION_ACCEPTED if accepted else mavlink.MAV_MISSION_ERROR
-        ack = client.mav.mission_ack_encode(
-            message.get_srcSystem(), message.get_srcComponent(), result, message.mission_type
-        )
-        self.endpoint.send(client, ack, now_s)
-
-    def _mission_request(self, client: Client, message: Any, now_s: float) -> None:
-        """Item 0 of the mission is home; there is no other."""
-        if message.seq == 0 and message.mission_type == mavlink.MAV_MISSION_TYPE_MISSION:
-            to = (message.get_srcSystem(), message.get_srcComponent())
-            reply = self.telemetry.home_item(client, to, as_int=message.get_type() == "MISSION_REQUEST_INT")
-        else:
-            reply = client.mav.mission_ack_encode(
-                message.get_srcSystem(),
-                message.get_srcComponent(),
-                mavlink.MAV_MISSION_INVALID_SEQUENCE,
-                message.mission_type,
-            )
-        self.endpoint.send(client, reply, now_s)
-
     def _set_mode(self, base_mode: int, custom_mode: int, now_s: float) -> Result:
         if not base_mode & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
             return Result.DENIED  # Rover takes custom modes only
         return self.autopilot.set_mode(custom_mode, now_s)
-
-    def _param_read(self, client: Client, message: Any, now_s: float) -> None:
-        if message.param_index >= 0:
-            index = int(message.param_index)
-            if self.params.at(index) is None:
-                return
-        else:
-            found = self.params.find(_param_name(message.param_id))
-            if found is None:
-                return  # Rover stays silent about names it does not have
-            index = found[0]
-        self.endpoint.send(client, self.telemetry.param_value(index), now_s)
-
-    def _param_set(self, message: Any, now_s: float) -> None:
-        name = _param_name(message.param_id)
-        changed = self.params.set(name, float(message.param_value))
-        if changed is None:
-            return
-        index, param = changed
-        if name == "WP_SPEED":
-            self.autopilot.set_limits(max_speed_mps=param.value)
-        elif name == "ATC_STR_RAT_MAX":
-            self.autopilot.set_limits(max_omega_radps=math.radians(param.value))
-        elif name == "WP_RADIUS":
-            self.autopilot.set_wp_radius(param.value)
-        for other in self.endpoint.clients:  # every ground station learns of the change
-            self.endpoint.send(other, self.telemetry.param_value(index), now_s)
 
     def _setup_signing(self, message: Any) -> None:
         """SETUP_SIGNING: ignored while armed; an all-zero key turns signing off on every client."""
@@ -341,8 +254,3 @@ class Dispatch:
             return
         key = bytes(message.secret_key)
         self.endpoint.set_signing_key(key if any(key) else None, int(message.initial_timestamp))
-
-
-def _param_name(raw: Any) -> str:
-    text = raw.decode(errors="replace") if isinstance(raw, bytes | bytearray) else str(raw)
-    return text.split("\0", 1)[0]

@@ -2,7 +2,8 @@
 
 `SitlRover` puts together the parts: the endpoint (`sim.endpoint`: sockets, clients, signing,
 delay lines), the dispatch (`sim.dispatch`: MAVLink messages to and from the autopilot) and the
-pure autopilot, faults and parameters beside them. pymavlink stays in the endpoint and dispatch.
+pure autopilot, faults and parameters beside them. pymavlink stays in the endpoint and the
+MAVLink modules (dispatch, telemetry, microservices).
 What a rover takes from the fleet config arrives as a `SitlSpec` (built in `fleet.ops.sitl_fleet`).
 """
 
