@@ -2,7 +2,8 @@
 
 `SitlRover` puts together the parts: the endpoint (`sim.endpoint`: sockets, clients, signing,
 delay lines), the dispatch (`sim.dispatch`: MAVLink messages to and from the autopilot) and the
-pure autopilot, faults and parameters beside them. pymavlink stays in the endpoint and dispatch.
+pure autopilot, faults and parameters beside them. pymavlink stays in the endpoint and the
+MAVLink modules (dispatch, telemetry, microservices).
 What a rover takes from the fleet config arrives as a `SitlSpec` (built in `fleet.ops.sitl_fleet`).
 """
 
@@ -17,11 +18,12 @@ from pathlib import Path
 
 from fleet.core.hierarchy import Label
 from sim.autopilot import RoverAutopilot, RoverSettings
-from sim.dispatch import DEFAULT_RATES_S, Dispatch, Telemetry
+from sim.dispatch import Dispatch
 from sim.endpoint import HOST, Endpoint
 from sim.faults import Faults, FaultSettings
 from sim.rover_params import ParamTable, rover_params
 from sim.signing_state import SigningState
+from sim.telemetry import DEFAULT_RATES_S, Telemetry
 
 log = logging.getLogger("sim.sitl")
 
