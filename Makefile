@@ -39,6 +39,7 @@ bench: $(VENV)/.installed
 	$(PY) bench/scale.py
 	$(PY) bench/fleet_time.py
 	$(PY) bench/links.py
+	$(PY) bench/safety.py
 	$(PY) bench/report.py
 
 clean:

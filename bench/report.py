@@ -116,6 +116,25 @@ def main() -> None:
                 f"{r['robot']['rms_mm']:.2f} / {r['robot']['worst_mm']:.2f} mm; "
                 f"{100 * r['stale_fraction']:.1f} %; {100 * r['missing_fraction']:.1f} % | {load_note(doc)} |"
             )
+    if doc := load("safety"):
+        machine = machine or doc["machine"]
+        r = doc["results"]
+        for count, c in r["filter_per_robot_step"].items():
+            binding = f"; {c['binding_us']:.0f} us binding" if "binding_us" in c else ""
+            lines.append(
+                f"| safety | filter per robot-step, {count} neighbours | "
+                f"{c['pass_through_us']:.0f} us passing through{binding} | {load_note(doc)} |"
+            )
+        for n in r["neighbourhood"]:
+            lines.append(
+                f"| safety | neighbours from the wire, {n['robots']} robots: one robot's bookkeeping per period | "
+                f"{n['per_period_us'] / 1e3:.1f} ms ({n['validated_per_period']} poses validated) | {load_note(doc)} |"
+            )
+        sim = r["sim_1000"]
+        lines.append(
+            f"| safety | sim, {sim['robots']} robots: real-time factor safety on / off | "
+            f"{sim['safety_on_real_time_factor']:g}x / {sim['safety_off_real_time_factor']:g}x | {load_note(doc)} |"
+        )
     if machine:
         lines.append("")
         lines.append(

@@ -195,6 +195,13 @@ def access_rules(
             "key_exprs": [keys.mission],
         },
         {
+            "id": "obstacle",
+            "messages": ["put"],
+            "flows": ["ingress"],
+            "permission": "allow",
+            "key_exprs": [keys.every_obstacle],
+        },
+        {
             "id": "tools",
             "messages": ["liveliness_token"],
             "flows": ["ingress"],
@@ -215,7 +222,7 @@ def access_rules(
         if identity == ROUTER:
             granted = ["deliver", "relay"]  # another router enforces its own clients' rules
         elif identity == OPERATOR:
-            granted += ["command", "tools"]
+            granted += ["command", "obstacle", "tools"]  # `fleet obstacle` publishes as the operator
         elif identity == TOOLS:
             granted += ["tools"]
         else:

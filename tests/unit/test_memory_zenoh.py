@@ -6,27 +6,15 @@ and on the fake; what a subscriber, a liveliness subscriber and a query see must
 
 from __future__ import annotations
 
-import json
-import socket
 import time
 from collections.abc import Callable
 from typing import Any
 
 import zenoh
+from local_zenoh import local_router
 from memory_zenoh import MemoryZenoh
 
 from fleet.runtime.zenoh_session import get_all
-
-
-def local_router() -> zenoh.Session:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    config = zenoh.Config()
-    config.insert_json5("mode", json.dumps("router"))
-    config.insert_json5("scouting/multicast/enabled", "false")
-    config.insert_json5("listen/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
-    return zenoh.open(config)
 
 
 def eventually(done: Callable[[], bool], timeout_s: float = 3.0) -> None:

@@ -7,26 +7,14 @@ someone drained the channel: the thread itself. 100 robots in hosts of 10 hung l
 about one start in six.
 """
 
-import json
-import socket
 import threading
 
 import zenoh
+from local_zenoh import local_router
 
 from fleet.runtime.zenoh_session import get_all
 
 REPLIES = 1000  # well past the default channel's 256
-
-
-def local_router() -> zenoh.Session:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    config = zenoh.Config()
-    config.insert_json5("mode", json.dumps("router"))
-    config.insert_json5("scouting/multicast/enabled", "false")
-    config.insert_json5("listen/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
-    return zenoh.open(config)
 
 
 def test_one_thread_asks_and_answers_a_thousand_replies() -> None:
