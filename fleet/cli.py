@@ -393,6 +393,7 @@ def cmd_check(args: argparse.Namespace) -> int:
 def cmd_drive(args: argparse.Namespace) -> int:
     from fleet.contract.keys import Keys
     from fleet.contract.wire import Teleop, encode
+    from fleet.runtime.fleet_time import tool_clock
     from fleet.runtime.zenoh_session import open_session
 
     config = _config(args.config)
@@ -406,12 +407,15 @@ def cmd_drive(args: argparse.Namespace) -> int:
     stop = stop_on_signals()
     key = Keys(config.fleet.name).teleop(label)
     started = time.monotonic()
-    with open_session(config.zenoh, wait_s=5.0) as session:
+    with (
+        open_session(config.zenoh, wait_s=5.0, identity=_identity(args, "operator")) as session,
+        tool_clock(config, session) as clock,  # a teleop's `t` is fleet time, as the robot judges it
+    ):
         print(f"driving {label} at v = {speed:g} m/s, omega = {omega:g} rad/s (Ctrl-C stops)")
         while not stop.is_set() and (args.duration is None or time.monotonic() - started < args.duration):
-            session.put(key, encode(Teleop(t=time.time(), v=speed, omega=omega)))
+            session.put(key, encode(Teleop(t=clock(), v=speed, omega=omega)))
             stop.wait(0.1)
-        session.put(key, encode(Teleop(t=time.time(), v=0.0, omega=0.0)))
+        session.put(key, encode(Teleop(t=clock(), v=0.0, omega=0.0)))
     return 0
 
 

@@ -202,6 +202,13 @@ def access_rules(
             "key_exprs": [keys.every_obstacle],
         },
         {
+            "id": "teleop",
+            "messages": ["put"],
+            "flows": ["ingress"],
+            "permission": "allow",
+            "key_exprs": [keys.every("teleop")],
+        },
+        {
             "id": "tools",
             "messages": ["liveliness_token"],
             "flows": ["ingress"],
@@ -222,7 +229,7 @@ def access_rules(
         if identity == ROUTER:
             granted = ["deliver", "relay"]  # another router enforces its own clients' rules
         elif identity == OPERATOR:
-            granted += ["command", "obstacle", "tools"]  # `fleet obstacle` publishes as the operator
+            granted += ["command", "obstacle", "teleop", "tools"]  # `fleet obstacle` and `fleet drive` too
         elif identity == TOOLS:
             granted += ["tools"]
         else:

@@ -107,6 +107,8 @@ def test_each_identity_gets_its_own_credentials_and_only_the_router_gets_rules(t
     # `fleet obstacle` publishes as the operator; a robot may not place obstacles for the others.
     assert rules["obstacle"]["key_exprs"] == ["fleet/x/obstacle/*"] and rules["obstacle"]["messages"] == ["put"]
     assert "obstacle" in granted["operator"] and "obstacle" not in granted["robot-2-1-3"]
+    assert rules["teleop"]["key_exprs"] == ["fleet/x/teleop/**"] and "teleop" in granted["operator"]
+    assert "teleop" not in granted["robot-2-1-3"]
     assert json.loads(router.get_json("connect/endpoints")) == ["tls/10.77.0.2:7447"]
 
 
