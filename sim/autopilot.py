@@ -1,9 +1,9 @@
 """The SITL rover's autopilot: ArduPilot Rover's modes, arming and GUIDED targets, on injected time.
 
-No sockets, no MAVLink encoding: the endpoint (`sim.sitl`) decodes messages into calls here and
-encodes this state into telemetry. Numbers that the wire shares (custom modes, MAV_RESULT,
+No sockets, no MAVLink encoding: `sim.dispatch` turns messages into calls here and
+`sim.telemetry` this state into messages. Numbers that the wire shares (custom modes, MAV_RESULT,
 MAV_SEVERITY, POSITION_TARGET_TYPEMASK bits, MAV_FRAME) keep their MAVLink values so the shell
-passes them through unchanged. The semantics follow /work/shared/notes/mavlink-rover.md:
+passes them through unchanged. The semantics are ArduPilot Rover's, as checked on the real autopilot:
 velocity targets count only armed in GUIDED, a target older than 3 s stops the rover once with a
 warning, position targets (`sim.guidance`) are driven to and held without a timeout, arming and
 GUIDED wait for the estimator (`sim.ekf`), and the vehicle itself is `fleet.core.unicycle`'s

@@ -4,7 +4,7 @@ telemetry `sim.telemetry` builds. Sockets, signing and link faults are the endpo
 
 `Dispatch` reads (commands, modes, velocity and position targets, fly-to commands, rates, time
 sync, signing set-up) as ArduRover 4.7 does, and hands parameters, missions and MAVFTP to
-`sim.microservices`; see /work/shared/notes/mavlink-rover.md.
+`sim.microservices`; the behaviour is listed in the README's "The SITL rover".
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """The SITL rover's MAVLink microservices besides commands: the parameter protocol (list, read,
 set), the mission protocol (home as item 0, guided fly-to items, uploads refused) and MAVFTP,
-as ArduRover 4.7 answers them; see /work/shared/notes/mavlink-rover.md.
+as ArduRover 4.7 answers them (the README's "The SITL rover").
 """
 
 from __future__ import annotations

@@ -1,7 +1,7 @@
 """The SITL rover's telemetry: the messages it sends (heartbeat, status, estimator, positions,
 attitude, navigation, RC and servos, parameters, home as mission item 0) built from the
-autopilot's state, as ArduRover 4.7 does, and every client's rates until it asks otherwise; see
-/work/shared/notes/mavlink-rover.md.
+autopilot's state, as ArduRover 4.7 does, and every client's rates until it asks otherwise (the
+README's "The SITL rover" lists them).
 """
 
 from __future__ import annotations
