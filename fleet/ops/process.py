@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import ctypes
+import faulthandler
 import logging
 import math
 import os
@@ -43,6 +44,8 @@ def stop_on_signals(exit_after_s: float | None = None) -> threading.Event:
 
 def _exit_now(after_s: float) -> None:
     sys.stderr.write(f"shutdown did not finish within {after_s:g} s of the signal; exiting now\n")
+    # Where each thread stood, so that the log says what hung.
+    faulthandler.dump_traceback(file=sys.stderr, all_threads=True)
     sys.stderr.flush()
     os._exit(1)
 

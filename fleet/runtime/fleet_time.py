@@ -176,7 +176,9 @@ class TimeClient:
     def close(self) -> None:
         self._stop.set()
         if self._thread is not None:
-            self._thread.join(timeout=2.0)
+            # Briefly: the thread only asks and is a daemon, and a process's whole shutdown is
+            # bounded (CHILD_SHUTDOWN_S); a question stuck in a closing session must not use it up.
+            self._thread.join(timeout=0.5)
 
     def __enter__(self) -> TimeClient:
         return self.start()
