@@ -104,7 +104,10 @@ def test_composed_t_matches_finite_differences_of_position(case: tuple[Formation
     moving = speed > 1e-2
     np.testing.assert_allclose(poses.v_mps[moving], speed[moving], atol=2e-5)
     heading = np.arctan2(velocity[:, 1], velocity[:, 0])
-    np.testing.assert_allclose(np.angle(np.exp(1j * (poses.theta_rad - heading)))[moving], 0.0, atol=1e-6)
+    # The finite-difference velocity is good to the 2e-5 m/s asserted above, so its heading is good
+    # to that over the speed: a slow point (a ramp's first second) gets the looser bound it needs.
+    heading_error = np.abs(np.angle(np.exp(1j * (poses.theta_rad - heading))))[moving]
+    assert np.all(heading_error <= 1e-6 + 2e-5 / speed[moving]), (heading_error, speed[moving])
     # ω is the rate of the heading of the composed position
     _, poses_after = at(t + h)
     _, poses_before = at(t - h)
