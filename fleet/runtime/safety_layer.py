@@ -17,7 +17,6 @@ from __future__ import annotations
 import logging
 import math
 import threading
-from dataclasses import dataclass
 
 import msgpack
 import numpy as np
@@ -35,14 +34,6 @@ log = logging.getLogger(__name__)
 
 MAX_EXTRAPOLATION_S = 0.5
 """A neighbour's pose is carried along its arc at most this far (fresher ones are within the stale bound)."""
-
-
-@dataclass(frozen=True)
-class Known:
-    """A robot's newest validated pose."""
-
-    number: int
-    pose: Pose
 
 
 class Neighbourhood:
