@@ -23,7 +23,7 @@ from fleet.contract.wire import Message, Pose, reference_message
 from fleet.core.arrays import Array
 from fleet.core.formation import Formation, Heading, LevelSpec
 from fleet.core.paths import LeaderPath, LeaderState
-from fleet.core.safety import SafetyLimits, filter_fleet
+from fleet.core.safety import NeighbourList, SafetyLimits, filter_fleet
 from fleet.core.steering import RestPolicy, steer
 from fleet.core.timeline import FormationCommand
 from fleet.core.tracking import Gains
@@ -122,7 +122,7 @@ def run(
     times = np.empty(steps + 1)
     poses = np.empty((steps + 1, len(hierarchy), 3))
     slots = np.empty((steps + 1, len(hierarchy), 2))
-    guard = None if world.safety is None else _Guard(steps + 1)
+    guard = None if world.safety is None else _Guard(steps + 1, world.sensing_radius_m)
     for k in range(steps + 1):
         elapsed = k * period
         t = t0_s + elapsed
@@ -149,9 +149,17 @@ def run(
 
 
 class _Guard:
-    """The batched safety filter of a run and what it saw each step."""
+    """The batched safety filter of a run and what it saw each step.
 
-    def __init__(self, steps: int) -> None:
+    It keeps a Verlet list of the robot pairs across steps (`NeighbourList`), so that the pairs are
+    searched afresh only when some robot has moved more than half the skin since the last search.
+    """
+
+    SKIN_M = 1.0
+    """Beyond the sensing radius: a larger skin is rebuilt less often but carries more pairs each step."""
+
+    def __init__(self, steps: int, sensing_radius_m: float) -> None:
+        self.neighbours = NeighbourList(sensing_radius_m, self.SKIN_M)
         self.closest_m = np.full(steps, np.inf)
         self.pairs = np.full((steps, 2), -1, dtype=np.int64)
         self.deadlocks = np.zeros(steps, dtype=np.int64)
@@ -161,7 +169,9 @@ class _Guard:
         """Every robot's safe (v, ω) at step k; the nominal's own floats where nothing binds."""
         assert world.safety is not None
         nominal = np.column_stack((np.asarray(v, dtype=np.float64), np.asarray(omega, dtype=np.float64)))
-        safe = filter_fleet(poses, nominal, world.safety, world.sensing_radius_m, world.obstacles_xyr_m)
+        safe = filter_fleet(
+            poses, nominal, world.safety, world.sensing_radius_m, world.obstacles_xyr_m, neighbours=self.neighbours
+        )
         self.deadlocks[k] = int(np.count_nonzero(safe.deadlock))
         self.fallbacks[k] = int(np.count_nonzero(safe.fallback))
         if len(safe.closest_m):

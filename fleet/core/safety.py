@@ -392,6 +392,53 @@ def barrier_rows(
     return rows_from_offsets(d, reach, share, limits, mean_u)
 
 
+_FLOAT_PATH_MAX_ROWS = 64
+"""Up to this many neighbours and obstacles, `filter_command` decides pass-through in plain floats."""
+
+
+def _passes_in_floats(
+    x_m: float,
+    y_m: float,
+    theta_rad: float,
+    v_nom_mps: float,
+    omega_nom_radps: float,
+    poses: list[list[float]],
+    obstacles: list[list[float]],
+    limits: SafetyLimits,
+) -> tuple[bool, float]:
+    """(no barrier row binds the saturated nominal, closest_m), in plain floats: what `filter_command`
+    decides with numpy for the rows of `barrier_rows` (no measured velocities), at a fraction of the cost."""
+    look, gain = limits.lookahead_m, limits.gain_per_s
+    c, s = math.cos(theta_rad), math.sin(theta_rad)
+    px, py = x_m + look * c, y_m + look * s
+    v = min(max(v_nom_mps, -limits.max_speed_mps), limits.max_speed_mps)
+    lw = look * min(max(omega_nom_radps, -limits.max_omega_radps), limits.max_omega_radps)
+    ux, uy = c * v - s * lw, s * v + c * lw
+    closest = math.inf
+    passes = True
+    reach2 = limits.robot_distance_m**2
+    for nx, ny, nt in poses:
+        closest = min(closest, math.hypot(nx - x_m, ny - y_m))
+        if passes:
+            dx, dy = px - (nx + look * math.cos(nt)), py - (ny + look * math.sin(nt))
+            passes = _row_passes(dx, dy, 0.5 * gain, reach2, ux, uy)
+    for ox, oy, radius in obstacles:
+        closest = min(closest, math.hypot(ox - x_m, oy - y_m) - radius)
+        if passes:
+            reach = radius + 0.5 * (limits.min_separation_m + limits.margin_m) + look
+            passes = _row_passes(px - ox, py - oy, gain, reach * reach, ux, uy)
+    return passes, closest
+
+
+def _row_passes(dx: float, dy: float, share_gain: float, reach2: float, ux: float, uy: float) -> bool:
+    """The row n·u ≤ b of `rows_from_offsets` for offset d holds at u, in floats."""
+    dist = math.hypot(dx, dy)
+    rhs = share_gain * (dist * dist - reach2)
+    if dist > 0.0:
+        return (-dx / dist) * ux + (-dy / dist) * uy <= rhs / (2.0 * dist)
+    return rhs >= 0.0
+
+
 def filter_command(
     x_m: float,
     y_m: float,
@@ -410,20 +457,38 @@ def filter_command(
     point, so both robots of a pair compute the same barrier); `obstacles_xyr_m` (M, 3): x_m, y_m,
     radius_m. Optionally the measured velocities, (K, 2) v_mps, omega_radps of the neighbours and
     (v_mps, omega_radps) of this robot, for the pairs' reciprocal form (module docstring): both or neither.
+    Without velocities, the pass-through test runs in plain floats (an agent calls this every period);
+    numpy only builds the QP when a row binds.
     """
+    if (neighbour_velocities is None) != (own_velocity is None):
+        raise ValueError("neighbour_velocities and own_velocity go together: give both or neither")
+    none_near = (neighbour_poses is None or len(neighbour_poses) == 0) and (
+        obstacles_xyr_m is None or len(obstacles_xyr_m) == 0
+    )
+    if none_near:
+        return SafeCommand(v_nom_mps, omega_nom_radps, False, math.inf, False)
     poses = (
         np.zeros((0, 3)) if neighbour_poses is None else np.asarray(neighbour_poses, dtype=np.float64).reshape(-1, 3)
     )
     obstacles = (
         np.zeros((0, 3)) if obstacles_xyr_m is None else np.asarray(obstacles_xyr_m, dtype=np.float64).reshape(-1, 3)
     )
-    if (neighbour_velocities is None) != (own_velocity is None):
-        raise ValueError("neighbour_velocities and own_velocity go together: give both or neither")
+    if neighbour_velocities is None and len(poses) + len(obstacles) <= _FLOAT_PATH_MAX_ROWS:
+        passes, closest = _passes_in_floats(
+            float(x_m),
+            float(y_m),
+            float(theta_rad),
+            float(v_nom_mps),
+            float(omega_nom_radps),
+            poses.tolist(),
+            obstacles.tolist(),
+            limits,
+        )
+        if passes:
+            return SafeCommand(v_nom_mps, omega_nom_radps, False, closest, False)
     centre_n = np.hypot(poses[:, 0] - x_m, poses[:, 1] - y_m)
     edge_o = np.hypot(obstacles[:, 0] - x_m, obstacles[:, 1] - y_m) - obstacles[:, 2]
     closest = float(min(np.min(centre_n, initial=math.inf), np.min(edge_o, initial=math.inf)))
-    if len(poses) == 0 and len(obstacles) == 0:
-        return SafeCommand(v_nom_mps, omega_nom_radps, False, closest, False)
     look = limits.lookahead_m
     point = np.array([x_m + look * math.cos(theta_rad), y_m + look * math.sin(theta_rad)])
     neighbour_points = lookahead_points(poses[:, 0], poses[:, 1], poses[:, 2], look)
@@ -481,6 +546,75 @@ def neighbour_pairs(xy_m: Array, radius_m: float) -> tuple[IndexArray, IndexArra
     return i[by], k[by]
 
 
+def _unordered_pairs(xy: Array, radius_m: float) -> tuple[IndexArray, IndexArray]:
+    """Every pair i < k of points no farther apart than radius_m (squared distances, a hair generous),
+    sorted by (i, k): `neighbour_pairs` over half the cells around each point, for `NeighbourList`."""
+    n = len(xy)
+    if n < 2:
+        return np.zeros(0, dtype=np.intp), np.zeros(0, dtype=np.intp)
+    cell = np.floor((xy - xy.min(axis=0)) / radius_m).astype(np.int64) + 1
+    width = int(cell[:, 1].max()) + 2
+    key = cell[:, 0] * width + cell[:, 1]
+    order = np.argsort(key, kind="stable")
+    sorted_key = key[order]
+    firsts, seconds = [np.zeros(0, dtype=np.intp)], [np.zeros(0, dtype=np.intp)]
+    own = 0
+    for dx, dy in ((0, 0), (0, 1), (1, -1), (1, 0), (1, 1)):  # each pair of cells once
+        wanted = key + dx * width + dy
+        lo = np.searchsorted(sorted_key, wanted, side="left")
+        count = np.searchsorted(sorted_key, wanted, side="right") - lo
+        total = int(count.sum())
+        if total == 0:
+            continue
+        offset = np.arange(total) - np.repeat(np.cumsum(count) - count, count)
+        firsts.append(np.repeat(np.arange(n), count))
+        seconds.append(order[np.repeat(lo, count) + offset])
+        if (dx, dy) == (0, 0):
+            own = total  # the own cell's candidates come first: every pair both ways, each point with itself
+    i, k = np.concatenate(firsts), np.concatenate(seconds)
+    step = xy[i] - xy[k]
+    near = np.einsum("rk,rk->r", step, step) <= (radius_m * (1.0 + 1e-9)) ** 2
+    near &= (i < k) | (np.arange(len(i)) >= own)
+    i, k = i[near], k[near]
+    pair = np.minimum(i, k) * n + np.maximum(i, k)
+    pair.sort()
+    return pair // n, pair % n
+
+
+class NeighbourList:
+    """A Verlet list: the unordered pairs within `radius_m + skin_m` at its last build, rebuilt only when
+    some robot has moved more than skin_m / 2 since (or the fleet's size changed).
+
+    Exact: two robots within radius_m now were within radius_m + skin_m at the build, each having moved
+    at most skin_m / 2, so no pair within radius_m is missed. A simulator keeps one across its steps.
+    """
+
+    def __init__(self, radius_m: float, skin_m: float) -> None:
+        if not (math.isfinite(radius_m) and radius_m > 0.0 and math.isfinite(skin_m) and skin_m > 0.0):
+            raise ValueError(f"radius_m and skin_m must be finite and > 0 (got {radius_m}, {skin_m})")
+        self.radius_m = radius_m
+        self.skin_m = skin_m
+        self.builds = 0
+        self._built_xy: Array | None = None
+        self._i = self._k = np.zeros(0, dtype=np.intp)
+        # the rebuild threshold a hair inside skin/2, against the rounding of the displacement
+        self._moved2 = (0.5 * skin_m * (1.0 - 1e-9)) ** 2
+
+    def pairs(self, xy_m: Array) -> tuple[IndexArray, IndexArray]:
+        """(i, k) with i < k, sorted by (i, k): a superset of the pairs within radius_m of `xy_m` (N, 2)."""
+        xy = np.asarray(xy_m, dtype=np.float64).reshape(-1, 2)
+        built = self._built_xy
+        if built is None or len(built) != len(xy) or self._moved(built, xy):
+            self._i, self._k = _unordered_pairs(xy, self.radius_m + self.skin_m)
+            self._built_xy = xy.copy()
+            self.builds += 1
+        return self._i, self._k
+
+    def _moved(self, built: Array, xy: Array) -> bool:
+        step = xy - built
+        return bool(np.max(np.einsum("nk,nk->n", step, step), initial=0.0) > self._moved2)
+
+
 def filter_fleet(
     states: Array,
     nominal: Array,
@@ -488,13 +622,17 @@ def filter_fleet(
     sensing_radius_m: float,
     obstacles_xyr_m: Array | None = None,
     velocities: Array | None = None,
+    neighbours: NeighbourList | None = None,
 ) -> SafeFleetCommand:
     """Every robot's `filter_command` at once, each with the robots within sensing_radius_m of its centre.
 
     `states` (N, 3): x_m, y_m, theta_rad; `nominal` (N, 2): v_mps, omega_radps; `obstacles_xyr_m`
-    (M, 3); `velocities` (N, 2) optional: measured v_mps, omega_radps, for the reciprocal form. Every
-    robot filters (each takes half of each pair). Robots no barrier binds keep their nominal floats;
-    the others' QPs are solved together, vectorised.
+    (M, 3); `velocities` (N, 2) optional: measured v_mps, omega_radps, for the reciprocal form;
+    `neighbours` optional: a `NeighbourList` kept across calls (radius at least sensing_radius_m), else
+    the pairs are found afresh. Every robot filters (each takes half of each pair). Each pair's two rows
+    are first tested unnormalised (−2 d·u against γ h / 2, with a slack) in one pass over the pairs; only
+    robots that may bind get their exact rows; robots no row binds keep their nominal floats; the others'
+    QPs are solved together, vectorised.
     """
     states = np.asarray(states, dtype=np.float64).reshape(-1, 3)
     nominal = np.asarray(nominal, dtype=np.float64).reshape(-1, 2)
@@ -505,37 +643,86 @@ def filter_fleet(
     look = limits.lookahead_m
     x, y, theta = states[:, 0], states[:, 1], states[:, 2]
     v_out, omega_out = nominal[:, 0].copy(), nominal[:, 1].copy()
-    closest = np.full(n, math.inf)
     active = np.zeros(n, dtype=bool)
     fallback = np.zeros(n, dtype=bool)
     deadlock = np.zeros(n, dtype=bool)
 
-    i_r, k_r = neighbour_pairs(states[:, :2], sensing_radius_m)
-    centre_r = np.hypot(x[i_r] - x[k_r], y[i_r] - y[k_r])
-    np.minimum.at(closest, i_r, centre_r)
+    if neighbours is None:
+        i_all, k_all = neighbour_pairs(states[:, :2], sensing_radius_m)
+        up = i_all < k_all
+        i_u, k_u = i_all[up], k_all[up]
+    elif neighbours.radius_m < sensing_radius_m:
+        raise ValueError(f"the neighbour list's radius {neighbours.radius_m} m is below the sensing radius")
+    else:
+        i_u, k_u = neighbours.pairs(states[:, :2])
+    # Every array over the pairs is 1-D: gathers of columns are several times cheaper than of rows.
+    dx, dy = x[i_u] - x[k_u], y[i_u] - y[k_u]
+    centre2 = dx * dx + dy * dy
+    within = centre2 <= sensing_radius_m * sensing_radius_m
+    gap2 = np.where(within, centre2, math.inf)
+    closest2 = np.full(n, math.inf)
+    np.minimum.at(closest2, i_u, gap2)
+    np.minimum.at(closest2, k_u, gap2)
+    closest = np.sqrt(closest2)
     if len(obstacles):
         edge = np.hypot(x[:, None] - obstacles[None, :, 0], y[:, None] - obstacles[None, :, 1]) - obstacles[None, :, 2]
         i_o, k_o = np.nonzero(edge <= sensing_radius_m)
         np.minimum.at(closest, i_o, edge[i_o, k_o])
     else:
         i_o = k_o = np.zeros(0, dtype=np.intp)
-    if len(i_r) + len(i_o) == 0:
+    if not np.any(within) and len(i_o) == 0:
         return SafeFleetCommand(v_out, omega_out, active, closest, fallback, deadlock)
 
-    points = lookahead_points(x, y, theta, look)
-    d = np.concatenate((points[i_r] - points[k_r], points[i_o] - obstacles[k_o, :2]))
-    reach = np.concatenate((np.full(len(i_r), limits.robot_distance_m), limits.obstacle_distance_m(obstacles[k_o, 2])))
-    share = np.concatenate((np.full(len(i_r), 0.5), np.ones(len(i_o))))
-    owner = np.concatenate((i_r, i_o))
-    mean_u = None
+    c, s = np.cos(theta), np.sin(theta)
+    px, py = x + look * c, y + look * s  # lookahead_points, sharing cos and sin
+    v_sat, omega_sat = _saturated(nominal[:, 0], nominal[:, 1], limits)
+    lw = look * omega_sat
+    ux, uy = c * v_sat - s * lw, s * v_sat + c * lw  # to_point_velocity
+    u_meas = None
     if velocities is not None:
         vel = np.asarray(velocities, dtype=np.float64).reshape(-1, 2)
         u_meas = to_point_velocity(theta, vel[:, 0], vel[:, 1], look)
-        mean_u = np.concatenate((0.5 * (u_meas[i_r] + u_meas[k_r]), np.zeros((len(i_o), 2))))
+
+    # One pass over the pairs, unnormalised (rows_from_offsets times 2|d| > 0), with d = p_i − p_k:
+    # robot i's row binds iff d·u_i < −(γ h / 2 − 2 d·ū) / 2, robot k's iff d·u_k > (γ h / 2 + 2 d·ū) / 2.
+    # A slack above the rounding of both sides (|u| ≤ the point's top speed, 2|d| ≤ |d|² + 1) only lets
+    # more robots through to the exact test below, which decides.
+    dpx, dpy = px[i_u] - px[k_u], py[i_u] - py[k_u]
+    q = dpx * dpx + dpy * dpy
+    gain, top = limits.gain_per_s, limits.max_point_speed_mps
+    slack_per_q, slack_0 = 1e-9 * (gain + top), 1e-9 * (gain * limits.robot_distance_m**2 + top + 1.0)
+    bound = (0.25 * gain - slack_per_q) * q - (0.25 * gain * limits.robot_distance_m**2 + slack_0)
+    bound_i = bound_k = bound
+    if u_meas is not None:
+        shift = 0.5 * (dpx * (u_meas[i_u, 0] + u_meas[k_u, 0]) + dpy * (u_meas[i_u, 1] + u_meas[k_u, 1]))
+        bound_i, bound_k = bound - shift, bound + shift
+    maybe = np.zeros(n, dtype=bool)
+    maybe[i_u[np.flatnonzero(within & (dpx * ux[i_u] + dpy * uy[i_u] < -bound_i))]] = True
+    maybe[k_u[np.flatnonzero(within & (dpx * ux[k_u] + dpy * uy[k_u] > bound_k))]] = True
+    maybe[i_o] = True  # an obstacle's row may bind: such a robot's QP needs its robot rows too
+    points = np.column_stack((px, py))
+    u_sat = np.column_stack((ux, uy))
+
+    # The exact rows of the robots that may bind (both directions of their pairs, and their obstacles),
+    # in filter_command's order: robots by index, then obstacles.
+    sel_i, sel_k = within & maybe[i_u], within & maybe[k_u]
+    owner_r = np.concatenate((i_u[sel_i], k_u[sel_k]))
+    other_r = np.concatenate((k_u[sel_i], i_u[sel_k]))
+    by = np.lexsort((other_r, owner_r))
+    owner_r, other_r = owner_r[by], other_r[by]
+    if len(owner_r) + len(i_o) == 0:
+        return SafeFleetCommand(v_out, omega_out, active, closest, fallback, deadlock)
+    d = np.concatenate((points[owner_r] - points[other_r], points[i_o] - obstacles[k_o, :2]))
+    reach = np.concatenate(
+        (np.full(len(owner_r), limits.robot_distance_m), limits.obstacle_distance_m(obstacles[k_o, 2]))
+    )
+    share = np.concatenate((np.full(len(owner_r), 0.5), np.ones(len(i_o))))
+    owner = np.concatenate((owner_r, i_o))
+    mean_u = None
+    if u_meas is not None:
+        mean_u = np.concatenate((0.5 * (u_meas[owner_r] + u_meas[other_r]), np.zeros((len(i_o), 2))))
     a, b = rows_from_offsets(d, reach, share, limits, mean_u)
 
-    v_sat, omega_sat = _saturated(nominal[:, 0], nominal[:, 1], limits)
-    u_sat = to_point_velocity(theta, v_sat, omega_sat, look)
     binding = np.einsum("rk,rk->r", a, u_sat[owner]) > b
     robots = np.unique(owner[binding])
     if len(robots) == 0:
