@@ -2,11 +2,16 @@
 
 A per-robot process is the real shape of the fleet; a host is for carrying many simulated robots
 on one machine (benchmarks, large demos) without changing the wire: each robot still publishes
-its own pose, reference, status and liveliness token under its own keys, and hears its
-reference robot over zenoh even when both live in the same host. One period of the loop steps
-every agent once, in the order given (breadth-first puts each parent before its children), so a
-period missed by the host is missed by each of its robots and counted in each one's
-`missed_periods`.
+its own pose, reference, status and liveliness token under its own keys. One period of the loop
+steps every robot once, so a period missed by the host is missed by each of its robots and
+counted in each one's `missed_periods`.
+
+Vectorised (the default, `batch.py`): the followers' virtual leaders and commands are computed
+as arrays, generation by generation, and a robot whose reference robot lives in this host builds
+on that robot's virtual leader of the same period (no period of delay inside a host; every
+reference still goes on the wire). `vectorised=False` steps each agent in turn, in the order
+given, each hearing its reference robot over zenoh: the per-agent path the batched one is
+checked against.
 
 With `trace` set the host also publishes, per robot and step, a `Trace` on
 `fleet/<name>/trace/<level>/<i>/<j>`: when the step started (its reference's `t`), when its
@@ -31,6 +36,7 @@ from fleet.contract.bridge import Bridge
 from fleet.contract.wire import Reference, Trace, WireError, decode, encode
 from fleet.core.hierarchy import Label
 from fleet.runtime.agent import STATUS_PERIOD_S, Agent
+from fleet.runtime.batch import BatchedStep, Step
 from fleet.runtime.fleet_time import FleetTime
 from fleet.runtime.link import Counters
 from fleet.runtime.pacing import Pacer
@@ -112,6 +118,7 @@ class Host:
         trace: bool = False,
         monotonic: Callable[[], float] = time.monotonic,
         fleet_time: FleetTime | None = None,
+        vectorised: bool = True,
     ) -> None:
         if len(labels) != len(bridges) or not labels:
             raise ValueError("a host needs one bridge per robot and at least one robot")
@@ -129,6 +136,8 @@ class Host:
         self.agents = [h.agent for h in self.hosted]
         self.neighbourhood.counters = self.agents[0].counters  # its rejections show in the first robot's status
         self._arrivals: _Arrivals | None = None
+        self.fleet_time = fleet_time
+        self.batch = BatchedStep(config, self.agents, clock) if vectorised else None
 
     def declare(self) -> None:
         """Declare every agent (their statuses and syncs spread over their periods), and the traces."""
@@ -149,7 +158,14 @@ class Host:
                 )
 
     def tick(self, missed: int = 0) -> None:
-        """One period: each agent in turn, told of the `missed` periods before this one."""
+        """One period of every robot, told of the `missed` periods before this one."""
+        if self.batch is not None:
+            check = None if self.fleet_time is None else self.fleet_time.check()
+            self.batch.tick(missed, check)
+            if self.trace:
+                for hosted, step in zip(self.hosted, self.batch.steps, strict=True):
+                    self._publish_batched_trace(hosted, step, self.batch.now)
+            return
         for hosted in self.hosted:
             hosted.agent.counters.missed_periods += missed
             hosted.clock.arm()
@@ -179,6 +195,15 @@ class Host:
                 robots = self.config.hierarchy.robots
                 src_rx = self._arrivals.at(agent.keys.reference(robots[number].label), src_t)
         hosted.trace_pub.put(encode(Trace(t=hosted.clock.first, cmd=command_s, src=src, src_t=src_t, src_rx=src_rx)))
+
+    def _publish_batched_trace(self, hosted: _Hosted, step: Step, now: float) -> None:
+        """The trace of a batched step: a reference built in this host arrived when it was built."""
+        src_rx = step.source_rx
+        if step.source >= 0 and src_rx == 0.0 and self._arrivals is not None:  # heard from the wire
+            key = hosted.agent.keys.reference(self.config.hierarchy.robots[step.source].label)
+            src_rx = self._arrivals.at(key, step.source_t)
+        trace = Trace(t=now, cmd=step.command_s, src=step.source, src_t=step.source_t, src_rx=src_rx)
+        hosted.trace_pub.put(encode(trace))
 
     def run(self, stop: threading.Event, duration_s: float | None = None) -> None:
         """Run every agent until `stop` (or for `duration_s`), then stop each vehicle and undeclare."""

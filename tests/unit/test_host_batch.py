@@ -1,0 +1,138 @@
+"""The vectorised host against the per-agent one: the same commands and references for the same inputs."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import pytest
+from memory_bridge import MemoryBridge, VirtualClock
+from memory_zenoh import MemoryZenoh
+
+from fleet.config import FleetConfig, parse_config
+from fleet.contract.keys import Keys
+from fleet.contract.wire import FormationMsg, Reference, RobotState, Trace, decode, encode
+from fleet.core.hierarchy import Label
+from fleet.runtime.host import Host
+
+PERIOD_S = 0.1
+LATE_S = 0.03  # each pose is measured this long before the period (the extrapolation path)
+
+
+def config(safety: str = "") -> FleetConfig:
+    """A leader, two sub-leaders, two followers each: a world-frame level and a leader-frame one."""
+    return parse_config(
+        f"""
+[fleet]
+name = "mem"
+rate_hz = 10.0
+
+[leader]
+path = "circle"
+speed_mps = 1.0
+radius_m = 10.0
+
+[[levels]]
+children = 2
+offsets = [[0.0, 3.0], [0.0, -3.0]]
+transform = {{ phi = 0.0, alpha = 1.0, beta = 1.0, gamma = 0.0 }}
+
+[[levels]]
+children = 2
+offsets = [[-1.0, 1.0], [-1.0, -1.0]]
+frame = "leader"
+transform = {{ phi = 0.2, alpha = 1.0, beta = 1.0, gamma = 0.0 }}
+
+[bridge]
+kind = "sim"
+{safety}
+"""
+    )
+
+
+class Run:
+    """One fleet on one in-memory network: hosts of the given groups of robots, per-agent or vectorised."""
+
+    def __init__(self, cfg: FleetConfig, groups: list[list[Label]], vectorised: bool) -> None:
+        self.config, self.clock, self.network = cfg, VirtualClock(), MemoryZenoh()
+        self.bridges: dict[Label, MemoryBridge] = {}
+        self.hosts = []
+        for group in groups:
+            bridges = [MemoryBridge() for _ in group]
+            for label, bridge in zip(group, bridges, strict=True):
+                bridge.place(self.clock(), *cfg.start_pose(cfg.hierarchy.by_label(label).number))
+                self.bridges[label] = bridge
+            session = self.network.session()
+            self.hosts.append(
+                Host(cfg, group, session, bridges, self.clock, monotonic=self.clock, vectorised=vectorised, trace=True)
+            )
+        for host in self.hosts:
+            host.declare()
+
+    def periods(self, count: int) -> None:
+        for _ in range(count):
+            self.clock.advance(PERIOD_S)
+            for bridge in self.bridges.values():
+                bridge.move_to(self.clock() - LATE_S)
+                bridge.pose = replace(bridge.pose, t_s=self.clock() - LATE_S)  # type: ignore[arg-type]
+            for host in self.hosts:
+                host.tick()
+
+    def command(self, level: int, message: FormationMsg) -> None:
+        self.network.session().put(Keys("mem").formation(level), encode(message))
+
+    def references(self, label: Label) -> list[Reference]:
+        return [decode(Reference, p) for p in self.network.published(Keys("mem").reference(label))]
+
+
+def compare(groups_of: list[list[int]], safety: str = "", periods: int = 40) -> tuple[Run, Run]:
+    cfg = config(safety)
+    labels = cfg.robot_labels()
+    groups = [[labels[n] for n in group] for group in groups_of]
+    runs = Run(cfg, groups, vectorised=False), Run(cfg, groups, vectorised=True)
+    for run in runs:
+        run.periods(periods // 2)
+        start = run.clock() + 0.2
+        run.command(2, FormationMsg(phi=0.6, alpha=1.3, beta=0.8, gamma=0.1, start=start, duration=1.0))
+        run.periods(periods - periods // 2)
+    per_agent, batched = runs
+    for label in labels:
+        expected, got = per_agent.bridges[label].commands, batched.bridges[label].commands
+        assert len(got) == len(expected) == periods
+        flat = [x for command in got for x in command]
+        assert flat == pytest.approx([x for c in expected for x in c], abs=1e-9, rel=0.0), f"robot {label}'s commands"
+        assert any(v != 0.0 for v, _ in got[5:]), f"robot {label} drove"
+        ref_expected, ref_got = per_agent.references(label), batched.references(label)
+        assert len(ref_got) == len(ref_expected) > 0
+        for ref_a, ref_b in zip(ref_expected, ref_got, strict=True):
+            assert ref_b.model_dump() == pytest.approx(ref_a.model_dump(), abs=1e-9, rel=0.0)
+    for a, b in zip(per_agent.hosts, batched.hosts, strict=True):
+        assert [x.state for x in b.agents] == [x.state for x in a.agents]
+        assert all(x.state == RobotState.RUNNING for x in b.agents)
+        assert [x.reference_source for x in b.agents] == [x.reference_source for x in a.agents]
+        assert [x.control.last_error_m for x in b.agents] == pytest.approx([x.control.last_error_m for x in a.agents])
+    return per_agent, batched
+
+
+def test_a_vectorised_host_commands_what_the_per_agent_host_commands_for_the_whole_fleet() -> None:
+    compare([list(range(7))])
+
+
+def test_parents_in_another_host_are_heard_from_the_wire_with_the_same_results() -> None:
+    compare([[0, 1, 2], [3, 4, 5, 6]])  # the level-2 robots' parents live in the first host
+
+
+def test_the_same_results_with_the_safety_layer_on() -> None:
+    compare([[0, 1], [2, 3, 4, 5, 6]], safety="[safety]\nenabled = true")
+
+
+def test_inside_a_host_a_child_builds_on_its_parents_reference_of_the_same_period() -> None:
+    cfg = config()
+    labels = cfg.robot_labels()
+    run = Run(cfg, [labels], vectorised=True)
+    run.periods(5)
+    keys = Keys("mem")
+    for label in labels[3:]:  # level 2: two hops below the leader, no period of delay for either
+        last = decode(Trace, run.network.published(keys.trace(label))[-1])
+        assert last.src >= 1 and last.src_t == run.clock() == last.t == last.src_rx
+    # Every reference still goes on the wire, once a period each.
+    assert all(len(run.references(label)) == 5 for label in labels)
