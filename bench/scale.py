@@ -9,13 +9,19 @@ processes of several robots each (`[fleet] robots_per_process`), and measures:
   Status.missed_periods over the window, divided by the periods in it (window × rate);
 - CPU: utime + stime of every process of the fleet (launcher, router, agents or hosts) over
   the window, as a share of one core, and per robot;
-- memory: proportional set size (Pss, so shared pages are split) of those processes, per robot.
+- memory: proportional set size (Pss, so shared pages are split) of those processes, per robot;
+- the floor beside it (bench/floor.py, just before the case, as many bare-zenoh processes as the
+  case starts, measured the same way): CPU per robot / floor CPU per process;
+- start-up in detail: CPU seconds each process had spent when its liveliness token appeared,
+  the machine's busy cores while the fleet started, and every token that went away (a session
+  dropped, e.g. its lease expired); a case that never sets off says which robots never showed
+  a token and whose sessions dropped.
 """
 
 from __future__ import annotations
 
 import argparse
-import os
+import math
 import tempfile
 import threading
 import time
@@ -23,25 +29,14 @@ from pathlib import Path
 from typing import Any
 
 import benchlib
+import floor
 import zenoh
 from fleet_harness import launched, processes_mentioning, write_config
+from floor import cpu_seconds
 
 from fleet.config import load_config
 from fleet.contract.wire import Mission, RobotState, Status, WireError, decode
 from fleet.runtime.zenoh_session import open_session
-
-TICKS = os.sysconf("SC_CLK_TCK")
-
-
-def cpu_seconds(pids: list[int]) -> float:
-    total = 0
-    for pid in pids:
-        try:
-            fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-            total += int(fields[11]) + int(fields[12])  # utime, stime
-        except (OSError, IndexError):
-            pass
-    return total / TICKS
 
 
 def pss_mb(pids: list[int]) -> float:
@@ -57,9 +52,63 @@ def pss_mb(pids: list[int]) -> float:
     return total_kb / 1024.0
 
 
-def measure(followers: int, per_process: int, window_s: float, rate_hz: float, directory: Path) -> dict[str, Any]:
+def robot_pids(config_path: Path) -> dict[str, int]:
+    """The pid of the process running each robot (`--robot L/I/J` or `--robots L/I/J,...`)."""
+    found: dict[str, int] = {}
+    for pid, cmdline in processes_mentioning(str(config_path)):
+        words = cmdline.split()
+        for flag in ("--robot", "--robots"):
+            if flag in words and words.index(flag) + 1 < len(words):
+                for label in words[words.index(flag) + 1].split(","):
+                    found[label] = pid
+    return found
+
+
+class Tokens:
+    """Every robot's liveliness token as the benchmark hears it: when each first appeared, the CPU
+    seconds its process had spent by then, and every token that went away (a session dropped)."""
+
+    def __init__(self, config_path: Path) -> None:
+        self.config_path = config_path
+        self.lock = threading.Lock()
+        self.first_s: dict[str, float] = {}
+        self.cpu_s: dict[str, float] = {}
+        self.dropped: list[tuple[float, str]] = []
+        self.pids: dict[str, int] = {}
+
+    def on_alive(self, sample: zenoh.Sample) -> None:
+        who = str(sample.key_expr).split("/alive/", 1)[1]
+        now = time.monotonic()
+        with self.lock:
+            if sample.kind == zenoh.SampleKind.DELETE:
+                self.dropped.append((now, who))
+                return
+            if who in self.first_s:
+                return
+            self.first_s[who] = now
+            pid = self.pids.get(who)
+        if pid is None:
+            found = robot_pids(self.config_path)
+            with self.lock:
+                self.pids.update(found)
+            pid = found.get(who)
+        if pid is not None:
+            cpu = cpu_seconds([pid])
+            with self.lock:
+                self.cpu_s[who] = cpu
+
+    def drops_since(self, since: float) -> list[str]:
+        with self.lock:
+            return sorted({who for at, who in self.dropped if at >= since})
+
+
+def measure(
+    followers: int, per_process: int, window_s: float, rate_hz: float, directory: Path, start_wait_s: float
+) -> dict[str, Any]:
     data = benchlib.fleet_dict(
-        [3, followers], rate_hz=rate_hz, fleet={"robots_per_process": per_process, "start_timeout_s": 150.0}
+        [3, followers],
+        rate_hz=rate_hz,
+        fleet={"robots_per_process": per_process, "start_timeout_s": start_wait_s - 20.0},
     )
     config_path = write_config(directory, data)
     config = load_config(config_path)
@@ -67,6 +116,7 @@ def measure(followers: int, per_process: int, window_s: float, rate_hz: float, d
     statuses: dict[str, Status] = {}
     mission: list[float] = []
     lock = threading.Lock()
+    tokens = Tokens(config_path)
 
     def on_status(sample: zenoh.Sample) -> None:
         try:
@@ -88,17 +138,45 @@ def measure(followers: int, per_process: int, window_s: float, rate_hz: float, d
         "robots_per_process": per_process,
         "rate_hz": rate_hz,
         "window_s": window_s,
+        "lease_ms": config.zenoh.lease_ms,
     }
-    started = time.time()
+    started, started_mono, busy_before = time.time(), time.monotonic(), floor.machine_busy_s()
     with launched(config_path, log_dir=directory / f"logs-{len(labels)}-{per_process}") as launcher:
         with open_session(config.zenoh, wait_s=30.0) as session:
             session.declare_subscriber(f"fleet/{config.fleet.name}/status/**", on_status)
             session.declare_subscriber(f"fleet/{config.fleet.name}/mission", on_mission)
-            deadline = time.monotonic() + 200.0
+            session.liveliness().declare_subscriber(
+                f"fleet/{config.fleet.name}/alive/**", tokens.on_alive, history=True
+            )
+            deadline = time.monotonic() + start_wait_s
             while not mission and time.monotonic() < deadline and launcher.poll() is None:
                 time.sleep(0.1)
+                with tokens.lock:
+                    unknown = len(tokens.pids) < len(labels)
+                if unknown:
+                    found = robot_pids(config_path)
+                    with tokens.lock:
+                        tokens.pids.update(found)
+            up_s = time.monotonic() - started_mono
+            row["startup_machine_cores"] = round((floor.machine_busy_s() - busy_before) / up_s, 2)
+            with tokens.lock:
+                seen, token_cpu = dict(tokens.first_s), sorted(tokens.cpu_s.values())
+            row["startup_cpu_s_per_process"] = benchlib.percentiles(token_cpu)
+            row["tokens_seen"] = len(seen)
+            row["dropped_during_start"] = tokens.drops_since(0.0)
+            if seen:
+                row["all_tokens_s"] = round(max(seen.values()) - started_mono, 2) if len(seen) == len(labels) else None
             if not mission:
-                row["error"] = "the fleet never set off"
+                missing = [str(label) for label in labels if str(label) not in seen]
+                why = [f"the fleet never set off in {start_wait_s:.0f} s"]
+                if launcher.poll() is not None:
+                    why.append(f"fleet launch exited with {launcher.returncode}")
+                if missing:
+                    why.append(f"{len(missing)} robots never showed a token ({', '.join(missing[:8])})")
+                if row["dropped_during_start"]:
+                    dropped = row["dropped_during_start"]
+                    why.append(f"{len(dropped)} robots' sessions dropped ({', '.join(dropped[:8])})")
+                row["error"] = "; ".join(why)
                 return row
             row["startup_s"] = round(mission[0] - started, 2)
             time.sleep(3.0)  # past the start's own hiccups
@@ -110,6 +188,7 @@ def measure(followers: int, per_process: int, window_s: float, rate_hz: float, d
             time.sleep(window_s)
             cpu_after, wall_after = cpu_seconds(pids), time.monotonic()
             row["pss_mb_total"] = round(pss_mb(pids), 1)
+            row["dropped_during_window"] = tokens.drops_since(wall_before)
             with lock:
                 after = {key: s.missed_periods for key, s in statuses.items()}
                 states = [s.state for s in statuses.values()]
@@ -129,22 +208,45 @@ def measure(followers: int, per_process: int, window_s: float, rate_hz: float, d
     return row
 
 
+def with_floor(row: dict[str, Any], floor_row: dict[str, Any]) -> dict[str, Any]:
+    """The case's CPU per robot as a ratio to the floor's CPU per process measured beside it."""
+    row["floor"] = {k: floor_row.get(k) for k in ("processes", "cpu_percent_of_core_per_process", "cpu_cores", "error")}
+    per_process = floor_row.get("cpu_percent_of_core_per_process")
+    if "cpu_percent_of_core_per_robot" in row and per_process:
+        row["cpu_per_robot_over_floor"] = round(row["cpu_percent_of_core_per_robot"] / per_process, 2)
+    return row
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument(
         "--cases",
-        default="5x1,12x1,19x1,32x1,32x10,49x10",
-        help="FOLLOWERSxROBOTS_PER_PROCESS,...: 4 + 3·FOLLOWERS robots each",
+        default="5x1,12x1,19x1,32x1,32x10,166x50,332x50",
+        help="FOLLOWERSxROBOTS_PER_PROCESS,...: 4 + 3·FOLLOWERS robots each (32x1: 100 agent processes; "
+        "166x50: 502 robots in 11 hosts; 332x50: 1000 robots in 20 hosts)",
     )
     parser.add_argument("--window", type=float, default=15.0)
     parser.add_argument("--rate-hz", type=float, default=50.0)
+    parser.add_argument("--start-wait", type=float, default=150.0, help="seconds a case may take to set off")
+    parser.add_argument("--no-floor", action="store_true", help="skip the floor beside each case (no ratios)")
     args = parser.parse_args()
     run = benchlib.Run("scale")
     rows = []
+    floors: dict[int, dict[str, Any]] = {}
     with tempfile.TemporaryDirectory(prefix="bench-scale-") as tmp:
         for case in args.cases.split(","):
             followers, per_process = (int(x) for x in case.split("x"))
-            rows.append(measure(followers, per_process, args.window, args.rate_hz, Path(tmp)))
+            robots = benchlib.robots_of([3, followers])
+            # The floor beside the case, with as many processes as the case starts (one per robot,
+            # or one per host), measured the same way, just before it; once per size in a run.
+            processes = math.ceil(robots / per_process)
+            if not args.no_floor and processes not in floors:
+                floors[processes] = floor.floor_cpu(processes, args.window, args.rate_hz)
+                print(f"  floor {floors[processes]}", flush=True)
+            row = measure(followers, per_process, args.window, args.rate_hz, Path(tmp), args.start_wait)
+            if processes in floors:
+                row = with_floor(row, floors[processes])
+            rows.append(row)
             print(f"  {rows[-1]}", flush=True)
     carried = [
         r for r in rows if "error" not in r and r["missed_fraction_worst"] < 0.01 and r["running"] == r["robots"]
@@ -160,10 +262,11 @@ def main() -> None:
             if "error" in r
             else f"missed worst {100 * r['missed_fraction_worst']:.2f} %, {r['cpu_cores']:.2f} cores, "
             f"{r['pss_mb_per_robot']:.1f} MB/robot, start-up {r['startup_s']:.1f} s"
+            + (f", {r['cpu_per_robot_over_floor']:.2f}x floor" if "cpu_per_robot_over_floor" in r else "")
         )
         for r in rows
     )
-    run.finish({"cases": rows, "largest_under_1pct_missed": best}, summary)
+    run.finish({"cases": rows, "floors": list(floors.values()), "largest_under_1pct_missed": best}, summary)
 
 
 if __name__ == "__main__":
