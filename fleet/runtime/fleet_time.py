@@ -24,7 +24,7 @@ import threading
 import time
 from collections.abc import Callable, Iterator, Mapping
 from contextlib import contextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Protocol
 
 import zenoh
@@ -38,6 +38,20 @@ from fleet.core.clock_sync import MAX_STRATUM, ClockSync, Estimate, Exchange, Se
 log = logging.getLogger(__name__)
 
 Reading = Callable[[], float]
+
+ESTIMATE_REUSE_S = 1.0
+"""An estimate (a walk over every exchange kept: about half of an agent's period in CPU) is computed
+when an exchange arrives (every 0.5 s) and carried forward until the next, at most this long (`aged`)."""
+
+
+def aged(estimate: Estimate, now_s: float, max_drift: float) -> Estimate:
+    """`estimate` carried to monotonic `now_s` (>= its `at_s`): the same offset and drift, its bound
+    widened by twice the largest drift over the time since (the truth may drift that much one way,
+    the estimate's own drift term at most that much the other), so the bound still holds."""
+    dt = now_s - estimate.at_s
+    if dt == 0.0:
+        return estimate
+    return replace(estimate, uncertainty_s=estimate.uncertainty_s + 2.0 * max_drift * dt, age_s=estimate.age_s + dt)
 
 
 def time_key(keys: Keys) -> str:
@@ -105,6 +119,8 @@ class TimeClient:
         self.rejected = 0
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
+        self._cached: Estimate | None = None
+        """The last estimate computed, carried forward (`aged`) until an exchange arrives."""
 
     # ----- asking -------------------------------------------------------------------------
     def ask(self) -> None:
@@ -149,12 +165,14 @@ class TimeClient:
             if self.accept is not None and not self.accept(answer):
                 return
             exchange = Exchange(answer.t1, answer.t2, answer.t3, t4, answer.server, answer.uncertainty_s)
+            self._cached = None
             if not self.sync.add(exchange):
                 self.rejected += 1
 
     def reset(self) -> None:
         """Forget every exchange (the server followed changed lineage)."""
         with self._lock:
+            self._cached = None
             self.sync.reset()
 
     def start(self) -> TimeClient:
@@ -191,7 +209,11 @@ class TimeClient:
         """The estimate at monotonic `now_s` (now by default), or None before any answer."""
         now = self._monotonic() if now_s is None else now_s
         with self._lock:
-            return self.sync.estimate(now)
+            cached = self._cached
+            if cached is not None and 0.0 <= now - cached.at_s <= ESTIMATE_REUSE_S:
+                return aged(cached, now, self.sync.max_drift)
+            self._cached = estimate = self.sync.estimate(now)
+            return estimate
 
     def fleet_time_s(self) -> float | None:
         now = self._monotonic()
