@@ -12,6 +12,11 @@ From these, per hop and per chain:
   the child's next tick: up to one period, since the loops are not phase-locked);
 - end to end: leader's step start -> the command of the robot k levels down, following the
   chain of references actually used.
+
+The floor beside it, in the same run (bench/floor.py): a bare subscriber's latency, a 190 B
+reference put through the router to a callback in another process, one hop. Issue 13's target
+for level k is k × (floor hop p99 + 2 ms); each level's transport and end-to-end p99 are
+reported with that target and as a ratio to it.
 """
 
 from __future__ import annotations
@@ -25,6 +30,7 @@ from collections import defaultdict
 from pathlib import Path
 
 import benchlib
+import floor
 import zenoh
 from fleet_harness import write_config
 
@@ -148,19 +154,52 @@ def main() -> None:
     parser.add_argument("--rate-hz", type=float, default=50.0)
     parser.add_argument("--duration", type=float, default=30.0, help="seconds measured")
     parser.add_argument("--warmup", type=float, default=3.0)
+    parser.add_argument("--floor-s", type=float, default=20.0, help="seconds of the floor's hop latency (0: none)")
     args = parser.parse_args()
     bench = benchlib.Run("latency")
+    floor_hop = floor.floor_latency(args.floor_s, args.rate_hz) if args.floor_s > 0 else None
     results = run(args.rate_hz, args.duration, args.warmup)
     results.update(rate_hz=args.rate_hz, duration_s=args.duration)
-    chain = results["chain_transport_ms"]
-    e2e = results["end_to_end_ms"]
+    chain: dict[str, dict[str, float]] = results["chain_transport_ms"]  # type: ignore[assignment]
+    e2e: dict[str, dict[str, float]] = results["end_to_end_ms"]  # type: ignore[assignment]
+    if floor_hop is not None:
+        results["floor"] = floor_hop
+        results["targets"] = against_floor(chain, e2e, floor_hop["hop_ms"].get("p99"))
+    targets: dict[str, dict[str, float]] = results.get("targets", {})  # type: ignore[assignment]
     summary = "; ".join(
-        f"level {k}: transport p50/p99 {chain[k]['p50']:.2f}/{chain[k]['p99']:.2f} ms, "  # type: ignore[index]
-        f"end-to-end p50/p99 {e2e[k]['p50']:.1f}/{e2e[k]['p99']:.1f} ms"  # type: ignore[index]
+        f"level {k}: transport p50/p99 {chain[k]['p50']:.2f}/{chain[k]['p99']:.2f} ms, "
+        f"end-to-end p50/p99 {e2e[k]['p50']:.1f}/{e2e[k]['p99']:.1f} ms"
+        + (f" (target {targets[k]['target_ms']:.1f} ms)" if k in targets else "")
         for k in sorted(chain)
-        if chain[k].get("n")  # type: ignore[union-attr]
+        if chain[k].get("n")
     )
+    if floor_hop is not None:
+        summary += f"; floor hop p50/p99 {floor_hop['hop_ms']['p50']:.2f}/{floor_hop['hop_ms']['p99']:.2f} ms"
     bench.finish(results, summary)
+
+
+TARGET_MARGIN_MS = 2.0
+"""Issue 13's allowance per level on top of the transport floor: level k within k × (hop + 2 ms)."""
+
+
+def against_floor(
+    chain: dict[str, dict[str, float]], e2e: dict[str, dict[str, float]], floor_hop_p99_ms: float | None
+) -> dict[str, dict[str, float]]:
+    """Per level k: the target k × (floor hop p99 + 2 ms), and transport and end-to-end p99 over it."""
+    if floor_hop_p99_ms is None:
+        return {}
+    rows = {}
+    for level in sorted(chain):
+        if not chain[level].get("n") or not e2e.get(level, {}).get("n"):
+            continue
+        target_ms = int(level) * (floor_hop_p99_ms + TARGET_MARGIN_MS)
+        rows[level] = {
+            "target_ms": round(target_ms, 3),
+            "transport_p99_over_target": round(chain[level]["p99"] / target_ms, 3),
+            "end_to_end_p99_over_target": round(e2e[level]["p99"] / target_ms, 3),
+            "transport_p99_over_floor_hops": round(chain[level]["p99"] / (int(level) * floor_hop_p99_ms), 3),
+        }
+    return rows
 
 
 if __name__ == "__main__":
