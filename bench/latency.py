@@ -164,6 +164,7 @@ def main() -> None:
     e2e: dict[str, dict[str, float]] = results["end_to_end_ms"]  # type: ignore[assignment]
     if floor_hop is not None:
         results["floor"] = floor_hop
+        results["target_margin_ms"] = TARGET_MARGIN_MS
         results["targets"] = against_floor(chain, e2e, floor_hop["hop_ms"].get("p99"))
     targets: dict[str, dict[str, float]] = results.get("targets", {})  # type: ignore[assignment]
     summary = "; ".join(

@@ -33,20 +33,39 @@ def main() -> None:
                 r["hop_age_at_command_ms"].get(level, {}),
             )
             if c.get("n"):
+                target = r.get("targets", {}).get(level)
+                against = (
+                    f"; target {target['target_ms']:.1f} ms: p99 {target['transport_p99_over_target']:.2f}x"
+                    if target
+                    else ""
+                )
                 lines.append(
                     f"| latency | level {level}: transport leader -> level {level} p50 / p99 / max | "
-                    f"{c['p50']:.2f} / {c['p99']:.2f} / {c['max']:.2f} ms | "
+                    f"{c['p50']:.2f} / {c['p99']:.2f} / {c['max']:.2f} ms{against} | "
                     f"{load_note(doc)} |"
+                )
+                against = (
+                    f"; target {target['target_ms']:.1f} ms: p99 {target['end_to_end_p99_over_target']:.2f}x"
+                    if target
+                    else ""
                 )
                 lines.append(
                     f"| latency | level {level}: end to end (incl. tick waits) p50 / p99 / max | "
-                    f"{e['p50']:.1f} / {e['p99']:.1f} / {e['max']:.1f} ms | "
+                    f"{e['p50']:.1f} / {e['p99']:.1f} / {e['max']:.1f} ms{against} | "
                     f"{load_note(doc)} |"
                 )
                 lines.append(
                     f"| latency | level {level}: age of the parent reference at command p50 / p99 | "
                     f"{a['p50']:.1f} / {a['p99']:.1f} ms | {load_note(doc)} |"
                 )
+        if hop := r.get("floor"):
+            h = hop["hop_ms"]
+            lines.append(
+                f"| latency | floor: bare put -> callback through the router, one hop, p50 / p99 / max "
+                f"(target per level = p99 + {r.get('target_margin_ms', 2.0):g} ms) | "
+                f"{h['p50']:.2f} / {h['p99']:.2f} / {h['max']:.2f} ms ({hop['lost']} of {hop['sent']} lost) | "
+                f"{load_note(doc)} |"
+            )
     if doc := load("accuracy"):
         machine = machine or doc["machine"]
         for r in doc["results"]["rates"]:
@@ -72,6 +91,14 @@ def main() -> None:
                 f"{r['cpu_cores']:.2f} cores ({r['cpu_percent_of_core_per_robot']:.1f} %/robot); "
                 f"{r['pss_mb_per_robot']:.1f} MB; {r['startup_s']:.1f} s | {load_note(doc)} |"
             )
+            if "cpu_per_robot_over_floor" in r:
+                f = r["floor"]
+                lines.append(
+                    f"| scale | {r['robots']} robots, {r['robots_per_process']}/process: CPU per robot / floor CPU "
+                    f"per process ({f['processes']} bare processes beside it) | "
+                    f"{r['cpu_per_robot_over_floor']:.2f}x ({r['cpu_percent_of_core_per_robot']:.2f} % / "
+                    f"{f['cpu_percent_of_core_per_process']:.2f} %) | {load_note(doc)} |"
+                )
     if doc := load("sim_throughput"):
         machine = machine or doc["machine"]
         for r in doc["results"]["sizes"]:
