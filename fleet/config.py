@@ -232,6 +232,18 @@ class SafetyTable(Table):
     """The point ahead of the axle the barriers hold apart."""
     margin_m: NonNegativeFloat = 0.0
     """Added to the separation, for latency and pose error (docs/safety.md)."""
+    cell_m: PositiveFloat | None = None
+    """The side of the spatial cells poses are also published under (None: derived from the sensing radius and
+    the reach of a stale pose, `fleet.runtime.safety_layer.cell_size_m`); refused below `sensing_radius_m` / 4."""
+
+    @model_validator(mode="after")
+    def _cells_not_too_small(self) -> SafetyTable:
+        if self.cell_m is not None and self.cell_m < self.sensing_radius_m / 4.0:
+            raise ValueError(
+                f"cell_m: {self.cell_m} m is below sensing_radius_m / 4 = {self.sensing_radius_m / 4.0} m "
+                "(a robot would subscribe to hundreds of cells)"
+            )
+        return self
 
     def on(self, robot: RobotTable) -> bool:
         """Whether the filter runs: `enabled`, or by default when the config names a separation to keep."""

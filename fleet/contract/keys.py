@@ -11,6 +11,8 @@ Keys, under `fleet/<name>/`:
 - `mission`                    Mission, the fleet's start time, published by the leader (queryable)
 - `time`                       TimeQuery/TimeReply, fleet time, answered by every router (queryable)
 - `obstacle/<id>`              Obstacle, a disc robots keep clear of, repeated while it stands (`fleet obstacle`)
+- `cell/<cx>/<cy>/<level>/<i>/<j>`  Pose, the same payload as `pose/...` again, under the spatial cell the robot is
+                               in (safety on): a robot's safety layer hears only the cells around it (docs/safety.md)
 - `tools/<name>`               liveliness tokens of tools (a recorder, a viewer)
 """
 
@@ -34,6 +36,8 @@ class ParsedKey:
     kind: str
     label: Label | None = None
     level: int | None = None
+    cell: tuple[int, int] | None = None
+    """The spatial cell (cx, cy) of a `cell/...` key."""
 
 
 class Keys:
@@ -84,6 +88,10 @@ class Keys:
             raise ValueError(f"an obstacle id is letters, digits, _ and -, got {obstacle_id!r}")
         return f"{self.prefix}/obstacle/{obstacle_id}"
 
+    def cell(self, label: Label, cx: int, cy: int) -> str:
+        """Robot `label`'s pose copy in spatial cell (cx, cy), the square [cx·c, (cx+1)·c) × [cy·c, (cy+1)·c)."""
+        return f"{self.prefix}/cell/{int(cx)}/{int(cy)}/{label.key()}"
+
     def tool(self, name: str) -> str:
         return f"{self.prefix}/tools/{name}"
 
@@ -104,6 +112,15 @@ class Keys:
     @property
     def every_obstacle(self) -> str:
         return f"{self.prefix}/obstacle/*"
+
+    def every_in_cell(self, cx: int, cy: int) -> str:
+        """Every robot's pose copy in one spatial cell."""
+        return f"{self.prefix}/cell/{int(cx)}/{int(cy)}/**"
+
+    @property
+    def every_cell(self) -> str:
+        """Every pose copy of every cell."""
+        return f"{self.prefix}/cell/**"
 
     @property
     def every_tool(self) -> str:
@@ -157,4 +174,22 @@ def parse_key(key: str) -> ParsedKey | None:
         return ParsedKey(fleet, kind) if len(rest) == 1 and rest[0] else None
     if kind == "tools":
         return ParsedKey(fleet, kind) if len(rest) == 1 and rest[0] else None
+    if kind == "cell":
+        return _parse_cell(fleet, rest)
     return None
+
+
+def _parse_cell(fleet: str, rest: list[str]) -> ParsedKey | None:
+    """`cell/<cx>/<cy>/<level>/<i>/<j>`: two integers (signed) and a robot's label."""
+    if len(rest) != 5 or not all(_is_int(chunk) for chunk in rest[:2]):
+        return None
+    try:
+        label = Label.parse("/".join(rest[2:]))
+    except ValueError:
+        return None
+    return ParsedKey(fleet, "cell", label=label, cell=(int(rest[0]), int(rest[1])))
+
+
+def _is_int(chunk: str) -> bool:
+    digits = chunk[1:] if chunk.startswith("-") else chunk
+    return digits.isdigit() and digits.isascii()

@@ -220,6 +220,7 @@ class Liveliness(Message):
 # The payload model of each key family (`fleet/<name>/<family>/...`) that carries messages.
 MODELS: dict[str, type[Message]] = {
     "pose": Pose,
+    "cell": Pose,  # a pose's copy under its spatial cell (docs/safety.md)
     "reference": Reference,
     "formation": FormationMsg,
     "mission": Mission,

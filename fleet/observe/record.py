@@ -246,10 +246,13 @@ def record_fleet(config: FleetConfig, path: str | Path, stop: threading.Event, c
     recording = Recording(path, config=config, config_text=config_text)
     rejected = 0
     keys = Keys(config.fleet.name)
+    cell_prefix = keys.every_cell.removesuffix("**")
 
     def on_sample(sample: zenoh.Sample) -> None:
         nonlocal rejected
         key = str(sample.key_expr)
+        if key.startswith(cell_prefix):  # a pose again under its spatial cell: recorded once, as `pose/...`
+            return
         model = model_for_key(key)
         if model is None:
             data = _map_or_none(sample.payload.to_bytes())

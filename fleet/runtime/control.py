@@ -104,7 +104,9 @@ class Control:
         """The vehicle's newest pose, published for whoever watches (and the robots below)."""
         pose = self.bridge.latest_pose()
         if pose is not None:
-            self.link.publish_pose(pose)
+            payload = self.link.publish_pose(pose)
+            if self.safety is not None:  # the same bytes under its spatial cell, for the neighbours' safety layers
+                self.safety.share(payload, pose.x_m, pose.y_m)
         return pose
 
     def command(self, now: float, pose: MeasuredPose | None, chosen: Chosen | None) -> None:

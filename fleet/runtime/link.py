@@ -153,10 +153,13 @@ class FleetLink:
         self._pending_replies.append((self.monotonic() + QUERY_TIMEOUT_S, replies))
 
     # ----- what goes out ------------------------------------------------------------------
-    def publish_pose(self, pose: MeasuredPose) -> None:
-        self._pose_pub.put(
-            encode(Pose(t=pose.t_s, x=pose.x_m, y=pose.y_m, theta=pose.theta_rad, v=pose.v_mps, omega=pose.omega_radps))
+    def publish_pose(self, pose: MeasuredPose) -> bytes:
+        """Publish the vehicle's pose; returns the payload put (the safety layer sends it on under its cell)."""
+        payload = encode(
+            Pose(t=pose.t_s, x=pose.x_m, y=pose.y_m, theta=pose.theta_rad, v=pose.v_mps, omega=pose.omega_radps)
         )
+        self._pose_pub.put(payload)
+        return payload
 
     def publish_reference(self, now: float, chosen: Chosen) -> None:
         self._reference_pub.put(encode(reference_message(now, chosen.point, chosen.pose, chosen.heading)))

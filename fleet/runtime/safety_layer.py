@@ -1,11 +1,16 @@
 """The safety layer of the robots of one process: neighbours and obstacles from the wire, and the filter.
 
-`Neighbourhood` (one per process, shared by a host's robots) hears every robot's pose and every
-obstacle. A zenoh callback keeps only the newest payload of each key, undecoded; once a period the
-newest of each is unpacked, and only those near one of the process's robots are validated in full
-and kept (a pose far away costs one msgpack unpack; docs/safety.md has the figures). A robot whose
-poses went stale (its token gone, its process dead, its link cut) stays an obstacle at its last known
-pose until fresh poses return. Obstacles on the wire are kept while younger than `OBSTACLE_KEEP_S`.
+`Neighbourhood` (one per process, shared by a host's robots) publishes each of its robots' pose
+payloads again under the robot's spatial cell (`cell/<cx>/<cy>/<label>`, cells `cell_size_m` wide,
+a robot changing cell only once it is a hysteresis beyond its cell) and hears only the cells around
+its robots, subscribing to a cell before it lets one go: its cost does not grow with the fleet at a
+fixed density. (With `[security] acl`, whose router rules grant a robot only its `pose/...`, it hears
+every `pose/...` instead.) A zenoh callback keeps only the newest payload of each key, undecoded;
+once a period the newest of each is unpacked, and only those near one of the process's robots are
+validated in full and kept (docs/safety.md has the figures). A robot whose poses went stale inside
+the cells heard (its token gone, its process dead, its link cut) stays an obstacle at its last known
+pose until fresh poses return; one last heard outside them has moved away and is forgotten.
+Obstacles on the wire are kept while younger than `OBSTACLE_KEEP_S`.
 
 `SafetyLayer` (one per robot) filters the tracking law's (v, ω) with `fleet.core.safety.filter_command`
 against the fresh neighbours within `sensing_radius_m` (extrapolated to now), the stale robots and the
@@ -35,6 +40,33 @@ log = logging.getLogger(__name__)
 MAX_EXTRAPOLATION_S = 0.5
 """A neighbour's pose is carried along its arc at most this far (fresher ones are within the stale bound)."""
 
+SUBSCRIBE_DELAY_S = 0.5
+"""Allowed from a robot nearing a cell to that cell's poses arriving (a subscription, then a neighbour's next pose)."""
+
+CELL_HYSTERESIS = 0.1
+"""A robot moves its pose copy to a new cell, and a process lets a cell go, this fraction of a cell late."""
+
+SWEEP_PERIOD_S = 0.1
+"""How often the robots last heard outside every cell heard (moved away) are forgotten."""
+
+
+def cover_m(config: FleetConfig) -> float:
+    """How far round each of its robots a process hears poses: the sensing radius, plus two robots closing
+    in at full speed over a stale pose's age and a new cell's delay."""
+    reach_m = 2.0 * config.robot.max_speed_mps * (config.fleet.stale_after_s + SUBSCRIBE_DELAY_S)
+    return config.safety.sensing_radius_m + reach_m
+
+
+def cell_size_m(config: FleetConfig) -> float:
+    """The side of the fleet's spatial cells: `[safety] cell_m`, else such that 3 x 3 cells cover `cover_m`
+    and the hysteresis round any robot."""
+    if config.safety.cell_m is not None:
+        return config.safety.cell_m
+    return cover_m(config) / (1.0 - CELL_HYSTERESIS)
+
+
+Cell = tuple[int, int]
+
 
 class Neighbourhood:
     """What one process knows of the fleet's poses and of the obstacles on the wire."""
@@ -42,6 +74,11 @@ class Neighbourhood:
     def __init__(self, config: FleetConfig, counters: Counters) -> None:
         self.keys = Keys(config.fleet.name)
         self.hierarchy = config.hierarchy
+        self.by_cell = not config.security.acl
+        """Hear the cells round the process's robots; with `[security] acl`, every pose (the router's rules)."""
+        self.cell_m = cell_size_m(config)
+        self.hysteresis_m = CELL_HYSTERESIS * self.cell_m
+        self.cover_m = cover_m(config)
         self.counters = counters
         self.stale_after_s = config.fleet.stale_after_s
         self.sensing_radius_m = config.safety.sensing_radius_m
@@ -61,19 +98,114 @@ class Neighbourhood:
         self._pending_obstacles: dict[str, bytes] = {}
         self._subs: list[object] = []
         self.warnings = RateLimitedLog(log)
+        self._session: zenoh.Session | None = None
+        self.cells: dict[Cell, int] = {}
+        """The cells heard, each with the number of the process's robots that need it."""
+        self._cell_subs: dict[Cell, object] = {}
+        self._robot_cells: dict[int, frozenset[Cell]] = {}
+        self._homes: dict[int, tuple[Cell, object | None]] = {}
+        """Each own robot's cell its pose copy goes to, and the publisher there."""
+        self.silent: set[int] = set()
+        """Robots whose poses went stale inside the cells heard: obstacles, kept wherever this process goes."""
+        self._next_sweep = -math.inf
 
     # ----- the wire -------------------------------------------------------------------------
     def declare(self, session: zenoh.Session) -> None:
-        """Subscribe to every pose and every obstacle (callbacks: keep the newest payload of each key)."""
-        self._subs = [
-            session.declare_subscriber(self.keys.every("pose"), self._on_pose),
-            session.declare_subscriber(self.keys.every_obstacle, self._on_obstacle),
-        ]
+        """Subscribe to the obstacles and to the cells round the robots (or to every pose), with callbacks that
+        keep the newest payload of each key."""
+        self._session = session
+        self._subs = [session.declare_subscriber(self.keys.every_obstacle, self._on_obstacle)]
+        if not self.by_cell:
+            self._subs.append(session.declare_subscriber(self.keys.every("pose"), self._on_pose))
+        for cell in self.cells:
+            self._subscribe(cell)
 
     def close(self) -> None:
-        for sub in self._subs:
+        for sub in [*self._subs, *self._cell_subs.values(), *(p for _, p in self._homes.values() if p is not None)]:
             sub.undeclare()  # type: ignore[attr-defined]
-        self._subs = []
+        self._subs, self._cell_subs, self._homes = [], {}, {}
+        self._session = None
+
+    def share(self, number: int, payload: bytes, x_m: float, y_m: float) -> None:
+        """Robot `number`'s pose payload, just published on `pose/...`, again on its cell's key (the same bytes).
+
+        The robot keeps its cell until it is `hysteresis_m` beyond it, so one near a border does not flip.
+        """
+        if not (self.by_cell and math.isfinite(x_m) and math.isfinite(y_m)):
+            return
+        self._need(number, x_m, y_m)
+        home = self._homes.get(number)
+        if home is None or not self._within(home[0], x_m, y_m, self.hysteresis_m):
+            cell = self.cell_of(x_m, y_m)
+            publisher = None
+            if self._session is not None:
+                label = self.hierarchy.robots[number].label
+                key = self.keys.cell(label, *cell)
+                publisher = self._session.declare_publisher(
+                    key, congestion_control=zenoh.CongestionControl.DROP, express=True
+                )
+            if home is not None and home[1] is not None:
+                home[1].undeclare()  # type: ignore[attr-defined]
+            home = self._homes[number] = (cell, publisher)
+        if home[1] is not None:
+            home[1].put(payload)  # type: ignore[attr-defined]
+
+    # ----- the cells ------------------------------------------------------------------------
+    def cell_of(self, x_m: float, y_m: float) -> Cell:
+        """The cell a point lies in."""
+        return math.floor(x_m / self.cell_m), math.floor(y_m / self.cell_m)
+
+    def _within(self, cell: Cell, x_m: float, y_m: float, slack_m: float) -> bool:
+        """Whether a point lies in `cell` grown by `slack_m` on every side."""
+        x0, y0 = cell[0] * self.cell_m, cell[1] * self.cell_m
+        return x0 - slack_m <= x_m < x0 + self.cell_m + slack_m and y0 - slack_m <= y_m < y0 + self.cell_m + slack_m
+
+    def _cells_within(self, x_m: float, y_m: float, half_m: float) -> frozenset[Cell]:
+        """The cells the square of half-side `half_m` round a point touches."""
+        c = self.cell_m
+        xs = range(math.floor((x_m - half_m) / c), math.floor((x_m + half_m) / c) + 1)
+        ys = range(math.floor((y_m - half_m) / c), math.floor((y_m + half_m) / c) + 1)
+        return frozenset((i, j) for i in xs for j in ys)
+
+    def _need(self, number: int, x_m: float, y_m: float) -> None:
+        """Hear the cells within `cover_m` (and a robot's hysteresis) of robot `number`; let one go only when it
+        is a hysteresis farther. New cells are subscribed to before old ones are let go."""
+        if not (self.by_cell and math.isfinite(x_m) and math.isfinite(y_m)):
+            return
+        reach_m = self.cover_m + self.hysteresis_m
+        old = self._robot_cells.get(number, frozenset())
+        wanted = self._cells_within(x_m, y_m, reach_m)
+        if wanted <= old and len(old) == len(wanted):
+            return
+        cells = wanted | (old & self._cells_within(x_m, y_m, reach_m + self.hysteresis_m))
+        if cells == old:
+            return
+        self._robot_cells[number] = cells
+        for cell in cells - old:
+            self.cells[cell] = self.cells.get(cell, 0) + 1
+            if self.cells[cell] == 1:
+                self._subscribe(cell)
+        for cell in old - cells:
+            self.cells[cell] -= 1
+            if self.cells[cell] == 0:
+                del self.cells[cell]
+                sub = self._cell_subs.pop(cell, None)
+                if sub is not None:
+                    sub.undeclare()  # type: ignore[attr-defined]
+
+    def _subscribe(self, cell: Cell) -> None:
+        if self._session is not None and cell not in self._cell_subs:
+            self._cell_subs[cell] = self._session.declare_subscriber(self.keys.every_in_cell(*cell), self._on_pose)
+
+    def _sweep(self, now: float) -> None:
+        """Forget the robots last heard outside every cell heard (they moved away, or this process did), unless
+        they went stale inside one: those stay obstacles wherever this process goes."""
+        for number, pose in list(self.known.items()):
+            if self.cell_of(pose.x, pose.y) in self.cells:
+                if now - pose.t > self.stale_after_s:
+                    self.silent.add(number)
+            elif number not in self.silent:
+                del self.known[number]
 
     def _on_pose(self, sample: zenoh.Sample) -> None:
         with self._lock:
@@ -100,6 +232,7 @@ class Neighbourhood:
             poses, self._pending_poses = self._pending_poses, {}
             obstacles, self._pending_obstacles = self._pending_obstacles, {}
         centres = np.array(list(self.centres.values()), dtype=np.float64).reshape(-1, 2)
+        heard: set[int] = set()
         for key, payload in poses.items():
             number = self._number(key)
             if number is None:
@@ -108,12 +241,22 @@ class Neighbourhood:
             self.unpacked += 1
             if self._far(payload, centres):  # out of reach: forgotten (a live robot far away is no obstacle)
                 self.known.pop(number, None)
+                self.silent.discard(number)
                 continue
             self.validated += 1
             try:
-                self.known[number] = decode(Pose, payload)
+                pose = decode(Pose, payload)
             except WireError as error:
                 self._reject("pose", error, now)
+                continue
+            if number in heard and self.known[number].t >= pose.t:  # its old cell's copy and its new cell's
+                continue
+            heard.add(number)
+            self.known[number] = pose
+            self.silent.discard(number)
+        if self.by_cell and now >= self._next_sweep:
+            self._next_sweep = now + SWEEP_PERIOD_S
+            self._sweep(now)
         for key, payload in obstacles.items():
             try:
                 self.obstacles[key] = decode(Obstacle, payload)
@@ -136,6 +279,8 @@ class Neighbourhood:
         return bool(np.min(np.hypot(centres[:, 0] - x, centres[:, 1] - y)) > self.far_m)
 
     def _number(self, key: str) -> int | None:
+        if len(self._numbers) > 100_000:  # a cell key per robot and cell visited: bounded in a long run
+            self._numbers.clear()
         if key not in self._numbers:
             try:
                 self._numbers[key] = self.hierarchy.by_label(self.keys.label_of(key)).number
@@ -155,6 +300,7 @@ class Neighbourhood:
         min_separation_m / 2 at its last pose: it may not be filtering, so this robot keeps the whole distance.
         """
         self.centres[number] = (x_m, y_m)
+        self._need(number, x_m, y_m)
         fresh, stale = [], []
         for other, pose in self.known.items():
             if other == number:
@@ -204,6 +350,10 @@ class SafetyLayer:
             )
             self.neighbourhood.warnings.warning(f"safety {self.number}", f"safety: {what}", now)
         return self.last.v_mps, self.last.omega_radps
+
+    def share(self, payload: bytes, x_m: float, y_m: float) -> None:
+        """The robot's pose payload as it was published, again under its spatial cell (`Neighbourhood.share`)."""
+        self.neighbourhood.share(self.number, payload, x_m, y_m)
 
     @property
     def active(self) -> bool:

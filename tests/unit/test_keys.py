@@ -112,3 +112,24 @@ def test_the_fleet_of_any_fleet_key_even_of_a_family_unknown_here() -> None:
     assert fleet_of(KEYS.pose(ROBOT)) == "example1"
     assert fleet_of("fleet/example2/newthing/0/0/0") == "example2"
     assert fleet_of("fleet/example2") is None and fleet_of("robots/x/pose/0/0/0") is None
+
+
+def test_a_cell_key_carries_its_cell_and_robot_and_its_payload_is_a_pose() -> None:
+    from fleet.contract.wire import Pose, model_for_key
+
+    key = KEYS.cell(ROBOT, -3, 12)
+    assert key == "fleet/example1/cell/-3/12/2/1/3"
+    assert KEYS.parse(key) == ParsedKey("example1", "cell", label=ROBOT, cell=(-3, 12))
+    assert KEYS.label_of(key) == ROBOT
+    assert KEYS.every_in_cell(-3, 12) == "fleet/example1/cell/-3/12/**"
+    assert KEYS.every_cell == "fleet/example1/cell/**"
+    assert model_for_key(key) is Pose
+    for bad in [
+        "cell/1/2/2/1",
+        "cell/a/2/2/1/3",
+        "cell/1/-/2/1/3",
+        "cell/1/2/x/1/3",
+        "cell/1/2/2/1/3/4",
+        "cell/٣/2/2/1/3",
+    ]:
+        assert parse_key(f"fleet/example1/{bad}") is None, bad

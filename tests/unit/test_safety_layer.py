@@ -99,6 +99,7 @@ def pose(t: float, x: float, y: float, theta: float = 0.0, v: float = 0.0) -> by
 
 def test_fresh_neighbours_are_carried_to_now_and_stale_ones_stand_as_obstacles() -> None:
     _, hood, _, keys = neighbourhood()
+    hood.around(1, 0.0, 0.0, T0)  # where the process's robot is: the cells round it are heard
     hood.offer_pose(keys.pose(LEADER), pose(T0, 1.0, 0.0, v=1.0), T0)
     hood.offer_pose(keys.pose(Label(1, 0, 2)), pose(T0 - 1.0, 0.0, -1.0), T0)  # a second old: stale
     hood.refresh(T0 + 0.2)
@@ -163,7 +164,9 @@ class Follower:
             now, x = self.clock(), self.clock() - T0
             leader = Reference(t=now, x=x, y=0.0, vx=1.0, vy=0.0, ax=0.0, ay=0.0, theta=0.0, v=1.0, omega=0.0)
             self.fleet.put(self.keys.reference(LEADER), encode(leader))
-            self.fleet.put(self.keys.pose(LEADER), pose(now, x, 0.0, v=1.0))  # 2 m away: in sight, no conflict
+            leader_pose = pose(now, x, 0.0, v=1.0)  # 2 m away: in sight, no conflict
+            self.fleet.put(self.keys.pose(LEADER), leader_pose)
+            self.fleet.put(self.keys.cell(LEADER, *self.agent.neighbourhood.cell_of(x, 0.0)), leader_pose)
             if obstacle is not None:
                 self.fleet.put(self.keys.obstacle("box"), encode(obstacle.model_copy(update={"t": self.clock()})))
             self.agent.tick()
