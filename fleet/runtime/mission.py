@@ -130,7 +130,11 @@ class TeleopControl(Control):
         teleop = self.link.teleop
         fresh = teleop is not None and -1.0 < now - teleop.t <= self.stale_after_s
         if fresh and teleop is not None:
-            self.bridge.send(teleop.v, teleop.omega)
+            v_mps, omega_radps = teleop.v, teleop.omega
+            if self.safety is not None and pose is not None:  # the one robot a human drives into the others
+                x, y, theta = extrapolated_pose(pose, now)
+                v_mps, omega_radps = self.safety.filter(now, x, y, theta, v_mps, omega_radps)
+            self.bridge.send(v_mps, omega_radps)
         else:
             self.bridge.send(0.0, 0.0)
         if self.state != RobotState.EXTERNAL:
