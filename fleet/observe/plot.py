@@ -1,7 +1,10 @@
-"""`fleet plot`: a picture of a recorded run (trajectories, slots, links, formation error).
+"""`fleet plot`: a picture of a recorded run (trajectories, slots, links, formation error, obstacles).
 
 The hierarchy's links come from the config the recording carries (metadata `fleet-config`);
-an older recording without it falls back to linking each robot to its group's sub-leader.
+an older recording without it falls back to linking each robot to its group's sub-leader. The
+obstacles heard (`obstacle/<id>`) are drawn where they stood, and, as the scene does when the
+recorded config's safety layer is on, a disc of diameter `min_separation_m` round each robot at the
+snapshot instants (discs touching: robots at the separation); the closest pair on `/safety` is named.
 """
 
 from __future__ import annotations
@@ -16,6 +19,7 @@ import numpy as np
 from fleet.contract.keys import parse_key
 from fleet.core.arrays import Array
 from fleet.core.hierarchy import Label
+from fleet.observe.record import SAFETY_TOPIC
 from fleet.observe.recording_reader import read_recording
 
 
@@ -31,6 +35,12 @@ class Run:
     """Each robot's reference robot, from the recorded config; None if the recording has none."""
     config_toml: str | None = None
     finished: bool = True
+    obstacles: dict[tuple[str, float, float, float], tuple[float, float]] = field(default_factory=dict)
+    """Each obstacle id at each place and size it stood (id, x, y, radius_m): when first and last heard."""
+    separation_m: float = 0.0
+    """The recorded config's min_separation_m when its safety layer is on, else 0 (no discs)."""
+    closest: tuple[float, float, str, str] | None = None
+    """The closest two robots of the run from `/safety`: (t, distance_m, first, second)."""
 
     def error_series(self, label: Label) -> tuple[Array, Array]:
         """Distance from slot against time, on the slot's timestamps."""
@@ -47,6 +57,9 @@ def load_run(path: str | Path) -> Run:
     contents = read_recording(path)
     run = Run(finished=contents.finished)
     for message in contents.messages:
+        if message.topic == SAFETY_TOPIC:
+            _take_safety(run, json.loads(message.data))
+            continue
         key = parse_key(message.topic)
         if key is None or message.message_encoding != "json":
             continue
@@ -61,24 +74,37 @@ def load_run(path: str | Path) -> Run:
                 run.commands.append(command)
         elif key.kind == "mission":
             run.t0_s = data["t0"]
+        elif key.kind == "obstacle":
+            where = (message.topic.rsplit("/", 1)[-1], data["x"], data["y"], data["radius_m"])
+            first, _ = run.obstacles.get(where, (data["t"], data["t"]))
+            run.obstacles[where] = (min(first, data["t"]), max(first, data["t"]))
     run.poses = {label: np.array(rows) for label, rows in poses.items()}
     run.slots = {label: np.array(rows) for label, rows in slots.items()}
     config = contents.metadata.get("fleet-config", {}).get("toml")
     if config:
         run.config_toml = config
-        run.parents = _parents_from_config(config)
+        run.parents, run.separation_m = _from_config(config)
     return run
 
 
-def _parents_from_config(text: str) -> dict[Label, Label] | None:
+def _take_safety(run: Run, data: dict[str, object]) -> None:
+    """Keep the closest pair of a `/safety` summary if it is the closest yet."""
+    closest = data.get("closest_m")
+    if isinstance(closest, (int, float)) and (run.closest is None or closest < run.closest[1]):
+        run.closest = (float(data["t"]), float(closest), str(data.get("first", "")), str(data.get("second", "")))  # type: ignore[arg-type]
+
+
+def _from_config(text: str) -> tuple[dict[Label, Label] | None, float]:
+    """The hierarchy's links and the separation discs' diameter (0: safety off) of a recorded config."""
     from fleet.config import ConfigError, parse_config
     from fleet.observe.scene import hierarchy_links
 
     try:
-        hierarchy = parse_config(text, "recorded fleet-config").hierarchy
+        config = parse_config(text, "recorded fleet-config")
     except ConfigError:
-        return None
-    return {child: parent for parent, child in hierarchy_links(hierarchy)}
+        return None, 0.0
+    separation_m = config.robot.min_separation_m if config.safety.on(config.robot) else 0.0
+    return {child: parent for parent, child in hierarchy_links(config.hierarchy)}, separation_m
 
 
 SNAPSHOTS = (0.0, 0.33, 0.66, 1.0)
@@ -90,7 +116,9 @@ def plot_run(run: Run, output: str | Path, title: str = "") -> Path:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.artist import Artist
     from matplotlib.lines import Line2D
+    from matplotlib.patches import Circle, Patch
 
     from fleet.observe.scene import level_colour
 
@@ -115,6 +143,9 @@ def plot_run(run: Run, output: str | Path, title: str = "") -> Path:
         for label, (x, y, theta) in points.items():
             colour = colours[label.level]
             ax_xy.plot(x, y, marker=(3, 0, np.degrees(theta) - 90.0), color=colour, ms=8, ls="none")
+            if run.separation_m > 0.0:
+                disc = Circle((x, y), run.separation_m / 2.0, fc=colour, ec=colour, alpha=0.15, lw=0.6)
+                ax_xy.add_patch(disc)
             if label in run.slots:
                 sx, sy, _ = _at(run.slots[label], instant)
                 ax_xy.plot(sx, sy, "o", mfc="none", mec=colour, ms=9, alpha=0.7)
@@ -126,16 +157,29 @@ def plot_run(run: Run, output: str | Path, title: str = "") -> Path:
         ax_xy.annotate(
             f"t={instant - t0:.0f} s", (lx, ly), xytext=(6, 6), textcoords="offset points", fontsize=8, color="0.3"
         )
+    for (name, x, y, radius_m), (first_s, last_s) in run.obstacles.items():
+        ax_xy.add_patch(Circle((x, y), radius_m, fc="0.55", ec="0.2", alpha=0.5, hatch="//", lw=0.8))
+        ax_xy.annotate(
+            f"{name} {first_s - t0:.0f}–{last_s - t0:.0f} s", (x, y), ha="center", va="center", fontsize=7, color="0.1"
+        )
     ax_xy.set_aspect("equal", adjustable="datalim")
     ax_xy.set_xlabel("x east [m]")
     ax_xy.set_ylabel("y north [m]")
     ax_xy.set_title(title or "trajectories (solid), slots (dashed, circles), links (grey)")
-    handles = [Line2D([], [], color=colours[level], lw=2, label=f"level {level}") for level in levels]
+    handles: list[Artist] = [Line2D([], [], color=colours[level], lw=2, label=f"level {level}") for level in levels]
     handles.append(
         Line2D(
             [], [], color="0.35", lw=0.8, label="hierarchy link" + ("" if run.parents is not None else " (group roots)")
         )
     )
+    if run.obstacles:
+        handles.append(Patch(fc="0.55", ec="0.2", alpha=0.5, hatch="//", label="obstacle (id, heard from–to)"))
+    if run.separation_m > 0.0:
+        handles.append(Patch(fc="0.5", alpha=0.15, label=f"separation disc (⌀ {run.separation_m:g} m)"))
+    if run.closest is not None:
+        t_s, gap_m, first, second = run.closest
+        closest = f"closest: {first} and {second}, {gap_m:.3f} m at t={t_s - t0:.0f} s"
+        handles.append(Line2D([], [], ls="none", label=closest))
     ax_xy.legend(handles=handles, fontsize=8, loc="best")
     for level in levels:
         series = [run.error_series(label) for label in run.poses if label.level == level and label in run.slots]
