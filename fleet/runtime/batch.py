@@ -29,6 +29,7 @@ from fleet.core.virtual_leader import Kinematics, UnicyclePose
 from fleet.runtime.agent import Agent
 from fleet.runtime.fleet_time import TimeCheck
 from fleet.runtime.references import Chosen, heading_of
+from fleet.runtime.sim_fleet import SimFleet
 
 log = logging.getLogger("fleet.runtime.host")
 
@@ -47,8 +48,12 @@ class Step:
 class BatchedStep:
     """One period of every hosted robot, generation by generation, with the followers' maths as arrays."""
 
-    def __init__(self, config: FleetConfig, agents: Sequence[Agent], clock: Callable[[], float]) -> None:
+    def __init__(
+        self, config: FleetConfig, agents: Sequence[Agent], clock: Callable[[], float], sim: SimFleet | None = None
+    ) -> None:
         self.config = config
+        self.sim = sim
+        """The host's sim vehicles, integrated together at the start of each period."""
         self.agents = list(agents)
         self.clock = clock
         self.gains = config.gains.build()
@@ -75,6 +80,8 @@ class BatchedStep:
     def tick(self, missed: int, time_check: TimeCheck | None = None) -> None:
         """One period of every hosted robot, told of the `missed` periods before it and, with fleet
         time, whether the host's clock may be trusted (`time_check`, read once for all)."""
+        if self.sim is not None:
+            self.sim.advance()
         now = self.now = self.clock()
         drive: list[tuple[int, MeasuredPose]] = []
         for generation in self.generations:

@@ -31,6 +31,7 @@ from typing import Any
 
 import zenoh
 
+from bridges.sim import SimBridge
 from fleet.config import FleetConfig
 from fleet.contract.bridge import Bridge
 from fleet.contract.wire import Reference, Trace, WireError, decode, encode
@@ -41,6 +42,7 @@ from fleet.runtime.fleet_time import FleetTime
 from fleet.runtime.link import Counters
 from fleet.runtime.pacing import Pacer
 from fleet.runtime.safety_layer import Neighbourhood
+from fleet.runtime.sim_fleet import SimFleet
 
 log = logging.getLogger("fleet.runtime.host")
 
@@ -127,6 +129,11 @@ class Host:
         self.trace = trace
         self._clock = clock
         self.hosted = []
+        # Vectorised, the host's sim vehicles become one array of the same model (`sim_fleet.py`).
+        self.sim_fleet, self._sim_bridges = _sim_fleet(config, bridges, clock) if vectorised else (None, [])
+        if self.sim_fleet is not None:
+            vehicles = iter(self.sim_fleet.vehicles)
+            bridges = [next(vehicles) if isinstance(b, SimBridge) else b for b in bridges]
         # One neighbourhood (every pose and obstacle heard once) for every hosted robot's safety layer.
         self.neighbourhood = Neighbourhood(config, Counters())
         for label, bridge in zip(labels, bridges, strict=True):
@@ -137,7 +144,7 @@ class Host:
         self.neighbourhood.counters = self.agents[0].counters  # its rejections show in the first robot's status
         self._arrivals: _Arrivals | None = None
         self.fleet_time = fleet_time
-        self.batch = BatchedStep(config, self.agents, clock) if vectorised else None
+        self.batch = BatchedStep(config, self.agents, clock, self.sim_fleet) if vectorised else None
 
     def declare(self) -> None:
         """Declare every agent (their statuses and syncs spread over their periods), and the traces."""
@@ -183,6 +190,8 @@ class Host:
             except Exception as error:  # one robot's failing bridge must not keep the others going
                 log.error("robot %s: stopping it failed: %s", agent.label, error)
         self.neighbourhood.close()
+        for bridge in self._sim_bridges:  # the vehicles the sim fleet stood in for
+            bridge.stop()
 
     def _publish_trace(self, hosted: _Hosted, command_s: float) -> None:
         agent = hosted.agent
@@ -213,6 +222,17 @@ class Host:
                 self.tick(missed)
         finally:
             self.close()
+
+
+def _sim_fleet(
+    config: FleetConfig, bridges: Sequence[Bridge], clock: Callable[[], float]
+) -> tuple[SimFleet | None, list[SimBridge]]:
+    """One array for the host's sim bridges, from where each vehicle stands, with the fleet's limits
+    (those `bridge_factory` gives every `SimBridge`); None when the host has none."""
+    sims = [b for b in bridges if isinstance(b, SimBridge)]
+    if not sims:
+        return None, []
+    return SimFleet([b.latest_pose() for b in sims], config.robot.limits(), clock), sims
 
 
 def parse_robots(config: FleetConfig, text: str) -> list[Label]:

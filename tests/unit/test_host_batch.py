@@ -12,6 +12,7 @@ from fleet.config import FleetConfig, parse_config
 from fleet.contract.keys import Keys
 from fleet.contract.wire import FormationMsg, Reference, RobotState, Trace, decode, encode
 from fleet.core.hierarchy import Label
+from fleet.runtime.bridge_factory import make_bridge
 from fleet.runtime.host import Host
 
 PERIOD_S = 0.1
@@ -136,3 +137,29 @@ def test_inside_a_host_a_child_builds_on_its_parents_reference_of_the_same_perio
         assert last.src >= 1 and last.src_t == run.clock() == last.t == last.src_rx
     # Every reference still goes on the wire, once a period each.
     assert all(len(run.references(label)) == 5 for label in labels)
+
+
+def test_a_vectorised_hosts_sim_vehicles_move_as_each_robots_own_sim_bridge_would() -> None:
+    cfg = config()
+    labels = cfg.robot_labels()
+    positions = []
+    for vectorised in (False, True):
+        clock, network = VirtualClock(), MemoryZenoh()
+        bridges = [make_bridge(cfg, label, clock) for label in labels]
+        for bridge in bridges:
+            bridge.start()
+        host = Host(cfg, labels, network.session(), bridges, clock, monotonic=clock, vectorised=vectorised)
+        assert (host.sim_fleet is not None) == vectorised
+        host.declare()
+        for _ in range(30):
+            clock.advance(PERIOD_S)
+            host.tick()
+        assert all(agent.state == RobotState.RUNNING for agent in host.agents)
+        poses = [agent.bridge.latest_pose() for agent in host.agents]
+        positions.append([(p.x_m, p.y_m, p.theta_rad) for p in poses if p is not None])
+        host.close()
+        if host.sim_fleet is not None:
+            assert not host.sim_fleet.v_cmd_mps.any(), "closing the host stopped every sim vehicle"
+    per_agent, batched = positions
+    assert [x for p in batched for x in p] == pytest.approx([x for p in per_agent for x in p], abs=1e-9, rel=0.0)
+    assert per_agent[3] != pytest.approx((*cfg.start_pose(3),)), "the robots moved"
