@@ -16,15 +16,16 @@ a reference rests the fleet switches, per robot, to one of:
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
 from numpy.typing import NDArray
 
-from fleet.core.angles import wrap_angle
+from fleet.core.angles import wrap_angle, wrap_pi
 from fleet.core.arrays import Array
-from fleet.core.tracking import Gains, control, tracking_error
+from fleet.core.tracking import Gains, control, control_one, tracking_error, tracking_error_one
 from fleet.core.virtual_leader import UnicyclePose
 
 REST_SPEED_MPS = 1e-3
@@ -84,3 +85,41 @@ def steer(
             v_rest, omega_rest = np.zeros_like(v), np.zeros_like(omega)
         v, omega = np.where(resting, v_rest, v), np.where(resting, omega_rest, omega)
     return v, omega, np.hypot(error.x_m, error.y_m)
+
+
+def park_one(
+    x_m: float, y_m: float, theta_rad: float, goal_x_m: float, goal_y_m: float, goal_theta_rad: float, rest: RestPolicy
+) -> tuple[float, float]:
+    """`park` for one robot in plain floats."""
+    dx, dy = goal_x_m - x_m, goal_y_m - y_m
+    e = math.hypot(dx, dy)
+    if e < rest.tolerance_m:
+        return 0.0, rest.k_alpha * math.sin(wrap_pi(goal_theta_rad - theta_rad))
+    line = math.atan2(dy, dx)
+    alpha = wrap_pi(line - theta_rad)
+    vartheta = wrap_pi(line - goal_theta_rad)
+    sinc_term = math.sin(alpha) * math.cos(alpha) / alpha if abs(alpha) > 1e-9 else 1.0
+    v = rest.k_rho * math.cos(alpha) * e
+    return v, rest.k_alpha * alpha + rest.k_rho * sinc_term * (alpha + rest.h * vartheta)
+
+
+def steer_one(
+    x_m: float,
+    y_m: float,
+    theta_rad: float,
+    reference: tuple[float, float, float, float, float],
+    gains: Gains,
+    rest: RestPolicy,
+) -> tuple[float, float, float]:
+    """`steer` for one robot in plain floats: `reference` is (x, y, θ, v̄, ω̄) of its virtual leader.
+    The same (v, ω, |(x_e, y_e)|) as the batched law, without numpy's cost per call on one number."""
+    ref_x, ref_y, ref_theta, ref_v, ref_omega = reference
+    x_e, y_e, theta_e = tracking_error_one(x_m, y_m, theta_rad, ref_x, ref_y, ref_theta)
+    if abs(ref_v) < REST_SPEED_MPS and abs(ref_omega) < REST_RATE_RADPS:
+        if rest.policy == "park":
+            v, omega = park_one(x_m, y_m, theta_rad, ref_x, ref_y, ref_theta, rest)
+        else:
+            v, omega = 0.0, 0.0
+    else:
+        v, omega = control_one(x_e, y_e, theta_e, ref_v, ref_omega, gains)
+    return v, omega, math.hypot(x_e, y_e)

@@ -9,11 +9,12 @@ a₁ = K_x + K_θK_y, a₂ = ω̄² + K_y v̄² + K_xK_yK_θ, a₃ = K_xK_y v̄�
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 
-from fleet.core.angles import wrap_angle
+from fleet.core.angles import wrap_angle, wrap_pi
 from fleet.core.arrays import Array
 from fleet.core.virtual_leader import UnicyclePose
 
@@ -107,3 +108,21 @@ def routh_hurwitz_stable(a1: float, a2: float, a3: float) -> bool:
 def exponentially_stable(v_ref_mps: float, omega_ref_radps: float, gains: Gains) -> bool:
     """Theorem 2's verdict; false exactly when the reference is at rest (v̄ = ω̄ = 0)."""
     return routh_hurwitz_stable(*characteristic_coefficients(v_ref_mps, omega_ref_radps, gains))
+
+
+def tracking_error_one(
+    x_m: float, y_m: float, theta_rad: float, ref_x_m: float, ref_y_m: float, ref_theta_rad: float
+) -> tuple[float, float, float]:
+    """Eq. (4) for one robot in plain floats: (x_e, y_e, θ_e), as `tracking_error` computes it."""
+    dx, dy = ref_x_m - x_m, ref_y_m - y_m
+    c, s = math.cos(theta_rad), math.sin(theta_rad)
+    return c * dx + s * dy, -s * dx + c * dy, wrap_pi(ref_theta_rad - theta_rad)
+
+
+def control_one(
+    x_e_m: float, y_e_m: float, theta_e_rad: float, ref_v_mps: float, ref_omega_radps: float, gains: Gains
+) -> tuple[float, float]:
+    """The law C for one robot in plain floats, as `control` computes it."""
+    v = gains.kx * x_e_m + ref_v_mps * math.cos(theta_e_rad)
+    omega = ref_omega_radps + gains.ky * ref_v_mps * y_e_m + gains.ktheta * gains.ky * math.sin(theta_e_rad)
+    return v, omega

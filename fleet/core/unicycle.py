@@ -8,6 +8,7 @@ commands the way a real rover does; the ideal model has neither.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -81,3 +82,15 @@ def step(state: VehicleState, v_cmd_mps: Array, omega_cmd_radps: Array, dt_s: fl
     state.x_m, state.y_m, state.theta_rad = arc(state.x_m, state.y_m, state.theta_rad, v_target, omega_target, dt_s)
     state.theta_rad = wrap_angle(state.theta_rad)
     state.v_mps, state.omega_radps = v_target, omega_target
+
+
+def arc_one(
+    x_m: float, y_m: float, theta_rad: float, v_mps: float, omega_radps: float, dt_s: float
+) -> tuple[float, float, float]:
+    """`arc` for one vehicle in plain floats (numpy costs about a microsecond a call on one number):
+    the same chord along the mid-way heading, with sin(u)/u for numpy's sinc."""
+    dtheta = omega_radps * dt_s
+    mid = theta_rad + 0.5 * dtheta
+    half = 0.5 * dtheta
+    chord = v_mps * dt_s * (math.sin(half) / half if half != 0.0 else 1.0)
+    return x_m + chord * math.cos(mid), y_m + chord * math.sin(mid), theta_rad + dtheta

@@ -11,6 +11,7 @@ Every function broadcasts over leading axes, so one call serves one robot or a w
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -121,3 +122,43 @@ def leader_frame(
     g_dot = omega_radps * qj @ f + q @ f_dot
     g_ddot = (domega_radps2 * qj - omega_radps**2 * q) @ f + 2.0 * omega_radps * qj @ f_dot + q @ f_ddot
     return g, g_dot, g_ddot
+
+
+Point = tuple[float, float, float, float, float, float]
+"""One point's kinematics in plain floats: (x, y, ẋ, ẏ, ẍ, ÿ)."""
+Matrix = tuple[tuple[float, float], tuple[float, float]]
+"""A 2 × 2 matrix in plain floats, row by row."""
+
+
+def place_one(centre: Point, f: Matrix, f_dot: Matrix, f_ddot: Matrix, offset_m: tuple[float, float]) -> Point:
+    """`place` for one point in plain floats (numpy costs about a microsecond a call on one number)."""
+    hx, hy = offset_m
+    return (
+        centre[0] + (f[0][0] * hx + f[0][1] * hy),
+        centre[1] + (f[1][0] * hx + f[1][1] * hy),
+        centre[2] + (f_dot[0][0] * hx + f_dot[0][1] * hy),
+        centre[3] + (f_dot[1][0] * hx + f_dot[1][1] * hy),
+        centre[4] + (f_ddot[0][0] * hx + f_ddot[0][1] * hy),
+        centre[5] + (f_ddot[1][0] * hx + f_ddot[1][1] * hy),
+    )
+
+
+def pose_of_one(point: Point, fallback_theta_rad: float) -> tuple[float, float, float, float, float]:
+    """`pose_of` for one point in plain floats: (x, y, θ, v, ω)."""
+    x, y, vx, vy, ax, ay = point
+    speed_sq = vx * vx + vy * vy
+    speed = math.sqrt(speed_sq)
+    if speed > MIN_HEADING_SPEED_MPS:
+        return x, y, math.atan2(vy, vx), speed, (vx * ay - vy * ax) / speed_sq
+    return x, y, fallback_theta_rad, 0.0, 0.0
+
+
+def kinematics_of_point(point: Point) -> Kinematics:
+    """A point in plain floats as the core's Kinematics (arrays of shape (2,))."""
+    return Kinematics(np.array(point[0:2]), np.array(point[2:4]), np.array(point[4:6]))
+
+
+def unicycle_pose_of(pose: tuple[float, float, float, float, float]) -> UnicyclePose:
+    """A pose in plain floats (x, y, θ, v, ω) as the core's UnicyclePose (arrays of shape ())."""
+    x, y, theta, v, omega = pose
+    return UnicyclePose(np.array(x), np.array(y), np.array(theta), np.array(v), np.array(omega))

@@ -16,8 +16,8 @@ from fleet.config import FleetConfig
 from fleet.contract.bridge import Bridge, MeasuredPose
 from fleet.contract.wire import RobotState
 from fleet.core.hierarchy import Hierarchy
-from fleet.core.steering import at_rest, steer
-from fleet.core.unicycle import arc
+from fleet.core.steering import REST_RATE_RADPS, REST_SPEED_MPS, steer_one
+from fleet.core.unicycle import arc_one
 from fleet.runtime.link import Counters, FleetLink
 from fleet.runtime.references import Chosen, ReferenceSource
 from fleet.runtime.safety_layer import SafetyLayer
@@ -32,15 +32,7 @@ def extrapolated_pose(pose: MeasuredPose, now_s: float) -> tuple[float, float, f
     dt = min(max(now_s - pose.t_s, 0.0), MAX_POSE_EXTRAPOLATION_S)
     if dt < 1e-4:  # under 0.1 mm at the speeds of a ground robot
         return pose.x_m, pose.y_m, pose.theta_rad
-    x, y, theta = arc(
-        np.array([pose.x_m]),
-        np.array([pose.y_m]),
-        np.array([pose.theta_rad]),
-        np.array([pose.v_mps]),
-        np.array([pose.omega_radps]),
-        dt,
-    )
-    return float(x[0]), float(y[0]), float(theta[0])
+    return arc_one(pose.x_m, pose.y_m, pose.theta_rad, pose.v_mps, pose.omega_radps, dt)
 
 
 class FollowerReference:
@@ -126,16 +118,17 @@ class Control:
         if pose is None:
             self._hold(RobotState.NO_POSE, "no pose from vehicle", "stopping the robot (no pose from the vehicle yet)")
             return
-        if self.link.mission_t0 is None and bool(at_rest(chosen.pose)):
+        p = chosen.pose  # one robot: the law in plain floats (steer_one), as the batched core computes it
+        reference = (float(p.x_m), float(p.y_m), float(p.theta_rad), float(p.v_mps), float(p.omega_radps))
+        if self.link.mission_t0 is None and abs(reference[3]) < REST_SPEED_MPS and abs(reference[4]) < REST_RATE_RADPS:
             self._hold(RobotState.WAITING, "waiting for the fleet to start", "holding still until the leader sets off")
             return
         x, y, theta = extrapolated_pose(pose, now)
-        v, omega, error_m = steer(x, y, theta, chosen.pose, self.gains, self.rest)
-        v_mps, omega_radps = float(v), float(omega)
+        v_mps, omega_radps, error_m = steer_one(x, y, theta, reference, self.gains, self.rest)
         if self.safety is not None:  # the nominal's own floats when nothing conflicts
             v_mps, omega_radps = self.safety.filter(now, x, y, theta, v_mps, omega_radps)
         self.bridge.send(v_mps, omega_radps)
-        self.last_error_m = float(error_m)
+        self.last_error_m = error_m
         health = self.bridge.health()
         state = RobotState.PAUSED if chosen.paused else RobotState.RUNNING if health.ok else RobotState.DEGRADED
         if state != self.state:

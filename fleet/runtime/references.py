@@ -20,7 +20,16 @@ import numpy as np
 from fleet.contract.bridge import MeasuredPose
 from fleet.contract.wire import Pose, Reference
 from fleet.core.formation import Formation, Heading
-from fleet.core.virtual_leader import Kinematics, UnicyclePose
+from fleet.core.virtual_leader import (
+    Kinematics,
+    Matrix,
+    Point,
+    UnicyclePose,
+    kinematics_of_point,
+    place_one,
+    pose_of_one,
+    unicycle_pose_of,
+)
 
 FUTURE_TOLERANCE_S = 1.0
 
@@ -78,6 +87,15 @@ class ReferenceSource:
         # The robots between each ancestor and this one, top-down, ending with this robot.
         chain = [number, *self.ancestors]
         self._paths = {a: list(reversed(chain[: k + 2])) for k, a in enumerate(self.ancestors)}
+        # Each robot on those paths: its level, whether it builds on a measured position, its offset h.
+        self._steps: dict[int, tuple[int, bool, tuple[float, float]]] = {}
+        for node in chain:
+            spec = formation.level_of(node) if node != 0 else None
+            if spec is not None:
+                level = formation.hierarchy.robots[node].label.level
+                hx, hy = (float(v) for v in formation.offsets_m[node])
+                self._steps[node] = (level, spec.reference == "actual", (hx, hy))
+        self._matrices: dict[int, tuple[tuple[np.ndarray, ...], tuple[Matrix, Matrix, Matrix]]] = {}
 
     def offer(self, ancestor: int, reference: Reference, now_s: float) -> bool:
         """Keep a reference; False (and ignored) if its timestamp lies in the future."""
@@ -98,22 +116,52 @@ class ReferenceSource:
         return now_s - t_s <= self.stale_after_s
 
     def choose(self, now_s: float, actual_position_m: np.ndarray | None = None) -> Chosen | None:
-        """The virtual leader at now from the nearest ancestor that is alive and fresh."""
+        """The virtual leader at now from the nearest ancestor that is alive and fresh.
+
+        One robot's chain in plain floats (`place_one`, `pose_of_one`): the same virtual leader as
+        `Formation.slot` applied level by level, without numpy's cost per call on one number."""
         for ancestor in self.ancestors:
             reference = self.latest.get(ancestor)
             if reference is None or ancestor in self.departed or not self.fresh(reference.t, now_s):
                 continue
-            dt = now_s - reference.t
-            point = kinematics_of(reference).extrapolated(dt)
-            heading = heading_of(reference, dt)
-            theta: float = reference.theta
-            pose: UnicyclePose | None = None
+            r = reference
+            dt = now_s - r.t
+            half_dt_sq = 0.5 * dt * dt
+            point: Point = (
+                r.x + r.vx * dt + r.ax * half_dt_sq,
+                r.y + r.vy * dt + r.ay * half_dt_sq,
+                r.vx + r.ax * dt,
+                r.vy + r.ay * dt,
+                r.ax,
+                r.ay,
+            )
+            heading = heading_of(r, dt)
+            pose = (r.x, r.y, r.theta, r.v, r.omega)
             for node in self._paths[ancestor][1:]:
                 # Only the robot's own step may use the parent's measured position.
-                actual = actual_position_m if node == self.number and ancestor == self.parent else None
-                point, pose = self.formation.slot(node, point, theta, now_s, heading, actual)
-                theta = float(pose.theta_rad)
-            if pose is None:  # cannot happen: every path ends with this robot
+                level, frame_actual, offset = self._steps[node]
+                if frame_actual and actual_position_m is not None and node == self.number and ancestor == self.parent:
+                    point = (float(actual_position_m[0]), float(actual_position_m[1]), *point[2:])
+                f, f_dot, f_ddot = self._transform(level, now_s, heading)
+                point = place_one(point, f, f_dot, f_ddot, offset)
+                pose = pose_of_one(point, pose[2])
+            if len(self._paths[ancestor]) < 2:  # cannot happen: every path ends with this robot
                 raise RuntimeError(f"no path from robot {ancestor} to robot {self.number}")
-            return Chosen(point, pose, heading, ancestor, dt)
+            return Chosen(kinematics_of_point(point), unicycle_pose_of(pose), heading, ancestor, dt)
         return None
+
+    def _transform(self, level: int, now_s: float, heading: Heading) -> tuple[Matrix, Matrix, Matrix]:
+        """The formation's F, Ḟ, F̈ of `level` as plain floats; converted again only when the formation
+        hands out new arrays (it reuses them while the level's F stays the same)."""
+        arrays = self.formation.transform_at(level, now_s, heading)
+        cached = self._matrices.get(level)
+        if cached is not None and all(a is b for a, b in zip(cached[0], arrays, strict=True)):
+            return cached[1]
+        matrices = tuple(_matrix(a) for a in arrays)
+        self._matrices[level] = (arrays, matrices)  # type: ignore[assignment]
+        return matrices  # type: ignore[return-value]
+
+
+def _matrix(array: np.ndarray) -> Matrix:
+    (a, b), (c, d) = array.tolist()
+    return (a, b), (c, d)
