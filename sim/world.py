@@ -11,6 +11,7 @@ writes to a recorder it is given, so it stands on the core and the wire contract
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Protocol
@@ -176,12 +177,14 @@ class _Guard:
         self.fallbacks[k] = int(np.count_nonzero(safe.fallback))
         if len(safe.closest_m):
             i = int(np.argmin(safe.closest_m))
-            self.closest_m[k] = safe.closest_m[i]
-            if np.isfinite(safe.closest_m[i]):
-                gaps = np.hypot(poses[:, 0] - poses[i, 0], poses[:, 1] - poses[i, 1])
-                gaps[i] = np.inf
-                j = int(np.argmin(gaps))
-                self.pairs[k] = (i, j) if abs(gaps[j] - safe.closest_m[i]) < 1e-9 else (i, -1)
+            closest = float(safe.closest_m[i])
+            self.closest_m[k] = closest
+            if math.isfinite(closest):
+                dx, dy = poses[:, 0] - poses[i, 0], poses[:, 1] - poses[i, 1]
+                gaps2 = dx * dx + dy * dy
+                gaps2[i] = np.inf
+                j = int(np.argmin(gaps2))
+                self.pairs[k] = (i, j) if abs(math.hypot(dx[j], dy[j]) - closest) < 1e-9 else (i, -1)
         return safe.v_mps, safe.omega_radps
 
 

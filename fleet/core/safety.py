@@ -596,7 +596,7 @@ class NeighbourList:
         self.skin_m = skin_m
         self.builds = 0
         self._built_xy: Array | None = None
-        self._i = self._k = np.zeros(0, dtype=np.intp)
+        self._pairs = (np.zeros(0, dtype=np.intp), np.zeros(0, dtype=np.intp))
         # the rebuild threshold a hair inside skin/2, against the rounding of the displacement
         self._moved2 = (0.5 * skin_m * (1.0 - 1e-9)) ** 2
 
@@ -605,10 +605,10 @@ class NeighbourList:
         xy = np.asarray(xy_m, dtype=np.float64).reshape(-1, 2)
         built = self._built_xy
         if built is None or len(built) != len(xy) or self._moved(built, xy):
-            self._i, self._k = _unordered_pairs(xy, self.radius_m + self.skin_m)
+            self._pairs = _unordered_pairs(xy, self.radius_m + self.skin_m)
             self._built_xy = xy.copy()
             self.builds += 1
-        return self._i, self._k
+        return self._pairs
 
     def _moved(self, built: Array, xy: Array) -> bool:
         step = xy - built
@@ -658,56 +658,77 @@ def filter_fleet(
     # Every array over the pairs is 1-D: gathers of columns are several times cheaper than of rows.
     dx, dy = x[i_u] - x[k_u], y[i_u] - y[k_u]
     centre2 = dx * dx + dy * dy
-    within = centre2 <= sensing_radius_m * sensing_radius_m
-    gap2 = np.where(within, centre2, math.inf)
-    closest2 = np.full(n, math.inf)
-    np.minimum.at(closest2, i_u, gap2)
-    np.minimum.at(closest2, k_u, gap2)
-    closest = np.sqrt(closest2)
+    radius2 = sensing_radius_m * sensing_radius_m
+    closest2 = np.full(n, math.inf)  # over all pairs: the least is within the radius, or none is
+    np.minimum.at(closest2, i_u, centre2)
+    np.minimum.at(closest2, k_u, centre2)
+    closest = np.sqrt(np.where(closest2 <= radius2, closest2, math.inf))
     if len(obstacles):
         edge = np.hypot(x[:, None] - obstacles[None, :, 0], y[:, None] - obstacles[None, :, 1]) - obstacles[None, :, 2]
         i_o, k_o = np.nonzero(edge <= sensing_radius_m)
         np.minimum.at(closest, i_o, edge[i_o, k_o])
     else:
         i_o = k_o = np.zeros(0, dtype=np.intp)
-    if not np.any(within) and len(i_o) == 0:
+    if not np.any(closest2 <= radius2) and len(i_o) == 0:
         return SafeFleetCommand(v_out, omega_out, active, closest, fallback, deadlock)
+
+    # Screen per robot, without trigonometry: a row with a neighbour at lookahead distance ρ can bind
+    # only if 2ρ|u| > γ(ρ² − D²)/2, i.e. ρ < ρ*(|u|) = 2|u|/γ + √(4|u|²/γ² + D²) (the smooth sensing
+    # radius' bound at this robot's own point speed |u| = |(v, l ω)|), and ρ ≥ (nearest centre) − 2l.
+    # With measured velocities the pair's ū moves the bound: every robot near another goes on.
+    v_sat, omega_sat = _saturated(nominal[:, 0], nominal[:, 1], limits)
+    lw = look * omega_sat
+    gain, top, reach2 = limits.gain_per_s, limits.max_point_speed_mps, limits.robot_distance_m**2
+    if velocities is None:
+        speed2 = (v_sat * v_sat + lw * lw) * (4.0 / (gain * gain))
+        rho_star = np.sqrt(speed2) + np.sqrt(speed2 + reach2)
+        maybe = np.sqrt(closest2) - 2.0 * look < rho_star * (1.0 + 1e-9) + 1e-9
+    else:
+        maybe = closest2 <= radius2
+    maybe[i_o] = True  # an obstacle's row may bind: such a robot's QP needs its robot rows too
+    if not np.any(maybe):
+        return SafeFleetCommand(v_out, omega_out, active, closest, fallback, deadlock)
+    screened = np.flatnonzero(maybe[i_u] | maybe[k_u])
+    i_s, k_s = i_u[screened], k_u[screened]
 
     c, s = np.cos(theta), np.sin(theta)
     px, py = x + look * c, y + look * s  # lookahead_points, sharing cos and sin
-    v_sat, omega_sat = _saturated(nominal[:, 0], nominal[:, 1], limits)
-    lw = look * omega_sat
     ux, uy = c * v_sat - s * lw, s * v_sat + c * lw  # to_point_velocity
     u_meas = None
     if velocities is not None:
         vel = np.asarray(velocities, dtype=np.float64).reshape(-1, 2)
         u_meas = to_point_velocity(theta, vel[:, 0], vel[:, 1], look)
 
-    # One pass over the pairs, unnormalised (rows_from_offsets times 2|d| > 0), with d = p_i − p_k:
-    # robot i's row binds iff d·u_i < −(γ h / 2 − 2 d·ū) / 2, robot k's iff d·u_k > (γ h / 2 + 2 d·ū) / 2.
+    # The screened pairs, unnormalised (rows_from_offsets times 2|d| > 0), with d = p_i − p_k: robot
+    # i's row binds iff d·u_i < −(γ h / 2 − 2 d·ū) / 2, robot k's iff d·u_k > (γ h / 2 + 2 d·ū) / 2.
     # A slack above the rounding of both sides (|u| ≤ the point's top speed, 2|d| ≤ |d|² + 1) only lets
     # more robots through to the exact test below, which decides.
-    dpx, dpy = px[i_u] - px[k_u], py[i_u] - py[k_u]
+    dpx, dpy = px[i_s] - px[k_s], py[i_s] - py[k_s]
     q = dpx * dpx + dpy * dpy
-    gain, top = limits.gain_per_s, limits.max_point_speed_mps
-    slack_per_q, slack_0 = 1e-9 * (gain + top), 1e-9 * (gain * limits.robot_distance_m**2 + top + 1.0)
-    bound = (0.25 * gain - slack_per_q) * q - (0.25 * gain * limits.robot_distance_m**2 + slack_0)
+    slack_per_q, slack_0 = 1e-9 * (gain + top), 1e-9 * (gain * reach2 + top + 1.0)
+    bound = (0.25 * gain - slack_per_q) * q - (0.25 * gain * reach2 + slack_0)
     bound_i = bound_k = bound
     if u_meas is not None:
-        shift = 0.5 * (dpx * (u_meas[i_u, 0] + u_meas[k_u, 0]) + dpy * (u_meas[i_u, 1] + u_meas[k_u, 1]))
+        shift = 0.5 * (dpx * (u_meas[i_s, 0] + u_meas[k_s, 0]) + dpy * (u_meas[i_s, 1] + u_meas[k_s, 1]))
         bound_i, bound_k = bound - shift, bound + shift
-    maybe = np.zeros(n, dtype=bool)
-    maybe[i_u[np.flatnonzero(within & (dpx * ux[i_u] + dpy * uy[i_u] < -bound_i))]] = True
-    maybe[k_u[np.flatnonzero(within & (dpx * ux[k_u] + dpy * uy[k_u] > bound_k))]] = True
-    maybe[i_o] = True  # an obstacle's row may bind: such a robot's QP needs its robot rows too
+    # Pairs beyond the sensing radius are tested too: a robot they flag only reaches the exact test.
+    may_bind = np.zeros(n, dtype=bool)
+    may_bind[i_s[dpx * ux[i_s] + dpy * uy[i_s] < -bound_i]] = True
+    may_bind[k_s[dpx * ux[k_s] + dpy * uy[k_s] > bound_k]] = True
+    may_bind[i_o] = True
+    maybe &= may_bind  # the screen holds: every pair of a robot still in was screened in
+    if not np.any(maybe):
+        return SafeFleetCommand(v_out, omega_out, active, closest, fallback, deadlock)
     points = np.column_stack((px, py))
     u_sat = np.column_stack((ux, uy))
 
     # The exact rows of the robots that may bind (both directions of their pairs, and their obstacles),
     # in filter_command's order: robots by index, then obstacles.
-    sel_i, sel_k = within & maybe[i_u], within & maybe[k_u]
-    owner_r = np.concatenate((i_u[sel_i], k_u[sel_k]))
-    other_r = np.concatenate((k_u[sel_i], i_u[sel_k]))
+    near = screened[(maybe[i_s] | maybe[k_s]) & (centre2[screened] <= radius2)]
+    i_n, k_n = i_u[near], k_u[near]
+    sel_i, sel_k = maybe[i_n], maybe[k_n]
+    owner_r = np.concatenate((i_n[sel_i], k_n[sel_k]))
+    other_r = np.concatenate((k_n[sel_i], i_n[sel_k]))
     by = np.lexsort((other_r, owner_r))
     owner_r, other_r = owner_r[by], other_r[by]
     if len(owner_r) + len(i_o) == 0:
