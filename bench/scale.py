@@ -97,13 +97,33 @@ class Tokens:
             with self.lock:
                 self.cpu_s[who] = cpu
 
+    def drop_bursts(self, since: float, gap_s: float = 0.5) -> list[list[float]]:
+        """Drops grouped in bursts (a gap of `gap_s` ends one): [seconds after `since`, tokens].
+        Most of the fleet at one instant is the observer's or the router's session, not theirs."""
+        with self.lock:
+            times = sorted(at for at, _ in self.dropped)
+        bursts: list[list[float]] = []
+        last = -1e9
+        for at in times:
+            if at - last > gap_s:
+                bursts.append([round(at - since, 1), 0])
+            bursts[-1][1] += 1
+            last = at
+        return bursts
+
     def drops_since(self, since: float) -> list[str]:
         with self.lock:
             return sorted({who for at, who in self.dropped if at >= since})
 
 
 def measure(
-    followers: int, per_process: int, window_s: float, rate_hz: float, directory: Path, start_wait_s: float
+    followers: int,
+    per_process: int,
+    window_s: float,
+    rate_hz: float,
+    directory: Path,
+    start_wait_s: float,
+    log_root: Path | None = None,
 ) -> dict[str, Any]:
     data = benchlib.fleet_dict(
         [3, followers],
@@ -141,7 +161,8 @@ def measure(
         "lease_ms": config.zenoh.lease_ms,
     }
     started, started_mono, busy_before = time.time(), time.monotonic(), floor.machine_busy_s()
-    with launched(config_path, log_dir=directory / f"logs-{len(labels)}-{per_process}") as launcher:
+    log_dir = (log_root or directory) / f"logs-{len(labels)}-{per_process}"
+    with launched(config_path, log_dir=log_dir) as launcher:
         with open_session(config.zenoh, wait_s=30.0) as session:
             session.declare_subscriber(f"fleet/{config.fleet.name}/status/**", on_status)
             session.declare_subscriber(f"fleet/{config.fleet.name}/mission", on_mission)
@@ -149,8 +170,11 @@ def measure(
                 f"fleet/{config.fleet.name}/alive/**", tokens.on_alive, history=True
             )
             deadline = time.monotonic() + start_wait_s
+            observer_lost: list[float] = []  # when this benchmark's own session had no router
             while not mission and time.monotonic() < deadline and launcher.poll() is None:
                 time.sleep(0.1)
+                if not list(session.info.routers_zid()):
+                    observer_lost.append(round(time.monotonic() - started_mono, 1))
                 with tokens.lock:
                     unknown = len(tokens.pids) < len(labels)
                 if unknown:
@@ -164,6 +188,11 @@ def measure(
             row["startup_cpu_s_per_process"] = benchlib.percentiles(token_cpu)
             row["tokens_seen"] = len(seen)
             row["dropped_during_start"] = tokens.drops_since(0.0)
+            with tokens.lock:
+                row["drop_events_during_start"] = len(tokens.dropped)
+            row["drop_bursts_during_start"] = tokens.drop_bursts(started_mono)
+            row["observer_lost_router_s"] = observer_lost
+            row["load_1min_after_start"] = benchlib.loadavg()[0]
             if seen:
                 row["all_tokens_s"] = round(max(seen.values()) - started_mono, 2) if len(seen) == len(labels) else None
             if not mission:
@@ -228,6 +257,7 @@ def main() -> None:
     parser.add_argument("--window", type=float, default=15.0)
     parser.add_argument("--rate-hz", type=float, default=50.0)
     parser.add_argument("--start-wait", type=float, default=150.0, help="seconds a case may take to set off")
+    parser.add_argument("--log-dir", type=Path, default=None, help="keep every process's log here")
     parser.add_argument("--no-floor", action="store_true", help="skip the floor beside each case (no ratios)")
     args = parser.parse_args()
     run = benchlib.Run("scale")
@@ -243,7 +273,7 @@ def main() -> None:
             if not args.no_floor and processes not in floors:
                 floors[processes] = floor.floor_cpu(processes, args.window, args.rate_hz)
                 print(f"  floor {floors[processes]}", flush=True)
-            row = measure(followers, per_process, args.window, args.rate_hz, Path(tmp), args.start_wait)
+            row = measure(followers, per_process, args.window, args.rate_hz, Path(tmp), args.start_wait, args.log_dir)
             if processes in floors:
                 row = with_floor(row, floors[processes])
             rows.append(row)
