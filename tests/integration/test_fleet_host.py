@@ -43,3 +43,39 @@ def test_host_names_unknown_robots(tmp_path: Path) -> None:
     result = run_fleet("host", str(config_path), "--robots", "0/0/0,7/7/7")
     assert result.returncode == 2
     assert "--robots" in result.stderr and "7/7/7" in result.stderr
+
+
+def test_one_host_for_the_whole_fleet_cascades_each_period_and_converges(tmp_path: Path) -> None:
+    """A vectorised host steps every robot at one instant a period: each child's reference is built
+    on its parent's of that very instant, so both carry the same time, and every one is on the wire."""
+    config_path = write_config(tmp_path, fleet={"robots_per_process": 9})
+    config = load_config(config_path)
+    labels = config.robot_labels()
+    with launched(config_path, "--duration", "20", log_dir=tmp_path / "logs") as launcher:
+        with watching(config_path) as watcher:
+            watcher.wait_for(lambda: all(watcher.latest(label)[1] for label in labels), 40, "a reference from each")
+            hosts = [p for p in processes_mentioning(str(config_path)) if " host " in p[1]]
+            assert len(hosts) == 1, f"9 robots at 9 per process make one host: {hosts}"
+            time.sleep(12.0)
+            with watcher.lock:
+                times = {label: [r.t for r in watcher.references[label][-100:]] for label in labels}
+                statuses = {label: watcher.statuses[label][-1] for label in labels if watcher.statuses.get(label)}
+            errors = {}
+            for label in labels:
+                pose, reference = watcher.latest(label)
+                assert pose is not None and reference is not None
+                dt = pose.t - reference.t
+                errors[label] = math.hypot(
+                    pose.x - reference.x - reference.vx * dt, pose.y - reference.y - reference.vy * dt
+                )
+        assert launcher.wait(timeout=60) == 0
+    robots = config.hierarchy.robots
+    for robot in robots[1:]:
+        parent = robots[robot.reference].label  # type: ignore[index]
+        shared = set(times[robot.label]) & set(times[parent])
+        # Over the last 100 periods (2 s) nearly every reference shares its parent's instant (the
+        # watcher may have heard one and not yet the other at the edges of the window).
+        assert len(shared) >= 90, f"robot {robot.label} and its parent {parent}: {len(shared)} periods shared"
+    assert all(s.state == "running" and s.missed_periods < 50 for s in statuses.values()), statuses
+    assert set(statuses) == set(labels), "every hosted robot publishes its own status"
+    assert max(errors.values()) < 0.05, f"formation error after settling: {errors}"
