@@ -49,9 +49,16 @@ class BatchedStep:
     """One period of every hosted robot, generation by generation, with the followers' maths as arrays."""
 
     def __init__(
-        self, config: FleetConfig, agents: Sequence[Agent], clock: Callable[[], float], sim: SimFleet | None = None
+        self,
+        config: FleetConfig,
+        agents: Sequence[Agent],
+        clock: Callable[[], float],
+        sim: SimFleet | None = None,
+        trace: bool = False,
     ) -> None:
         self.config = config
+        self.trace = trace
+        """Whether each command's time is read for the trace (a clock reading per robot otherwise saved)."""
         self.sim = sim
         """The host's sim vehicles, integrated together at the start of each period."""
         self.agents = list(agents)
@@ -73,6 +80,8 @@ class BatchedStep:
         # Each hosted robot's virtual leader of this period: x, y, ẋ, ẏ, ẍ, ÿ, and its θ.
         self.rows = np.zeros((len(self.agents), 6))
         self.theta = np.zeros(len(self.agents))
+        # The unicycle reference each batched robot tracks this period: x, y, θ, v, ω.
+        self.references = np.zeros((len(self.agents), 5))
         self._pending_pose: dict[int, MeasuredPose | None] = {}
         self._headings: dict[int, Heading] = {}
         self._driving: dict[int, Chosen] = {}
@@ -112,16 +121,20 @@ class BatchedStep:
             agent.counters.periods += 1
             agent.link.after_period(agent.status)
 
+    def _stamp(self) -> float:
+        return self.clock() if self.trace else 0.0
+
     # ----- the references ---------------------------------------------------------------------
-    def _keep(self, k: int, chosen: Chosen | None, now: float) -> None:
-        """Remember robot k's virtual leader of this period, for its children in this host."""
+    def _keep(self, k: int, chosen: Chosen | None, now: float, write_rows: bool = True) -> None:
+        """Remember robot k's virtual leader of this period, for its children in this host
+        (`write_rows` False: its group has written them already)."""
         step = self.steps[k]
-        step.chosen, step.command_s = chosen, self.clock()
+        step.chosen, step.command_s = chosen, self._stamp()
         agent = self.agents[k]
         number = agent.reference_source
         if number is not None and number in agent.source.latest:
             step.source, step.source_t = number, float(agent.source.latest[number].t)
-        if chosen is None:
+        if chosen is None or not write_rows:
             return
         point = chosen.point
         self.rows[k, 0:2] = point.position_m
@@ -180,6 +193,12 @@ class BatchedStep:
             thetas = np.array([m[2] for m in members])
             point, pose_ref = slots(centres, thetas, self.offsets_m[rows], f, f_dot, f_ddot)
             resting = at_rest(pose_ref)
+            index = np.array(rows, dtype=np.intp)
+            self.rows[index, 0:2], self.rows[index, 2:4] = point.position_m, point.velocity_mps
+            self.rows[index, 4:6], self.theta[index] = point.acceleration_mps2, pose_ref.theta_rad
+            self.references[index] = np.column_stack(
+                (pose_ref.x_m, pose_ref.y_m, pose_ref.theta_rad, pose_ref.v_mps, pose_ref.omega_radps)
+            )
             for n, (k, _, _, source, source_t, source_rx) in enumerate(members):
                 drive_pose = self._one(k, n, point, pose_ref, bool(resting[n]), (source, source_t, source_rx), now)
                 if drive_pose is not None:
@@ -215,12 +234,12 @@ class BatchedStep:
                 log.info("reference from %s again", agent.config.hierarchy.robots[source].label)
             follower.number = source
         pose = self._pending_pose.pop(k)
-        self._keep(k, chosen, now)
+        self._keep(k, chosen, now, write_rows=False)
         step = self.steps[k]
         step.source, step.source_t, step.source_rx = source, source_t, source_rx
         if pose is None or (agent.link.mission_t0 is None and resting):
             agent.control.command(now, pose, chosen)  # holds still and says why, as one agent would
-            step.command_s = self.clock()
+            step.command_s = self._stamp()
             return None
         agent.link.publish_reference(now, chosen)
         self._driving[k] = chosen
@@ -235,13 +254,8 @@ class BatchedStep:
         poses = np.array([(p.t_s, p.x_m, p.y_m, p.theta_rad, p.v_mps, p.omega_radps) for _, p in drive])
         x, y, theta = extrapolated_poses(poses, now)
         chosen = [self._driving.pop(k) for k in ks]
-        reference = UnicyclePose(
-            np.array([float(c.pose.x_m) for c in chosen]),
-            np.array([float(c.pose.y_m) for c in chosen]),
-            np.array([float(c.pose.theta_rad) for c in chosen]),
-            np.array([float(c.pose.v_mps) for c in chosen]),
-            np.array([float(c.pose.omega_radps) for c in chosen]),
-        )
+        rows = self.references[np.array(ks, dtype=np.intp)]
+        reference = UnicyclePose(rows[:, 0], rows[:, 1], rows[:, 2], rows[:, 3], rows[:, 4])
         v, omega, error_m = steer(x, y, theta, reference, self.gains, self.rest)
         for n, k in enumerate(ks):
             agent = self.agents[k]
@@ -252,7 +266,7 @@ class BatchedStep:
                     now, float(x[n]), float(y[n]), float(theta[n]), v_mps, omega_radps
                 )
             agent.bridge.send(v_mps, omega_radps)
-            self.steps[k].command_s = self.clock()
+            self.steps[k].command_s = self._stamp()
             control.last_error_m = float(error_m[n])
             health = agent.bridge.health()
             state = RobotState.PAUSED if chosen[n].paused else RobotState.RUNNING if health.ok else RobotState.DEGRADED

@@ -144,7 +144,7 @@ class Host:
         self.neighbourhood.counters = self.agents[0].counters  # its rejections show in the first robot's status
         self._arrivals: _Arrivals | None = None
         self.fleet_time = fleet_time
-        self.batch = BatchedStep(config, self.agents, clock, self.sim_fleet) if vectorised else None
+        self.batch = BatchedStep(config, self.agents, clock, self.sim_fleet, trace) if vectorised else None
 
     def declare(self) -> None:
         """Declare every agent (their statuses and syncs spread over their periods), and the traces."""
