@@ -37,6 +37,16 @@ is the projection of u_nom onto the limit rectangle, because the metric is the (
 saturated nominal satisfies every barrier row, it is the QP's optimum, so the nominal (v, ω) is
 returned unchanged, the same floats, and `active` is False.
 
+Cost, without changing any decision. A row −2 d·u ≤ γ(ρ² − D²)/2 (ρ = |d|, ū = 0) can bind only if
+2ρ|u| > γ(ρ² − D²)/2, i.e. ρ < ρ*(|u|) = 2|u|/γ + √(4|u|²/γ² + D²), and |u| = |(v, l ω)| needs no
+heading; ρ ≥ (nearest centre) − 2l. So `filter_fleet` first screens each robot by its nearest centre
+against ρ* at its own saturated speed (every robot near another when measured velocities shift the
+rows), tests only the pairs of screened robots, unnormalised and with a slack above rounding, and
+builds the exact rows (the same floats as `barrier_rows`) only for robots that may bind: the exact
+test on them decides, as before. A `NeighbourList` (Verlet list) carries the pairs across calls; it
+misses none within its radius (its docstring). `filter_command` makes the same decision in plain
+floats and builds numpy rows only when one binds.
+
 Fallback. With every h ≥ 0 and ū = 0, u = 0 satisfies every row and the limits, so the QP is
 feasible. It can be infeasible only inside a barrier (h < 0: a start too close, a discretisation
 step past it, a poor pose) or when ū asks a boxed-in robot to make way. Then the command is the
@@ -572,8 +582,9 @@ def _unordered_pairs(xy: Array, radius_m: float) -> tuple[IndexArray, IndexArray
         if (dx, dy) == (0, 0):
             own = total  # the own cell's candidates come first: every pair both ways, each point with itself
     i, k = np.concatenate(firsts), np.concatenate(seconds)
-    step = xy[i] - xy[k]
-    near = np.einsum("rk,rk->r", step, step) <= (radius_m * (1.0 + 1e-9)) ** 2
+    x, y = np.ascontiguousarray(xy[:, 0]), np.ascontiguousarray(xy[:, 1])  # 1-D gathers are the cheap ones
+    dx, dy = x[i] - x[k], y[i] - y[k]
+    near = dx * dx + dy * dy <= (radius_m * (1.0 + 1e-9)) ** 2
     near &= (i < k) | (np.arange(len(i)) >= own)
     i, k = i[near], k[near]
     pair = np.minimum(i, k) * n + np.maximum(i, k)
@@ -595,7 +606,7 @@ class NeighbourList:
         self.radius_m = radius_m
         self.skin_m = skin_m
         self.builds = 0
-        self._built_xy: Array | None = None
+        self._built_x = self._built_y = np.zeros(0)
         self._pairs = (np.zeros(0, dtype=np.intp), np.zeros(0, dtype=np.intp))
         # the rebuild threshold a hair inside skin/2, against the rounding of the displacement
         self._moved2 = (0.5 * skin_m * (1.0 - 1e-9)) ** 2
@@ -603,16 +614,16 @@ class NeighbourList:
     def pairs(self, xy_m: Array) -> tuple[IndexArray, IndexArray]:
         """(i, k) with i < k, sorted by (i, k): a superset of the pairs within radius_m of `xy_m` (N, 2)."""
         xy = np.asarray(xy_m, dtype=np.float64).reshape(-1, 2)
-        built = self._built_xy
-        if built is None or len(built) != len(xy) or self._moved(built, xy):
+        x, y = xy[:, 0], xy[:, 1]
+        if self.builds == 0 or len(x) != len(self._built_x) or self._moved(x, y):
             self._pairs = _unordered_pairs(xy, self.radius_m + self.skin_m)
-            self._built_xy = xy.copy()
+            self._built_x, self._built_y = x.copy(), y.copy()
             self.builds += 1
         return self._pairs
 
-    def _moved(self, built: Array, xy: Array) -> bool:
-        step = xy - built
-        return bool(np.max(np.einsum("nk,nk->n", step, step), initial=0.0) > self._moved2)
+    def _moved(self, x: Array, y: Array) -> bool:
+        dx, dy = x - self._built_x, y - self._built_y
+        return bool(np.max(dx * dx + dy * dy, initial=0.0) > self._moved2)
 
 
 def filter_fleet(
