@@ -29,7 +29,9 @@ test: lint
 	$(PY) -m pytest -q
 
 # Benchmarks report, they do not judge: each writes bench/results/<name>.json and one line;
-# report.py turns them into the table of docs/benchmarks.md. About 11 minutes on 2 cores.
+# report.py turns them into the table of docs/benchmarks.md. latency.py and scale.py measure the
+# bare-zenoh floor (bench/floor.py) in the same run and give their figures as ratios to it.
+# About 20 minutes on 2 cores.
 bench: $(VENV)/.installed
 	cat /proc/loadavg
 	$(PY) bench/sim_throughput.py

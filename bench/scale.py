@@ -250,13 +250,13 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument(
         "--cases",
-        default="5x1,12x1,19x1,32x1,32x10,166x50,332x50",
+        default="5x1,12x1,32x1,32x10,166x50,332x50",
         help="FOLLOWERSxROBOTS_PER_PROCESS,...: 4 + 3·FOLLOWERS robots each (32x1: 100 agent processes; "
         "166x50: 502 robots in 11 hosts; 332x50: 1000 robots in 20 hosts)",
     )
     parser.add_argument("--window", type=float, default=15.0)
     parser.add_argument("--rate-hz", type=float, default=50.0)
-    parser.add_argument("--start-wait", type=float, default=150.0, help="seconds a case may take to set off")
+    parser.add_argument("--start-wait", type=float, default=120.0, help="seconds a case may take to set off")
     parser.add_argument("--log-dir", type=Path, default=None, help="keep every process's log here")
     parser.add_argument("--no-floor", action="store_true", help="skip the floor beside each case (no ratios)")
     args = parser.parse_args()
