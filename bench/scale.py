@@ -128,7 +128,7 @@ def measure(
     data = benchlib.fleet_dict(
         [3, followers],
         rate_hz=rate_hz,
-        fleet={"robots_per_process": per_process, "start_timeout_s": start_wait_s - 20.0},
+        fleet={"robots_per_process": per_process, "start_timeout_s": max(10.0, start_wait_s - 20.0)},
     )
     config_path = write_config(directory, data)
     config = load_config(config_path)
