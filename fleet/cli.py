@@ -92,7 +92,7 @@ def cmd_agent(args: argparse.Namespace) -> int:
     with open_session(table, wait_s=30.0, stop=stop, identity=args.identity or robot_identity(label)) as session:
         attach_source(fleet_time, config, session)
         bridge.start()
-        agent = Agent(config, label, session, bridge, fleet_time, fleet_time=fleet_time)
+        agent = Agent(config, label, session, bridge, fleet_time, fleet_time=fleet_time, trace=args.trace)
         log.info(
             "robot %s (number %d) up, %s bridge, %.0f Hz",
             label,
@@ -513,6 +513,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--robot", required=True, help="LEVEL/I/J, e.g. 0/0/0 for the leader")
     p.add_argument("--duration", type=float, help="stop after S seconds")
     p.add_argument("--site", help="apply [zenoh.sites.SITE]: connect to that host's router")
+    p.add_argument("--trace", action="store_true", help="also publish a Trace per step (bench/latency.py)")
     p.set_defaults(func=cmd_agent)
 
     p = sub.add_parser("host", help="run several robots' agents in one process on one zenoh session")

@@ -26,7 +26,7 @@ import zenoh
 from fleet.config import FleetConfig
 from fleet.contract.bridge import Bridge, Clock
 from fleet.contract.keys import Keys
-from fleet.contract.wire import MAX_TIME_S, MIN_TIME_S, RobotState, Status
+from fleet.contract.wire import MAX_TIME_S, MIN_TIME_S, RobotState, Status, Trace, encode
 from fleet.core.hierarchy import Label
 from fleet.runtime.commands import FormationBook
 from fleet.runtime.control import Control, FollowerReference
@@ -53,6 +53,7 @@ class Agent:
         monotonic: Clock = time.monotonic,
         fleet_time: FleetTime | None = None,
         neighbourhood: Neighbourhood | None = None,
+        trace: bool = False,
     ) -> None:
         self.config = config
         self.fleet_time = fleet_time
@@ -88,6 +89,10 @@ class Agent:
         self.neighbourhood = Neighbourhood(config, self.counters) if neighbourhood is None else neighbourhood
         if config.safety.on(config.robot):
             self.control.safety = SafetyLayer(config, self.robot.number, self.neighbourhood)
+        self.trace = trace
+        """Publish a Trace per step (bench/latency.py): when it began and commanded, and from what."""
+        self._trace_pub: zenoh.Publisher | None = None
+        self._step_s = 0.0
 
     # ----- what the agent is doing --------------------------------------------------------
     @property
@@ -147,16 +152,25 @@ class Agent:
         if self.control.safety is not None and self.owns_neighbourhood:
             self.neighbourhood.declare(self.link.session)
         self.link.declare()
+        if self.trace:
+            self._trace_pub = self.link.session.declare_publisher(
+                self.keys.trace(self.label), congestion_control=zenoh.CongestionControl.DROP
+            )
         if self.mission is not None:
             self.mission.started_s = self.monotonic()
 
     def step(self, now: float | None = None) -> None:
         """One control step at `now` (the clock's reading if not given)."""
         now = self.clock() if now is None else now
+        self._step_s = now
         self.link.drain(now)
         pose = self.control.measure()
         chosen = self.chooser.choose(now, pose)
+        if self.follower is not None:  # the next arrival from the ancestor built on begins the next step
+            self.link.wake_from(self.follower.number)
         self.control.command(now, pose, chosen)
+        if self._trace_pub is not None:
+            self._publish_trace(self.clock())
 
     def tick(self) -> None:
         """One control period: the leader's duties, the control step, status and sync when due."""
@@ -172,6 +186,16 @@ class Agent:
         self.counters.periods += 1
         self.link.after_period(self.status)
 
+    def _publish_trace(self, command_s: float) -> None:
+        src, src_t, src_rx = -1, 0.0, 0.0
+        number = self.reference_source
+        if number is not None and number in self.source.latest:
+            src, src_t = int(number), float(self.source.latest[number].t)
+            t, rx = self.link.arrival_s.get(number, (0.0, 0.0))
+            src_rx = rx if t == src_t else 0.0
+        trace = Trace(t=self._step_s, cmd=command_s, src=src, src_t=src_t, src_rx=src_rx)
+        self._trace_pub.put(encode(trace))  # type: ignore[union-attr]
+
     def close(self) -> None:
         """Stop the vehicle, say so, and undeclare the liveliness token."""
         self.control.state = RobotState.STOPPED
@@ -184,10 +208,17 @@ class Agent:
                 self.neighbourhood.close()
 
     def run(self, stop: threading.Event, duration_s: float | None = None) -> None:
-        """Run until `stop` is set (or for `duration_s`), then stop the vehicle and undeclare."""
+        """Run until `stop` is set (or for `duration_s`), then stop the vehicle and undeclare.
+
+        A follower steps as soon as the reference it builds on arrives (the cascade: a command reaches
+        level k in about k transports, not k periods); its period bounds the wait when none comes."""
+        wake = None
+        if self.follower is not None:
+            self.link.wake_on_reference = True
+            wake = self.link.arrived
         self.declare()
         try:
-            for missed in Pacer(self.config.period_s).periods(stop, duration_s):
+            for missed in Pacer(self.config.period_s).periods(stop, duration_s, wake):
                 self.counters.missed_periods += missed
                 self.tick()
         finally:

@@ -12,7 +12,9 @@ again every SYNC_PERIOD_S, so a robot that missed a command or the start learns 
 from __future__ import annotations
 
 import logging
+import threading
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -51,6 +53,36 @@ REPLIES_PER_PERIOD = 32
 
 Samples = zenoh.Subscriber[zenoh.handlers.Handler[zenoh.Sample]]
 Queries = zenoh.Queryable[zenoh.handlers.Handler[zenoh.Query]]
+REFERENCE_RING = 4
+"""References of one ancestor waiting for the loop at most (newest kept), as its RingChannel did."""
+
+
+class ReferenceInbox:
+    """One ancestor's references, taken by a callback as they arrive (with their arrival time on
+    `clock`), and a wake for the loop when they come from the ancestor the robot builds on.
+
+    A callback rather than a channel so that the loop can step at once (`Pacer.wait(wake=...)`):
+    the callback only keeps the bytes and sets an event; decoding stays on the loop's thread."""
+
+    def __init__(self, number: int, wake: threading.Event, clock: Clock) -> None:
+        self.number = number
+        self._wake = wake
+        self._clock = clock
+        self.wakes = False
+        """Whether an arrival wakes the loop (set by the link for the ancestor currently built on)."""
+        self._waiting: deque[tuple[bytes, float]] = deque(maxlen=REFERENCE_RING)
+
+    def __call__(self, sample: zenoh.Sample) -> None:
+        self._waiting.append((sample.payload.to_bytes(), self._clock()))
+        if self.wakes:
+            self._wake.set()
+
+    def take(self) -> tuple[bytes, float] | None:
+        """The oldest waiting payload and when it arrived, or None."""
+        try:
+            return self._waiting.popleft()
+        except IndexError:
+            return None
 
 
 @dataclass
@@ -100,6 +132,14 @@ class FleetLink:
         self.status_phase_s = 0.0
         """Delay of this robot's status and sync times, so that many agents in one host spread them."""
         self._reference_subs: dict[int, Samples] = {}
+        self.wake_on_reference = False
+        """Set before `declare()` (an agent in its own process): references arrive by callback and set
+        `arrived` when they come from the ancestor built on, so the loop steps at once (the cascade)."""
+        self.arrived = threading.Event()
+        self._inboxes: dict[int, ReferenceInbox] = {}
+        self._inbox_subs: list[zenoh.Subscriber[None]] = []
+        self.arrival_s: dict[int, tuple[float, float]] = {}
+        """Per ancestor, the `t` of its newest reference taken and when it arrived (callback mode)."""
         self._parent_pose_sub: Samples | None = None
         self._teleop_sub: Samples | None = None
         self._ever_alive: set[int] = set()
@@ -129,9 +169,13 @@ class FleetLink:
             self._mission_sub = s.declare_subscriber(k.mission, zenoh.handlers.RingChannel(4))
             robots = self.hierarchy.robots
             for ancestor in self.source.ancestors:  # nearest first; any of them can stand in
-                self._reference_subs[ancestor] = s.declare_subscriber(
-                    k.reference(robots[ancestor].label), zenoh.handlers.RingChannel(4)
-                )
+                key = k.reference(robots[ancestor].label)
+                if self.wake_on_reference:
+                    inbox = self._inboxes[ancestor] = ReferenceInbox(ancestor, self.arrived, self.clock)
+                    self._inbox_subs.append(s.declare_subscriber(key, inbox))
+                else:
+                    self._reference_subs[ancestor] = s.declare_subscriber(key, zenoh.handlers.RingChannel(4))
+            self.wake_from(None)
             if self.book.formation.level_of(self.robot.number).reference == "actual":
                 parent = robots[self.source.parent]  # type: ignore[index]
                 self._parent_pose_sub = s.declare_subscriber(k.pose(parent.label), zenoh.handlers.RingChannel(4))
@@ -147,6 +191,12 @@ class FleetLink:
     def close(self) -> None:
         """Undeclare the liveliness token: the fleet sees this robot leave at once."""
         self._token.undeclare()
+
+    def wake_from(self, number: int | None) -> None:
+        """Let arrivals from ancestor `number` (None: the parent) wake the loop, and no other's."""
+        wanted = self.source.parent if number is None else number
+        for ancestor, inbox in self._inboxes.items():
+            inbox.wakes = ancestor == wanted
 
     def _query(self, selector: str) -> None:
         replies = get_all(self.session, selector, QUERY_TIMEOUT_S)
@@ -201,13 +251,13 @@ class FleetLink:
             while (sample := self._mission_sub.try_recv()) is not None:
                 self._accept_mission(sample.payload.to_bytes(), now)
         self._answer_queries()
+        self.arrived.clear()  # what arrives from here on is news for the next step
+        for ancestor, inbox in self._inboxes.items():
+            while (waiting := inbox.take()) is not None:
+                self._offer_reference(ancestor, waiting[0], now, waiting[1])
         for ancestor, subscriber in self._reference_subs.items():
             while (sample := subscriber.try_recv()) is not None:
-                try:
-                    if not self.source.offer(ancestor, decode(Reference, sample.payload.to_bytes()), now):
-                        raise WireError("timestamp in the future")
-                except WireError as error:
-                    self._reject("reference", error, now)
+                self._offer_reference(ancestor, sample.payload.to_bytes(), now)
         while self._parent_pose_sub is not None and (sample := self._parent_pose_sub.try_recv()) is not None:
             try:
                 if not self.source.offer_parent_pose(decode(Pose, sample.payload.to_bytes()), now):
@@ -259,6 +309,17 @@ class FleetLink:
             else:
                 self._accept_formation(key, reply.ok.payload.to_bytes(), now)
         return not complete or replies.waiting > 0
+
+    def _offer_reference(self, ancestor: int, payload: bytes, now: float, arrived_s: float = 0.0) -> None:
+        try:
+            reference = decode(Reference, payload)
+            if not self.source.offer(ancestor, reference, now):
+                raise WireError("timestamp in the future")
+        except WireError as error:
+            self._reject("reference", error, now)
+            return
+        if arrived_s and self.source.latest.get(ancestor) is reference:
+            self.arrival_s[ancestor] = (reference.t, arrived_s)
 
     def _reject(self, what: str, error: Exception, now: float) -> None:
         self.counters.rejected += 1

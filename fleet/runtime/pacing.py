@@ -1,10 +1,19 @@
-"""The control loop's clock: periods on absolute deadlines, missed ones counted, never drifting."""
+"""The control loop's clock: periods on absolute deadlines, missed ones counted, never drifting.
+
+A loop may also be woken early (`wake`): a follower steps as soon as the reference it builds on
+arrives, not up to a period later, so a command cascades down the hierarchy in the time of its
+transport. Its period stays the bound: without a wake the loop steps on its deadlines as before.
+"""
 
 from __future__ import annotations
 
 import threading
 import time
 from collections.abc import Iterator
+
+WAKE_SLACK = 0.25
+"""After an early step the next deadline is a period and this fraction of one later: the next
+reference normally comes a period after the last, and a deadline just before it would step twice."""
 
 
 class Pacer:
@@ -13,9 +22,12 @@ class Pacer:
     def __init__(self, period_s: float) -> None:
         self.period_s = period_s
         self._next = time.monotonic()
+        self.woken = 0
+        """Periods begun early, by a wake."""
 
-    def wait(self, stop: threading.Event) -> int:
-        """Sleep until the next period (or until `stop`); returns how many periods were missed."""
+    def wait(self, stop: threading.Event, wake: threading.Event | None = None) -> int:
+        """Sleep until the next period (or until `stop`, or `wake` is set: then the period begins at
+        once and the deadlines are laid from now); returns how many periods were missed."""
         self._next += self.period_s
         delay = self._next - time.monotonic()
         missed = 0
@@ -23,16 +35,23 @@ class Pacer:
             missed = int(-delay / self.period_s) + 1
             self._next += missed * self.period_s
             delay += missed * self.period_s
-        stop.wait(delay)
+        if wake is None:
+            stop.wait(delay)
+        elif wake.wait(delay) and not stop.is_set():  # `stop` is looked at by the caller within a period
+            wake.clear()
+            self._next = time.monotonic() + WAKE_SLACK * self.period_s
+            self.woken += 1
         return missed
 
-    def periods(self, stop: threading.Event, duration_s: float | None = None) -> Iterator[int]:
+    def periods(
+        self, stop: threading.Event, duration_s: float | None = None, wake: threading.Event | None = None
+    ) -> Iterator[int]:
         """Yield once per period, with how many periods were missed before it, until `stop` is
-        set or `duration_s` has passed."""
+        set or `duration_s` has passed; a period begins early when `wake` is set."""
         started = time.monotonic()
         missed = 0
         while not stop.is_set():
             if duration_s is not None and time.monotonic() - started >= duration_s:
                 return
             yield missed
-            missed = self.wait(stop)
+            missed = self.wait(stop, wake)
