@@ -5,15 +5,18 @@
 - Neighbours from the wire (`Neighbourhood`: the newest pose of every robot, refreshed and queried
   once a period by one robot) for fleets of 10 to 3000 robots at a fixed density (one per 4 m²):
   per period, what unpacking every pose costs and what validating and filtering the near ones costs.
-- `fleet sim` throughput with safety on for 1000 robots (real-time factor), against safety off.
+- `filter_fleet` per step for 1000 robots: in formation (nothing binds, the kept Verlet list) and in a crowd.
+- `fleet sim` throughput with safety on for 1000 robots (real-time factor), against safety off, in turn.
 - Formation error of Example 1 with safety on and no conflict against safety off (must be equal).
 """
 
 from __future__ import annotations
 
 import argparse
+import cProfile
 import dataclasses
 import math
+import pstats
 import time
 from typing import Any
 
@@ -23,7 +26,7 @@ import numpy as np
 from fleet.config import FleetConfig, load_config
 from fleet.contract.keys import Keys
 from fleet.contract.wire import Pose, encode
-from fleet.core.safety import SafetyLimits, filter_command
+from fleet.core.safety import NeighbourList, SafetyLimits, filter_command, filter_fleet
 from fleet.ops.simulate import simulate, world_of
 from fleet.runtime.link import Counters
 from fleet.runtime.safety_layer import Neighbourhood
@@ -110,19 +113,59 @@ def neighbourhood_cost(sizes: list[int]) -> list[dict[str, float]]:
     return rows
 
 
-def sim_throughput(sim_s: float) -> dict[str, float]:
+def sim_throughput(sim_s: float, repeats: int = 3, profile: bool = False) -> dict[str, float]:
+    """Real-time factor of `fleet sim` for 1000 robots in formation, safety on and off, each the best of
+    `repeats` runs taken in turn (so both see the same load), and what the safety layer adds per step."""
     data = benchlib.fleet_dict([999], rate_hz=50.0, robot={"min_separation_m": 0.5})  # slots 2 m apart: no conflict
-    results = {}
-    for name, on in (("safety_on", True), ("safety_off", False)):
-        config = FleetConfig.model_validate(data | {"safety": {"enabled": on}})
+    configs = {on: FleetConfig.model_validate(data | {"safety": {"enabled": on}}) for on in (True, False)}
+    for config in configs.values():
         simulate(config, config.period_s, time.time())  # set-up and caches
-        started = time.perf_counter()
-        simulate(config, sim_s, time.time())
-        wall_s = time.perf_counter() - started
-        results[f"{name}_real_time_factor"] = round(sim_s / wall_s, 1)
-    results["robots"] = benchlib.robots_of([999])
-    results["sim_s"] = sim_s
-    return results
+    best = {True: math.inf, False: math.inf}
+    for _ in range(repeats):
+        for on, config in configs.items():
+            started = time.perf_counter()
+            simulate(config, sim_s, time.time())
+            best[on] = min(best[on], time.perf_counter() - started)
+    if profile:
+        profiler = cProfile.Profile()
+        profiler.runcall(simulate, configs[True], sim_s, time.time())
+        pstats.Stats(profiler).sort_stats("tottime").print_stats(15)
+    steps = sim_s * configs[True].fleet.rate_hz
+    return {
+        "safety_on_real_time_factor": round(sim_s / best[True], 1),
+        "safety_off_real_time_factor": round(sim_s / best[False], 1),
+        "safety_us_per_step": round((best[True] - best[False]) / steps * 1e6, 1),
+        "robots": benchlib.robots_of([999]),
+        "sim_s": sim_s,
+    }
+
+
+def fleet_filter_cost(robots: int = 1000) -> dict[str, dict[str, float]]:
+    """`filter_fleet` per step for `robots` on a square grid, with the simulator's kept `NeighbourList`:
+    2 m apart in formation, sensing 3 m (nothing binds), and 1 m apart at random headings, sensing
+    1.5 m (~9 neighbours each, nearly all bind: the QPs' cost)."""
+    rng = np.random.default_rng(2)
+    side = math.ceil(math.sqrt(robots))
+    grid = np.array([(i % side, i // side) for i in range(robots)], dtype=np.float64)
+    rows = {}
+    cases = (("formation_2m", 2.0, 3.0, np.zeros(robots)), ("crowd_1m", 1.0, 1.5, None))
+    for name, spacing_m, radius_m, headings in cases:
+        theta = rng.uniform(-math.pi, math.pi, robots) if headings is None else headings
+        states = np.column_stack((spacing_m * grid, theta))
+        nominal = np.column_stack((np.full(robots, 1.0), np.full(robots, 0.1)))
+        kept = NeighbourList(radius_m, 1.0)
+
+        def step(s: np.ndarray = states, n: np.ndarray = nominal, r: float = radius_m, k: NeighbourList = kept) -> None:
+            filter_fleet(s, n, LIMITS, r, neighbours=k)
+
+        per_step = best_of(step, 3, 10)
+        out = filter_fleet(states, nominal, LIMITS, radius_m)
+        rows[name] = {
+            "per_step_us": round(per_step * 1e6, 1),
+            "per_robot_step_us": round(per_step * 1e6 / robots, 2),
+            "active_fraction": round(float(np.mean(out.active)), 3),
+        }
+    return rows
 
 
 def formation_error_equal() -> dict[str, float | bool]:
@@ -143,19 +186,23 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--sizes", default="10,100,1000,3000")
     parser.add_argument("--sim-s", type=float, default=10.0)
+    parser.add_argument("--repeats", type=int, default=3, help="sim runs on and off, taken in turn; the best counts")
+    parser.add_argument("--profile", action="store_true", help="cProfile one sim run with safety on (printed)")
     args = parser.parse_args()
     bench = benchlib.Run("safety")
     results: dict[str, Any] = {
         "filter_per_robot_step": filter_cost(),
         "neighbourhood": neighbourhood_cost([int(s) for s in args.sizes.split(",")]),
-        "sim_1000": sim_throughput(args.sim_s),
+        "fleet_filter_1000": fleet_filter_cost(),
+        "sim_1000": sim_throughput(args.sim_s, args.repeats, args.profile),
         "formation_error_no_conflict": formation_error_equal(),
     }
-    f = results["filter_per_robot_step"]
+    f, sim = results["filter_per_robot_step"], results["sim_1000"]
     summary = (
         f"filter {f['0']['pass_through_us']}/{f['5']['pass_through_us']}/{f['20']['pass_through_us']} us "
         f"(0/5/20 neighbours, pass-through), {f['5']['binding_us']}/{f['20']['binding_us']} us binding; "
-        f"sim 1000 robots {results['sim_1000']['safety_on_real_time_factor']}x RT with safety on; "
+        f"sim 1000 robots {sim['safety_on_real_time_factor']}x RT with safety on "
+        f"({sim['safety_off_real_time_factor']}x off, safety {sim['safety_us_per_step']} us a step); "
         f"no conflict identical: {results['formation_error_no_conflict']['identical_poses']}"
     )
     bench.finish(results, summary)

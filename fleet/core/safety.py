@@ -583,8 +583,8 @@ def _unordered_pairs(xy: Array, radius_m: float) -> tuple[IndexArray, IndexArray
             own = total  # the own cell's candidates come first: every pair both ways, each point with itself
     i, k = np.concatenate(firsts), np.concatenate(seconds)
     x, y = np.ascontiguousarray(xy[:, 0]), np.ascontiguousarray(xy[:, 1])  # 1-D gathers are the cheap ones
-    dx, dy = x[i] - x[k], y[i] - y[k]
-    near = dx * dx + dy * dy <= (radius_m * (1.0 + 1e-9)) ** 2
+    gap_x, gap_y = x[i] - x[k], y[i] - y[k]
+    near = gap_x * gap_x + gap_y * gap_y <= (radius_m * (1.0 + 1e-9)) ** 2
     near &= (i < k) | (np.arange(len(i)) >= own)
     i, k = i[near], k[near]
     pair = np.minimum(i, k) * n + np.maximum(i, k)
@@ -594,10 +594,13 @@ def _unordered_pairs(xy: Array, radius_m: float) -> tuple[IndexArray, IndexArray
 
 class NeighbourList:
     """A Verlet list: the unordered pairs within `radius_m + skin_m` at its last build, rebuilt only when
-    some robot has moved more than skin_m / 2 since (or the fleet's size changed).
+    some robot has moved more than skin_m / 2 since, apart from the fleet's mean displacement t (or the
+    fleet's size changed).
 
-    Exact: two robots within radius_m now were within radius_m + skin_m at the build, each having moved
-    at most skin_m / 2, so no pair within radius_m is missed. A simulator keeps one across its steps.
+    Exact: a common translation changes no distance, so with e_i = |c_i − (c_i at the build) − t| ≤ skin/2,
+    |c_i − c_k| at the build ≤ |c_i − c_k| now + e_i + e_k: two robots within radius_m now were within
+    radius_m + skin_m at the build, and no pair within radius_m is missed. A formation driving together
+    keeps its list long. A simulator keeps one across its steps.
     """
 
     def __init__(self, radius_m: float, skin_m: float) -> None:
@@ -622,8 +625,16 @@ class NeighbourList:
         return self._pairs
 
     def _moved(self, x: Array, y: Array) -> bool:
+        """Whether some robot moved more than skin/2 since the build, beyond the fleet's mean displacement."""
+        if len(x) == 0:
+            return False
         dx, dy = x - self._built_x, y - self._built_y
-        return bool(np.max(dx * dx + dy * dy, initial=0.0) > self._moved2)
+        dx -= dx.sum() / len(dx)
+        dy -= dy.sum() / len(dy)
+        dx *= dx
+        dy *= dy
+        dx += dy
+        return bool(dx.max() > self._moved2)
 
 
 def filter_fleet(
@@ -667,20 +678,25 @@ def filter_fleet(
     else:
         i_u, k_u = neighbours.pairs(states[:, :2])
     # Every array over the pairs is 1-D: gathers of columns are several times cheaper than of rows.
-    dx, dy = x[i_u] - x[k_u], y[i_u] - y[k_u]
-    centre2 = dx * dx + dy * dy
+    centre2 = x[i_u] - x[k_u]
+    centre2 *= centre2
+    dy = y[i_u] - y[k_u]
+    dy *= dy
+    centre2 += dy
     radius2 = sensing_radius_m * sensing_radius_m
     closest2 = np.full(n, math.inf)  # over all pairs: the least is within the radius, or none is
     np.minimum.at(closest2, i_u, centre2)
     np.minimum.at(closest2, k_u, centre2)
-    closest = np.sqrt(np.where(closest2 <= radius2, closest2, math.inf))
+    nearest_m = np.sqrt(closest2)
+    sensed = closest2 <= radius2
+    closest = np.where(sensed, nearest_m, math.inf)
     if len(obstacles):
         edge = np.hypot(x[:, None] - obstacles[None, :, 0], y[:, None] - obstacles[None, :, 1]) - obstacles[None, :, 2]
         i_o, k_o = np.nonzero(edge <= sensing_radius_m)
         np.minimum.at(closest, i_o, edge[i_o, k_o])
     else:
         i_o = k_o = np.zeros(0, dtype=np.intp)
-    if not np.any(closest2 <= radius2) and len(i_o) == 0:
+    if not np.any(sensed) and len(i_o) == 0:
         return SafeFleetCommand(v_out, omega_out, active, closest, fallback, deadlock)
 
     # Screen per robot, without trigonometry: a row with a neighbour at lookahead distance ρ can bind
@@ -693,9 +709,9 @@ def filter_fleet(
     if velocities is None:
         speed2 = (v_sat * v_sat + lw * lw) * (4.0 / (gain * gain))
         rho_star = np.sqrt(speed2) + np.sqrt(speed2 + reach2)
-        maybe = np.sqrt(closest2) - 2.0 * look < rho_star * (1.0 + 1e-9) + 1e-9
+        maybe = nearest_m - 2.0 * look < rho_star * (1.0 + 1e-9) + 1e-9
     else:
-        maybe = closest2 <= radius2
+        maybe = sensed.copy()
     maybe[i_o] = True  # an obstacle's row may bind: such a robot's QP needs its robot rows too
     if not np.any(maybe):
         return SafeFleetCommand(v_out, omega_out, active, closest, fallback, deadlock)

@@ -113,3 +113,21 @@ def test_one_robot_float_path_decides_as_the_numpy_path() -> None:
             assert fast.v_mps is v and fast.omega_radps is omega
         binding += fast.active
     assert 40 < binding < 360  # both paths were exercised
+
+
+def test_verlet_list_of_a_fleet_driving_together_is_kept_and_stays_exact() -> None:
+    """A common translation changes no distance: the list is kept however far the fleet drives."""
+    rng = np.random.default_rng(9)
+    start = np.column_stack((rng.uniform(0, 12, 120), rng.uniform(0, 12, 120)))
+    verlet = NeighbourList(2.0, 0.5)
+    for step in range(60):
+        xy = start + np.array([0.7, -0.4]) * step + rng.uniform(-0.02, 0.02, start.shape)  # 41 m, ±2 cm
+        i, k = verlet.pairs(xy)
+        want_i, want_k = neighbour_pairs(xy, 2.0)
+        kept = set(zip(i.tolist(), k.tolist(), strict=True))
+        assert {(a, b) for a, b in zip(want_i.tolist(), want_k.tolist(), strict=True) if a < b} <= kept
+    assert verlet.builds == 1
+    last = xy.copy()
+    last[0] += 0.3  # one robot 30 cm on its own: more than skin/2
+    verlet.pairs(last)
+    assert verlet.builds == 2
