@@ -44,8 +44,8 @@ against ρ* at its own saturated speed (every robot near another when measured v
 rows), tests only the pairs of screened robots, unnormalised and with a slack above rounding, and
 builds the exact rows (the same floats as `barrier_rows`) only for robots that may bind: the exact
 test on them decides, as before. A `NeighbourList` (Verlet list) carries the pairs across calls; it
-misses none within its radius (its docstring). `filter_command` makes the same decision in plain
-floats and builds numpy rows only when one binds.
+misses none within its radius, and it knows which of them can hold a robot's nearest (its docstring).
+`filter_command` makes the same decision in plain floats and builds numpy rows only when one binds.
 
 Fallback. With every h ≥ 0 and ū = 0, u = 0 satisfies every row and the limits, so the QP is
 feasible. It can be infeasible only inside a barrier (h < 0: a start too close, a discretisation
@@ -556,12 +556,13 @@ def neighbour_pairs(xy_m: Array, radius_m: float) -> tuple[IndexArray, IndexArra
     return i[by], k[by]
 
 
-def _unordered_pairs(xy: Array, radius_m: float) -> tuple[IndexArray, IndexArray]:
+def _unordered_pairs(xy: Array, radius_m: float) -> tuple[IndexArray, IndexArray, Array]:
     """Every pair i < k of points no farther apart than radius_m (squared distances, a hair generous),
-    sorted by (i, k): `neighbour_pairs` over half the cells around each point, for `NeighbourList`."""
+    sorted by (i, k), and their squared distances: `neighbour_pairs` over half the cells around each
+    point, for `NeighbourList`."""
     n = len(xy)
     if n < 2:
-        return np.zeros(0, dtype=np.intp), np.zeros(0, dtype=np.intp)
+        return np.zeros(0, dtype=np.intp), np.zeros(0, dtype=np.intp), np.zeros(0)
     cell = np.floor((xy - xy.min(axis=0)) / radius_m).astype(np.int64) + 1
     width = int(cell[:, 1].max()) + 2
     key = cell[:, 0] * width + cell[:, 1]
@@ -586,10 +587,10 @@ def _unordered_pairs(xy: Array, radius_m: float) -> tuple[IndexArray, IndexArray
     gap_x, gap_y = x[i] - x[k], y[i] - y[k]
     near = gap_x * gap_x + gap_y * gap_y <= (radius_m * (1.0 + 1e-9)) ** 2
     near &= (i < k) | (np.arange(len(i)) >= own)
-    i, k = i[near], k[near]
+    i, k, gap2 = i[near], k[near], (gap_x * gap_x + gap_y * gap_y)[near]
     pair = np.minimum(i, k) * n + np.maximum(i, k)
-    pair.sort()
-    return pair // n, pair % n
+    by = np.argsort(pair)
+    return pair[by] // n, pair[by] % n, gap2[by]
 
 
 class NeighbourList:
@@ -601,6 +602,10 @@ class NeighbourList:
     |c_i − c_k| at the build ≤ |c_i − c_k| now + e_i + e_k: two robots within radius_m now were within
     radius_m + skin_m at the build, and no pair within radius_m is missed. A formation driving together
     keeps its list long. A simulator keeps one across its steps.
+
+    Nearest neighbours: with e = max e_i and n_i robot i's nearest distance at the build, its nearest now
+    is at most n_i + 2e away, and was within n_i + 4e at the build: only pairs with a build distance
+    within max(n_i, n_k) + 4e can be either robot's nearest (`nearest_pairs`).
     """
 
     def __init__(self, radius_m: float, skin_m: float) -> None:
@@ -610,7 +615,11 @@ class NeighbourList:
         self.skin_m = skin_m
         self.builds = 0
         self._built_x = self._built_y = np.zeros(0)
-        self._pairs = (np.zeros(0, dtype=np.intp), np.zeros(0, dtype=np.intp))
+        empty = np.zeros(0, dtype=np.intp)
+        self._pairs = self._nearest = (empty, empty)
+        self._beyond_nearest_m = np.zeros(0)
+        self._moved_m = 0.0
+        self._nearest_for_m = -1.0
         # the rebuild threshold a hair inside skin/2, against the rounding of the displacement
         self._moved2 = (0.5 * skin_m * (1.0 - 1e-9)) ** 2
 
@@ -619,10 +628,26 @@ class NeighbourList:
         xy = np.asarray(xy_m, dtype=np.float64).reshape(-1, 2)
         x, y = xy[:, 0], xy[:, 1]
         if self.builds == 0 or len(x) != len(self._built_x) or self._moved(x, y):
-            self._pairs = _unordered_pairs(xy, self.radius_m + self.skin_m)
+            i, k, gap2 = _unordered_pairs(xy, self.radius_m + self.skin_m)
+            gap_m = np.sqrt(gap2)
+            nearest_m = np.full(len(x), math.inf)
+            np.minimum.at(nearest_m, i, gap_m)
+            np.minimum.at(nearest_m, k, gap_m)
+            self._pairs = (i, k)
+            self._beyond_nearest_m = gap_m - np.maximum(nearest_m[i], nearest_m[k])
             self._built_x, self._built_y = x.copy(), y.copy()
+            self._moved_m, self._nearest_for_m = 0.0, -1.0
             self.builds += 1
         return self._pairs
+
+    def nearest_pairs(self) -> tuple[IndexArray, IndexArray]:
+        """The pairs of the last `pairs` call that can be either robot's nearest now (class docstring)."""
+        allowed_m = 4.0 * self._moved_m + 1e-9  # a hair over, against rounding
+        if allowed_m != self._nearest_for_m:
+            keep = np.flatnonzero(self._beyond_nearest_m <= allowed_m)
+            self._nearest = (self._pairs[0][keep], self._pairs[1][keep])
+            self._nearest_for_m = allowed_m
+        return self._nearest
 
     def _moved(self, x: Array, y: Array) -> bool:
         """Whether some robot moved more than skin/2 since the build, beyond the fleet's mean displacement."""
@@ -634,7 +659,11 @@ class NeighbourList:
         dx *= dx
         dy *= dy
         dx += dy
-        return bool(dx.max() > self._moved2)
+        moved2 = float(dx.max())
+        # rounded up to a 16th of the skin, so that `nearest_pairs` selects again only now and then
+        step_m = self.skin_m / 16.0
+        self._moved_m = math.ceil(math.sqrt(moved2) * (1.0 + 1e-9) / step_m) * step_m
+        return moved2 > self._moved2
 
 
 def filter_fleet(
@@ -677,16 +706,17 @@ def filter_fleet(
         raise ValueError(f"the neighbour list's radius {neighbours.radius_m} m is below the sensing radius")
     else:
         i_u, k_u = neighbours.pairs(states[:, :2])
+    i_c, k_c = (i_u, k_u) if neighbours is None else neighbours.nearest_pairs()
     # Every array over the pairs is 1-D: gathers of columns are several times cheaper than of rows.
-    centre2 = x[i_u] - x[k_u]
+    centre2 = x[i_c] - x[k_c]
     centre2 *= centre2
-    dy = y[i_u] - y[k_u]
+    dy = y[i_c] - y[k_c]
     dy *= dy
     centre2 += dy
     radius2 = sensing_radius_m * sensing_radius_m
-    closest2 = np.full(n, math.inf)  # over all pairs: the least is within the radius, or none is
-    np.minimum.at(closest2, i_u, centre2)
-    np.minimum.at(closest2, k_u, centre2)
+    closest2 = np.full(n, math.inf)  # each robot's nearest: within the radius, or none is
+    np.minimum.at(closest2, i_c, centre2)
+    np.minimum.at(closest2, k_c, centre2)
     nearest_m = np.sqrt(closest2)
     sensed = closest2 <= radius2
     closest = np.where(sensed, nearest_m, math.inf)
@@ -751,8 +781,9 @@ def filter_fleet(
 
     # The exact rows of the robots that may bind (both directions of their pairs, and their obstacles),
     # in filter_command's order: robots by index, then obstacles.
-    near = screened[(maybe[i_s] | maybe[k_s]) & (centre2[screened] <= radius2)]
-    i_n, k_n = i_u[near], k_u[near]
+    i_n, k_n = i_s[maybe[i_s] | maybe[k_s]], k_s[maybe[i_s] | maybe[k_s]]
+    sensed_pair = (x[i_n] - x[k_n]) ** 2 + (y[i_n] - y[k_n]) ** 2 <= radius2
+    i_n, k_n = i_n[sensed_pair], k_n[sensed_pair]
     sel_i, sel_k = maybe[i_n], maybe[k_n]
     owner_r = np.concatenate((i_n[sel_i], k_n[sel_k]))
     other_r = np.concatenate((k_n[sel_i], i_n[sel_k]))

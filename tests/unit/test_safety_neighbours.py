@@ -34,7 +34,8 @@ def test_half_stencil_search_finds_the_pairs_of_the_full_one() -> None:
         xy[1] = xy[0]  # coincident points are a pair too
         i, k = neighbour_pairs(xy, radius)
         up = i < k
-        got_i, got_k = unordered_pairs(xy, radius)
+        got_i, got_k, gap2 = unordered_pairs(xy, radius)
+        np.testing.assert_allclose(gap2, np.sum((xy[got_i] - xy[got_k]) ** 2, axis=1))
         np.testing.assert_array_equal(got_i, i[up])
         np.testing.assert_array_equal(got_k, k[up])
     assert len(unordered_pairs(xy[:1], 1.0)[0]) == 0
@@ -49,6 +50,17 @@ def test_verlet_list_misses_no_pair_within_its_radius_and_rebuilds_only_when_rob
         kept = set(zip(i.tolist(), k.tolist(), strict=True))
         assert {(a, b) for a, b in zip(want_i.tolist(), want_k.tolist(), strict=True) if a < b} <= kept
         assert np.all(i < k) and np.all(np.diff(i) >= 0)
+        # the nearest-neighbour candidates hold every robot's nearest within the radius
+        near_i, near_k = verlet.nearest_pairs()
+        gap = np.hypot(*(poses[near_i, :2] - poses[near_k, :2]).T)
+        nearest = np.full(len(poses), np.inf)
+        np.minimum.at(nearest, near_i, gap)
+        np.minimum.at(nearest, near_k, gap)
+        every = np.hypot(*(poses[:, None, :2] - poses[None, :, :2]).transpose(2, 0, 1))
+        np.fill_diagonal(every, np.inf)
+        truth = every.min(axis=1)
+        sensed = truth <= 2.0
+        np.testing.assert_array_equal(nearest[sensed], truth[sensed])
     # at most 12 cm a step, a rebuild at 30 cm moved: at least every third step, at most every step
     assert 120 / 3 >= verlet.builds >= 120 / 120
     assert verlet.builds < 60
