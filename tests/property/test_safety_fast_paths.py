@@ -21,7 +21,7 @@ move = st.tuples(st.floats(-0.17, 0.17), st.floats(-0.17, 0.17))  # |Δ − mean
 @settings(max_examples=150, deadline=None)
 @given(st.lists(st.tuples(pose, command, move), min_size=2, max_size=14), st.lists(obstacle, max_size=2))
 def test_fleet_with_a_list_built_elsewhere_decides_as_a_fresh_search(robots: list, obstacles: list) -> None:
-    """The list was built where the robots stood before their last move (each under skin/2 = 0.5 m from the mean move)."""
+    """The list was built where the robots stood before their last move (under skin/2 from the mean move)."""
     poses = np.array([p for p, _, _ in robots], dtype=float)
     nominal = np.array([c for _, c, _ in robots], dtype=float)
     before = poses[:, :2] - np.array([m for _, _, m in robots], dtype=float)
