@@ -11,7 +11,8 @@ as arrays, generation by generation, and a robot whose reference robot lives in 
 on that robot's virtual leader of the same period (no period of delay inside a host; every
 reference still goes on the wire). `vectorised=False` steps each agent in turn, in the order
 given, each hearing its reference robot over zenoh: the per-agent path the batched one is
-checked against.
+checked against. Vectorised, the host's `SimBridge` vehicles are carried on as one array of the
+same model (`sim_fleet.py`), integrated once a period from where each one stood.
 
 With `trace` set the host also publishes, per robot and step, a `Trace` on
 `fleet/<name>/trace/<level>/<i>/<j>`: when the step started (its reference's `t`), when its
