@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from fleet.core.angles import wrap_angle
+from fleet.core.angles import TWO_PI, wrap_angle
 from fleet.core.arrays import Array
 
 
@@ -71,6 +71,9 @@ def step(state: VehicleState, v_cmd_mps: Array, omega_cmd_radps: Array, dt_s: fl
     """Advance `state` in place by dt under the given commands."""
     if dt_s <= 0.0:
         return
+    if state.x_m.shape == (1,) and _one(v_cmd_mps) and _one(omega_cmd_radps):
+        _step_one(state, float(np.asarray(v_cmd_mps).flat[0]), float(np.asarray(omega_cmd_radps).flat[0]), dt_s, limits)
+        return
     v_target, omega_target = saturate(np.asarray(v_cmd_mps, float), np.asarray(omega_cmd_radps, float), limits)
     if limits.time_constant_s > 0.0:
         blend = 1.0 - np.exp(-dt_s / limits.time_constant_s)
@@ -94,3 +97,30 @@ def arc_one(
     half = 0.5 * dtheta
     chord = v_mps * dt_s * (math.sin(half) / half if half != 0.0 else 1.0)
     return x_m + chord * math.cos(mid), y_m + chord * math.sin(mid), theta_rad + dtheta
+
+
+def _one(command: Array | float) -> bool:
+    return isinstance(command, float) or (isinstance(command, np.ndarray) and command.size == 1)
+
+
+def _step_one(
+    state: VehicleState, v_cmd_mps: float, omega_cmd_radps: float, dt_s: float, limits: VehicleLimits
+) -> None:
+    """`step` for one vehicle in plain floats, the same operations in the same order (a SimBridge or
+    an autopilot steps one vehicle; numpy costs about a microsecond a call on one number)."""
+    v_prev, omega_prev = float(state.v_mps[0]), float(state.omega_radps[0])
+    v_target = min(max(v_cmd_mps, -limits.max_speed_mps), limits.max_speed_mps)
+    omega_target = min(max(omega_cmd_radps, -limits.max_omega_radps), limits.max_omega_radps)
+    if limits.time_constant_s > 0.0:
+        blend = 1.0 - math.exp(-dt_s / limits.time_constant_s)
+        v_target = v_prev + (v_target - v_prev) * blend
+        omega_target = omega_prev + (omega_target - omega_prev) * blend
+    if math.isfinite(limits.max_accel_mps2):
+        dv_max = limits.max_accel_mps2 * dt_s
+        v_target = v_prev + min(max(v_target - v_prev, -dv_max), dv_max)
+    x, y, theta = arc_one(
+        float(state.x_m[0]), float(state.y_m[0]), float(state.theta_rad[0]), v_target, omega_target, dt_s
+    )
+    theta -= TWO_PI * math.floor((theta + math.pi) / TWO_PI)  # wrap_angle's own fold
+    state.x_m, state.y_m, state.theta_rad = np.array([x]), np.array([y]), np.array([theta])
+    state.v_mps, state.omega_radps = np.array([v_target]), np.array([omega_target])

@@ -24,7 +24,7 @@ import threading
 import time
 from collections.abc import Callable, Iterator, Mapping
 from contextlib import contextmanager
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from typing import Protocol
 
 import zenoh
@@ -51,7 +51,10 @@ def aged(estimate: Estimate, now_s: float, max_drift: float) -> Estimate:
     dt = now_s - estimate.at_s
     if dt == 0.0:
         return estimate
-    return replace(estimate, uncertainty_s=estimate.uncertainty_s + 2.0 * max_drift * dt, age_s=estimate.age_s + dt)
+    e = estimate  # built directly: dataclasses.replace costs ten times as much, several times a period
+    return Estimate(
+        e.offset_s, e.uncertainty_s + 2.0 * max_drift * dt, e.drift_ppm, e.source, e.samples, e.at_s, e.age_s + dt
+    )
 
 
 def time_key(keys: Keys) -> str:

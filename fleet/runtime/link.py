@@ -172,7 +172,9 @@ class FleetLink:
                 key = k.reference(robots[ancestor].label)
                 if self.wake_on_reference:
                     inbox = self._inboxes[ancestor] = ReferenceInbox(ancestor, self.arrived, self.clock)
-                    self._inbox_subs.append(s.declare_subscriber(key, inbox))
+                    # Called on zenoh's own thread (no Python thread of its own): it only keeps bytes.
+                    handler = zenoh.handlers.Callback(inbox, indirect=False)
+                    self._inbox_subs.append(s.declare_subscriber(key, handler))
                 else:
                     self._reference_subs[ancestor] = s.declare_subscriber(key, zenoh.handlers.RingChannel(4))
             self.wake_from(None)

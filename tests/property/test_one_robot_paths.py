@@ -11,7 +11,7 @@ from fleet.config import FleetConfig, parse_config
 from fleet.contract.wire import Reference
 from fleet.core.steering import RestPolicy, steer, steer_one
 from fleet.core.tracking import Gains
-from fleet.core.unicycle import arc, arc_one
+from fleet.core.unicycle import VehicleLimits, VehicleState, arc, arc_one, step
 from fleet.core.virtual_leader import Kinematics, UnicyclePose, place, place_one, pose_of, pose_of_one
 from fleet.runtime.references import ReferenceSource, heading_of, kinematics_of
 
@@ -128,3 +128,21 @@ def test_a_followers_chain_is_formation_slot_level_by_level(
         assert all(close(float(a), float(b)) for a, b in zip(got, expected, strict=True))
         for field in ("x_m", "y_m", "theta_rad", "v_mps", "omega_radps"):
             assert close(float(getattr(chosen.pose, field)), float(getattr(pose, field)))
+
+
+@given(
+    st.lists(st.floats(-5.0, 5.0, allow_nan=False), min_size=7, max_size=7),
+    st.floats(0.001, 0.3),
+    st.sampled_from([VehicleLimits(), VehicleLimits(1.0, 1.5, 2.0, 0.3), VehicleLimits(0.5, 0.5, float("inf"), 0.1)]),
+)
+def test_stepping_one_vehicle_is_stepping_it_in_a_batch(values: list[float], dt: float, limits: VehicleLimits) -> None:
+    x, y, theta, v, omega, v_cmd, omega_cmd = values
+    one = VehicleState.at(np.array([x]), np.array([y]), np.array([theta]))
+    many = VehicleState.at(np.array([x, 0.0]), np.array([y, 0.0]), np.array([theta, 0.0]))
+    one.v_mps, one.omega_radps = np.array([v]), np.array([omega])
+    many.v_mps, many.omega_radps = np.array([v, 0.0]), np.array([omega, 0.0])
+    step(one, np.array([v_cmd]), np.array([omega_cmd]), dt, limits)
+    step(many, np.array([v_cmd, 0.0]), np.array([omega_cmd, 0.0]), dt, limits)
+    for field in ("x_m", "y_m", "theta_rad", "v_mps", "omega_radps"):
+        assert close(float(getattr(one, field)[0]), float(getattr(many, field)[0]))
+        assert getattr(one, field).shape == (1,)
