@@ -356,10 +356,9 @@ def _to_command(theta_rad: Array, u: Array, limits: SafetyLimits) -> tuple[Array
 
 
 def _saturated(v_nom: Array | float, omega_nom: Array | float, limits: SafetyLimits) -> tuple[Array, Array]:
-    return (
-        np.clip(v_nom, -limits.max_speed_mps, limits.max_speed_mps),
-        np.clip(omega_nom, -limits.max_omega_radps, limits.max_omega_radps),
-    )
+    """(v, ω) clipped to the limits; minimum(maximum()) is np.clip's result without its wrappers' cost."""
+    v, w = limits.max_speed_mps, limits.max_omega_radps
+    return np.minimum(np.maximum(v_nom, -v), v), np.minimum(np.maximum(omega_nom, -w), w)
 
 
 def rows_from_offsets(
