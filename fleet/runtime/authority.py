@@ -10,14 +10,14 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-
-from cryptography.hazmat.primitives import serialization
-from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey, Ed25519PublicKey
+from typing import TYPE_CHECKING
 
 from fleet.config import FleetConfig
-from fleet.contract.command_signing import sign, verifies
 from fleet.contract.wire import FormationMsg
 from fleet.runtime.zenoh_session import KeyMaterialError, key_file
+
+if TYPE_CHECKING:  # cryptography is imported only by a secured fleet's processes: a tenth of an agent's start-up
+    from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey, Ed25519PublicKey
 
 COMMANDER_KEY = "commander.key"
 COMMANDER_PUB = "commander.pub"
@@ -32,6 +32,8 @@ class Authority:
 
     def refusal(self, level: int, message: FormationMsg) -> str | None:
         """Why `message` must not count on `level`, or None when its signature verifies."""
+        from fleet.contract.command_signing import verifies
+
         if not message.sig:
             return "unsigned (with [security] on, only the commander key's signature counts)"
         if not verifies(self.public, self.fleet, level, message):
@@ -48,6 +50,8 @@ class Commander:
     key: Ed25519PrivateKey
 
     def sign(self, level: int, message: FormationMsg) -> FormationMsg:
+        from fleet.contract.command_signing import sign
+
         return sign(self.key, self.fleet, level, message, self.identity)
 
 
@@ -59,6 +63,9 @@ def authority_for(config: FleetConfig) -> Authority | None:
     """The fleet's command check, or None without `[security]` (every valid command counts)."""
     if not config.security.enabled:
         return None
+    from cryptography.hazmat.primitives import serialization
+    from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PublicKey
+
     public = serialization.load_pem_public_key(_load(config, COMMANDER_PUB))
     if not isinstance(public, Ed25519PublicKey):
         raise KeyMaterialError(f"[security] {COMMANDER_PUB} in {config.security.dir}: not an Ed25519 public key")
@@ -70,6 +77,9 @@ def commander_for(config: FleetConfig, identity: str) -> Commander | None:
     line) when the commander key is not on this machine."""
     if not config.security.enabled:
         return None
+    from cryptography.hazmat.primitives import serialization
+    from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
+
     key = serialization.load_pem_private_key(_load(config, COMMANDER_KEY), password=None)
     if not isinstance(key, Ed25519PrivateKey):
         raise KeyMaterialError(f"[security] {COMMANDER_KEY} in {config.security.dir}: not an Ed25519 private key")
