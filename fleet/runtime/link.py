@@ -59,21 +59,21 @@ REFERENCE_RING = 4
 
 class ReferenceInbox:
     """One ancestor's references, taken by a callback as they arrive (with their arrival time on
-    `clock`), and a wake for the loop when they come from the ancestor the robot builds on.
+    `monotonic`), and a wake for the loop when they come from the ancestor the robot builds on.
 
     A callback rather than a channel so that the loop can step at once (`Pacer.wait(wake=...)`):
     the callback only keeps the bytes and sets an event; decoding stays on the loop's thread."""
 
-    def __init__(self, number: int, wake: threading.Event, clock: Clock) -> None:
+    def __init__(self, number: int, wake: threading.Event, monotonic: Clock) -> None:
         self.number = number
         self._wake = wake
-        self._clock = clock
+        self._monotonic = monotonic
         self.wakes = False
         """Whether an arrival wakes the loop (set by the link for the ancestor currently built on)."""
         self._waiting: deque[tuple[bytes, float]] = deque(maxlen=REFERENCE_RING)
 
     def __call__(self, sample: zenoh.Sample) -> None:
-        self._waiting.append((sample.payload.to_bytes(), self._clock()))
+        self._waiting.append((sample.payload.to_bytes(), self._monotonic()))
         if self.wakes:
             self._wake.set()
 
@@ -171,7 +171,7 @@ class FleetLink:
             for ancestor in self.source.ancestors:  # nearest first; any of them can stand in
                 key = k.reference(robots[ancestor].label)
                 if self.wake_on_reference:
-                    inbox = self._inboxes[ancestor] = ReferenceInbox(ancestor, self.arrived, self.clock)
+                    inbox = self._inboxes[ancestor] = ReferenceInbox(ancestor, self.arrived, self.monotonic)
                     # Called on zenoh's own thread (no Python thread of its own): it only keeps bytes.
                     handler = zenoh.handlers.Callback(inbox, indirect=False)
                     self._inbox_subs.append(s.declare_subscriber(key, handler))
@@ -254,9 +254,12 @@ class FleetLink:
                 self._accept_mission(sample.payload.to_bytes(), now)
         self._answer_queries()
         self.arrived.clear()  # what arrives from here on is news for the next step
+        to_fleet_s = None  # arrivals are stamped on the monotonic clock (cheap on zenoh's thread)
         for ancestor, inbox in self._inboxes.items():
             while (waiting := inbox.take()) is not None:
-                self._offer_reference(ancestor, waiting[0], now, waiting[1])
+                if to_fleet_s is None:
+                    to_fleet_s = self.clock() - self.monotonic()
+                self._offer_reference(ancestor, waiting[0], now, waiting[1] + to_fleet_s)
         for ancestor, subscriber in self._reference_subs.items():
             while (sample := subscriber.try_recv()) is not None:
                 self._offer_reference(ancestor, sample.payload.to_bytes(), now)
