@@ -725,7 +725,7 @@ def filter_fleet(
         np.minimum.at(closest, i_o, edge[i_o, k_o])
     else:
         i_o = k_o = np.zeros(0, dtype=np.intp)
-    if not np.any(sensed) and len(i_o) == 0:
+    if not sensed.any() and len(i_o) == 0:
         return SafeFleetCommand(v_out, omega_out, active, closest, fallback, deadlock)
 
     # Screen per robot, without trigonometry: a row with a neighbour at lookahead distance ρ can bind
@@ -742,7 +742,7 @@ def filter_fleet(
     else:
         maybe = sensed.copy()
     maybe[i_o] = True  # an obstacle's row may bind: such a robot's QP needs its robot rows too
-    if not np.any(maybe):
+    if not maybe.any():
         return SafeFleetCommand(v_out, omega_out, active, closest, fallback, deadlock)
     screened = np.flatnonzero(maybe[i_u] | maybe[k_u])
     i_s, k_s = i_u[screened], k_u[screened]
@@ -773,7 +773,7 @@ def filter_fleet(
     may_bind[k_s[dpx * ux[k_s] + dpy * uy[k_s] > bound_k]] = True
     may_bind[i_o] = True
     maybe &= may_bind  # the screen holds: every pair of a robot still in was screened in
-    if not np.any(maybe):
+    if not maybe.any():
         return SafeFleetCommand(v_out, omega_out, active, closest, fallback, deadlock)
     points = np.column_stack((px, py))
     u_sat = np.column_stack((ux, uy))
