@@ -3,8 +3,10 @@ and with `[bridge] kind = "sitl"` one `fleet sitl` rover per robot, up before th
 
 Every child runs in its own session (so a terminal's Ctrl-C reaches only the launcher, which
 then stops them in order) and asks the kernel for SIGTERM should the launcher die, even by
-SIGKILL. On the way out agents are stopped first, so their vehicles get a last zero command,
-then the SITL rovers, then the recorder, then the router; whatever has not left after a grace period is killed.
+SIGKILL. Agents start in waves of WAVE_PROCESSES, each once the last holds its tokens, the leader
+last, so that a hundred of them starting do not starve those already running of their leases.
+On the way out agents are stopped first, so their vehicles get a last zero command, then the SITL
+rovers, then the recorder, then the router; whatever has not left after a grace period is killed.
 """
 
 from __future__ import annotations
@@ -36,6 +38,11 @@ log = logging.getLogger("fleet.ops.launch")
 GRACE_S = 5.0
 ROUTER_WAIT_S = 10.0
 SITL_WAIT_S = 20.0
+WAVE_PROCESSES = max(2, 2 * (os.cpu_count() or 1))
+"""Agent processes started at once: each spends about half a CPU second importing and connecting,
+and a hundred at once starve the ones already running until their leases drop."""
+WAVE_WAIT_S = 15.0
+"""How long a wave's tokens are waited for before the next wave starts anyway."""
 
 
 @dataclass
@@ -177,12 +184,21 @@ def launch(
             if config.bridge.kind == "sitl" and not _start_rovers(config, config_path, supervisor, stop):
                 return 0 if stop.is_set() else 1
             per_process = config.fleet.robots_per_process
-            for group in host_groups(config):  # the groups `fleet keys` issued host identities for
-                if per_process == 1:
-                    supervisor.start(f"agent-{group[0]}", fleet_command("agent", config_path, "--robot", str(group[0])))
-                else:  # named for its first robot, so the leader's host is still "agent-0/0/0"
-                    robots = ",".join(str(label) for label in group)
-                    supervisor.start(f"agent-{group[0]}", fleet_command("host", config_path, "--robots", robots))
+            # The groups `fleet keys` issued host identities for, in waves, the leader's last: it waits for
+            # its fleet at most `start_timeout_s` from its own start, and robots below it hold still meanwhile.
+            groups = host_groups(config)[::-1]
+            for first in range(0, len(groups), WAVE_PROCESSES):
+                wave, started = groups[first : first + WAVE_PROCESSES], []
+                for group in wave:
+                    if per_process == 1:
+                        args = fleet_command("agent", config_path, "--robot", str(group[0]))
+                    else:  # named for its first robot, so the leader's host is still "agent-0/0/0"
+                        args = fleet_command("host", config_path, "--robots", ",".join(str(label) for label in group))
+                    started.append(supervisor.start(f"agent-{group[0]}", args))
+                if first + WAVE_PROCESSES < len(groups):
+                    _wait_for_wave(alive, [label for group in wave for label in group], started, stop)
+                if stop.is_set():
+                    return 0
             log.info("started %d agents; logs in %s", len(labels), supervisor.log_dir)
 
             t0 = _wait_for_mission(session, keys, config, labels, alive, stop, supervisor, progress)
@@ -259,6 +275,16 @@ def _start_rovers(config: FleetConfig, config_path: str, supervisor: Supervisor,
             stop.wait(0.1)
     log.info("started %d SITL rovers", len(rovers))
     return not stop.is_set()
+
+
+def _wait_for_wave(alive: LivelinessWatcher, labels: list[Label], children: list[Child], stop: threading.Event) -> None:
+    """Until every robot of a wave holds its token (or WAVE_WAIT_S, one of its processes exits, or
+    `stop`), so that the machine starts at most WAVE_PROCESSES processes at once."""
+    deadline = time.monotonic() + WAVE_WAIT_S
+    while alive.count(labels) < len(labels) and not stop.is_set():
+        if time.monotonic() > deadline or any(c.process.poll() is not None for c in children):
+            return
+        stop.wait(0.05)
 
 
 def _wait_for_token(session: zenoh.Session, key: str, timeout_s: float, stop: threading.Event) -> bool:
