@@ -113,6 +113,10 @@ class Keys:
     def every_obstacle(self) -> str:
         return f"{self.prefix}/obstacle/*"
 
+    def cells_of(self, label: Label) -> str:
+        """Robot `label`'s pose copies in every spatial cell (what the router's access rules let it put)."""
+        return f"{self.prefix}/cell/*/*/{label.key()}"
+
     def every_in_cell(self, cx: int, cy: int) -> str:
         """Every robot's pose copy in one spatial cell."""
         return f"{self.prefix}/cell/{int(cx)}/{int(cy)}/**"

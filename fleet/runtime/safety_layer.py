@@ -1,16 +1,16 @@
 """The safety layer of the robots of one process: neighbours and obstacles from the wire, and the filter.
 
 `Neighbourhood` (one per process, shared by a host's robots) publishes each of its robots' pose
-payloads again under the robot's spatial cell (`cell/<cx>/<cy>/<label>`, cells `cell_size_m` wide,
-a robot changing cell only once it is a hysteresis beyond its cell) and hears only the cells around
+payloads again under the robot's spatial cell (`cell/<cx>/<cy>/<label>`, cells `cell_size_m` wide, a
+robot changing cell only once it is a hysteresis beyond its cell) and hears only the cells around
 its robots, subscribing to a cell before it lets one go: its cost does not grow with the fleet at a
-fixed density. (With `[security] acl`, whose router rules grant a robot only its `pose/...`, it hears
-every `pose/...` instead.) A zenoh callback keeps only the newest payload of each key, undecoded;
-once a period the newest of each is unpacked, and only those near one of the process's robots are
-validated in full and kept (docs/safety.md has the figures). A robot whose poses went stale inside
-the cells heard (its token gone, its process dead, its link cut) stays an obstacle at its last known
-pose until fresh poses return; one last heard outside them has moved away and is forgotten.
-Obstacles on the wire are kept while younger than `OBSTACLE_KEEP_S`.
+fixed density (with `[security] acl` too: the router's rules let a robot put its own cell copies). A
+zenoh callback keeps only the newest payload of each key, undecoded; once a period the newest of
+each is unpacked, and only those near one of the process's robots are validated in full and kept
+(docs/safety.md has the figures). A robot whose poses went stale inside the cells heard (its token
+gone, its process dead, its link cut) stays an obstacle at its last known pose until fresh poses
+return; one last heard outside them has moved away and is forgotten. Obstacles on the wire are kept
+while younger than `OBSTACLE_KEEP_S`.
 
 `SafetyLayer` (one per robot) filters the tracking law's (v, ω) with `fleet.core.safety.filter_command`
 against the fresh neighbours within `sensing_radius_m` (extrapolated to now), the stale robots and the
@@ -74,8 +74,8 @@ class Neighbourhood:
     def __init__(self, config: FleetConfig, counters: Counters) -> None:
         self.keys = Keys(config.fleet.name)
         self.hierarchy = config.hierarchy
-        self.by_cell = not config.security.acl
-        """Hear the cells round the process's robots; with `[security] acl`, every pose (the router's rules)."""
+        self.by_cell = True
+        """Hear the cells round the process's robots (False: every `pose/...`, as before cells; for comparisons)."""
         self.cell_m = cell_size_m(config)
         self.hysteresis_m = CELL_HYSTERESIS * self.cell_m
         self.cover_m = cover_m(config)

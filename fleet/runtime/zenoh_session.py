@@ -241,7 +241,11 @@ def access_rules(
                     "messages": ["put"],
                     "flows": ["ingress"],
                     "permission": "allow",
-                    "key_exprs": [k for own in owned for k in (keys.pose(own), keys.reference(own), keys.status(own))],
+                    "key_exprs": [
+                        k
+                        for own in owned
+                        for k in (keys.pose(own), keys.cells_of(own), keys.reference(own), keys.status(own))
+                    ],
                 }
             )
             rules.append(

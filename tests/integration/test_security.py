@@ -347,8 +347,9 @@ def test_a_stolen_robot_key_can_neither_reshape_nor_stall_the_fleet(tmp_path: Pa
 
 
 def test_a_secured_fleet_in_hosts_has_every_robot(tmp_path: Path) -> None:
-    """robots_per_process = 3 with access control: each host speaks for its three robots."""
-    config_path = secured_config(tmp_path, fleet={"robots_per_process": 3})
+    """robots_per_process = 3 with access control: each host speaks for its three robots, their spatial-cell
+    pose copies included (safety on: a robot hears its neighbours only through cells)."""
+    config_path = secured_config(tmp_path, fleet={"robots_per_process": 3}, robot={"min_separation_m": 0.5})
     config = load_config(config_path)
     labels = config.robot_labels()
     started = time.monotonic()
@@ -364,6 +365,10 @@ def test_a_secured_fleet_in_hosts_has_every_robot(tmp_path: Path) -> None:
             time.sleep(10.0)
             last = {label: watcher.latest(label)[0] for label in labels}
             errors = {label: slot_distance(*watcher.latest(label)) for label in labels}
+            heard = {label: [s.closest_m for s in watcher.statuses[label][-3:]] for label in labels}
+    # Example 1's robots stand 1.5-2.5 m apart, inside the 3 m sensing radius: every robot must see one.
+    blind = {label: seen for label, seen in heard.items() if not seen or None in seen}
+    assert not blind, f"robots whose safety layer heard no neighbour (cell copies refused?): {blind}"
     moved = {label: math.hypot(last[label].x - first[label].x, last[label].y - first[label].y) for label in labels}
     assert min(moved.values()) > 1.0, f"metres moved in 10 s: {moved}"
     assert max(errors.values()) < 0.05, f"slot errors: {errors}"
