@@ -98,9 +98,12 @@ class Endpoint:
 class MemoryQuery:
     """One query as one queryable sees it; replies go straight to the asker's handler."""
 
-    def __init__(self, key_expr: zenoh.KeyExpr, pending: PendingGet) -> None:
+    def __init__(
+        self, key_expr: zenoh.KeyExpr, pending: PendingGet, parameters: zenoh.Parameters | None = None
+    ) -> None:
         self.key_expr = key_expr
         self.selector = key_expr
+        self.parameters = zenoh.Parameters("") if parameters is None else parameters
         self._pending = pending
         self._finished = False
 
@@ -215,11 +218,12 @@ class MemorySession:
         if consolidation is not zenoh.ConsolidationMode.NONE:
             raise NotImplementedError("the in-memory session answers only queries with ConsolidationMode.NONE")
         push, channel, done = _handler(handler)
-        key = zenoh.KeyExpr(selector)
+        parsed = zenoh.Selector(selector)  # a key expression and, after '?', its parameters
+        key = zenoh.KeyExpr(str(parsed.key_expr))
         reached = [q for q in self.network.queryables if q.key_expr.intersects(key)]
         pending = PendingGet(push, done, len(reached))
         for queryable in reached:
-            queryable.push(MemoryQuery(key, pending))
+            queryable.push(MemoryQuery(key, pending, parsed.parameters))
         return channel
 
     def liveliness(self) -> Liveliness:
