@@ -8,6 +8,7 @@ newest reference on the wire (extrapolated to now, as `ReferenceSource.choose` d
 level's slots are one product with F, Ḟ, F̈, and the law C runs once over every robot that
 drives. Whatever is unusual (no fresh parent, an "actual" level, no pose, not set off yet, no
 fleet time) goes through the robot's own per-agent code, so results are the per-agent path's.
+The links keep their references lazily: a payload is decoded only when a choice reads it.
 """
 
 from __future__ import annotations
@@ -112,6 +113,7 @@ class BatchedStep:
                     wire.append(k)
                     self._pending_pose[k] = pose
                 else:
+                    agent.link.take_references(now)
                     chosen = agent.chooser.choose(now, pose)
                     agent.control.command(now, pose, chosen)
                     self._keep(k, chosen, now)
@@ -154,6 +156,7 @@ class BatchedStep:
             chosen = self.steps[j].chosen
             return self.rows[j], float(self.theta[j]), chosen.heading, parent, now, now  # type: ignore[union-attr]
         source = agent.source
+        agent.link.take_reference(parent, now)
         reference = source.latest.get(parent)
         if reference is None or parent in source.departed or not source.fresh(reference.t, now):
             return None
@@ -172,6 +175,7 @@ class BatchedStep:
             pose = self._pending_pose.pop(k)
             centre = self._centre(k, now)
             if centre is None:  # no parent's reference: the nearest fresh ancestor, or hold (per agent)
+                agent.link.take_references(now)
                 chosen = agent.chooser.choose(now, pose)
                 agent.control.command(now, pose, chosen)
                 self._keep(k, chosen, now)

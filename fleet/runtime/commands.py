@@ -9,6 +9,8 @@ command from whoever is alive, not from luck.
 
 from __future__ import annotations
 
+import hashlib
+import struct
 from dataclasses import dataclass, field
 
 from fleet.contract.wire import FormationMsg
@@ -54,6 +56,7 @@ class FormationBook:
     formation: Formation
     authority: Authority | None = None
     _messages: dict[tuple[int, FormationCommand], FormationMsg] = field(default_factory=dict)
+    _digest: tuple[tuple[tuple[FormationCommand, ...], ...], str] | None = None
 
     def accept(self, level: int, message: FormationMsg, now_s: float | None = None) -> bool:
         """Apply a command (compacting at `now_s`); True if it was new. Raises CommandRejected with
@@ -84,6 +87,22 @@ class FormationBook:
             for c in self.formation.timeline(level).commands
         }
         self._messages = {key: m for key, m in self._messages.items() if key in held}
+
+    def digest(self) -> str:
+        """A short hex digest of every command held, level by level: two books with the same digest
+        answer a query with the same history, so a robot need not teach one that holds its own.
+        Recomputed only when a timeline's commands change."""
+        held = tuple(self.formation.timeline(level).commands for level in range(1, len(self.formation.levels) + 1))
+        if self._digest is not None and self._digest[0] == held:
+            return self._digest[1]
+        hasher = hashlib.blake2b(digest_size=8)
+        for level, commands in enumerate(held, start=1):
+            hasher.update(struct.pack("<II", level, len(commands)))
+            for c in commands:
+                t = c.target
+                hasher.update(struct.pack("<6d", c.start_s, c.duration_s, t.phi, t.alpha, t.beta, t.gamma))
+        self._digest = (held, hasher.hexdigest())
+        return self._digest[1]
 
     def history(self, level: int) -> list[FormationMsg]:
         commands = self.formation.timeline(level).commands[-HISTORY_PER_LEVEL:]

@@ -18,6 +18,11 @@ With `trace` set the host also publishes, per robot and step, a `Trace` on
 `fleet/<name>/trace/<level>/<i>/<j>`: when the step started (its reference's `t`), when its
 command was issued, which reference it used and when that reference reached this process.
 Nothing else reads these; bench/latency.py does. Off by default, so the wire is unchanged.
+
+The host's robots hold the same formation book, so one of them (the first) declares the formation
+queryable and sends the formation sync for all, and what it learns goes into every book. A host
+without the leader steps as soon as the reference its top robots build on arrives (`wake`: the
+cascade across hosts, as an agent in its own process does), its period still the bound.
 """
 
 from __future__ import annotations
@@ -25,7 +30,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from collections import OrderedDict
+from collections import Counter, OrderedDict
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -142,10 +147,35 @@ class Host:
             agent = Agent(config, label, session, bridge, step_clock, monotonic, fleet_time, self.neighbourhood)
             self.hosted.append(_Hosted(agent, step_clock))
         self.agents = [h.agent for h in self.hosted]
+        first = self.agents[0].link
+        first.syncs_for = [agent.link for agent in self.agents]  # one formation queryable and sync a process
+        for agent in self.agents[1:]:
+            agent.link.syncs = False
+        if vectorised:  # a reference is decoded when a step reads it (most build on an in-host parent's)
+            for agent in self.agents:
+                agent.link.lazy_references = True
+        self.wake = self._wake_on_roots()
+        """Set when the reference the host's top robots build on arrives (None: the host has the leader)."""
         self.neighbourhood.counters = self.agents[0].counters  # its rejections show in the first robot's status
         self._arrivals: _Arrivals | None = None
         self.fleet_time = fleet_time
         self.batch = BatchedStep(config, self.agents, clock, self.sim_fleet, trace) if vectorised else None
+
+    def _wake_on_roots(self) -> threading.Event | None:
+        """Let the host's top robots (whose parent lives elsewhere) wake its loop when their parent's
+        reference arrives; when they have several parents, the one most of them build on (one wake a
+        period, not one per parent). None when the host carries the leader: it steps on its period."""
+        hosted = {agent.robot.number for agent in self.agents}
+        roots = [agent for agent in self.agents if agent.source.parent not in hosted]
+        if any(agent.source.parent is None for agent in roots):
+            return None
+        waker = Counter(agent.source.parent for agent in roots).most_common(1)[0][0]
+        wake = threading.Event()
+        for agent in roots:
+            if agent.source.parent == waker:
+                agent.link.wake_on_reference = True
+                agent.link.arrived = wake
+        return wake
 
     def declare(self) -> None:
         """Declare every agent (their statuses and syncs spread over their periods), and the traces."""
@@ -219,7 +249,7 @@ class Host:
         """Run every agent until `stop` (or for `duration_s`), then stop each vehicle and undeclare."""
         self.declare()
         try:
-            for missed in Pacer(self.config.period_s).periods(stop, duration_s):
+            for missed in Pacer(self.config.period_s).periods(stop, duration_s, self.wake):
                 self.tick(missed)
         finally:
             self.close()

@@ -7,6 +7,16 @@ mission are answered. A payload that does not decode is counted as rejected and 
 limited). Who is alive comes from one `LivelinessWatcher`. Status goes out every
 STATUS_PERIOD_S, and the formation (and, until the fleet has started, the mission) is asked for
 again every SYNC_PERIOD_S, so a robot that missed a command or the start learns it.
+
+The formation sync asks with the digest of its own book (`formation/*?digest=<hex>`): a robot
+whose book has the same digest has nothing to teach and does not answer, so a fleet in agreement
+costs one query per robot, not one answer per pair. A query without a digest (an operator's)
+is answered in full as ever. In a host, one link (`syncs_for`) answers and asks for all the
+host's robots, and what it learns goes into each of their books.
+
+A host's links may keep references lazily (`lazy_references`): the newest payload of each
+ancestor waits undecoded until the step needs it (`take_reference`), or the next status period
+at the latest, when it is decoded (and a bad one rejected and counted).
 """
 
 from __future__ import annotations
@@ -33,7 +43,7 @@ from fleet.contract.wire import (
     WireError,
     decode,
     encode,
-    reference_message,
+    encode_fields,
 )
 from fleet.core.hierarchy import Label, Robot
 from fleet.runtime.authority import authority_for, commander_for
@@ -49,6 +59,8 @@ STATUS_PERIOD_S = 0.5
 SYNC_PERIOD_S = 3.0
 QUERY_TIMEOUT_S = 1.0
 REPLIES_PER_PERIOD = 32
+SYNC_DIGEST = "digest"
+"""The sync query's selector parameter: the asker's `FormationBook.digest()`."""
 """Query replies taken per period at most: a flood of replies waits (and expires), the loop keeps its period."""
 
 Samples = zenoh.Subscriber[zenoh.handlers.Handler[zenoh.Sample]]
@@ -136,6 +148,16 @@ class FleetLink:
         """Set before `declare()` (an agent in its own process): references arrive by callback and set
         `arrived` when they come from the ancestor built on, so the loop steps at once (the cascade)."""
         self.arrived = threading.Event()
+        self.syncs = True
+        """Whether this link declares the formation queryable and asks for the formation (set False before
+        `declare()` for every hosted robot but the one that syncs for the host)."""
+        self.syncs_for: list[FleetLink] = [self]
+        """The links whose books what this link's formation sync learns goes into (a host: all of its robots')."""
+        self.lazy_references = False
+        """Keep each ancestor's newest reference undecoded until needed (a vectorised host, where a robot
+        mostly builds on its in-host parent's virtual leader of the same period)."""
+        self._pending_references: dict[int, tuple[bytes, float]] = {}
+        self._last_now = 0.0
         self._inboxes: dict[int, ReferenceInbox] = {}
         self._inbox_subs: list[zenoh.Subscriber[None]] = []
         self.arrival_s: dict[int, tuple[float, float]] = {}
@@ -159,7 +181,9 @@ class FleetLink:
         # Queries wait in rings: a full FifoChannel would block whoever delivers, which can be
         # this loop itself in a host (see `Replies`); a dropped query ends unanswered by this
         # robot, and the asker has every other robot's answer and asks again.
-        self._formation_queryable = s.declare_queryable(k.every_formation, zenoh.handlers.RingChannel(64))
+        self._formation_queryable: Queries | None = None
+        if self.syncs:
+            self._formation_queryable = s.declare_queryable(k.every_formation, zenoh.handlers.RingChannel(64))
         self.liveliness = LivelinessWatcher(s, k)
         if self.is_leader:
             self._mission_queryable = s.declare_queryable(k.mission, zenoh.handlers.RingChannel(64))
@@ -181,7 +205,8 @@ class FleetLink:
             if self.book.formation.level_of(self.robot.number).reference == "actual":
                 parent = robots[self.source.parent]  # type: ignore[index]
                 self._parent_pose_sub = s.declare_subscriber(k.pose(parent.label), zenoh.handlers.RingChannel(4))
-        self._query(k.every_formation)
+        if self.syncs:
+            self._sync_formation()
         if not self.is_leader:
             self._query(k.mission)
         # Last, so that whoever sees this robot alive can also reach its subscribers.
@@ -200,6 +225,10 @@ class FleetLink:
         for ancestor, inbox in self._inboxes.items():
             inbox.wakes = ancestor == wanted
 
+    def _sync_formation(self) -> None:
+        """Ask for every level's commands, saying what this robot holds: whoever holds the same stays quiet."""
+        self._query(f"{self.keys.every_formation}?{SYNC_DIGEST}={self.book.digest()}")
+
     def _query(self, selector: str) -> None:
         replies = get_all(self.session, selector, QUERY_TIMEOUT_S)
         self._pending_replies.append((self.monotonic() + QUERY_TIMEOUT_S, replies))
@@ -207,14 +236,12 @@ class FleetLink:
     # ----- what goes out ------------------------------------------------------------------
     def publish_pose(self, pose: MeasuredPose) -> bytes:
         """Publish the vehicle's pose; returns the payload put (the safety layer sends it on under its cell)."""
-        payload = encode(
-            Pose(t=pose.t_s, x=pose.x_m, y=pose.y_m, theta=pose.theta_rad, v=pose.v_mps, omega=pose.omega_radps)
-        )
+        payload = encode_fields(Pose, (pose.t_s, pose.x_m, pose.y_m, pose.theta_rad, pose.v_mps, pose.omega_radps))
         self._pose_pub.put(payload)
         return payload
 
     def publish_reference(self, now: float, chosen: Chosen) -> None:
-        self._reference_pub.put(encode(reference_message(now, chosen.point, chosen.pose, chosen.heading)))
+        self._reference_pub.put(encode_fields(Reference, chosen.reference_values(now)))  # reference_message's bytes
 
     def publish_status(self, status: Status) -> None:
         self._status_pub.put(encode(status))
@@ -236,10 +263,13 @@ class FleetLink:
         """Publish `status()` and ask again for commands (and the mission) when each is due."""
         tick = self.monotonic()
         if tick >= self._next_status:
+            if self._pending_references:  # lazily kept references are checked at least this often
+                self.take_references(self._last_now)
             self.publish_status(status())
             self._next_status = tick + STATUS_PERIOD_S
         if tick >= self._next_sync:
-            self._query(self.keys.every_formation)
+            if self.syncs:
+                self._sync_formation()
             if self.mission_t0 is None and not self.is_leader:
                 self._query(self.keys.mission)
             self._next_sync = tick + SYNC_PERIOD_S
@@ -254,14 +284,22 @@ class FleetLink:
                 self._accept_mission(sample.payload.to_bytes(), now)
         self._answer_queries()
         self.arrived.clear()  # what arrives from here on is news for the next step
+        self._last_now = now
         to_fleet_s = None  # arrivals are stamped on the monotonic clock (cheap on zenoh's thread)
+        pending = self._pending_references if self.lazy_references else None
         for ancestor, inbox in self._inboxes.items():
             while (waiting := inbox.take()) is not None:
+                if pending is not None:  # the newest waits for the step; older ones are superseded
+                    pending[ancestor] = waiting
+                    continue
                 if to_fleet_s is None:
                     to_fleet_s = self.clock() - self.monotonic()
                 self._offer_reference(ancestor, waiting[0], now, waiting[1] + to_fleet_s)
         for ancestor, subscriber in self._reference_subs.items():
             while (sample := subscriber.try_recv()) is not None:
+                if pending is not None:
+                    pending[ancestor] = (sample.payload.to_bytes(), 0.0)
+                    continue
                 self._offer_reference(ancestor, sample.payload.to_bytes(), now)
         while self._parent_pose_sub is not None and (sample := self._parent_pose_sub.try_recv()) is not None:
             try:
@@ -285,9 +323,32 @@ class FleetLink:
             if self._drain_replies(replies, now, budget) and tick < deadline
         ]
 
+    @property
+    def waiting_references(self) -> list[int]:
+        """The ancestors whose newest reference waits undecoded (lazy references)."""
+        return list(self._pending_references)
+
+    def take_reference(self, ancestor: int, now: float) -> None:
+        """Decode and offer the newest reference of `ancestor` kept lazily, if one waits."""
+        waiting = self._pending_references.pop(ancestor, None)
+        if waiting is not None:
+            arrived_s = waiting[1] + self.clock() - self.monotonic() if waiting[1] else 0.0
+            self._offer_reference(ancestor, waiting[0], now, arrived_s)
+
+    def take_references(self, now: float) -> None:
+        """Decode and offer every reference kept lazily (before a choice among all the ancestors)."""
+        for ancestor in list(self._pending_references):
+            self.take_reference(ancestor, now)
+
     def _answer_queries(self) -> None:
-        while (query := self._formation_queryable.try_recv()) is not None:
+        own_digest = None
+        while self._formation_queryable is not None and (query := self._formation_queryable.try_recv()) is not None:
             with query:
+                asked = query.parameters.get(SYNC_DIGEST)
+                if asked is not None:
+                    own_digest = self.book.digest() if own_digest is None else own_digest
+                    if asked == own_digest:
+                        continue  # the asker holds what this robot holds: nothing to teach
                 for level in range(1, len(self.book.formation.levels) + 1):
                     key = self.keys.formation(level)
                     if query.key_expr.intersects(key):
@@ -312,7 +373,7 @@ class FleetLink:
             if key == self.keys.mission:
                 self._accept_mission(reply.ok.payload.to_bytes(), now)
             else:
-                self._accept_formation(key, reply.ok.payload.to_bytes(), now)
+                self._accept_formation(key, reply.ok.payload.to_bytes(), now, self.syncs_for)
         return not complete or replies.waiting > 0
 
     def _offer_reference(self, ancestor: int, payload: bytes, now: float, arrived_s: float = 0.0) -> None:
@@ -330,13 +391,16 @@ class FleetLink:
         self.counters.rejected += 1
         self.warnings.warning(what, f"rejected {what}: {error}", now)
 
-    def _accept_formation(self, key: str, payload: bytes, now: float) -> None:
+    def _accept_formation(self, key: str, payload: bytes, now: float, links: list[FleetLink] | None = None) -> None:
+        """Decode a formation command once and offer it to this link's book, or to each of `links`' books
+        (a rejection counted once, here)."""
         try:
             parsed = self.keys.parse(key)
             if parsed is None or parsed.level is None:
                 raise ValueError("not a formation key of this fleet")
             message = decode(FormationMsg, payload)
-            if self.book.accept(parsed.level, message, now):
+            books = [self.book] if links is None else [link.book for link in links]
+            if sum(book.accept(parsed.level, message, now) for book in books):
                 log.info(
                     "formation level %d -> phi=%.3f alpha=%.3f beta=%.3f gamma=%.3f from %+.2f s over %.2f s",
                     parsed.level,
