@@ -2,15 +2,20 @@
 
 from __future__ import annotations
 
-import numpy as np
-
 from fleet.contract.bridge import Bridge, BridgeHealth, Clock, MeasuredPose
-from fleet.core.unicycle import VehicleLimits, VehicleState, step
+from fleet.core.unicycle import OneState, VehicleLimits, step_one
+
+HEALTH = BridgeHealth("ok", armed=True, mode="SIM")
+"""A simulated vehicle is always well: one health for every reading."""
 
 
 class SimBridge(Bridge):
+    """One vehicle in plain floats (`step_one`: the batched `step`'s operations for one robot, without
+    numpy's cost per call on one number), stepped to the clock on every pose reading."""
+
     def __init__(self, start_pose: tuple[float, float, float], limits: VehicleLimits, clock: Clock) -> None:
-        self._state = VehicleState.at(*(np.array([p]) for p in start_pose))
+        x, y, theta = (float(p) for p in start_pose)
+        self._state: OneState = (x, y, theta, 0.0, 0.0)
         self._limits = limits
         self._clock = clock
         self._command = (0.0, 0.0)
@@ -23,24 +28,21 @@ class SimBridge(Bridge):
         now = self._clock()
         if self._t_s is None:
             self._t_s = now
-        step(self._state, np.array([self._command[0]]), np.array([self._command[1]]), now - self._t_s, self._limits)
+        self._state = step_one(self._state, self._command[0], self._command[1], now - self._t_s, self._limits)
         self._t_s = now
         return now
 
     def send(self, v_mps: float, omega_radps: float) -> None:
         """The command holds from the last pose reading on: an agent reads, then commands, so the
         vehicle moves exactly as in the one-process simulator (and integrates once a period)."""
-        self._command = (v_mps, omega_radps)
+        self._command = (float(v_mps), float(omega_radps))
 
     def latest_pose(self) -> MeasuredPose:
         now = self._advance()
-        s = self._state
-        return MeasuredPose(
-            now, float(s.x_m[0]), float(s.y_m[0]), float(s.theta_rad[0]), float(s.v_mps[0]), float(s.omega_radps[0])
-        )
+        return MeasuredPose(now, *self._state)
 
     def health(self) -> BridgeHealth:
-        return BridgeHealth("ok", armed=True, mode="SIM")
+        return HEALTH
 
     def stop(self) -> None:
         self.send(0.0, 0.0)

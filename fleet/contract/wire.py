@@ -244,6 +244,52 @@ def encode(message: Message) -> bytes:
     return msgpack.packb(message.model_dump(), use_bin_type=True)
 
 
+# The fields of the payloads every robot puts every period, in the models' order, with their bounds:
+# `encode_fields` packs them without building a model, and falls back to the model (and its error)
+# for any value outside them, so the bytes and the refusals are the same as `encode(Model(...))`.
+_TIME = (MIN_TIME_S, MAX_TIME_S)
+_POSITION, _SPEED, _ACCEL = (
+    (-MAX_POSITION_M, MAX_POSITION_M),
+    (-MAX_SPEED_MPS, MAX_SPEED_MPS),
+    (-MAX_ACCEL_MPS2, MAX_ACCEL_MPS2),
+)
+_RATE, _ANGLE = (-MAX_RATE_RADPS, MAX_RATE_RADPS), (-MAX_ANGLE_RAD, MAX_ANGLE_RAD)
+FAST_FIELDS: dict[type[Message], tuple[tuple[str, tuple[float, float]], ...]] = {
+    Pose: (("t", _TIME), ("x", _POSITION), ("y", _POSITION), ("theta", _ANGLE), ("v", _SPEED), ("omega", _RATE)),
+    Reference: (
+        ("t", _TIME),
+        ("x", _POSITION),
+        ("y", _POSITION),
+        ("vx", _SPEED),
+        ("vy", _SPEED),
+        ("ax", _ACCEL),
+        ("ay", _ACCEL),
+        ("theta", _ANGLE),
+        ("v", _SPEED),
+        ("omega", _RATE),
+        ("leader_theta", _ANGLE),
+        ("leader_omega", _RATE),
+        ("leader_domega", _ACCEL),
+    ),
+}
+
+
+def encode_fields(model: type[Message], values: tuple[float, ...]) -> bytes:
+    """`encode(model(**fields))` for a model of FAST_FIELDS given its values in order, without pydantic's
+    cost on the hot path (a robot puts a pose and a reference every period); same bytes, same errors."""
+    names, bounds = _FAST[model]
+    if len(values) == len(names):
+        for value, (low, high) in zip(values, bounds):  # noqa: B905 (lengths checked above)
+            if type(value) is not float or not low <= value <= high:  # NaN fails both comparisons
+                break
+        else:
+            return msgpack.packb(dict(zip(names, values)), use_bin_type=True)  # noqa: B905
+    return encode(model(**dict(zip(names, values, strict=False))))
+
+
+_FAST = {model: (tuple(n for n, _ in fields), tuple(b for _, b in fields)) for model, fields in FAST_FIELDS.items()}
+
+
 def decode(model: type[M], payload: bytes) -> M:
     """The payload as `model`, or WireError saying why not."""
     try:

@@ -108,7 +108,33 @@ def _step_one(
 ) -> None:
     """`step` for one vehicle in plain floats, the same operations in the same order (a SimBridge or
     an autopilot steps one vehicle; numpy costs about a microsecond a call on one number)."""
-    v_prev, omega_prev = float(state.v_mps[0]), float(state.omega_radps[0])
+    x, y, theta, v, omega = step_one(
+        (
+            float(state.x_m[0]),
+            float(state.y_m[0]),
+            float(state.theta_rad[0]),
+            float(state.v_mps[0]),
+            float(state.omega_radps[0]),
+        ),
+        v_cmd_mps,
+        omega_cmd_radps,
+        dt_s,
+        limits,
+    )
+    state.x_m, state.y_m, state.theta_rad = np.array([x]), np.array([y]), np.array([theta])
+    state.v_mps, state.omega_radps = np.array([v]), np.array([omega])
+
+
+OneState = tuple[float, float, float, float, float]
+"""One vehicle's (x_m, y_m, theta_rad, v_mps, omega_radps) in plain floats."""
+
+
+def step_one(state: OneState, v_cmd_mps: float, omega_cmd_radps: float, dt_s: float, limits: VehicleLimits) -> OneState:
+    """`step` of one vehicle held in plain floats (a SimBridge's): the new (x, y, θ, v, ω); the state
+    unchanged for dt <= 0, as `step` leaves it."""
+    if dt_s <= 0.0:
+        return state
+    x, y, theta, v_prev, omega_prev = state
     v_target = min(max(v_cmd_mps, -limits.max_speed_mps), limits.max_speed_mps)
     omega_target = min(max(omega_cmd_radps, -limits.max_omega_radps), limits.max_omega_radps)
     if limits.time_constant_s > 0.0:
@@ -118,9 +144,6 @@ def _step_one(
     if math.isfinite(limits.max_accel_mps2):
         dv_max = limits.max_accel_mps2 * dt_s
         v_target = v_prev + min(max(v_target - v_prev, -dv_max), dv_max)
-    x, y, theta = arc_one(
-        float(state.x_m[0]), float(state.y_m[0]), float(state.theta_rad[0]), v_target, omega_target, dt_s
-    )
+    x, y, theta = arc_one(x, y, theta, v_target, omega_target, dt_s)
     theta -= TWO_PI * math.floor((theta + math.pi) / TWO_PI)  # wrap_angle's own fold
-    state.x_m, state.y_m, state.theta_rad = np.array([x]), np.array([y]), np.array([theta])
-    state.v_mps, state.omega_radps = np.array([v_target]), np.array([omega_target])
+    return x, y, theta, v_target, omega_target

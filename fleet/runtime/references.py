@@ -62,6 +62,26 @@ class Chosen:
     source: int | None = None  # the ancestor whose reference was used (None: the leader's own)
     age_s: float = 0.0  # how old that reference was
     paused: bool = False  # the leader's path, held still while its fleet is out of sight
+    floats: tuple[float, ...] | None = None
+    """The same virtual leader in plain floats (x, y, vx, vy, ax, ay, θ, v, ω) when the chooser has them."""
+
+    def reference_values(self, t_s: float) -> tuple[float, ...]:
+        """The Reference at `t_s` of this virtual leader as `encode_fields` takes it (plain floats)."""
+        h = self.heading
+        heading = (float(h.theta_rad), float(h.omega_radps), float(h.domega_radps2))
+        if self.floats is not None:
+            return (t_s, *self.floats, *heading)
+        point, pose = self.point, self.pose
+        return (
+            t_s,
+            *(float(v) for v in point.position_m),
+            *(float(v) for v in point.velocity_mps),
+            *(float(v) for v in point.acceleration_mps2),
+            float(pose.theta_rad),
+            float(pose.v_mps),
+            float(pose.omega_radps),
+            *heading,
+        )
 
 
 class Chooser(Protocol):
@@ -147,7 +167,8 @@ class ReferenceSource:
                 pose = pose_of_one(point, pose[2])
             if len(self._paths[ancestor]) < 2:  # cannot happen: every path ends with this robot
                 raise RuntimeError(f"no path from robot {ancestor} to robot {self.number}")
-            return Chosen(kinematics_of_point(point), unicycle_pose_of(pose), heading, ancestor, dt)
+            floats = (*point, *pose[2:])
+            return Chosen(kinematics_of_point(point), unicycle_pose_of(pose), heading, ancestor, dt, floats=floats)
         return None
 
     def _transform(self, level: int, now_s: float, heading: Heading) -> tuple[Matrix, Matrix, Matrix]:

@@ -1,0 +1,71 @@
+"""The per-period fast paths give exactly what the general ones give: the bytes of `encode(Model(...))`
+and its refusals (`encode_fields`), a SimBridge's float vehicle the batched `step`, a follower's
+published reference the one `reference_message` builds from its arrays."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+from pydantic import ValidationError
+
+from bridges.sim import SimBridge
+from fleet.contract.wire import FAST_FIELDS, MAX_SPEED_MPS, Pose, Reference, encode, encode_fields, reference_message
+from fleet.core.formation import Heading
+from fleet.core.unicycle import VehicleLimits, VehicleState, step
+from fleet.core.virtual_leader import Kinematics, UnicyclePose
+from fleet.runtime.references import Chosen
+
+NAMES = {model: [name for name, _ in fields] for model, fields in FAST_FIELDS.items()}
+finite = st.floats(min_value=-1e3, max_value=1e3, allow_nan=False)
+
+
+@given(st.floats(min_value=1e9, max_value=4e9), st.lists(finite, min_size=12, max_size=12))
+def test_encode_fields_packs_the_bytes_the_model_does(t_s: float, values: list[float]) -> None:
+    for model in (Pose, Reference):
+        row = (t_s, *values[: len(NAMES[model]) - 1])
+        assert encode_fields(model, row) == encode(model(**dict(zip(NAMES[model], row, strict=True))))
+
+
+@pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf, MAX_SPEED_MPS * 1.01, 1])
+def test_encode_fields_refuses_what_the_model_refuses(bad: float) -> None:
+    row = (1.7e9, 1.0, 2.0, 0.5, bad, 0.1)  # v: a speed
+    if isinstance(bad, int):  # strict: an int where a float belongs is the model's call, taken as it takes it
+        assert encode_fields(Pose, row) == encode(Pose(**dict(zip(NAMES[Pose], row, strict=True))))
+        return
+    with pytest.raises(ValidationError):
+        encode_fields(Pose, row)
+    with pytest.raises(ValidationError):
+        encode_fields(Pose, (1.0, 1.0, 2.0, 0.5, 1.0, 0.1))  # a time before 2000
+
+
+def test_a_follower_publishes_the_reference_its_arrays_give() -> None:
+    floats = (1.0, 2.0, 0.3, -0.4, 0.01, 0.02, 0.7, 0.5, 0.05)
+    point = Kinematics(np.array(floats[0:2]), np.array(floats[2:4]), np.array(floats[4:6]))
+    pose = UnicyclePose(*(np.array(v) for v in (floats[0], floats[1], *floats[6:])))
+    heading = Heading(0.2, 0.01, 0.0)
+    with_floats = Chosen(point, pose, heading, 0, 0.0, floats=floats)
+    chosen = Chosen(point, pose, heading, 0)
+    expected = encode(reference_message(1.7e9, point, pose, heading))
+    assert encode_fields(Reference, with_floats.reference_values(1.7e9)) == expected
+    assert encode_fields(Reference, chosen.reference_values(1.7e9)) == expected
+
+
+@given(st.lists(st.tuples(finite, finite, st.floats(min_value=0.0, max_value=0.2)), min_size=1, max_size=20))
+def test_a_sim_bridge_moves_as_the_batched_step(commands: list[tuple[float, float, float]]) -> None:
+    limits = VehicleLimits(max_speed_mps=2.0, max_omega_radps=1.5)
+    now = [1.7e9]
+    bridge = SimBridge((1.0, -2.0, 0.3), limits, lambda: now[0])
+    bridge.start()
+    state = VehicleState.at(np.array([1.0, 1.0]), np.array([-2.0, -2.0]), np.array([0.3, 0.3]))  # numpy's path
+    for v, omega, dt in commands:
+        bridge.send(v, omega)
+        before = now[0]
+        now[0] += dt
+        step(state, np.array([v, v]), np.array([omega, omega]), now[0] - before, limits)  # the bridge's own dt
+        pose = bridge.latest_pose()
+        expected = (state.x_m[0], state.y_m[0], state.theta_rad[0], state.v_mps[0], state.omega_radps[0])
+        assert (pose.x_m, pose.y_m, pose.theta_rad, pose.v_mps, pose.omega_radps) == pytest.approx(expected, abs=1e-9)
