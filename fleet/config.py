@@ -235,6 +235,12 @@ class SafetyTable(Table):
     cell_m: PositiveFloat | None = None
     """The side of the spatial cells poses are also published under (None: derived from the sensing radius and
     the reach of a stale pose, `fleet.runtime.safety_layer.cell_size_m`); refused below `sensing_radius_m` / 4."""
+    reciprocal: bool = True
+    """Each half of a pair shifted by the pair's mean published point velocity (robots moving together are not
+    slowed), tightened by `velocity_agreement_mps`; false: the plain halves (docs/safety.md)."""
+    velocity_agreement_mps: NonNegativeFloat | None = None
+    """δ: how far two robots' mean point velocities of a pair may differ (None: derived from the limits and the
+    period, `fleet.core.safety.velocity_agreement_mps`)."""
 
     @model_validator(mode="after")
     def _cells_not_too_small(self) -> SafetyTable:
@@ -260,6 +266,8 @@ class SafetyTable(Table):
             lookahead_m=self.lookahead_m,
             gain_per_s=self.gain_per_s,
             margin_m=self.margin_m,
+            reciprocal=self.reciprocal,
+            velocity_agreement_mps=self.velocity_agreement_mps,
         )
 
 

@@ -11,6 +11,7 @@ writes to a recorder it is given, so it stands on the core and the wire contract
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -24,7 +25,7 @@ from fleet.contract.wire import Message, Pose, reference_message
 from fleet.core.arrays import Array
 from fleet.core.formation import Formation, Heading, LevelSpec
 from fleet.core.paths import LeaderPath, LeaderState
-from fleet.core.safety import NeighbourList, SafetyLimits, filter_fleet
+from fleet.core.safety import NeighbourList, SafetyLimits, filter_fleet, velocity_agreement_mps
 from fleet.core.steering import RestPolicy, steer
 from fleet.core.timeline import FormationCommand
 from fleet.core.tracking import Gains
@@ -123,7 +124,7 @@ def run(
     times = np.empty(steps + 1)
     poses = np.empty((steps + 1, len(hierarchy), 3))
     slots = np.empty((steps + 1, len(hierarchy), 2))
-    guard = None if world.safety is None else _Guard(steps + 1, world.sensing_radius_m)
+    guard = None if world.safety is None else _Guard(steps + 1, world.sensing_radius_m, world.safety, period)
     for k in range(steps + 1):
         elapsed = k * period
         t = t0_s + elapsed
@@ -134,7 +135,8 @@ def run(
         v, omega, _ = steer(state.x_m, state.y_m, state.theta_rad, targets, world.gains, world.rest)
         slots[k] = points.position_m
         if world.safety is not None and guard is not None:
-            v, omega = guard.filter(k, world, poses[k], v, omega)
+            measured = np.column_stack((state.v_mps, state.omega_radps)) if guard.limits.reciprocal else None
+            v, omega = guard.filter(k, world, poses[k], v, omega, measured)
         if recorder is not None:
             heading = Heading(leader.theta_rad, leader.omega_radps, leader.domega_radps2)
             for n, label in enumerate(labels):
@@ -153,25 +155,38 @@ class _Guard:
     """The batched safety filter of a run and what it saw each step.
 
     It keeps a Verlet list of the robot pairs across steps (`NeighbourList`), so that the pairs are
-    searched afresh only when some robot has moved more than half the skin since the last search.
+    searched afresh only when some robot has moved more than half the skin since the last search. With
+    `reciprocal` limits every robot's velocities go to the filter, with the δ the robots use at this period
+    (the simulator's robots agree exactly; the same rule keeps the run comparable with the agents').
     """
 
     SKIN_M = 1.0
     """Beyond the sensing radius: a larger skin is rebuilt less often but carries more pairs each step."""
 
-    def __init__(self, steps: int, sensing_radius_m: float) -> None:
+    def __init__(self, steps: int, sensing_radius_m: float, limits: SafetyLimits, period_s: float) -> None:
+        if limits.velocity_agreement_mps is None:
+            limits = dataclasses.replace(limits, velocity_agreement_mps=velocity_agreement_mps(limits, period_s))
+        self.limits = limits
         self.neighbours = NeighbourList(sensing_radius_m, self.SKIN_M)
         self.closest_m = np.full(steps, np.inf)
         self.pairs = np.full((steps, 2), -1, dtype=np.int64)
         self.deadlocks = np.zeros(steps, dtype=np.int64)
         self.fallbacks = np.zeros(steps, dtype=np.int64)
 
-    def filter(self, k: int, world: World, poses: Array, v: Array, omega: Array) -> tuple[Array, Array]:
-        """Every robot's safe (v, ω) at step k; the nominal's own floats where nothing binds."""
-        assert world.safety is not None
+    def filter(
+        self, k: int, world: World, poses: Array, v: Array, omega: Array, velocities: Array | None = None
+    ) -> tuple[Array, Array]:
+        """Every robot's safe (v, ω) at step k; the nominal's own floats where nothing binds. `velocities`
+        (N, 2): each robot's v_mps, omega_radps as it drives now, for the reciprocal form."""
         nominal = np.column_stack((np.asarray(v, dtype=np.float64), np.asarray(omega, dtype=np.float64)))
         safe = filter_fleet(
-            poses, nominal, world.safety, world.sensing_radius_m, world.obstacles_xyr_m, neighbours=self.neighbours
+            poses,
+            nominal,
+            self.limits,
+            world.sensing_radius_m,
+            world.obstacles_xyr_m,
+            velocities,
+            neighbours=self.neighbours,
         )
         self.deadlocks[k] = int(np.count_nonzero(safe.deadlock))
         self.fallbacks[k] = int(np.count_nonzero(safe.fallback))

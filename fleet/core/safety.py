@@ -15,8 +15,17 @@ the other's command. With measured velocities (optional) the pair's halves are s
 pair's mean measured point velocity ū = (û_i + û_k)/2, the reciprocal form: −2 d·(u_i − ū) ≤ γ h / 2;
 the two halves still add up to ḣ ≥ −γ h exactly, for any ū both robots agree on, and when velocities
 persist each half allows all the pair allows: a ring of robots may turn as one, which the plain
-halves forbid (their symmetric swaps jam; docs/safety.md). Without velocities ū = 0. An obstacle
-(centre o, radius r) is taken wholly by the robot: h = |p − o|² − (r + (s + m)/2 + l)²,
+halves forbid (their symmetric swaps jam; docs/safety.md). Without velocities ū = 0.
+
+Agreement. Robots apart compute ū each from poses of their own (the robots' safety layer: robot i from the
+pose it last published and k's last heard, so ū_i = ū_k once each has heard the other's newest); they may
+still differ. Each reciprocal half is therefore tightened by δ = `velocity_agreement_mps`:
+−2 d·(u_i − ū_i) ≤ γh/2 − 2|d|δ (b − δ after normalisation), and k's −2(−d)·(u_k − ū_k) ≤ γh/2 − 2|d|δ.
+Proof that the pair keeps ḣ ≥ −γh whenever |ū_i − ū_k| ≤ 2δ: adding the two halves,
+ḣ = 2d·(u_i − u_k) ≥ −γh + 2d·(ū_i − ū_k) + 4|d|δ ≥ −γh − 2|d|·|ū_i − ū_k| + 4|d|δ ≥ −γh (Cauchy–Schwarz).
+A robot given a plain half (ū = 0, no δ) against a neighbour that takes a reciprocal one has no such
+bound: the callers make that choice from the two poses' timestamps, which both robots see alike.
+An obstacle (centre o, radius r) is taken wholly by the robot: h = |p − o|² − (r + (s + m)/2 + l)²,
 −2 (p − o)·u ≤ γ h, keeping the centre r + (s + m)/2 from o.
 Every row is normalised by |2 d|, so that it reads n·u ≤ b with a unit n and b in m/s.
 
@@ -49,7 +58,7 @@ misses none within its radius, and it knows which of them can hold a robot's nea
 
 Fallback. With every h ≥ 0 and ū = 0, u = 0 satisfies every row and the limits, so the QP is
 feasible. It can be infeasible only inside a barrier (h < 0: a start too close, a discretisation
-step past it, a poor pose) or when ū asks a boxed-in robot to make way. Then the command is the
+step past it, a poor pose) or when ū (or δ) asks a boxed-in robot to make way. Then the command is the
 least violating one within the limits: t* = min over the rectangle of the largest row violation
 max_j (n_j·u − b_j) (a 3-variable LP solved exactly at its vertices), and among the commands
 violating no row by more than t*, the one nearest u_nom; `fallback` is True.
@@ -108,6 +117,12 @@ class SafetyLimits:
     margin_m: float = 0.0
     deadlock_fraction: float = 0.1
     deadlock_turn_rad: float = 0.3
+    reciprocal: bool = False
+    """Whether the callers (the robots' safety layer, the simulator) pass velocities for the reciprocal form."""
+    velocity_agreement_mps: float | None = None
+    """δ: each reciprocal half is tightened by this (m/s), so that the pair keeps ḣ ≥ −γh while the two robots'
+    ū differ by up to 2δ (module docstring); None: 0 here, `velocity_agreement_mps(limits, period_s)` in the
+    callers."""
 
     def __post_init__(self) -> None:
         for name in ("max_speed_mps", "max_omega_radps", "lookahead_m", "gain_per_s"):
@@ -120,6 +135,14 @@ class SafetyLimits:
                 raise ValueError(f"{name} must be finite and >= 0 (got {value})")
         if self.deadlock_fraction >= 1.0:
             raise ValueError(f"deadlock_fraction must be < 1 (got {self.deadlock_fraction})")
+        agreement = self.velocity_agreement_mps
+        if agreement is not None and not (math.isfinite(agreement) and agreement >= 0.0):
+            raise ValueError(f"velocity_agreement_mps must be finite and >= 0 (got {agreement})")
+
+    @property
+    def agreement_mps(self) -> float:
+        """δ as the rows use it (unset: 0)."""
+        return 0.0 if self.velocity_agreement_mps is None else self.velocity_agreement_mps
 
     @property
     def robot_distance_m(self) -> float:
@@ -164,6 +187,22 @@ class SafeFleetCommand:
     closest_m: Array
     fallback: NDArrayBool
     deadlock: NDArrayBool
+
+
+def point_acceleration_mps2(limits: SafetyLimits) -> float:
+    """The assumed bound on how fast a robot's point velocity changes, s·W: its top speed s swung round at the
+    turn-rate limit W. An assumption about the commands (the tracking law's are smooth; the filter's own
+    output can jump when a row starts to bind), not a limit any vehicle enforces (docs/safety.md)."""
+    return limits.max_point_speed_mps * limits.max_omega_radps
+
+
+def velocity_agreement_mps(limits: SafetyLimits, period_s: float) -> float:
+    """The default δ: the published point velocities two robots may disagree on by a pose period plus a period's
+    latency (2T) give |ū_i − ū_k| ≤ a·2T (each robot's part differs by at most a·2T, halved, twice), so
+    δ = a·T covers it, with a = `point_acceleration_mps2`."""
+    if not (math.isfinite(period_s) and period_s > 0.0):
+        raise ValueError(f"period_s must be finite and > 0 (got {period_s})")
+    return point_acceleration_mps2(limits) * period_s
 
 
 def minimum_sensing_radius_m(limits: SafetyLimits, period_s: float) -> float:
@@ -362,17 +401,25 @@ def _saturated(v_nom: Array | float, omega_nom: Array | float, limits: SafetyLim
 
 
 def rows_from_offsets(
-    d: Array, reach_m: Array, share: Array, limits: SafetyLimits, mean_u: Array | None = None
+    d: Array,
+    reach_m: Array,
+    share: Array,
+    limits: SafetyLimits,
+    mean_u: Array | None = None,
+    agreement_mps: Array | None = None,
 ) -> tuple[Array, Array]:
     """Barrier rows n·u ≤ b (unit n, b in m/s) from offsets d = p − (the other point), shape (R, 2).
 
-    Row: −2 d·u ≤ share·γ·(|d|² − reach²) − 2 d·ū, divided by 2|d|; ū (R, 2) is the pair's mean measured
-    point velocity (0 when None). A coincident pair (d = 0) gives 0·u ≤ ±1: unsatisfiable if inside.
+    Row: −2 d·u ≤ share·γ·(|d|² − reach²) − 2 d·ū − 2|d|δ, divided by 2|d|: b − δ after normalisation; ū (R, 2)
+    is the pair's mean measured point velocity (0 when None), δ (R,) the reciprocal rows' margin (0 when None).
+    A coincident pair (d = 0) gives 0·u ≤ ±1: unsatisfiable if inside.
     """
     dist = np.hypot(d[:, 0], d[:, 1])
     rhs = share * limits.gain_per_s * (dist**2 - reach_m**2)
     if mean_u is not None:
         rhs = rhs - 2.0 * np.einsum("rk,rk->r", d, mean_u)
+    if agreement_mps is not None:
+        rhs = rhs - 2.0 * dist * agreement_mps
     with np.errstate(divide="ignore", invalid="ignore"):
         a = np.where(dist[:, None] > 0.0, -d / dist[:, None], 0.0)
         b = np.where(dist > 0.0, rhs / (2.0 * dist), np.where(rhs >= 0.0, 1.0, -1.0))
@@ -389,16 +436,20 @@ def barrier_rows(
     """One robot's barrier rows n·u ≤ b: its K neighbours (half each) first, then its M obstacles (whole).
 
     `mean_point_velocities` (K, 2): ū = (û_i + û_k)/2 of each pair, from measured velocities (module
-    docstring); None for ū = 0.
+    docstring), each such half tightened by δ = `limits.agreement_mps`; a row of NaN, or None, for a plain
+    half (ū = 0, no δ).
     """
     k = len(neighbour_points)
     d = np.concatenate((point - neighbour_points, point - obstacles_xyr_m[:, :2]))
     reach = np.concatenate((np.full(k, limits.robot_distance_m), limits.obstacle_distance_m(obstacles_xyr_m[:, 2])))
     share = np.concatenate((np.full(k, 0.5), np.ones(len(obstacles_xyr_m))))
-    mean_u = None
+    mean_u = agreement = None
     if mean_point_velocities is not None:
-        mean_u = np.concatenate((mean_point_velocities, np.zeros((len(obstacles_xyr_m), 2))))
-    return rows_from_offsets(d, reach, share, limits, mean_u)
+        mine = np.asarray(mean_point_velocities, dtype=np.float64).reshape(-1, 2)
+        reciprocal = np.all(np.isfinite(mine), axis=1)
+        mean_u = np.concatenate((np.where(reciprocal[:, None], mine, 0.0), np.zeros((len(obstacles_xyr_m), 2))))
+        agreement = np.concatenate((np.where(reciprocal, limits.agreement_mps, 0.0), np.zeros(len(obstacles_xyr_m))))
+    return rows_from_offsets(d, reach, share, limits, mean_u, agreement)
 
 
 _FLOAT_PATH_MAX_ROWS = 64
@@ -414,9 +465,11 @@ def _passes_in_floats(
     poses: list[list[float]],
     obstacles: list[list[float]],
     limits: SafetyLimits,
+    means: list[list[float]] | None = None,
 ) -> tuple[bool, float]:
     """(no barrier row binds the saturated nominal, closest_m), in plain floats: what `filter_command`
-    decides with numpy for the rows of `barrier_rows` (no measured velocities), at a fraction of the cost."""
+    decides with numpy for the rows of `barrier_rows` (`means`: the pairs' ū, NaN for a plain half), at a
+    fraction of the cost."""
     look, gain = limits.lookahead_m, limits.gain_per_s
     c, s = math.cos(theta_rad), math.sin(theta_rad)
     px, py = x_m + look * c, y_m + look * s
@@ -426,11 +479,16 @@ def _passes_in_floats(
     closest = math.inf
     passes = True
     reach2 = limits.robot_distance_m**2
-    for nx, ny, nt in poses:
+    agreement = limits.agreement_mps
+    for n, (nx, ny, nt) in enumerate(poses):
         closest = min(closest, math.hypot(nx - x_m, ny - y_m))
         if passes:
             dx, dy = px - (nx + look * math.cos(nt)), py - (ny + look * math.sin(nt))
-            passes = _row_passes(dx, dy, 0.5 * gain, reach2, ux, uy)
+            mean = None if means is None else means[n]
+            if mean is None or not (math.isfinite(mean[0]) and math.isfinite(mean[1])):
+                passes = _row_passes(dx, dy, 0.5 * gain, reach2, ux, uy)
+            else:
+                passes = _row_passes(dx, dy, 0.5 * gain, reach2, ux, uy, mean[0], mean[1], agreement)
     for ox, oy, radius in obstacles:
         closest = min(closest, math.hypot(ox - x_m, oy - y_m) - radius)
         if passes:
@@ -439,10 +497,23 @@ def _passes_in_floats(
     return passes, closest
 
 
-def _row_passes(dx: float, dy: float, share_gain: float, reach2: float, ux: float, uy: float) -> bool:
-    """The row n·u ≤ b of `rows_from_offsets` for offset d holds at u, in floats."""
+def _row_passes(
+    dx: float,
+    dy: float,
+    share_gain: float,
+    reach2: float,
+    ux: float,
+    uy: float,
+    mean_x: float = 0.0,
+    mean_y: float = 0.0,
+    agreement_mps: float | None = None,
+) -> bool:
+    """The row n·u ≤ b of `rows_from_offsets` for offset d holds at u, in floats (with ū and δ when δ is given)."""
     dist = math.hypot(dx, dy)
     rhs = share_gain * (dist * dist - reach2)
+    if agreement_mps is not None:
+        rhs = rhs - 2.0 * (dx * mean_x + dy * mean_y)
+        rhs = rhs - 2.0 * dist * agreement_mps
     if dist > 0.0:
         return (-dx / dist) * ux + (-dy / dist) * uy <= rhs / (2.0 * dist)
     return rhs >= 0.0
@@ -459,6 +530,7 @@ def filter_command(
     limits: SafetyLimits,
     neighbour_velocities: Array | None = None,
     own_velocity: tuple[float, float] | None = None,
+    mean_point_velocities: Array | None = None,
 ) -> SafeCommand:
     """One robot's safe command nearest its nominal (v, ω).
 
@@ -466,11 +538,15 @@ def filter_command(
     point, so both robots of a pair compute the same barrier); `obstacles_xyr_m` (M, 3): x_m, y_m,
     radius_m. Optionally the measured velocities, (K, 2) v_mps, omega_radps of the neighbours and
     (v_mps, omega_radps) of this robot, for the pairs' reciprocal form (module docstring): both or neither.
-    Without velocities, the pass-through test runs in plain floats (an agent calls this every period);
-    numpy only builds the QP when a row binds.
+    Or `mean_point_velocities` (K, 2): each pair's ū as both robots computed it from the same two published
+    poses (the robots' safety layer), a NaN row for a plain half. Reciprocal halves are tightened by
+    δ = `limits.agreement_mps`. The pass-through test runs in plain floats (an agent calls this every
+    period); numpy only builds the QP when a row binds.
     """
     if (neighbour_velocities is None) != (own_velocity is None):
         raise ValueError("neighbour_velocities and own_velocity go together: give both or neither")
+    if mean_point_velocities is not None and neighbour_velocities is not None:
+        raise ValueError("give mean_point_velocities or the measured velocities, not both")
     none_near = (neighbour_poses is None or len(neighbour_poses) == 0) and (
         obstacles_xyr_m is None or len(obstacles_xyr_m) == 0
     )
@@ -482,6 +558,11 @@ def filter_command(
     obstacles = (
         np.zeros((0, 3)) if obstacles_xyr_m is None else np.asarray(obstacles_xyr_m, dtype=np.float64).reshape(-1, 3)
     )
+    means = None
+    if mean_point_velocities is not None:
+        means = np.asarray(mean_point_velocities, dtype=np.float64).reshape(-1, 2)
+        if len(means) != len(poses):
+            raise ValueError(f"mean_point_velocities has {len(means)} rows for {len(poses)} neighbours")
     if neighbour_velocities is None and len(poses) + len(obstacles) <= _FLOAT_PATH_MAX_ROWS:
         passes, closest = _passes_in_floats(
             float(x_m),
@@ -492,6 +573,7 @@ def filter_command(
             poses.tolist(),
             obstacles.tolist(),
             limits,
+            None if means is None else means.tolist(),
         )
         if passes:
             return SafeCommand(v_nom_mps, omega_nom_radps, False, closest, False)
@@ -501,7 +583,7 @@ def filter_command(
     look = limits.lookahead_m
     point = np.array([x_m + look * math.cos(theta_rad), y_m + look * math.sin(theta_rad)])
     neighbour_points = lookahead_points(poses[:, 0], poses[:, 1], poses[:, 2], look)
-    mean_u = None
+    mean_u = means
     if neighbour_velocities is not None and own_velocity is not None:
         vel = np.asarray(neighbour_velocities, dtype=np.float64).reshape(-1, 2)
         theirs = to_point_velocity(poses[:, 2], vel[:, 0], vel[:, 1], look)
@@ -766,7 +848,8 @@ def filter_fleet(
     bound_i = bound_k = bound
     if u_meas is not None:
         shift = 0.5 * (dpx * (u_meas[i_s, 0] + u_meas[k_s, 0]) + dpy * (u_meas[i_s, 1] + u_meas[k_s, 1]))
-        bound_i, bound_k = bound - shift, bound + shift
+        tighten = np.sqrt(q) * limits.agreement_mps  # δ unnormalised: |d| δ off each half
+        bound_i, bound_k = bound - shift - tighten, bound + shift - tighten
     # Pairs beyond the sensing radius are tested too: a robot they flag only reaches the exact test.
     may_bind = np.zeros(n, dtype=bool)
     may_bind[i_s[dpx * ux[i_s] + dpy * uy[i_s] < -bound_i]] = True
@@ -796,10 +879,11 @@ def filter_fleet(
     )
     share = np.concatenate((np.full(len(owner_r), 0.5), np.ones(len(i_o))))
     owner = np.concatenate((owner_r, i_o))
-    mean_u = None
+    mean_u = agreement = None
     if u_meas is not None:
         mean_u = np.concatenate((0.5 * (u_meas[owner_r] + u_meas[other_r]), np.zeros((len(i_o), 2))))
-    a, b = rows_from_offsets(d, reach, share, limits, mean_u)
+        agreement = np.concatenate((np.full(len(owner_r), limits.agreement_mps), np.zeros(len(i_o))))
+    a, b = rows_from_offsets(d, reach, share, limits, mean_u, agreement)
 
     binding = np.einsum("rk,rk->r", a, u_sat[owner]) > b
     robots = np.unique(owner[binding])

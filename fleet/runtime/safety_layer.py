@@ -14,11 +14,15 @@ while younger than `OBSTACLE_KEEP_S`.
 
 `SafetyLayer` (one per robot) filters the tracking law's (v, ω) with `fleet.core.safety.filter_command`
 against the fresh neighbours within `sensing_radius_m` (extrapolated to now), the stale robots and the
-obstacles, and remembers what it did for the robot's status.
+obstacles, and remembers what it did for the robot's status. With `[safety] reciprocal` each pair's ū is
+computed from the two PUBLISHED poses, the same on both sides: for itself the (θ, v, ω) of the pose the
+robot last published (not its fresher bridge reading), for the neighbour its last heard pose; a pair whose
+two poses are more than `RECIPROCAL_AGE_GAP_PERIODS` periods apart takes the plain halves.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import threading
@@ -30,7 +34,7 @@ import zenoh
 from fleet.config import FleetConfig
 from fleet.contract.keys import Keys
 from fleet.contract.wire import OBSTACLE_KEEP_S, Obstacle, Pose, WireError, decode
-from fleet.core.safety import SafeCommand, filter_command
+from fleet.core.safety import SafeCommand, filter_command, to_point_velocity, velocity_agreement_mps
 from fleet.core.unicycle import arc
 from fleet.runtime.link import Counters
 from fleet.runtime.ratelimit import RateLimitedLog
@@ -48,6 +52,11 @@ CELL_HYSTERESIS = 0.1
 
 SWEEP_PERIOD_S = 0.1
 """How often the robots last heard outside every cell heard (moved away) are forgotten."""
+
+RECIPROCAL_AGE_GAP_PERIODS = 5.0
+"""A pair's two published poses further apart than this many periods take the plain halves (ū = 0). δ covers
+two periods (`fleet.core.safety.velocity_agreement_mps`); up to here the rest counts like latency against
+`margin_m`, which is safer than one robot of a pair switching to the plain half while the other does not."""
 
 
 def cover_m(config: FleetConfig) -> float:
@@ -299,6 +308,14 @@ class Neighbourhood:
         A neighbour whose pose is older than the stale bound is an obstacle of radius
         min_separation_m / 2 at its last pose: it may not be filtering, so this robot keeps the whole distance.
         """
+        neighbours, obstacles, _ = self.around_moving(number, x_m, y_m, now)
+        return neighbours, obstacles
+
+    def around_moving(
+        self, number: int, x_m: float, y_m: float, now: float
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """`around`, with each neighbour's last heard pose as published (K, 4): t, θ, v, ω, for the ū of the
+        reciprocal form (the pose's own heading, not the carried one: the neighbour computes the same)."""
         self.centres[number] = (x_m, y_m)
         self._need(number, x_m, y_m)
         fresh, stale = [], []
@@ -310,7 +327,7 @@ class Neighbourhood:
                 stale.append((pose.x, pose.y, self.robot_radius_m))
                 continue
             fresh.append((pose.t, pose.x, pose.y, pose.theta, pose.v, pose.omega))
-        neighbours = np.zeros((0, 3))
+        neighbours, heard = np.zeros((0, 3)), np.zeros((0, 4))
         if fresh:
             t, x, y, theta, v, omega = np.array(fresh, dtype=np.float64).T
             dts = np.clip(now - t, 0.0, MAX_EXTRAPOLATION_S)
@@ -320,12 +337,13 @@ class Neighbourhood:
                 xs[sel], ys[sel], ths[sel] = arc(x[sel], y[sel], theta[sel], v[sel], omega[sel], float(dt_s))
             near = np.hypot(xs - x_m, ys - y_m) <= self.sensing_radius_m
             neighbours = np.column_stack((xs[near], ys[near], ths[near]))
+            heard = np.column_stack((t[near], theta[near], v[near], omega[near]))
         walls = [(o.x, o.y, o.radius_m) for o in self.obstacles.values()] + stale
         obstacles = np.array(walls, dtype=np.float64).reshape(-1, 3)
         if len(obstacles):
             edge = np.hypot(obstacles[:, 0] - x_m, obstacles[:, 1] - y_m) - obstacles[:, 2]
             obstacles = obstacles[edge <= self.sensing_radius_m]
-        return neighbours, obstacles
+        return neighbours, obstacles, heard
 
 
 class SafetyLayer:
@@ -334,7 +352,13 @@ class SafetyLayer:
     def __init__(self, config: FleetConfig, number: int, neighbourhood: Neighbourhood) -> None:
         self.number = number
         self.neighbourhood = neighbourhood
-        self.limits = config.safety.limits(config.robot)
+        limits = config.safety.limits(config.robot)
+        if limits.velocity_agreement_mps is None:
+            limits = dataclasses.replace(limits, velocity_agreement_mps=velocity_agreement_mps(limits, config.period_s))
+        self.limits = limits
+        self.max_age_gap_s = RECIPROCAL_AGE_GAP_PERIODS * config.period_s
+        self.published: tuple[float, float, float, float] | None = None
+        """(t, θ, v, ω) of the pose this robot last published: its side of every pair's ū."""
         self.last: SafeCommand | None = None
 
     def filter(
@@ -342,8 +366,11 @@ class SafetyLayer:
     ) -> tuple[float, float]:
         """The safe (v, ω) nearest the nominal; the nominal's own floats when nothing conflicts."""
         self.neighbourhood.refresh(now)
-        neighbours, obstacles = self.neighbourhood.around(self.number, x_m, y_m, now)
-        self.last = filter_command(x_m, y_m, theta_rad, v_mps, omega_radps, neighbours, obstacles, self.limits)
+        neighbours, obstacles, heard = self.neighbourhood.around_moving(self.number, x_m, y_m, now)
+        means = self._mean_point_velocities(heard)
+        self.last = filter_command(
+            x_m, y_m, theta_rad, v_mps, omega_radps, neighbours, obstacles, self.limits, mean_point_velocities=means
+        )
         if self.last.fallback or self.last.deadlock:
             what = (
                 "no command keeps every distance: least violating" if self.last.fallback else "deadlock: turning right"
@@ -351,9 +378,34 @@ class SafetyLayer:
             self.neighbourhood.warnings.warning(f"safety {self.number}", f"safety: {what}", now)
         return self.last.v_mps, self.last.omega_radps
 
+    def _mean_point_velocities(self, heard: np.ndarray) -> np.ndarray | None:
+        """Each pair's ū from the pose this robot last published and the neighbour's last heard one (K, 2), NaN
+        for a pair whose poses are more than `max_age_gap_s` apart; None when the form is off or nothing is
+        published yet."""
+        if not self.limits.reciprocal or self.published is None:
+            return None
+        t, theta, v, omega = self.published
+        look = self.limits.lookahead_m
+        mine = to_point_velocity(theta, v, omega, look)
+        theirs = to_point_velocity(heard[:, 1], heard[:, 2], heard[:, 3], look)
+        means = 0.5 * (theirs + mine)
+        means[np.abs(heard[:, 0] - t) > self.max_age_gap_s] = np.nan
+        return means
+
     def share(self, payload: bytes, x_m: float, y_m: float) -> None:
-        """The robot's pose payload as it was published, again under its spatial cell (`Neighbourhood.share`)."""
+        """The robot's pose payload as it was published, again under its spatial cell (`Neighbourhood.share`);
+        its (t, θ, v, ω) kept for the reciprocal form's ū."""
         self.neighbourhood.share(self.number, payload, x_m, y_m)
+        if self.limits.reciprocal:
+            try:
+                raw = msgpack.unpackb(payload)
+                published = (float(raw["t"]), float(raw["theta"]), float(raw["v"]), float(raw["omega"]))
+            except (ValueError, KeyError, TypeError, msgpack.UnpackException):
+                published = None  # not a pose this robot could have published: the plain halves until the next
+            if published is not None and all(math.isfinite(f) for f in published):
+                self.published = published
+            else:
+                self.published = None
 
     @property
     def active(self) -> bool:

@@ -57,6 +57,9 @@ def test_safety_is_on_by_default_when_the_config_names_a_separation() -> None:
         ("gain_per_s = 0.0", "safety.gain_per_s"),
         ("margin_m = -1.0", "safety.margin_m"),
         ("radius = 2.0", "safety.radius"),
+        ("velocity_agreement_mps = -0.1", "safety.velocity_agreement_mps"),
+        ("velocity_agreement_mps = nan", "safety.velocity_agreement_mps"),
+        ('reciprocal = "maybe"', "safety.reciprocal"),
     ],
 )
 def test_bad_safety_fields_are_named(table: str, field: str) -> None:

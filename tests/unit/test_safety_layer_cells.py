@@ -156,14 +156,17 @@ def test_a_robot_that_moved_away_is_forgotten_and_one_that_died_near_stays_an_ob
     assert obstacles[:, :2].tolist() == [[0.7 * cell, 0.5 * cell]], "a silent robot is kept"
 
 
-def test_with_access_control_every_pose_is_heard() -> None:
+def test_with_access_control_poses_go_by_cell_too() -> None:
+    """The router lets a robot put its own cell copies (fleet.runtime.zenoh_session), so a secured fleet's
+    processes hear by cell like an open one's."""
     network = MemoryZenoh()
     hood = hood_on(network, '[security]\nacl = true\nusrpwd = true\ndir = "keys"\n')
-    assert not hood.by_cell
+    assert hood.by_cell
     hood.share(1, pose(T0, 0.0, 0.0), 0.0, 0.0)
     hood.around(1, 0.0, 0.0, T0)
-    assert network.published(KEYS.every_cell) == [] and subscribed(network) == set()
-    network.session().put(KEYS.pose(OTHER), pose(T0, 1.0, 0.0))
+    assert network.published(KEYS.cell(FOLLOWER, 0, 0)) == [pose(T0, 0.0, 0.0)]
+    assert subscribed(network) == {KEYS.every_in_cell(i, j) for i, j in hood.cells}
+    network.session().put(KEYS.cell(OTHER, 0, 0), pose(T0, 1.0, 0.0))
     hood.refresh(T0)
     assert 2 in hood.known
 
