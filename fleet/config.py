@@ -35,13 +35,13 @@ from fleet.core.formation import Formation, LevelSpec
 from fleet.core.hierarchy import Hierarchy, Label, LevelShape
 from fleet.core.paths import ArcLengthPath, Circle, CubicSpline, LeaderPath, Lemniscate, Line, SpeedProfile
 from fleet.core.safety import SafetyLimits, minimum_sensing_radius_m
+from fleet.core.start import start_poses
 from fleet.core.steering import RestPolicy
 from fleet.core.timeline import FormationCommand
 from fleet.core.tracking import Gains
 from fleet.core.transform import TransformParams, validation_error
 from fleet.core.unicycle import VehicleLimits
 from sim.schema import SimTable, SitlTable
-from sim.world import start_poses
 
 
 class ConfigError(Exception):

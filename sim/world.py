@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Protocol
 
@@ -24,8 +24,9 @@ from fleet.contract.keys import Keys
 from fleet.contract.wire import Message, Pose, reference_message
 from fleet.core.arrays import Array
 from fleet.core.formation import Formation, Heading, LevelSpec
-from fleet.core.paths import LeaderPath, LeaderState
+from fleet.core.paths import LeaderPath
 from fleet.core.safety import NeighbourList, SafetyLimits, filter_fleet, velocity_agreement_mps
+from fleet.core.start import start_poses  # noqa: F401 (sim.world.start_poses, where it used to live)
 from fleet.core.steering import RestPolicy, steer
 from fleet.core.timeline import FormationCommand
 from fleet.core.tracking import Gains
@@ -84,18 +85,6 @@ class SimResult:
     def formation_error_m(self) -> Array:
         """Distance of every robot from its slot, shape (T, N)."""
         return np.linalg.norm(self.poses[:, :, :2] - self.slots, axis=-1)
-
-
-def start_poses(formation: Formation, leader: LeaderState, start_error: Sequence[float]) -> Array:
-    """Where the simulated robots start, shape (N, 3): every slot before the fleet moves (one pass
-    of T over the fleet), each follower's moved by `start_error` (dx, dy, dθ).
-
-    `formation` must hold no commands yet.
-    """
-    _, poses = formation.virtual_leaders(leader, t_s=0.0)
-    starts = np.stack([poses.x_m, poses.y_m, poses.theta_rad], axis=-1).astype(np.float64)
-    starts[1:] += np.asarray(start_error, dtype=np.float64)
-    return starts
 
 
 def run(
