@@ -49,8 +49,8 @@ returned unchanged, the same floats, and `active` is False.
 Cost, without changing any decision. A row −2 d·u ≤ γ(ρ² − D²)/2 (ρ = |d|, ū = 0) can bind only if
 2ρ|u| > γ(ρ² − D²)/2, i.e. ρ < ρ*(|u|) = 2|u|/γ + √(4|u|²/γ² + D²), and |u| = |(v, l ω)| needs no
 heading; ρ ≥ (nearest centre) − 2l. So `filter_fleet` first screens each robot by its nearest centre
-against ρ* at its own saturated speed (every robot near another when measured velocities shift the
-rows), tests only the pairs of screened robots, unnormalised and with a slack above rounding, and
+against ρ* at its own saturated speed (with measured velocities, at a bound on its speed relative to
+each pair's ū, plus δ), tests only the pairs of screened robots, unnormalised and with a slack above rounding, and
 builds the exact rows (the same floats as `barrier_rows`) only for robots that may bind: the exact
 test on them decides, as before. A `NeighbourList` (Verlet list) carries the pairs across calls; it
 misses none within its radius, and it knows which of them can hold a robot's nearest (its docstring).
@@ -813,16 +813,24 @@ def filter_fleet(
     # Screen per robot, without trigonometry: a row with a neighbour at lookahead distance ρ can bind
     # only if 2ρ|u| > γ(ρ² − D²)/2, i.e. ρ < ρ*(|u|) = 2|u|/γ + √(4|u|²/γ² + D²) (the smooth sensing
     # radius' bound at this robot's own point speed |u| = |(v, l ω)|), and ρ ≥ (nearest centre) − 2l.
-    # With measured velocities the pair's ū moves the bound: every robot near another goes on.
+    # With measured velocities the row is n·(u_i − ū) ≤ γh/(4ρ) − δ: the same bound at the speed
+    # |u_i − û_i/2| + max_k |û_k|/2 + δ ≥ |u_i − ū| + δ (the triangle inequality; the fleet's largest |û|).
     v_sat, omega_sat = _saturated(nominal[:, 0], nominal[:, 1], limits)
     lw = look * omega_sat
     gain, top, reach2 = limits.gain_per_s, limits.max_point_speed_mps, limits.robot_distance_m**2
+    vel = None
     if velocities is None:
         speed2 = (v_sat * v_sat + lw * lw) * (4.0 / (gain * gain))
-        rho_star = np.sqrt(speed2) + np.sqrt(speed2 + reach2)
-        maybe = nearest_m - 2.0 * look < rho_star * (1.0 + 1e-9) + 1e-9
     else:
-        maybe = sensed.copy()
+        vel = np.asarray(velocities, dtype=np.float64).reshape(-1, 2)
+        v_meas, lw_meas = vel[:, 0], look * vel[:, 1]
+        # |u_sat − û/2| in the robot's own frame (a rotation keeps lengths): no trigonometry
+        dv, dw = v_sat - 0.5 * v_meas, lw - 0.5 * lw_meas
+        speed = np.sqrt(dv * dv + dw * dw)
+        speed += 0.5 * math.sqrt(float(np.max(v_meas * v_meas + lw_meas * lw_meas))) + limits.agreement_mps
+        speed2 = speed * speed * (4.0 / (gain * gain))
+    rho_star = np.sqrt(speed2) + np.sqrt(speed2 + reach2)
+    maybe = nearest_m - 2.0 * look < rho_star * (1.0 + 1e-9) + 1e-9
     maybe[i_o] = True  # an obstacle's row may bind: such a robot's QP needs its robot rows too
     if not maybe.any():
         return SafeFleetCommand(v_out, omega_out, active, closest, fallback, deadlock)
@@ -833,9 +841,9 @@ def filter_fleet(
     px, py = x + look * c, y + look * s  # lookahead_points, sharing cos and sin
     ux, uy = c * v_sat - s * lw, s * v_sat + c * lw  # to_point_velocity
     u_meas = None
-    if velocities is not None:
-        vel = np.asarray(velocities, dtype=np.float64).reshape(-1, 2)
-        u_meas = to_point_velocity(theta, vel[:, 0], vel[:, 1], look)
+    if vel is not None:
+        lw_meas = look * vel[:, 1]
+        u_meas = np.column_stack((c * vel[:, 0] - s * lw_meas, s * vel[:, 0] + c * lw_meas))
 
     # The screened pairs, unnormalised (rows_from_offsets times 2|d| > 0), with d = p_i − p_k: robot
     # i's row binds iff d·u_i < −(γ h / 2 − 2 d·ū) / 2, robot k's iff d·u_k > (γ h / 2 + 2 d·ū) / 2.

@@ -3,6 +3,7 @@
 import math
 
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -10,6 +11,7 @@ from fleet.core.safety import (
     SafetyLimits,
     barrier_rows,
     filter_command,
+    filter_fleet,
     lookahead_points,
     to_point_velocity,
     velocity_agreement_mps,
@@ -108,3 +110,36 @@ def test_one_robot_in_floats_decides_as_in_numpy_with_means(me: tuple, nominal: 
 def test_the_default_delta_is_a_period_of_the_assumed_point_acceleration() -> None:
     """s·W·T: 1.02 m/s × 2 rad/s × 0.02 s for V = 1 m/s, W = 2 rad/s, l = 0.1 m at 50 Hz."""
     assert velocity_agreement_mps(LIMITS, 0.02) == math.hypot(1.0, 0.2) * 2.0 * 0.02
+
+
+@settings(max_examples=150, deadline=None)
+@given(st.lists(st.tuples(pose, command, command), min_size=2, max_size=10))
+def test_the_fleet_screen_with_velocities_misses_no_robot_a_row_binds(robots: list) -> None:
+    """filter_fleet with measured velocities (its screen bounds |u_i − ū| + δ) decides as each robot's own
+    filter_command with the same velocities and its neighbours within the sensing radius."""
+    radius_m = 2.5
+    poses = np.array([p for p, _, _ in robots], dtype=float)
+    nominal = np.array([c for _, c, _ in robots], dtype=float)
+    measured = np.array([m for _, _, m in robots], dtype=float)
+    fleet = filter_fleet(poses, nominal, LIMITS, radius_m, None, measured)
+    for i in range(len(robots)):
+        near = [k for k in range(len(robots)) if k != i and np.hypot(*(poses[k, :2] - poses[i, :2])) <= radius_m]
+        own = filter_command(
+            *poses[i], *nominal[i], poses[near], None, LIMITS, measured[near], (measured[i, 0], measured[i, 1])
+        )
+        assert bool(fleet.active[i]) == own.active
+        assert fleet.v_mps[i] == pytest.approx(own.v_mps, abs=1e-9)
+        assert fleet.omega_radps[i] == pytest.approx(own.omega_radps, abs=1e-8)
+
+
+def test_the_fleet_screen_counts_the_neighbours_measured_motion() -> None:
+    """Robot 0 stands; robot 1, 1 m ahead facing it, drives at it at 1 m/s and means to slow to 0.5 m/s: ū is
+    0.5 m/s towards robot 0, whose reciprocal half then asks it to back away, though neither's own command
+    relative to its own motion would bind anything."""
+    poses = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, math.pi]])
+    nominal = np.array([[0.0, 0.0], [0.5, 0.0]])
+    measured = np.array([[0.0, 0.0], [1.0, 0.0]])
+    fleet = filter_fleet(poses, nominal, LIMITS, 2.5, None, measured)
+    own = filter_command(*poses[0], 0.0, 0.0, poses[1:], None, LIMITS, measured[1:], (0.0, 0.0))
+    assert own.active and own.v_mps < 0.0
+    assert fleet.active[0] and fleet.v_mps[0] == pytest.approx(own.v_mps, abs=1e-12)
