@@ -219,9 +219,17 @@ class TimeClient:
             return estimate
 
     def fleet_time_s(self) -> float | None:
-        now = self._monotonic()
-        estimate = self.estimate(now)
-        return None if estimate is None else estimate.fleet_time_s(now)
+        return self.fleet_time_at(self._monotonic())
+
+    def fleet_time_at(self, now_s: float) -> float | None:
+        """Fleet time at monotonic `now_s`, or None before any answer: the carried estimate read without
+        building its aged copy (ageing widens the bound, not the time; read several times a period)."""
+        with self._lock:
+            cached = self._cached
+            if cached is not None and 0.0 <= now_s - cached.at_s <= ESTIMATE_REUSE_S:
+                return cached.fleet_time_s(now_s)
+        estimate = self.estimate(now_s)
+        return None if estimate is None else estimate.fleet_time_s(now_s)
 
     def clock_offset_s(self) -> float | None:
         """How far this host's wall clock is ahead of fleet time (the status's `clock_offset_s`)."""
@@ -458,9 +466,11 @@ class FleetTime:
     ) -> None:
         self.source, self.max_uncertainty_s = source, max_uncertainty_s
         self.wall, self._monotonic = wall, monotonic
+        self._fleet_time_at: Callable[[float], float | None] | None = getattr(source, "fleet_time_at", None)
 
     def attach(self, source: FleetClock) -> FleetTime:
         self.source = source
+        self._fleet_time_at = getattr(source, "fleet_time_at", None)
         return self
 
     def _estimate(self) -> Estimate | None:
@@ -468,6 +478,9 @@ class FleetTime:
 
     def __call__(self) -> float:
         """Fleet time now; this host's wall clock before fleet time is known."""
+        if self._fleet_time_at is not None:  # a TimeClient: no estimate built for one reading
+            t_s = self._fleet_time_at(self._monotonic())
+            return self.wall() if t_s is None else t_s
         estimate = self._estimate()
         return self.wall() if estimate is None else estimate.fleet_time_s(self._monotonic())
 

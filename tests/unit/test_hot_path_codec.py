@@ -69,3 +69,22 @@ def test_a_sim_bridge_moves_as_the_batched_step(commands: list[tuple[float, floa
         pose = bridge.latest_pose()
         expected = (state.x_m[0], state.y_m[0], state.theta_rad[0], state.v_mps[0], state.omega_radps[0])
         assert (pose.x_m, pose.y_m, pose.theta_rad, pose.v_mps, pose.omega_radps) == pytest.approx(expected, abs=1e-9)
+
+
+def test_fleet_time_read_without_an_estimate_is_the_estimates_reading() -> None:
+    from memory_zenoh import MemoryZenoh
+
+    from fleet.contract.keys import Keys
+    from fleet.core.clock_sync import Exchange
+    from fleet.runtime.fleet_time import ESTIMATE_REUSE_S, FleetTime, TimeClient
+
+    mono = [50.0]
+    client = TimeClient(MemoryZenoh().session(), Keys("hot"), monotonic=lambda: mono[0])
+    clock = FleetTime(0.1, wall=lambda: 2e9, monotonic=lambda: mono[0], source=client)
+    assert client.fleet_time_at(mono[0]) is None and clock() == 2e9, "the wall clock until fleet time is known"
+    client.sync.add(Exchange(49.99, 1.7e9 + 49.995, 1.7e9 + 49.996, 50.0, "router", 0.001))
+    for dt in (0.0, 0.02, 0.5, ESTIMATE_REUSE_S * 0.99, ESTIMATE_REUSE_S * 1.5):
+        mono[0] = 50.0 + dt
+        estimate = client.estimate(mono[0])
+        assert estimate is not None
+        assert clock() == client.fleet_time_at(mono[0]) == estimate.fleet_time_s(mono[0])
