@@ -74,7 +74,9 @@ no communication and changes no constraint: the command stays safe; `deadlock` i
 Assumptions of the guarantee (docs/safety.md): the unicycle model with commands applied at once and
 held over a period short against 1/γ; every neighbour within `sensing_radius_m` known at its
 current pose (latency and pose error count against `margin_m`); each cooperative neighbour runs the
-same filter with the same γ; the sensing radius at least `minimum_sensing_radius_m`.
+same filter with the same γ; the sensing radius at least `minimum_sensing_radius_m`; in the reciprocal
+form, the two robots' ū of a pair within 2δ of each other (`velocity_agreement_mps`: an assumption on how
+fast a published point velocity changes, s·W).
 """
 
 from __future__ import annotations
