@@ -8,6 +8,7 @@ from pathlib import Path
 import matplotlib.image
 import numpy as np
 import pytest
+from small_fleet import small_fleet_toml
 
 from fleet.config import parse_config
 from fleet.contract.keys import Keys
@@ -16,20 +17,7 @@ from fleet.core.hierarchy import LEADER, Label
 from fleet.observe.plot import load_run, plot_run
 from fleet.observe.record import Recording
 
-MEM = """
-[fleet]
-name = "mem"
-rate_hz = 10.0
-[leader]
-path = "line"
-speed_mps = 1.0
-[[levels]]
-children = 2
-offsets = [[0.0, 2.0], [0.0, -2.0]]
-[robot]
-max_speed_mps = 2.0
-max_omega_radps = 2.0
-"""
+MEM = small_fleet_toml(min_separation_m=None, bridge=False)
 SAFE = MEM + "min_separation_m = 0.5\n"
 T0 = 1.8e9
 KEYS = Keys("mem")

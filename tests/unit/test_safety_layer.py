@@ -12,6 +12,7 @@ import pytest
 from memory_bridge import MemoryBridge, VirtualClock
 from memory_zenoh import MemoryZenoh
 from rich.console import Console
+from small_fleet import small_fleet_toml
 
 from fleet.config import ConfigError, FleetConfig, parse_config
 from fleet.contract.keys import Keys, ParsedKey, parse_key
@@ -69,23 +70,7 @@ def test_bad_safety_fields_are_named(table: str, field: str) -> None:
 
 
 # ----- neighbours and obstacles from the wire -------------------------------------------------
-MEM = """
-[fleet]
-name = "mem"
-rate_hz = 10.0
-[leader]
-path = "line"
-speed_mps = 1.0
-[[levels]]
-children = 2
-offsets = [[0.0, 2.0], [0.0, -2.0]]
-[robot]
-max_speed_mps = 2.0
-max_omega_radps = 2.0
-min_separation_m = 0.5
-[bridge]
-kind = "sim"
-"""
+MEM = small_fleet_toml()
 FOLLOWER = Label(1, 0, 1)  # robot 1, slot 2 m left of the leader
 T0 = 1.8e9
 

@@ -13,6 +13,7 @@ import pytest
 import zenoh
 from memory_bridge import MemoryBridge, VirtualClock
 from memory_zenoh import MemoryZenoh
+from small_fleet import small_fleet_toml
 
 from fleet.config import ConfigError, parse_config
 from fleet.contract.keys import Keys
@@ -24,23 +25,7 @@ from fleet.runtime.agent import Agent
 from fleet.runtime.link import Counters
 from fleet.runtime.safety_layer import CELL_HYSTERESIS, Neighbourhood, cell_size_m, cover_m
 
-MEM = """
-[fleet]
-name = "mem"
-rate_hz = 10.0
-[leader]
-path = "line"
-speed_mps = 1.0
-[[levels]]
-children = 2
-offsets = [[0.0, 2.0], [0.0, -2.0]]
-[robot]
-max_speed_mps = 2.0
-max_omega_radps = 2.0
-min_separation_m = 0.5
-[bridge]
-kind = "sim"
-"""
+MEM = small_fleet_toml()
 T0 = 1.8e9
 FOLLOWER, OTHER = Label(1, 0, 1), Label(1, 0, 2)
 KEYS = Keys("mem")

@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 
 import pytest
+from small_fleet import small_fleet_toml
 
 from fleet.config import parse_config
 from fleet.contract.keys import Keys
@@ -14,23 +15,7 @@ from fleet.core.safety import velocity_agreement_mps
 from fleet.runtime.link import Counters
 from fleet.runtime.safety_layer import RECIPROCAL_AGE_GAP_PERIODS, Neighbourhood, SafetyLayer
 
-MEM = """
-[fleet]
-name = "mem"
-rate_hz = 50.0
-[leader]
-path = "line"
-speed_mps = 1.0
-[[levels]]
-children = 2
-offsets = [[0.0, 2.0], [0.0, -2.0]]
-[robot]
-max_speed_mps = 2.0
-max_omega_radps = 2.0
-min_separation_m = 0.5
-[bridge]
-kind = "sim"
-"""
+MEM = small_fleet_toml(rate_hz=50.0)
 T0 = 1.8e9
 KEYS = Keys("mem")
 
