@@ -242,7 +242,9 @@ class Host:
         if step.source >= 0 and src_rx == 0.0 and self._arrivals is not None:  # heard from the wire
             key = hosted.agent.keys.reference(self.config.hierarchy.robots[step.source].label)
             src_rx = self._arrivals.at(key, step.source_t)
-        trace = Trace(t=now, cmd=step.command_s, src=step.source, src_t=step.source_t, src_rx=src_rx)
+        # A robot held this period (no fleet time, no reference) handed its bridge a stop at `now`, not a command
+        # stamped earlier (or never: 0, which no Trace may carry).
+        trace = Trace(t=now, cmd=max(step.command_s, now), src=step.source, src_t=step.source_t, src_rx=src_rx)
         hosted.trace_pub.put(encode(trace))
 
     def run(self, stop: threading.Event, duration_s: float | None = None) -> None:

@@ -5,10 +5,11 @@ from __future__ import annotations
 import pytest
 from memory_bridge import MemoryBridge, VirtualClock
 from memory_zenoh import MemoryZenoh
-from test_agent import PERIOD_S, config
+from test_agent import FLEET_EPOCH_S, PERIOD_S, FixedSource, config
 
 from fleet.contract.keys import Keys
 from fleet.contract.wire import Mission, Reference, RobotState, Status, Trace, decode
+from fleet.runtime.fleet_time import FleetTime
 from fleet.runtime.host import Host
 
 
@@ -86,3 +87,28 @@ def test_a_tracing_host_says_which_reference_each_step_used() -> None:
     last = follower_trace[-1]
     assert last.src == 0 and last.t == clock() and last.src_t == pytest.approx(clock())
     assert last.src_rx == clock(), "the arrival of the leader's reference, seen by the host's own subscriber"
+
+
+def test_a_tracing_host_without_fleet_time_holds_its_robots_and_still_traces_them() -> None:
+    """Every robot starts without fleet time: the host holds them still and its traces stay valid (a trace of a
+    held robot once carried cmd = 0, which the Trace model refuses, and the host died at its first period)."""
+    cfg = config()
+    clock, network = VirtualClock(), MemoryZenoh()
+    labels = cfg.robot_labels()
+    bridges = [MemoryBridge() for _ in labels]
+    for number, bridge in enumerate(bridges):
+        bridge.place(clock(), *cfg.start_pose(number))
+    source = FixedSource()
+    fleet_time = FleetTime(0.1, wall=lambda: clock() + FLEET_EPOCH_S, monotonic=clock, source=source)
+    host = Host(cfg, labels, network.session(), bridges, fleet_time, trace=True, monotonic=clock, fleet_time=fleet_time)
+    host.declare()
+    run_periods(host, bridges, clock, 3)
+    assert all(agent.state == RobotState.NO_TIME for agent in host.agents)
+    assert all(c == (0.0, 0.0) for bridge in bridges for c in bridge.commands)
+    keys = Keys("mem")
+    for label in labels:
+        traces = [decode(Trace, p) for p in network.published(keys.trace(label))]
+        assert len(traces) == 3 and all(t.cmd >= t.t for t in traces), (label, traces)
+    source.set(FLEET_EPOCH_S, 0.001)  # fleet time arrives: the robots take their references again
+    run_periods(host, bridges, clock, 3)
+    assert all(agent.state != RobotState.NO_TIME for agent in host.agents)
