@@ -7,6 +7,7 @@ every process a test starts is stopped by it; `assert_no_processes` proves nothi
 from __future__ import annotations
 
 import copy
+import math
 import os
 import signal
 import socket
@@ -149,6 +150,14 @@ def print_log_tails(log_dir: Path, lines: int = 8) -> None:
         tail = log.read_text(errors="replace").splitlines()[-lines:]
         print(f"--- {log.name} (last {len(tail)} lines)")
         print("\n".join(tail))
+
+
+def slot_distance(pose: Pose, reference: Reference) -> float:
+    """Distance from a pose to its robot's slot carried to the pose's timestamp."""
+    dt = pose.t - reference.t
+    x = reference.x + reference.vx * dt + 0.5 * reference.ax * dt * dt
+    y = reference.y + reference.vy * dt + 0.5 * reference.ay * dt * dt
+    return math.hypot(pose.x - x, pose.y - y)
 
 
 @dataclass

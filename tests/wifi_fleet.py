@@ -8,7 +8,6 @@ Every process is stopped on exit, and none is left.
 
 from __future__ import annotations
 
-import math
 import subprocess
 import time
 import tomllib
@@ -20,24 +19,24 @@ from typing import Any
 
 import tomli_w
 import zenoh
-from fleet_harness import REPO, Watcher, assert_no_processes, fleet_cmd, listening, terminate, write_config
+from fleet_harness import (
+    REPO,
+    Watcher,
+    assert_no_processes,
+    fleet_cmd,
+    listening,
+    slot_distance,
+    terminate,
+    write_config,
+)
 from link_emulator import LinkEmulator, LinkProfile
 
 from fleet.config import FleetConfig, load_config
 from fleet.contract.keys import Keys
-from fleet.contract.wire import Pose, Reference
 from fleet.core.hierarchy import Label
 from fleet.runtime.zenoh_session import open_session
 
 SITE = "wifi"
-
-
-def slot_distance(pose: Pose, reference: Reference) -> float:
-    """Distance from a pose to its robot's slot carried to the pose's timestamp."""
-    dt = pose.t - reference.t
-    x = reference.x + reference.vx * dt + 0.5 * reference.ax * dt * dt
-    y = reference.y + reference.vy * dt + 0.5 * reference.ay * dt * dt
-    return math.hypot(pose.x - x, pose.y - y)
 
 
 @dataclass

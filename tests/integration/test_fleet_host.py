@@ -2,12 +2,11 @@
 
 from __future__ import annotations
 
-import math
 import time
 from pathlib import Path
 
 import pytest
-from fleet_harness import launched, processes_mentioning, run_fleet, watching, write_config
+from fleet_harness import launched, processes_mentioning, run_fleet, slot_distance, watching, write_config
 
 from fleet.config import load_config
 
@@ -27,10 +26,7 @@ def test_launch_with_three_robots_per_process_converges(tmp_path: Path) -> None:
             for label in labels:
                 pose, reference = watcher.latest(label)
                 assert pose is not None and reference is not None
-                dt = pose.t - reference.t
-                errors[label] = math.hypot(
-                    pose.x - reference.x - reference.vx * dt, pose.y - reference.y - reference.vy * dt
-                )
+                errors[label] = slot_distance(pose, reference)
             with watcher.lock:
                 statuses = {label: watcher.statuses[label][-1] for label in labels if watcher.statuses.get(label)}
         assert launcher.wait(timeout=60) == 0
@@ -64,10 +60,7 @@ def test_one_host_for_the_whole_fleet_cascades_each_period_and_converges(tmp_pat
             for label in labels:
                 pose, reference = watcher.latest(label)
                 assert pose is not None and reference is not None
-                dt = pose.t - reference.t
-                errors[label] = math.hypot(
-                    pose.x - reference.x - reference.vx * dt, pose.y - reference.y - reference.vy * dt
-                )
+                errors[label] = slot_distance(pose, reference)
         assert launcher.wait(timeout=60) == 0
     robots = config.hierarchy.robots
     for robot in robots[1:]:

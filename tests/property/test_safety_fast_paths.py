@@ -5,16 +5,10 @@ import math
 import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from test_safety_properties import LIMITS, command, obstacle, pose
 
-from fleet.core.safety import NeighbourList, SafetyLimits, filter_command, filter_fleet
+from fleet.core.safety import NeighbourList, filter_command, filter_fleet
 
-LIMITS = SafetyLimits(min_separation_m=0.5, max_speed_mps=1.0, max_omega_radps=2.0)
-
-coordinate = st.floats(-3.0, 3.0, allow_nan=False)
-heading = st.floats(-math.pi, math.pi, allow_nan=False)
-pose = st.tuples(coordinate, coordinate, heading)
-command = st.tuples(st.floats(-1.5, 1.5), st.floats(-3.0, 3.0))
-obstacle = st.tuples(coordinate, coordinate, st.floats(0.05, 0.8))
 move = st.tuples(st.floats(-0.17, 0.17), st.floats(-0.17, 0.17))  # |Δ − mean Δ| < 0.48 m
 
 

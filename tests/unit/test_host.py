@@ -13,14 +13,23 @@ from fleet.runtime.fleet_time import FleetTime
 from fleet.runtime.host import Host
 
 
-def hosted_fleet(trace: bool = False) -> tuple[Host, list[MemoryBridge], MemoryZenoh, VirtualClock]:
+def hosted_fleet(
+    trace: bool = False, time_source: FixedSource | None = None
+) -> tuple[Host, list[MemoryBridge], MemoryZenoh, VirtualClock]:
+    """Every robot of the config in one host on virtual time; with `time_source`, on fleet time from it."""
     cfg = config()
     clock, network = VirtualClock(), MemoryZenoh()
     labels = cfg.robot_labels()
     bridges = [MemoryBridge() for _ in labels]
     for number, bridge in enumerate(bridges):
         bridge.place(clock(), *cfg.start_pose(number))
-    host = Host(cfg, labels, network.session(), bridges, clock, trace=trace, monotonic=clock)
+    if time_source is None:
+        host = Host(cfg, labels, network.session(), bridges, clock, trace=trace, monotonic=clock)
+    else:
+        fleet_time = FleetTime(0.1, wall=lambda: clock() + FLEET_EPOCH_S, monotonic=clock, source=time_source)
+        host = Host(
+            cfg, labels, network.session(), bridges, fleet_time, trace=trace, monotonic=clock, fleet_time=fleet_time
+        )
     return host, bridges, network, clock
 
 
@@ -92,15 +101,9 @@ def test_a_tracing_host_says_which_reference_each_step_used() -> None:
 def test_a_tracing_host_without_fleet_time_holds_its_robots_and_still_traces_them() -> None:
     """Every robot starts without fleet time: the host holds them still and its traces stay valid (a trace of a
     held robot once carried cmd = 0, which the Trace model refuses, and the host died at its first period)."""
-    cfg = config()
-    clock, network = VirtualClock(), MemoryZenoh()
-    labels = cfg.robot_labels()
-    bridges = [MemoryBridge() for _ in labels]
-    for number, bridge in enumerate(bridges):
-        bridge.place(clock(), *cfg.start_pose(number))
     source = FixedSource()
-    fleet_time = FleetTime(0.1, wall=lambda: clock() + FLEET_EPOCH_S, monotonic=clock, source=source)
-    host = Host(cfg, labels, network.session(), bridges, fleet_time, trace=True, monotonic=clock, fleet_time=fleet_time)
+    host, bridges, network, clock = hosted_fleet(trace=True, time_source=source)
+    labels = config().robot_labels()
     host.declare()
     run_periods(host, bridges, clock, 3)
     assert all(agent.state == RobotState.NO_TIME for agent in host.agents)
