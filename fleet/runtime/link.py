@@ -59,9 +59,9 @@ STATUS_PERIOD_S = 0.5
 SYNC_PERIOD_S = 3.0
 QUERY_TIMEOUT_S = 1.0
 REPLIES_PER_PERIOD = 32
+"""Query replies taken per period at most: a flood of replies waits (and expires), the loop keeps its period."""
 SYNC_DIGEST = "digest"
 """The sync query's selector parameter: the asker's `FormationBook.digest()`."""
-"""Query replies taken per period at most: a flood of replies waits (and expires), the loop keeps its period."""
 
 Samples = zenoh.Subscriber[zenoh.handlers.Handler[zenoh.Sample]]
 Queries = zenoh.Queryable[zenoh.handlers.Handler[zenoh.Query]]
