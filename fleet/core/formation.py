@@ -60,13 +60,17 @@ class Formation:
         for robot in self.hierarchy.robots[1:]:
             offsets[robot.number] = self.levels[robot.label.level - 1].offsets_m[robot.label.j - 1]
         self.offsets_m: Array = offsets
-        self._references = np.array([r.reference if r.reference is not None else 0 for r in self.hierarchy.robots])
+        self._references: NDArray[np.intp] = np.array(
+            [r.reference if r.reference is not None else 0 for r in self.hierarchy.robots], dtype=np.intp
+        )
         # Inside a level a child may hang under an earlier sibling (a tree), so each level is
         # placed in batches whose references are already placed.
         self._level_batches = [
             [
                 _Batch.of(members, self._references[members], self.offsets_m[members])
-                for members in _by_depth(np.array([r.number for r in self.hierarchy.at_level(k)]), self._references)
+                for members in _by_depth(
+                    np.array([r.number for r in self.hierarchy.at_level(k)], dtype=np.intp), self._references
+                )
             ]
             for k in range(1, len(self.levels) + 1)
         ]
@@ -174,14 +178,14 @@ class _Batch:
     rows: slice | NDArray[np.intp]
 
     @classmethod
-    def of(cls, members: Array, references: Array, offsets_m: Array) -> _Batch:
+    def of(cls, members: NDArray[np.intp], references: NDArray[np.intp], offsets_m: Array) -> _Batch:
         numbers = np.asarray(members, dtype=np.intp)
         consecutive = bool(np.all(np.diff(numbers) == 1))
         rows = slice(int(numbers[0]), int(numbers[-1]) + 1) if consecutive else numbers
         return cls(numbers, np.asarray(references, dtype=np.intp), np.ascontiguousarray(offsets_m), rows)
 
 
-def _by_depth(members: Array, references: Array) -> list[Array]:
+def _by_depth(members: NDArray[np.intp], references: NDArray[np.intp]) -> list[NDArray[np.intp]]:
     """Split one level's members into batches whose references lie outside the batch."""
     member_set = set(int(m) for m in members)
     depth: dict[int, int] = {}
@@ -191,4 +195,4 @@ def _by_depth(members: Array, references: Array) -> list[Array]:
     batches: dict[int, list[int]] = {}
     for m, d in depth.items():
         batches.setdefault(d, []).append(m)
-    return [np.array(batches[d]) for d in sorted(batches)]
+    return [np.array(batches[d], dtype=np.intp) for d in sorted(batches)]
