@@ -12,7 +12,15 @@ from typing import TYPE_CHECKING, NoReturn
 
 from fleet.config import ConfigError, FleetConfig, load_config
 from fleet.core.hierarchy import Label
-from fleet.ops.process import setup_logging, stop_on_signals, supervised
+from fleet.ops.process import (
+    control_nice,
+    lower_own_session,
+    lower_python_threads,
+    session_nice,
+    setup_logging,
+    stop_on_signals,
+    supervised,
+)
 
 if TYPE_CHECKING:
     from fleet.runtime.fleet_time import FleetTime
@@ -67,6 +75,24 @@ def _fleet_time(config: FleetConfig) -> FleetTime:
     return fleet_time_for(config, wall)
 
 
+def _priorities() -> tuple[int, int]:
+    """The nice steps of a robot process's control loop and of its session group (fleet.ops.process)."""
+    try:
+        return control_nice(), session_nice()
+    except ValueError as error:
+        raise UsageError(str(error)) from None
+
+
+def _below_zenoh(priorities: tuple[int, int]) -> str:
+    """Once the session is open: the process's Python threads below zenoh's own, and its session's
+    group below the router's and the launcher's (fleet.ops.process says why); what the start-up
+    line says of it."""
+    threads, group = priorities
+    said = [f"control loop at nice +{threads} below zenoh's threads" if lower_python_threads(threads) else ""]
+    said.append(f"process group at nice {group}" if lower_own_session(group) else "")
+    return ", ".join(part for part in said if part) or "priorities untouched"
+
+
 # ----- commands ---------------------------------------------------------------------------------
 def cmd_router(args: argparse.Namespace) -> int:
     from fleet.ops.router import run_router
@@ -85,20 +111,23 @@ def cmd_agent(args: argparse.Namespace) -> int:
     config = _config(args.config)
     label = _label(config, args.robot)
     _positive("--duration", args.duration)
+    priorities = _priorities()
     stop = supervised()
     fleet_time = _fleet_time(config)
     bridge = make_bridge(config, label, fleet_time)
     table = config.zenoh.at_site(args.site)
     with open_session(table, wait_s=30.0, stop=stop, identity=args.identity or robot_identity(label)) as session:
+        priority = _below_zenoh(priorities)  # before any thread of ours starts, so that they inherit it
         attach_source(fleet_time, config, session)
         bridge.start()
         agent = Agent(config, label, session, bridge, fleet_time, fleet_time=fleet_time, trace=args.trace)
         log.info(
-            "robot %s (number %d) up, %s bridge, %.0f Hz",
+            "robot %s (number %d) up, %s bridge, %.0f Hz, %s",
             label,
             agent.robot.number,
             config.bridge.kind,
             config.fleet.rate_hz,
+            priority,
         )
         try:
             agent.run(stop, args.duration)
@@ -127,21 +156,24 @@ def cmd_host(args: argparse.Namespace) -> int:
     except ValueError as error:
         raise UsageError(f"--robots: {error}") from None
     _positive("--duration", args.duration)
+    priorities = _priorities()
     stop = supervised()
     fleet_time = _fleet_time(config)
     bridges = [make_bridge(config, label, fleet_time) for label in labels]
     table = config.zenoh.at_site(args.site)
     identity = args.identity or identity_for_robots(config, labels)  # a host speaks for its group only
     with open_session(table, wait_s=30.0, stop=stop, identity=identity) as session:
+        priority = _below_zenoh(priorities)
         attach_source(fleet_time, config, session)
         for bridge in bridges:
             bridge.start()
         host = Host(config, labels, session, bridges, clock=fleet_time, trace=args.trace, fleet_time=fleet_time)
         log.info(
-            "robots %s up in one process, %s bridges, %.0f Hz",
+            "robots %s up in one process, %s bridges, %.0f Hz, %s",
             ", ".join(map(str, labels)),
             config.bridge.kind,
             config.fleet.rate_hz,
+            priority,
         )
         try:
             host.run(stop, args.duration)

@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import ctypes
+import errno
 import faulthandler
 import logging
 import math
 import os
+import random
 import signal
 import sys
 import threading
@@ -15,6 +17,23 @@ import time
 # Set by `fleet launch` in the environment of every process it starts.
 LAUNCHER_PID_ENV = "FLEET_LAUNCHER_PID"
 _PR_SET_PDEATHSIG = 1
+
+CONTROL_NICE = 10
+"""How much lower than zenoh's own threads a robot process runs its Python threads (its control
+loop): on a machine asked for more than it has, the loop misses periods first while the session's
+keep-alives still go out and come in, so that the robot stays on the fleet instead of its lease
+expiring. $FLEET_CONTROL_NICE overrides it (0: off)."""
+CONTROL_NICE_ENV = "FLEET_CONTROL_NICE"
+SESSION_NICE = 10
+"""How much lower a robot process that leads its own session (as `fleet launch` starts them) puts
+that session's scheduling group once its zenoh session is open. Linux shares the CPU between
+sessions' groups first (autogroup) and by nice only within one, so a thread's nice alone does not
+rank one process against another: the router, the launcher and the agents still importing (each
+its own session, at 0) come before the running agents, which share what is left evenly. A process
+started from a shell shares that shell's group and leaves it alone. $FLEET_SESSION_NICE overrides
+it (0: off)."""
+SESSION_NICE_ENV = "FLEET_SESSION_NICE"
+_AUTOGROUP = "/proc/self/autogroup"
 
 
 def stop_on_signals(exit_after_s: float | None = None) -> threading.Event:
@@ -84,6 +103,78 @@ def supervised(exit_after_s: float | None = CHILD_SHUTDOWN_S) -> threading.Event
     stop = stop_on_signals(exit_after_s=exit_after_s)
     die_with_launcher()
     return stop
+
+
+def _nice_from_env(name: str, default: int) -> int:
+    text = os.environ.get(name, "").strip()
+    if not text:
+        return default
+    try:
+        value = int(text)
+    except ValueError:
+        raise ValueError(f"${name}: not an integer: {text!r}") from None
+    if not 0 <= value <= 19:
+        raise ValueError(f"${name}: must be 0 to 19 (got {value})")
+    return value
+
+
+def control_nice() -> int:
+    """The nice increment of a robot process's Python threads: $FLEET_CONTROL_NICE, else CONTROL_NICE."""
+    return _nice_from_env(CONTROL_NICE_ENV, CONTROL_NICE)
+
+
+def session_nice() -> int:
+    """The nice of a session-leading robot process's group: $FLEET_SESSION_NICE, else SESSION_NICE."""
+    return _nice_from_env(SESSION_NICE_ENV, SESSION_NICE)
+
+
+def lower_own_session(nice: int) -> bool:
+    """Put this process's session group (Linux autogroup) at `nice` if this process leads the
+    session and the group is not lower already; whether it did. The kernel lets anyone lower their
+    own group but takes one change a tenth of a second machine-wide without privilege: a hundred
+    agents coming up at once retry."""
+    if nice <= 0 or not os.path.exists(_AUTOGROUP) or os.getsid(0) != os.getpid():
+        return False
+    deadline = time.monotonic() + 2.0
+    while True:
+        try:
+            with open(_AUTOGROUP) as f:  # "/autogroup-123 nice 0"
+                if int(f.read().split()[-1]) >= nice:
+                    return False
+            with open(_AUTOGROUP, "w") as f:
+                f.write(str(nice))
+            return True
+        except OSError as error:
+            if error.errno != errno.EAGAIN or time.monotonic() > deadline:
+                return False
+        except (ValueError, IndexError):  # a kernel that says something else there
+            return False
+        time.sleep(0.02 + 0.1 * random.random())
+
+
+def lower_python_threads(increment: int) -> int:
+    """Lower every Python thread of this process by `increment` nice steps (capped at 19); returns
+    how many threads were changed.
+
+    Called once the zenoh session is open: zenoh's runtime threads (rx, tx, net, app) exist by
+    then and keep their priority, and the threads Python starts later inherit the lower one from
+    the thread that starts them. On Linux a nice value is per thread and raising it needs no
+    privilege; elsewhere, or when the kernel refuses, nothing changes.
+    """
+    if increment <= 0 or not sys.platform.startswith("linux"):
+        return 0
+    changed = 0
+    for thread in threading.enumerate():
+        tid = thread.native_id
+        if tid is None:
+            continue
+        try:
+            now = os.getpriority(os.PRIO_PROCESS, tid)  # PRIO_PROCESS with a thread id: that thread only
+            os.setpriority(os.PRIO_PROCESS, tid, min(19, now + increment))
+        except OSError:  # the thread has just ended, or a sandbox forbids it
+            continue
+        changed += 1
+    return changed
 
 
 def setup_logging(name: str, verbose: bool = False) -> logging.Logger:
