@@ -3,8 +3,10 @@ and with `[bridge] kind = "sitl"` one `fleet sitl` rover per robot, up before th
 
 Every child runs in its own session (so a terminal's Ctrl-C reaches only the launcher, which
 then stops them in order) and asks the kernel for SIGTERM should the launcher die, even by
-SIGKILL. Agents start in waves of WAVE_PROCESSES, each once the last holds its tokens, the leader
-last, so that a hundred of them starting do not starve those already running of their leases.
+SIGKILL. At most WAVE_PROCESSES agents start at a time, the next as soon as one holds its tokens,
+the leader last, so that a hundred of them starting do not starve those already running of their
+leases; each agent, once its session is open, puts itself below the router, the launcher and those
+still starting (fleet.ops.process.SESSION_NICE).
 On the way out agents are stopped first, so their vehicles get a last zero command, then the SITL
 rovers, then the recorder, then the router; whatever has not left after a grace period is killed.
 """
@@ -39,10 +41,10 @@ GRACE_S = 5.0
 ROUTER_WAIT_S = 10.0
 SITL_WAIT_S = 20.0
 WAVE_PROCESSES = max(2, 2 * (os.cpu_count() or 1))
-"""Agent processes started at once: each spends about half a CPU second importing and connecting,
-and a hundred at once starve the ones already running until their leases drop."""
+"""Agent processes starting at any one time: each spends about half a CPU second importing and
+connecting, and a hundred at once starve the ones already running until their leases drop."""
 WAVE_WAIT_S = 15.0
-"""How long a wave's tokens are waited for before the next wave starts anyway."""
+"""How long an agent's tokens are waited for before it no longer holds back the next start."""
 
 
 @dataclass
@@ -183,22 +185,9 @@ def launch(
                 _wait_for_token(session, keys.recorder, 10.0, stop)
             if config.bridge.kind == "sitl" and not _start_rovers(config, config_path, supervisor, stop):
                 return 0 if stop.is_set() else 1
-            per_process = config.fleet.robots_per_process
-            # The groups `fleet keys` issued host identities for, in waves, the leader's last: it waits for
-            # its fleet at most `start_timeout_s` from its own start, and robots below it hold still meanwhile.
-            groups = host_groups(config)[::-1]
-            for first in range(0, len(groups), WAVE_PROCESSES):
-                wave, started = groups[first : first + WAVE_PROCESSES], []
-                for group in wave:
-                    if per_process == 1:
-                        args = fleet_command("agent", config_path, "--robot", str(group[0]))
-                    else:  # named for its first robot, so the leader's host is still "agent-0/0/0"
-                        args = fleet_command("host", config_path, "--robots", ",".join(str(label) for label in group))
-                    started.append(supervisor.start(f"agent-{group[0]}", args))
-                if first + WAVE_PROCESSES < len(groups):
-                    _wait_for_wave(alive, [label for group in wave for label in group], started, stop)
-                if stop.is_set():
-                    return 0
+            _start_agents(config, config_path, supervisor, alive, stop)
+            if stop.is_set():
+                return 0
             log.info("started %d agents; logs in %s", len(labels), supervisor.log_dir)
 
             t0 = _wait_for_mission(session, keys, config, labels, alive, stop, supervisor, progress)
@@ -277,14 +266,53 @@ def _start_rovers(config: FleetConfig, config_path: str, supervisor: Supervisor,
     return not stop.is_set()
 
 
-def _wait_for_wave(alive: LivelinessWatcher, labels: list[Label], children: list[Child], stop: threading.Event) -> None:
-    """Until every robot of a wave holds its token (or WAVE_WAIT_S, one of its processes exits, or
-    `stop`), so that the machine starts at most WAVE_PROCESSES processes at once."""
-    deadline = time.monotonic() + WAVE_WAIT_S
-    while alive.count(labels) < len(labels) and not stop.is_set():
-        if time.monotonic() > deadline or any(c.process.poll() is not None for c in children):
+@dataclass
+class _Starting:
+    """An agent process between its start and its robots' tokens."""
+
+    child: Child
+    labels: list[Label]
+    since_s: float
+
+
+def _start_agents(
+    config: FleetConfig, config_path: str, supervisor: Supervisor, alive: LivelinessWatcher, stop: threading.Event
+) -> None:
+    """One `fleet agent` per robot (or `fleet host` per group), at most WAVE_PROCESSES of them
+    starting at any time: each next one as soon as any of those holds its tokens, not once the
+    slowest of a batch does. The leader comes last, once the others are up: it waits for its
+    fleet at most `start_timeout_s` from its own start, and robots below it hold still meanwhile."""
+    per_process = config.fleet.robots_per_process
+    groups = host_groups(config)[::-1]  # the groups `fleet keys` issued host identities for, the leader's last
+    starting: list[_Starting] = []
+    for index, group in enumerate(groups):
+        room = 1 if index < len(groups) - 1 else WAVE_PROCESSES  # the leader waits for all
+        while len(starting) > WAVE_PROCESSES - room and not stop.is_set():
+            starting = _still_starting(alive, starting)
+            if len(starting) > WAVE_PROCESSES - room:
+                stop.wait(0.02)
+        if stop.is_set():
             return
-        stop.wait(0.05)
+        if per_process == 1:
+            args = fleet_command("agent", config_path, "--robot", str(group[0]))
+        else:  # named for its first robot, so the leader's host is still "agent-0/0/0"
+            args = fleet_command("host", config_path, "--robots", ",".join(str(label) for label in group))
+        child = supervisor.start(f"agent-{group[0]}", args)
+        starting.append(_Starting(child, group, time.monotonic()))
+
+
+def _still_starting(alive: LivelinessWatcher, starting: list[_Starting]) -> list[_Starting]:
+    """Those of `starting` whose robots do not all hold their tokens yet, leaving out any that
+    exited or has been starting for WAVE_WAIT_S (it no longer holds back the next)."""
+    now = time.monotonic()
+    up = alive.alive()
+    return [
+        s
+        for s in starting
+        if not all(label in up for label in s.labels)
+        and s.child.process.poll() is None
+        and now - s.since_s < WAVE_WAIT_S
+    ]
 
 
 def _wait_for_token(session: zenoh.Session, key: str, timeout_s: float, stop: threading.Event) -> bool:
