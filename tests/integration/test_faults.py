@@ -18,6 +18,7 @@ from fleet_harness import (
     fleet_cmd,
     launched,
     processes_mentioning,
+    slot_distance,
     watching,
     write_config,
 )
@@ -29,12 +30,6 @@ pytestmark = pytest.mark.integration
 
 SUB_LEADER = Label(1, 0, 1)
 CHILDREN = [Label(2, 1, 1), Label(2, 1, 2), Label(2, 1, 3)]
-
-
-def slot_distance(watcher, label: Label) -> float:  # type: ignore[no-untyped-def]
-    pose, reference = watcher.latest(label)
-    dt = pose.t - reference.t
-    return math.hypot(pose.x - (reference.x + reference.vx * dt), pose.y - (reference.y + reference.vy * dt))
 
 
 def kill(config_path: Path, label: Label | str, sig: signal.Signals = signal.SIGKILL) -> int:
@@ -88,7 +83,7 @@ def test_a_lost_sub_leaders_children_keep_their_slots_and_it_takes_its_place_aga
             worst = 0.0
             for _ in range(25):
                 time.sleep(0.2)
-                worst = max(worst, *(slot_distance(w, c) for c in CHILDREN))
+                worst = max(worst, *(slot_distance(*w.latest(c)) for c in CHILDREN))
             print(f"measured: worst slot distance without the sub-leader {worst:.4f} m")
             assert worst < 0.05, f"children drifted {worst:.3f} m from their slots without their sub-leader"
             assert all(w.statuses[c][-1].state == "running" for c in CHILDREN)
@@ -114,7 +109,7 @@ def test_a_lost_sub_leaders_children_keep_their_slots_and_it_takes_its_place_aga
                     "children to return to their sub-leader",
                 )
                 time.sleep(1.0)
-                assert max(slot_distance(w, c) for c in CHILDREN) < 0.05
+                assert max(slot_distance(*w.latest(c)) for c in CHILDREN) < 0.05
             finally:
                 if back is not None:
                     back.send_signal(signal.SIGTERM)
@@ -187,7 +182,7 @@ def test_losing_the_router_stops_the_robots_and_they_resume_when_it_returns(tmp_
                 "every robot running again",
             )
             time.sleep(10.0)
-            worst = max(slot_distance(w, label) for label in labels)
+            worst = max(slot_distance(*w.latest(label)) for label in labels)
             print(f"measured: formation error 10 s after the router returned {worst:.4f} m")
             assert worst < 0.1, f"formation error 10 s after the router returned: {worst:.3f} m"
 
@@ -261,7 +256,7 @@ def test_with_two_routers_listed_the_fleet_fails_over_when_one_dies(tmp_path: Pa
                 back_s = max(w.statuses[lab][-1].t for lab in labels) - cut_at
                 print(f"\nmeasured: every robot running through the second router {back_s:.1f} s after the first died")
                 time.sleep(8.0)
-                worst = max(slot_distance(w, label) for label in labels)
+                worst = max(slot_distance(*w.latest(label)) for label in labels)
                 assert worst < 0.1, f"formation error 8 s after failing over: {worst:.3f} m"
     finally:
         for router in routers:

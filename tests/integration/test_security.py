@@ -22,7 +22,7 @@ import msgpack
 import numpy as np
 import pytest
 import zenoh
-from fleet_harness import assert_no_processes, launched, run_fleet, watching, write_config
+from fleet_harness import assert_no_processes, launched, run_fleet, slot_distance, watching, write_config
 
 from fleet.config import FleetConfig, load_config
 from fleet.contract.keys import Keys
@@ -54,11 +54,6 @@ def relative_offset(watcher) -> np.ndarray:  # type: ignore[no-untyped-def]
     _, parent = watcher.latest(PARENT)
     dt = child.t - parent.t
     return np.array([child.x - (parent.x + parent.vx * dt), child.y - (parent.y + parent.vy * dt)])
-
-
-def slot_distance(pose, reference) -> float:  # type: ignore[no-untyped-def]
-    dt = pose.t - reference.t
-    return math.hypot(pose.x - (reference.x + reference.vx * dt), pose.y - (reference.y + reference.vy * dt))
 
 
 def raw_session(config: FleetConfig, endpoint: str, settings: dict[str, Any]) -> zenoh.Session:
