@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from fleet_harness import launched, run_fleet, watching, write_config
+from fleet_harness import launched, run_fleet, slot_distance, watching, write_config
 from mcap.reader import make_reader
 
 from fleet.config import load_config
@@ -21,14 +21,6 @@ SCHEDULE = [
     {"at_s": 8.0, "level": 1, "transform": {"beta": 1.0, "phi": 0.3}, "duration_s": 4.0},
     {"at_s": 10.0, "level": 2, "transform": {"alpha": 1.5, "gamma": 0.3}, "duration_s": 4.0},
 ]
-
-
-def slot_distance(pose, reference) -> float:  # type: ignore[no-untyped-def]
-    """Distance from a pose to its robot's slot carried to the pose's timestamp."""
-    dt = pose.t - reference.t
-    x = reference.x + reference.vx * dt + 0.5 * reference.ax * dt * dt
-    y = reference.y + reference.vy * dt + 0.5 * reference.ay * dt * dt
-    return math.hypot(pose.x - x, pose.y - y)
 
 
 def test_example1_converges_with_every_robot_in_its_own_process(tmp_path: Path) -> None:

@@ -6,7 +6,6 @@ rovers someone else started (`fleet sitl CONFIG`), exactly as they would reach r
 
 from __future__ import annotations
 
-import math
 import random
 import signal
 import socket
@@ -24,6 +23,7 @@ from fleet_harness import (
     listening,
     processes_mentioning,
     run_fleet,
+    slot_distance,
     terminate,
     watching,
     write_config,
@@ -70,13 +70,6 @@ def free_port_block(count: int, step: int = 10) -> int:
             for s in sockets:
                 s.close()
     raise AssertionError("no block of free ports on loopback")
-
-
-def slot_distance(pose, reference) -> float:  # type: ignore[no-untyped-def]
-    dt = pose.t - reference.t
-    x = reference.x + reference.vx * dt + 0.5 * reference.ax * dt * dt
-    y = reference.y + reference.vy * dt + 0.5 * reference.ay * dt * dt
-    return math.hypot(pose.x - x, pose.y - y)
 
 
 def run_and_measure(
