@@ -1,0 +1,55 @@
+"""Many robots' poses or references encoded at once: one numpy pass instead of a msgpack call each.
+
+A host of hundreds of robots puts a pose and a reference per robot per period; `encode_fields`
+costs a bounds check and a `msgpack.packb` of a dict each time. A message of `FAST_FIELDS` is a
+msgpack map of fixed keys, each value a float64 (`0xcb` and 8 big-endian bytes), so the bytes of
+N messages are one structured array: the keys written once, the values as columns. Each row is
+exactly `encode_fields`' payload (tested byte for byte); a row with a value out of bounds or not
+finite goes through `encode_fields`, which raises the model's own error as it always did.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from fleet.contract.wire import FAST_FIELDS, Message, encode_fields
+from fleet.core.arrays import Array
+
+FLOAT64 = b"\xcb"
+FIXMAP = 0x80
+FIXSTR = 0xA0
+
+
+class RowEncoder:
+    """The payloads of `model` (a model of FAST_FIELDS) for rows of its values, in its fields' order."""
+
+    def __init__(self, model: type[Message]) -> None:
+        fields = FAST_FIELDS[model]
+        if not 0 < len(fields) < 16 or any(len(name) > 31 for name, _ in fields):
+            raise ValueError(f"{model.__name__} is not a fixmap of fixstr keys")
+        self.model = model
+        layout: list[tuple[str, str]] = [("map", "u1")]
+        for n, (name, _) in enumerate(fields):
+            layout += [(f"k{n}", f"S{len(name) + 2}"), (f"v{n}", ">f8")]
+        self.dtype = np.dtype(layout)
+        self.keys = [bytes([FIXSTR | len(name)]) + name.encode() + FLOAT64 for name, _ in fields]
+        self.low = np.array([low for _, (low, _) in fields])
+        self.high = np.array([high for _, (_, high) in fields])
+        self.size = self.dtype.itemsize
+
+    def encode(self, values: Array) -> list[bytes]:
+        """One payload per row of `values` (rows × fields, float64)."""
+        rows = len(values)
+        packed = np.empty(rows, self.dtype)
+        packed["map"] = FIXMAP | len(self.keys)
+        for n, key in enumerate(self.keys):
+            packed[f"k{n}"] = key
+            packed[f"v{n}"] = values[:, n]
+        data, size = packed.tobytes(), self.size
+        payloads = [data[r * size : (r + 1) * size] for r in range(rows)]
+        with np.errstate(invalid="ignore"):
+            good = ((values >= self.low) & (values <= self.high)).all(axis=1)  # NaN fails both
+        if not good.all():
+            for r in np.flatnonzero(~good):
+                payloads[r] = encode_fields(self.model, tuple(float(v) for v in values[r]))  # its error
+        return payloads
