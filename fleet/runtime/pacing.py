@@ -10,10 +10,49 @@ from __future__ import annotations
 import threading
 import time
 from collections.abc import Iterator
+from typing import Protocol
 
 WAKE_SLACK = 0.25
 """After an early step the next deadline is a period and this fraction of one later: the next
 reference normally comes a period after the last, and a deadline just before it would step twice."""
+
+
+class Wake:
+    """A loop's wake, set from another thread (a reference's callback on zenoh's thread): an Event's
+    set / wait / clear / is_set on one bare lock, held while not set.
+
+    An Event waits on a Condition: a fresh lock per wait and a list of waiters, some twenty bytecodes
+    and three lock operations on each side per period; here `set` is one release and `wait` one
+    acquire. A `wait` that returns True has consumed the wake (it is clear again), and a second `set`
+    before the `wait` adds nothing, as with an Event cleared after its wait."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._lock.acquire()
+
+    def set(self) -> None:
+        try:
+            self._lock.release()
+        except RuntimeError:  # already set
+            pass
+
+    def wait(self, timeout_s: float) -> bool:
+        """Until set (True, and clear again) or `timeout_s` has passed (False)."""
+        return self._lock.acquire(timeout=max(0.0, timeout_s))
+
+    def clear(self) -> None:
+        self._lock.acquire(blocking=False)
+
+    def is_set(self) -> bool:
+        return not self._lock.locked()
+
+
+class WakeLike(Protocol):
+    """What the Pacer needs of a wake: a `Wake`, or a `threading.Event`."""
+
+    def wait(self, timeout: float, /) -> bool: ...
+
+    def clear(self) -> None: ...
 
 
 class Pacer:
@@ -25,7 +64,7 @@ class Pacer:
         self.woken = 0
         """Periods begun early, by a wake."""
 
-    def wait(self, stop: threading.Event, wake: threading.Event | None = None) -> int:
+    def wait(self, stop: threading.Event, wake: WakeLike | None = None) -> int:
         """Sleep until the next period (or until `stop`, or `wake` is set: then the period begins at
         once and the deadlines are laid from now); returns how many periods were missed."""
         self._next += self.period_s
@@ -44,7 +83,7 @@ class Pacer:
         return missed
 
     def periods(
-        self, stop: threading.Event, duration_s: float | None = None, wake: threading.Event | None = None
+        self, stop: threading.Event, duration_s: float | None = None, wake: WakeLike | None = None
     ) -> Iterator[int]:
         """Yield once per period, with how many periods were missed before it, until `stop` is
         set or `duration_s` has passed; a period begins early when `wake` is set."""
