@@ -153,6 +153,15 @@ class FleetLink:
         `declare()` for every hosted robot but the one that syncs for the host)."""
         self.syncs_for: list[FleetLink] = [self]
         """The links whose books what this link's formation sync learns goes into (a host: all of its robots')."""
+        self.hears = True
+        """Whether this link declares and drains its own subscribers for formation commands, the mission,
+        liveliness and its ancestors' references. A vectorised host sets it False before `declare()` for
+        each of its robots: the host hears each of those keys once for all of them (and asks for the
+        mission once), gives each link its watcher as `liveliness` and hands it what it heard
+        (`hear_formation`, `hear_mission`, `hear_alive`, `hear_reference`)."""
+        self.decode_reference: Callable[[bytes], Reference] | None = None
+        """How a reference's payload is decoded (None: `decode`); a host gives its robots one that decodes each
+        payload once for all of them (the same bytes reach every robot that builds on that ancestor)."""
         self.lazy_references = False
         """Keep each ancestor's newest reference undecoded until needed (a vectorised host, where a robot
         mostly builds on its in-host parent's virtual leader of the same period)."""
@@ -177,37 +186,40 @@ class FleetLink:
         self._pose_pub = s.declare_publisher(k.pose(self.label), congestion_control=drop, express=True)
         self._reference_pub = s.declare_publisher(k.reference(self.label), congestion_control=drop, express=True)
         self._status_pub = s.declare_publisher(k.status(self.label), congestion_control=drop)
-        self._formation_sub = s.declare_subscriber(k.every_formation, zenoh.handlers.FifoChannel(256))
+        if self.hears:
+            self._formation_sub = s.declare_subscriber(k.every_formation, zenoh.handlers.FifoChannel(256))
         # Queries wait in rings: a full FifoChannel would block whoever delivers, which can be
         # this loop itself in a host (see `Replies`); a dropped query ends unanswered by this
         # robot, and the asker has every other robot's answer and asks again.
         self._formation_queryable: Queries | None = None
         if self.syncs:
             self._formation_queryable = s.declare_queryable(k.every_formation, zenoh.handlers.RingChannel(64))
-        self.liveliness = LivelinessWatcher(s, k)
+        if self.hears:
+            self.liveliness = LivelinessWatcher(s, k)
         if self.is_leader:
             self._mission_queryable = s.declare_queryable(k.mission, zenoh.handlers.RingChannel(64))
             if self.external:
                 self._teleop_sub = s.declare_subscriber(k.teleop(self.label), zenoh.handlers.RingChannel(4))
         else:
-            self._mission_sub = s.declare_subscriber(k.mission, zenoh.handlers.RingChannel(4))
             robots = self.hierarchy.robots
-            for ancestor in self.source.ancestors:  # nearest first; any of them can stand in
-                key = k.reference(robots[ancestor].label)
-                if self.wake_on_reference:
-                    inbox = self._inboxes[ancestor] = ReferenceInbox(ancestor, self.arrived, self.monotonic)
-                    # Called on zenoh's own thread (no Python thread of its own): it only keeps bytes.
-                    handler = zenoh.handlers.Callback(inbox, indirect=False)
-                    self._inbox_subs.append(s.declare_subscriber(key, handler))
-                else:
-                    self._reference_subs[ancestor] = s.declare_subscriber(key, zenoh.handlers.RingChannel(4))
-            self.wake_from(None)
+            if self.hears:
+                self._mission_sub = s.declare_subscriber(k.mission, zenoh.handlers.RingChannel(4))
+                for ancestor in self.source.ancestors:  # nearest first; any of them can stand in
+                    key = k.reference(robots[ancestor].label)
+                    if self.wake_on_reference:
+                        inbox = self._inboxes[ancestor] = ReferenceInbox(ancestor, self.arrived, self.monotonic)
+                        # Called on zenoh's own thread (no Python thread of its own): it only keeps bytes.
+                        handler = zenoh.handlers.Callback(inbox, indirect=False)
+                        self._inbox_subs.append(s.declare_subscriber(key, handler))
+                    else:
+                        self._reference_subs[ancestor] = s.declare_subscriber(key, zenoh.handlers.RingChannel(4))
+                self.wake_from(None)
             if self.book.formation.level_of(self.robot.number).reference == "actual":
                 parent = robots[self.source.parent]  # type: ignore[index]
                 self._parent_pose_sub = s.declare_subscriber(k.pose(parent.label), zenoh.handlers.RingChannel(4))
         if self.syncs:
             self._sync_formation()
-        if not self.is_leader:
+        if not self.is_leader and self.hears:  # a host asks once for all its robots
             self._query(k.mission)
         # Last, so that whoever sees this robot alive can also reach its subscribers.
         self._token = s.liveliness().declare_token(k.alive(self.label))
@@ -243,6 +255,14 @@ class FleetLink:
     def publish_reference(self, now: float, chosen: Chosen) -> None:
         self._reference_pub.put(encode_fields(Reference, chosen.reference_values(now)))  # reference_message's bytes
 
+    def put_pose(self, payload: bytes) -> None:
+        """Put a pose encoded already (a vectorised host encodes all its robots' at once)."""
+        self._pose_pub.put(payload)
+
+    def put_reference(self, payload: bytes) -> None:
+        """Put a reference encoded already (a vectorised host encodes all its robots' at once)."""
+        self._reference_pub.put(payload)
+
     def publish_status(self, status: Status) -> None:
         self._status_pub.put(encode(status))
 
@@ -270,16 +290,19 @@ class FleetLink:
         if tick >= self._next_sync:
             if self.syncs:
                 self._sync_formation()
-            if self.mission_t0 is None and not self.is_leader:
+            if self.mission_t0 is None and not self.is_leader and self.hears:
                 self._query(self.keys.mission)
             self._next_sync = tick + SYNC_PERIOD_S
 
     # ----- what comes in ------------------------------------------------------------------
     def drain(self, now: float) -> None:
         """Take everything that arrived since the last period, and answer the queries waiting."""
-        while (sample := self._formation_sub.try_recv()) is not None:
+        if not (self.hears or self.is_leader or self.syncs or self._parent_pose_sub or self._pending_replies):
+            self._last_now = now  # a hosted robot with nothing of its own to take: its host hears for it
+            return
+        while self.hears and (sample := self._formation_sub.try_recv()) is not None:
             self._accept_formation(str(sample.key_expr), sample.payload.to_bytes(), now)
-        if not self.is_leader:  # the leader owns the mission; nobody else may restart its clock
+        if not self.is_leader and self.hears:  # the leader owns the mission; nobody else may restart its clock
             while (sample := self._mission_sub.try_recv()) is not None:
                 self._accept_mission(sample.payload.to_bytes(), now)
         self._answer_queries()
@@ -312,7 +335,7 @@ class FleetLink:
                 self.teleop = decode(Teleop, sample.payload.to_bytes())
             except WireError as error:
                 self._reject("teleop", error, now)
-        alive = self.liveliness.take_change()
+        alive = self.liveliness.take_change() if self.hears else None
         if alive is not None:
             self._update_departed(alive)
         tick = self.monotonic()
@@ -378,7 +401,7 @@ class FleetLink:
 
     def _offer_reference(self, ancestor: int, payload: bytes, now: float, arrived_s: float = 0.0) -> None:
         try:
-            reference = decode(Reference, payload)
+            reference = decode(Reference, payload) if self.decode_reference is None else self.decode_reference(payload)
             if not self.source.offer(ancestor, reference, now):
                 raise WireError("timestamp in the future")
         except WireError as error:
@@ -390,6 +413,26 @@ class FleetLink:
     def _reject(self, what: str, error: Exception, now: float) -> None:
         self.counters.rejected += 1
         self.warnings.warning(what, f"rejected {what}: {error}", now)
+
+    def hear_formation(self, key: str, payload: bytes, now: float) -> None:
+        """A formation command heard by the host: into the books of `syncs_for` (a rejection counted here)."""
+        self._accept_formation(key, payload, now, self.syncs_for)
+
+    def hear_mission(self, payload: bytes, now: float) -> None:
+        """The fleet's start heard by the host (the leader's own clock is not restarted by it)."""
+        if not self.is_leader:
+            self._accept_mission(payload, now)
+
+    def hear_alive(self, alive: frozenset[Label]) -> None:
+        """Liveliness changed, as the host's watcher saw it: who among this robot's ancestors left."""
+        self._update_departed(alive)
+
+    def hear_reference(self, ancestor: int, payload: bytes, now: float) -> None:
+        """A reference of `ancestor` heard by the host: kept undecoded (lazy references) or offered now."""
+        if self.lazy_references:
+            self._pending_references[ancestor] = (payload, 0.0)
+        else:
+            self._offer_reference(ancestor, payload, now)
 
     def _accept_formation(self, key: str, payload: bytes, now: float, links: list[FleetLink] | None = None) -> None:
         """Decode a formation command once and offer it to this link's book, or to each of `links`' books
