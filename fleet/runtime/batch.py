@@ -21,7 +21,8 @@ import numpy as np
 
 from fleet.config import FleetConfig
 from fleet.contract.bridge import MeasuredPose
-from fleet.contract.wire import RobotState
+from fleet.contract.wire import Pose, Reference, RobotState
+from fleet.contract.wire_rows import RowEncoder
 from fleet.core.arrays import Array
 from fleet.core.batch_tracking import extrapolated_poses, slots
 from fleet.core.formation import Heading
@@ -29,17 +30,19 @@ from fleet.core.steering import at_rest, steer
 from fleet.core.virtual_leader import Kinematics, UnicyclePose
 from fleet.runtime.agent import Agent
 from fleet.runtime.fleet_time import TimeCheck
+from fleet.runtime.host_ears import HostEars
 from fleet.runtime.references import Chosen, heading_of
-from fleet.runtime.sim_fleet import SimFleet
+from fleet.runtime.sim_fleet import SimFleet, SimVehicle
 
 log = logging.getLogger("fleet.runtime.host")
 
 
-@dataclass
+@dataclass(slots=True)
 class Step:
     """What one hosted robot did in the last period (for its children and the host's trace)."""
 
-    chosen: Chosen | None = None
+    chosen: Chosen | None = None  # its virtual leader when its own per-agent code chose it (or it held)
+    heading: Heading | None = None  # the leader's heading it turned with, when it had a virtual leader
     source: int = -1  # the robot whose reference was used (-1: none, or the leader's own path)
     source_t: float = 0.0  # that reference's time
     source_rx: float = 0.0  # when it reached this process (the period's own time when computed here)
@@ -56,12 +59,15 @@ class BatchedStep:
         clock: Callable[[], float],
         sim: SimFleet | None = None,
         trace: bool = False,
+        ears: HostEars | None = None,
     ) -> None:
         self.config = config
         self.trace = trace
         """Whether each command's time is read for the trace (a clock reading per robot otherwise saved)."""
         self.sim = sim
         """The host's sim vehicles, integrated together at the start of each period."""
+        self.ears = ears
+        """What the host heard for its robots, handed to their links at the start of each period."""
         self.agents = list(agents)
         self.clock = clock
         self.gains = config.gains.build()
@@ -85,14 +91,29 @@ class BatchedStep:
         self.references = np.zeros((len(self.agents), 5))
         self._pending_pose: dict[int, MeasuredPose | None] = {}
         self._headings: dict[int, Heading] = {}
-        self._driving: dict[int, Chosen] = {}
+        # Each robot's row in the sim fleet (-1: a bridge of its own): their poses are read and encoded at once.
+        self.sim_rows = [
+            a.bridge.row if isinstance(a.bridge, SimVehicle) and sim is not None and a.bridge.fleet is sim else -1
+            for a in self.agents
+        ]
+        self._poses_wire = RowEncoder(Pose)
+        self._references_wire = RowEncoder(Reference)
+        self._sim_payloads: list[bytes] = []
+        self._sim_poses: list[list[float]] = []
+        self._heard: dict[int, tuple[Reference, tuple[Array, float, Heading, int, float, float]]] = {}
+        """Per parent heard from the wire, this period's centre from its reference (the same for its children)."""
 
     def tick(self, missed: int, time_check: TimeCheck | None = None) -> None:
         """One period of every hosted robot, told of the `missed` periods before it and, with fleet
         time, whether the host's clock may be trusted (`time_check`, read once for all)."""
         if self.sim is not None:
             self.sim.advance()
+            poses = self.sim.pose_rows()
+            self._sim_payloads, self._sim_poses = self._poses_wire.encode(poses), poses.tolist()
         now = self.now = self.clock()
+        self._heard.clear()
+        if self.ears is not None and (time_check is None or time_check.ok):  # nothing is heard on an untrusted clock
+            self.ears.drain(now)
         drive: list[tuple[int, MeasuredPose]] = []
         for generation in self.generations:
             wire: list[int] = []
@@ -108,7 +129,7 @@ class BatchedStep:
                 if agent.mission is not None:
                     agent.mission.tick(now)
                 agent.link.drain(now)
-                pose = agent.control.measure()
+                pose = self._measure(k)
                 if self.batchable[k]:
                     wire.append(k)
                     self._pending_pose[k] = pose
@@ -123,6 +144,19 @@ class BatchedStep:
             agent.counters.periods += 1
             agent.link.after_period(agent.status)
 
+    def _measure(self, k: int) -> MeasuredPose | None:
+        """Robot k's pose, published (`Control.measure`); a sim vehicle's from the payloads encoded at once."""
+        row = self.sim_rows[k]
+        if row < 0:
+            return self.agents[k].control.measure()
+        control = self.agents[k].control
+        pose = MeasuredPose(*self._sim_poses[row])  # what `SimVehicle.latest_pose` reads, read for all at once
+        payload = self._sim_payloads[row]
+        control.link.put_pose(payload)
+        if control.safety is not None:  # the same bytes under its spatial cell, for the neighbours' safety layers
+            control.safety.share(payload, pose.x_m, pose.y_m)  # type: ignore[union-attr]
+        return pose
+
     def _stamp(self) -> float:
         return self.clock() if self.trace else 0.0
 
@@ -132,6 +166,7 @@ class BatchedStep:
         (`write_rows` False: its group has written them already)."""
         step = self.steps[k]
         step.chosen, step.command_s = chosen, self._stamp()
+        step.heading = None if chosen is None else chosen.heading
         agent = self.agents[k]
         number = agent.reference_source
         if number is not None and number in agent.source.latest:
@@ -152,19 +187,23 @@ class BatchedStep:
         if parent is None:
             return None
         j = self.index.get(parent)
-        if j is not None and self.steps[j].chosen is not None:  # the cascade: this very period's
-            chosen = self.steps[j].chosen
-            return self.rows[j], float(self.theta[j]), chosen.heading, parent, now, now  # type: ignore[union-attr]
+        if j is not None and (heading := self.steps[j].heading) is not None:  # the cascade: this very period's
+            return self.rows[j], float(self.theta[j]), heading, parent, now, now
         source = agent.source
         agent.link.take_reference(parent, now)
         reference = source.latest.get(parent)
         if reference is None or parent in source.departed or not source.fresh(reference.t, now):
             return None
+        known = self._heard.get(parent)
+        if known is not None and known[0] is reference:  # its siblings' parent's, decoded once (`ReferenceDecoder`)
+            return known[1]
         dt = now - reference.t
         row = np.array([reference.x, reference.y, reference.vx, reference.vy, reference.ax, reference.ay])
         row[0:2] += row[2:4] * dt + 0.5 * row[4:6] * dt * dt
         row[2:4] += row[4:6] * dt
-        return row, reference.theta, heading_of(reference, dt), parent, reference.t, 0.0
+        centre = row, reference.theta, heading_of(reference, dt), parent, reference.t, 0.0
+        self._heard[parent] = (reference, centre)
+        return centre
 
     def _choose(self, ks: list[int], now: float) -> list[tuple[int, MeasuredPose]]:
         """The virtual leaders of one generation's followers, a level's group at a time."""
@@ -203,11 +242,27 @@ class BatchedStep:
             self.references[index] = np.column_stack(
                 (pose_ref.x_m, pose_ref.y_m, pose_ref.theta_rad, pose_ref.v_mps, pose_ref.omega_radps)
             )
+            publishing: list[int] = []
             for n, (k, _, _, source, source_t, source_rx) in enumerate(members):
                 drive_pose = self._one(k, n, point, pose_ref, bool(resting[n]), (source, source_t, source_rx), now)
                 if drive_pose is not None:
                     drive.append((k, drive_pose))
+                    publishing.append(n)
+            if publishing:
+                self._publish_references(now, [rows[n] for n in publishing])
         return drive
+
+    def _publish_references(self, now: float, ks: list[int]) -> None:
+        """The references of a group's driving robots `ks`, encoded at once and put."""
+        values = np.empty((len(ks), 13))
+        values[:, 0] = now
+        index = np.array(ks, dtype=np.intp)
+        values[:, 1:7] = self.rows[index]
+        values[:, 7:10] = self.references[index, 2:5]
+        headings = [self.steps[k].heading for k in ks]
+        values[:, 10:13] = [(h.theta_rad, h.omega_radps, h.domega_radps2) for h in headings]  # type: ignore[union-attr]
+        for k, payload in zip(ks, self._references_wire.encode(values), strict=True):
+            self.agents[k].link.put_reference(payload)
 
     def _one(
         self,
@@ -219,34 +274,34 @@ class BatchedStep:
         origin: tuple[int, float, float],
         now: float,
     ) -> MeasuredPose | None:
-        """Robot k's chosen reference (row n of a group): kept, published, and its pose if it drives."""
+        """Robot k's chosen reference (row n of a group): kept, and its pose if it drives (its reference is
+        then published with its group's); one that holds goes through its own `Control.command`."""
         agent = self.agents[k]
         source, source_t, source_rx = origin
         heading = self._headings.pop(k)
-        chosen = Chosen(
-            Kinematics(point.position_m[n], point.velocity_mps[n], point.acceleration_mps2[n]),
-            UnicyclePose(
-                pose_ref.x_m[n], pose_ref.y_m[n], pose_ref.theta_rad[n], pose_ref.v_mps[n], pose_ref.omega_radps[n]
-            ),
-            heading,
-            source,
-            now - source_t,
-        )
         follower = agent.follower
         if follower is not None:
             if follower.number != source and follower.number is not None and source == agent.source.parent:
                 log.info("reference from %s again", agent.config.hierarchy.robots[source].label)
             follower.number = source
         pose = self._pending_pose.pop(k)
-        self._keep(k, chosen, now, write_rows=False)
         step = self.steps[k]
+        step.heading, step.command_s = heading, self._stamp()
         step.source, step.source_t, step.source_rx = source, source_t, source_rx
         if pose is None or (agent.link.mission_t0 is None and resting):
+            chosen = Chosen(
+                Kinematics(point.position_m[n], point.velocity_mps[n], point.acceleration_mps2[n]),
+                UnicyclePose(
+                    pose_ref.x_m[n], pose_ref.y_m[n], pose_ref.theta_rad[n], pose_ref.v_mps[n], pose_ref.omega_radps[n]
+                ),
+                heading,
+                source,
+                now - source_t,
+            )
+            step.chosen = chosen
             agent.control.command(now, pose, chosen)  # holds still and says why, as one agent would
             step.command_s = self._stamp()
             return None
-        agent.link.publish_reference(now, chosen)
-        self._driving[k] = chosen
         return pose
 
     # ----- the commands ------------------------------------------------------------------------
@@ -257,23 +312,23 @@ class BatchedStep:
         ks = [k for k, _ in drive]
         poses = np.array([(p.t_s, p.x_m, p.y_m, p.theta_rad, p.v_mps, p.omega_radps) for _, p in drive])
         x, y, theta = extrapolated_poses(poses, now)
-        chosen = [self._driving.pop(k) for k in ks]
         rows = self.references[np.array(ks, dtype=np.intp)]
         reference = UnicyclePose(rows[:, 0], rows[:, 1], rows[:, 2], rows[:, 3], rows[:, 4])
         v, omega, error_m = steer(x, y, theta, reference, self.gains, self.rest)
+        vs, omegas, errors = v.tolist(), omega.tolist(), error_m.tolist()  # plain floats, one call each
         for n, k in enumerate(ks):
             agent = self.agents[k]
             control = agent.control
-            v_mps, omega_radps = float(v[n]), float(omega[n])
+            v_mps, omega_radps = vs[n], omegas[n]
             if control.safety is not None:
                 v_mps, omega_radps = control.safety.filter(
                     now, float(x[n]), float(y[n]), float(theta[n]), v_mps, omega_radps
                 )
             agent.bridge.send(v_mps, omega_radps)
             self.steps[k].command_s = self._stamp()
-            control.last_error_m = float(error_m[n])
+            control.last_error_m = errors[n]
             health = agent.bridge.health()
-            state = RobotState.PAUSED if chosen[n].paused else RobotState.RUNNING if health.ok else RobotState.DEGRADED
+            state = RobotState.RUNNING if health.ok else RobotState.DEGRADED  # a follower's choice never pauses
             if state != control.state:
                 log.info("%s: tracking its virtual leader", state)
             control.state, control.detail = state, "" if health.ok else health.detail

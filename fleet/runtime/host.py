@@ -45,6 +45,7 @@ from fleet.core.hierarchy import Label
 from fleet.runtime.agent import STATUS_PERIOD_S, Agent
 from fleet.runtime.batch import BatchedStep, Step
 from fleet.runtime.fleet_time import FleetTime
+from fleet.runtime.host_ears import HostEars
 from fleet.runtime.link import Counters
 from fleet.runtime.pacing import Pacer
 from fleet.runtime.safety_layer import Neighbourhood
@@ -154,32 +155,38 @@ class Host:
         if vectorised:  # a reference is decoded when a step reads it (most build on an in-host parent's)
             for agent in self.agents:
                 agent.link.lazy_references = True
-        self.wake = self._wake_on_roots()
+        waker = self._waker()
+        self.wake = None if waker is None else threading.Event()
         """Set when the reference the host's top robots build on arrives (None: the host has the leader)."""
+        self.ears: HostEars | None = None
+        """Vectorised: one subscriber per key for every hosted robot (`host_ears.py`)."""
+        if vectorised:
+            self.ears = HostEars(session, [agent.link for agent in self.agents], waker, self.wake)
+        elif self.wake is not None:
+            for agent in self.agents:
+                if agent.source.parent == waker:
+                    agent.link.wake_on_reference = True
+                    agent.link.arrived = self.wake
         self.neighbourhood.counters = self.agents[0].counters  # its rejections show in the first robot's status
         self._arrivals: _Arrivals | None = None
         self.fleet_time = fleet_time
-        self.batch = BatchedStep(config, self.agents, clock, self.sim_fleet, trace) if vectorised else None
+        self.batch = BatchedStep(config, self.agents, clock, self.sim_fleet, trace, self.ears) if vectorised else None
 
-    def _wake_on_roots(self) -> threading.Event | None:
-        """Let the host's top robots (whose parent lives elsewhere) wake its loop when their parent's
-        reference arrives; when they have several parents, the one most of them build on (one wake a
+    def _waker(self) -> int | None:
+        """The robot whose reference wakes the host's loop: the parent of the host's top robots (whose
+        parent lives elsewhere), or when they have several, the one most of them build on (one wake a
         period, not one per parent). None when the host carries the leader: it steps on its period."""
         hosted = {agent.robot.number for agent in self.agents}
         roots = [agent for agent in self.agents if agent.source.parent not in hosted]
         if any(agent.source.parent is None for agent in roots):
             return None
-        waker = Counter(agent.source.parent for agent in roots).most_common(1)[0][0]
-        wake = threading.Event()
-        for agent in roots:
-            if agent.source.parent == waker:
-                agent.link.wake_on_reference = True
-                agent.link.arrived = wake
-        return wake
+        return Counter(agent.source.parent for agent in roots).most_common(1)[0][0]
 
     def declare(self) -> None:
         """Declare every agent (their statuses and syncs spread over their periods), and the traces."""
         count = len(self.hosted)
+        if self.ears is not None:  # before any robot's token
+            self.ears.declare()
         for k, hosted in enumerate(self.hosted):
             hosted.agent.status_phase_s = STATUS_PERIOD_S * k / count
             hosted.agent.declare()
@@ -221,6 +228,8 @@ class Host:
             except Exception as error:  # one robot's failing bridge must not keep the others going
                 log.error("robot %s: stopping it failed: %s", agent.label, error)
         self.neighbourhood.close()
+        if self.ears is not None:
+            self.ears.close()
         for bridge in self._sim_bridges:  # the vehicles the sim fleet stood in for
             bridge.stop()
 

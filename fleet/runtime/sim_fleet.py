@@ -11,7 +11,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from bridges.sim import HEALTH
 from fleet.contract.bridge import Bridge, BridgeHealth, Clock, MeasuredPose
+from fleet.core.arrays import Array
 from fleet.core.unicycle import VehicleLimits, VehicleState, step
 
 
@@ -43,6 +45,12 @@ class SimFleet:
         step(self.state, self.v_cmd_mps, self.omega_cmd_radps, now - self.t_s, self.limits)
         self.t_s = now
         return now
+
+    def pose_rows(self) -> Array:
+        """Every vehicle's pose as of the last advance, one row each: t, x, y, θ, v, ω (a Pose's fields)."""
+        s = self.state
+        t = np.full(len(s.x_m), self.t_s if self.t_s is not None else 0.0)
+        return np.column_stack((t, s.x_m, s.y_m, s.theta_rad, s.v_mps, s.omega_radps))
 
 
 class SimVehicle(Bridge):
@@ -76,7 +84,7 @@ class SimVehicle(Bridge):
         )
 
     def health(self) -> BridgeHealth:
-        return BridgeHealth("ok", armed=True, mode="SIM")
+        return HEALTH
 
     def stop(self) -> None:
         self.send(0.0, 0.0)

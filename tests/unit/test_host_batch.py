@@ -163,3 +163,41 @@ def test_a_vectorised_hosts_sim_vehicles_move_as_each_robots_own_sim_bridge_woul
     per_agent, batched = positions
     assert [x for p in batched for x in p] == pytest.approx([x for p in per_agent for x in p], abs=1e-9, rel=0.0)
     assert per_agent[3] != pytest.approx((*cfg.start_pose(3),)), "the robots moved"
+
+
+def test_a_vectorised_host_hears_each_key_once_and_asks_for_a_missed_start_once() -> None:
+    """One subscriber per key and one liveliness watcher for the whole host (not one per robot per key),
+    and a host that comes up after the fleet set off learns the start by one query for all its robots."""
+    cfg = config()
+    labels = cfg.robot_labels()
+    run = Run(cfg, [labels[:3], labels[3:]], vectorised=True)
+    run.periods(3)
+    leader = run.hosts[0].agents[0]
+    assert leader.mission_t0 is not None, "every token was up: the leader set off"
+    assert all(agent.mission_t0 == leader.mission_t0 for host in run.hosts for agent in host.agents)
+    network = run.network
+    asked: list[str] = []
+    late_session = network.session()
+    real_get = late_session.get
+
+    def get(selector: str, *args: object, **options: object) -> None:
+        asked.append(str(selector))
+        real_get(selector, *args, **options)  # type: ignore[arg-type]
+
+    late_session.get = get  # type: ignore[method-assign]
+    subscribers, watchers = len(network.subscribers), len(network.liveliness_subscribers)
+    bridges = [MemoryBridge() for _ in labels[3:]]
+    for label, bridge in zip(labels[3:], bridges, strict=True):
+        bridge.place(run.clock(), *cfg.start_pose(cfg.hierarchy.by_label(label).number))
+    late = Host(cfg, labels[3:], late_session, bridges, run.clock, monotonic=run.clock)
+    late.declare()
+    # The formation and the mission, and the references of robots 0, 1 and 2 (its robots' ancestors).
+    assert len(network.subscribers) - subscribers == 5
+    assert len(network.liveliness_subscribers) - watchers == 1
+    assert [s for s in asked if s.endswith("/mission")] == [Keys("mem").mission], "one query for four robots"
+    assert all(agent.mission_t0 is None for agent in late.agents)
+    run.hosts[0].tick()  # the leader answers
+    late.tick()
+    assert all(agent.mission_t0 == leader.mission_t0 for agent in late.agents), "each robot heard the start"
+    late.close()
+    assert len(network.subscribers) == subscribers and len(network.liveliness_subscribers) == watchers
