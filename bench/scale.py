@@ -250,9 +250,11 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument(
         "--cases",
-        default="5x1,12x1,32x1,32x10,166x50,332x50",
+        default="5x1,12x1,32x1,32x10,166x126,332x250",
         help="FOLLOWERSxROBOTS_PER_PROCESS,...: 4 + 3·FOLLOWERS robots each (32x1: 100 agent processes; "
-        "166x50: 502 robots in 11 hosts; 332x50: 1000 robots in 20 hosts)",
+        "166x126: 502 robots in 4 hosts; 332x250: 1000 robots in 4 hosts; any shape, e.g. 166x50 for 11 hosts). "
+        "Hosts: on 2 cores a few large ones carry most (each loop on one core, under a GIL: 2 hosts of 251 "
+        "and 4 of 126 both carry 502 robots, 4 of 250 come closest for 1000, 2 of 500 do not fit a period)",
     )
     parser.add_argument("--window", type=float, default=15.0)
     parser.add_argument("--rate-hz", type=float, default=50.0)
