@@ -24,14 +24,18 @@ loop): on a machine asked for more than it has, the loop misses periods first wh
 keep-alives still go out and come in, so that the robot stays on the fleet instead of its lease
 expiring. $FLEET_CONTROL_NICE overrides it (0: off)."""
 CONTROL_NICE_ENV = "FLEET_CONTROL_NICE"
-SESSION_NICE = 10
+SESSION_NICE = 15
 """How much lower a robot process that leads its own session (as `fleet launch` starts them) puts
 that session's scheduling group once its zenoh session is open. Linux shares the CPU between
 sessions' groups first (autogroup) and by nice only within one, so a thread's nice alone does not
 rank one process against another: the router, the launcher and the agents still importing (each
-its own session, at 0) come before the running agents, which share what is left evenly. A process
-started from a shell shares that shell's group and leaves it alone. $FLEET_SESSION_NICE overrides
-it (0: off)."""
+its own session, at 0) come before the running agents, which share what is left evenly. Why 15:
+a group's weight is 1024 at nice 0, 110 at 10, 36 at 15, 15 at 19; with 100 agents runnable the
+router (about 0.3 of a core for 100 agents), beside the launcher's group, gets 1024 / (2 × 1024 +
+100 × w) of two cores: 0.16 of a core at 10, too little (all 100 tokens went at once in one of two
+runs), 0.36 at 15; at 19 the four agents importing leave the running ones too little for their
+own keep-alives (33 drops while starting, against 1 at 15). A process started from a shell shares
+that shell's group and leaves it alone. $FLEET_SESSION_NICE overrides it (0: off)."""
 SESSION_NICE_ENV = "FLEET_SESSION_NICE"
 _AUTOGROUP = "/proc/self/autogroup"
 
