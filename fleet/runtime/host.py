@@ -12,7 +12,9 @@ on that robot's virtual leader of the same period (no period of delay inside a h
 reference still goes on the wire). `vectorised=False` steps each agent in turn, in the order
 given, each hearing its reference robot over zenoh: the per-agent path the batched one is
 checked against. Vectorised, the host's `SimBridge` vehicles are carried on as one array of the
-same model (`sim_fleet.py`), integrated once a period from where each one stood.
+same model (`sim_fleet.py`), integrated once a period from where each one stood, and what the
+robots hear (formation commands, the mission, liveliness, their ancestors' references) is heard
+once for all of them (`host_ears.py`: one subscriber per key, not one per robot per key).
 
 With `trace` set the host also publishes, per robot and step, a `Trace` on
 `fleet/<name>/trace/<level>/<i>/<j>`: when the step started (its reference's `t`), when its
