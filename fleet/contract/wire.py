@@ -10,8 +10,9 @@ Keys and what each carries: `fleet.contract.keys`.
 
 from __future__ import annotations
 
+import struct
 from enum import StrEnum
-from typing import Annotated, Any, TypeVar
+from typing import Annotated, Any, NamedTuple, TypeVar
 
 import msgpack
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
@@ -288,6 +289,63 @@ def encode_fields(model: type[Message], values: tuple[float, ...]) -> bytes:
 
 
 _FAST = {model: (tuple(n for n, _ in fields), tuple(b for _, b in fields)) for model, fields in FAST_FIELDS.items()}
+
+
+class ReferenceValues(NamedTuple):
+    """A Reference read on the hot path (`decode_reference`): the model's fields, already checked."""
+
+    t: float
+    x: float
+    y: float
+    vx: float
+    vy: float
+    ax: float
+    ay: float
+    theta: float
+    v: float
+    omega: float
+    leader_theta: float
+    leader_omega: float
+    leader_domega: float
+
+
+ReferenceLike = Reference | ReferenceValues
+"""What a robot keeps of an ancestor's reference: the model, or its values read on the hot path."""
+
+
+class _Layout:
+    """The exact bytes `encode_fields` writes for a model: a map of its fields in order, each a short
+    string and a float64. One struct unpack reads them; the keys and type markers must match."""
+
+    def __init__(self, model: type[Message]) -> None:
+        names, self.bounds = _FAST[model]
+        self.struct = struct.Struct(">B" + "".join(f"{1 + len(name)}sBd" for name in names))
+        self.header = 0x80 | len(names)
+        self.keys = tuple(bytes([0xA0 | len(name)]) + name.encode() for name in names)
+        self.markers = (0xCB,) * len(names)
+
+
+_REFERENCE_LAYOUT = _Layout(Reference)
+
+
+def decode_reference(payload: bytes) -> ReferenceLike:
+    """`decode(Reference, payload)` for the hot path. A payload laid out exactly as `encode_fields`
+    writes it, every value a float within its field's bounds, is read with one struct unpack into
+    `ReferenceValues`: msgpack's map and pydantic's validator are a large share of an agent's period
+    when it runs on cold caches (a period's work is about six times its warm cost in a fleet of
+    processes). Any other payload (another encoder's layout, ints, an older sender's missing fields,
+    a value out of bounds, garbage) goes through `decode`, which accepts it or says why not."""
+    layout = _REFERENCE_LAYOUT
+    if len(payload) == layout.struct.size:
+        fields = layout.struct.unpack(payload)
+        if fields[0] == layout.header and fields[1::3] == layout.keys and fields[2::3] == layout.markers:
+            values = fields[3::3]
+            for value, (low, high) in zip(values, layout.bounds):  # noqa: B905 (one per field by the layout)
+                if not low <= value <= high:  # NaN fails both comparisons
+                    break
+            else:
+                return ReferenceValues._make(values)
+    return decode(Reference, payload)
 
 
 def decode(model: type[M], payload: bytes) -> M:

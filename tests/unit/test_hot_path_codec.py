@@ -1,11 +1,13 @@
 """The per-period fast paths give exactly what the general ones give: the bytes of `encode(Model(...))`
-and its refusals (`encode_fields`), a SimBridge's float vehicle the batched `step`, a follower's
-published reference the one `reference_message` builds from its arrays."""
+and its refusals (`encode_fields`), the values and refusals of `decode(Reference, ...)`
+(`decode_reference`), a SimBridge's float vehicle the batched `step`, a follower's published
+reference the one `reference_message` builds from its arrays."""
 
 from __future__ import annotations
 
 import math
 
+import msgpack
 import numpy as np
 import pytest
 from hypothesis import given
@@ -13,7 +15,19 @@ from hypothesis import strategies as st
 from pydantic import ValidationError
 
 from bridges.sim import SimBridge
-from fleet.contract.wire import FAST_FIELDS, MAX_SPEED_MPS, Pose, Reference, encode, encode_fields, reference_message
+from fleet.contract.wire import (
+    FAST_FIELDS,
+    MAX_SPEED_MPS,
+    Pose,
+    Reference,
+    ReferenceValues,
+    WireError,
+    decode,
+    decode_reference,
+    encode,
+    encode_fields,
+    reference_message,
+)
 from fleet.core.formation import Heading
 from fleet.core.unicycle import VehicleLimits, VehicleState, step
 from fleet.core.virtual_leader import Kinematics, UnicyclePose
@@ -28,6 +42,76 @@ def test_encode_fields_packs_the_bytes_the_model_does(t_s: float, values: list[f
     for model in (Pose, Reference):
         row = (t_s, *values[: len(NAMES[model]) - 1])
         assert encode_fields(model, row) == encode(model(**dict(zip(NAMES[model], row, strict=True))))
+
+
+@given(st.floats(min_value=1e9, max_value=4e9), st.lists(finite, min_size=12, max_size=12))
+def test_decode_reference_reads_what_decode_reads(t_s: float, values: list[float]) -> None:
+    payload = encode_fields(Reference, (t_s, *values))
+    fast = decode_reference(payload)
+    assert isinstance(fast, ReferenceValues), "encode_fields' own layout takes the fast path"
+    assert fast._asdict() == decode(Reference, payload).model_dump()
+
+
+@pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf, MAX_SPEED_MPS * 1.01])
+@pytest.mark.parametrize("field", ["t", "x", "vy", "leader_domega"])
+def test_decode_reference_refuses_what_decode_refuses(bad: float, field: str) -> None:
+    good = {name: 0.0 for name in NAMES[Reference]} | {"t": 1.7e9}
+    payload = msgpack.packb(good | {field: bad}, use_bin_type=True)
+    try:
+        expected = decode(Reference, payload).model_dump()  # within this field's bounds (a speed bound for x)
+    except WireError as general:
+        with pytest.raises(WireError) as fast:
+            decode_reference(payload)
+        assert str(fast.value) == str(general)
+        return
+    assert decode_reference(payload)._asdict() == expected  # type: ignore[union-attr]
+
+
+@pytest.mark.parametrize(
+    "payload",
+    [
+        msgpack.packb(
+            {
+                "t": 1.7e9,
+                "x": 1,
+                "y": 2,
+                "vx": 0.0,
+                "vy": 0.0,
+                "ax": 0.0,
+                "ay": 0.0,
+                "theta": 0.0,
+                "v": 0.0,
+                "omega": 0.0,
+            }
+        ),
+        msgpack.packb(
+            {
+                "y": 2.0,
+                "x": 1.0,
+                "t": 1.7e9,
+                "vx": 0.0,
+                "vy": 0.0,
+                "ax": 0.0,
+                "ay": 0.0,
+                "theta": 0.0,
+                "v": 0.0,
+                "omega": 0.0,
+            }
+        ),
+        b"\xc1 not msgpack at all",
+        encode_fields(Reference, (1.7e9, *[0.0] * 12))[:-1],
+    ],
+    ids=["ints", "another key order, fields left out", "garbage", "cut short"],
+)
+def test_decode_reference_hands_any_other_layout_to_decode(payload: bytes) -> None:
+    try:
+        expected: object = decode(Reference, payload).model_dump()
+    except WireError as error:
+        with pytest.raises(WireError, match=str(error)):
+            decode_reference(payload)
+        return
+    got = decode_reference(payload)
+    assert isinstance(got, Reference) and got.model_dump() == expected
 
 
 @pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf, MAX_SPEED_MPS * 1.01, 1])
