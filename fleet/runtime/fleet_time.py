@@ -24,8 +24,7 @@ import threading
 import time
 from collections.abc import Callable, Iterator, Mapping
 from contextlib import contextmanager
-from dataclasses import dataclass
-from typing import Protocol
+from typing import NamedTuple, Protocol
 
 import zenoh
 
@@ -230,6 +229,16 @@ class TimeClient:
                 return cached.fleet_time_s(now_s)
         estimate = self.estimate(now_s)
         return None if estimate is None else estimate.fleet_time_s(now_s)
+
+    def carried_at(self, now_s: float) -> tuple[float, float] | None:
+        """Fleet time and its bound at monotonic `now_s` from the carried estimate, without building its
+        aged copy (`check` runs every period); None when the estimate must be built afresh."""
+        with self._lock:
+            cached = self._cached
+            dt = now_s - cached.at_s if cached is not None else -1.0
+            if cached is not None and 0.0 <= dt <= ESTIMATE_REUSE_S:
+                return cached.fleet_time_s(now_s), cached.uncertainty_s + 2.0 * self.sync.max_drift * dt
+        return None
 
     def clock_offset_s(self) -> float | None:
         """How far this host's wall clock is ahead of fleet time (the status's `clock_offset_s`)."""
@@ -442,9 +451,9 @@ def injected_wall(
     return shifted
 
 
-@dataclass(frozen=True)
-class TimeCheck:
-    """Whether a robot may drive on its fleet time, and what its status says about it."""
+class TimeCheck(NamedTuple):
+    """Whether a robot may drive on its fleet time, and what its status says about it (a tuple: one is
+    made every period)."""
 
     ok: bool
     clock_offset_s: float
@@ -467,10 +476,12 @@ class FleetTime:
         self.source, self.max_uncertainty_s = source, max_uncertainty_s
         self.wall, self._monotonic = wall, monotonic
         self._fleet_time_at: Callable[[float], float | None] | None = getattr(source, "fleet_time_at", None)
+        self._carried_at: Callable[[float], tuple[float, float] | None] | None = getattr(source, "carried_at", None)
 
     def attach(self, source: FleetClock) -> FleetTime:
         self.source = source
         self._fleet_time_at = getattr(source, "fleet_time_at", None)
+        self._carried_at = getattr(source, "carried_at", None)
         return self
 
     def _estimate(self) -> Estimate | None:
@@ -485,6 +496,11 @@ class FleetTime:
         return self.wall() if estimate is None else estimate.fleet_time_s(self._monotonic())
 
     def check(self) -> TimeCheck:
+        if self._carried_at is not None:  # a TimeClient: the carried estimate read as floats
+            mono = self._monotonic()
+            carried = self._carried_at(mono)
+            if carried is not None and carried[1] <= self.max_uncertainty_s:
+                return TimeCheck(True, self.wall() - carried[0], carried[1], "")
         estimate = self._estimate()
         if estimate is None:
             return TimeCheck(False, 0.0, 0.0, "no fleet time: no time server heard")
