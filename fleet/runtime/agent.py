@@ -83,6 +83,9 @@ class Agent:
                 self.chooser = self.mission
             else:
                 self.chooser = self.follower = FollowerReference(self.source, config.hierarchy)
+                # The parent's references decoded as they come, the other ancestors' when the choice needs
+                # them (`_decode_references`): most periods, one decode instead of one per ancestor.
+                self.link.lazy_references, self.link.eager_reference = True, self.source.parent
             self.control = Control(config, bridge, self.link, self.source, self.counters)
         # The safety layer (docs/safety.md), on its own neighbourhood unless a host shares one.
         self.owns_neighbourhood = neighbourhood is None
@@ -165,12 +168,25 @@ class Agent:
         self._step_s = now
         self.link.drain(now)
         pose = self.control.measure()
+        if self.follower is not None:
+            self._decode_references(now)
         chosen = self.chooser.choose(now, pose)
         if self.follower is not None:  # the next arrival from the ancestor built on begins the next step
             self.link.wake_from(self.follower.number)
         self.control.command(now, pose, chosen)
         if self._trace_pub is not None:
             self._publish_trace(self.clock())
+
+    def _decode_references(self, now: float) -> None:
+        """Decode the references kept undecoded that the choice needs: when the parent cannot serve (none,
+        departed or stale), every other ancestor's. The choice is the one made on all of them decoded (the
+        nearest fresh ancestor), at one decode a period instead of one per ancestor. (A hosted agent may
+        keep even its parent's undecoded: it is taken first.)"""
+        link, source, parent = self.link, self.source, self.source.parent
+        link.take_reference(parent, now)  # type: ignore[arg-type]
+        latest = source.latest.get(parent)  # type: ignore[arg-type]
+        if latest is None or parent in source.departed or not source.fresh(latest.t, now):
+            link.take_references(now)
 
     def tick(self) -> None:
         """One control period: the leader's duties, the control step, status and sync when due."""

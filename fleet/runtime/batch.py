@@ -21,7 +21,7 @@ import numpy as np
 
 from fleet.config import FleetConfig
 from fleet.contract.bridge import MeasuredPose
-from fleet.contract.wire import Pose, Reference, RobotState
+from fleet.contract.wire import Pose, Reference, ReferenceLike, RobotState
 from fleet.contract.wire_rows import RowEncoder
 from fleet.core.arrays import Array
 from fleet.core.batch_tracking import extrapolated_poses, slots
@@ -100,7 +100,7 @@ class BatchedStep:
         self._references_wire = RowEncoder(Reference)
         self._sim_payloads: list[bytes] = []
         self._sim_poses: list[list[float]] = []
-        self._heard: dict[int, tuple[Reference, tuple[Array, float, Heading, int, float, float]]] = {}
+        self._heard: dict[int, tuple[ReferenceLike, tuple[Array, float, Heading, int, float, float]]] = {}
         """Per parent heard from the wire, this period's centre from its reference (the same for its children)."""
 
     def tick(self, missed: int, time_check: TimeCheck | None = None) -> None:

@@ -118,12 +118,12 @@ class Control:
         if pose is None:
             self._hold(RobotState.NO_POSE, "no pose from vehicle", "stopping the robot (no pose from the vehicle yet)")
             return
-        f, p = chosen.floats, chosen.pose  # one robot: the law in plain floats (steer_one), as the batched core
-        reference = (
-            (f[0], f[1], f[6], f[7], f[8])
-            if f is not None
-            else (float(p.x_m), float(p.y_m), float(p.theta_rad), float(p.v_mps), float(p.omega_radps))
-        )
+        f = chosen.floats  # one robot: the law in plain floats (steer_one), as the batched core
+        if f is not None:
+            reference = (f[0], f[1], f[6], f[7], f[8])
+        else:
+            p = chosen.pose
+            reference = (float(p.x_m), float(p.y_m), float(p.theta_rad), float(p.v_mps), float(p.omega_radps))
         if self.link.mission_t0 is None and abs(reference[3]) < REST_SPEED_MPS and abs(reference[4]) < REST_RATE_RADPS:
             self._hold(RobotState.WAITING, "waiting for the fleet to start", "holding still until the leader sets off")
             return

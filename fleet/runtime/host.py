@@ -49,7 +49,7 @@ from fleet.runtime.batch import BatchedStep, Step
 from fleet.runtime.fleet_time import FleetTime
 from fleet.runtime.host_ears import HostEars
 from fleet.runtime.link import Counters
-from fleet.runtime.pacing import Pacer
+from fleet.runtime.pacing import Pacer, Wake
 from fleet.runtime.safety_layer import Neighbourhood
 from fleet.runtime.sim_fleet import SimFleet
 
@@ -158,7 +158,7 @@ class Host:
             for agent in self.agents:
                 agent.link.lazy_references = True
         waker = self._waker()
-        self.wake = None if waker is None else threading.Event()
+        self.wake = None if waker is None else Wake()
         """Set when the reference the host's top robots build on arrives (None: the host has the leader)."""
         self.ears: HostEars | None = None
         """Vectorised: one subscriber per key for every hosted robot (`host_ears.py`)."""

@@ -14,15 +14,20 @@ costs one query per robot, not one answer per pair. A query without a digest (an
 is answered in full as ever. In a host, one link (`syncs_for`) answers and asks for all the
 host's robots, and what it learns goes into each of their books.
 
-A host's links may keep references lazily (`lazy_references`): the newest payload of each
-ancestor waits undecoded until the step needs it (`take_reference`), or the next status period
-at the latest, when it is decoded (and a bad one rejected and counted).
+References come one way: each ancestor's on a ring channel, drained every period, so zenoh's
+receiving thread never takes the GIL for them. Two options change what is done with them:
+- `wake_on_reference` (an agent in its own process, a host's top robots): the ancestor currently
+  built on comes by callback instead (`ReferenceInbox`), which stamps its arrival and wakes the loop,
+  so the robot steps as soon as it arrives (the cascade). Only that one ancestor: a callback from
+  zenoh's thread costs a Python thread state and a GIL hand-over per message, the rings cost none.
+- `lazy_references` (a vectorised host): the newest payload of each ancestor waits undecoded until
+  the step needs it (`take_reference`), or the next status period at the latest, when it is decoded
+  (and a bad one rejected and counted).
 """
 
 from __future__ import annotations
 
 import logging
-import threading
 import time
 from collections import deque
 from collections.abc import Callable
@@ -42,6 +47,7 @@ from fleet.contract.wire import (
     Teleop,
     WireError,
     decode,
+    decode_reference,
     encode,
     encode_fields,
 )
@@ -49,6 +55,7 @@ from fleet.core.hierarchy import Label, Robot
 from fleet.runtime.authority import authority_for, commander_for
 from fleet.runtime.commands import CommandRejected, FormationBook
 from fleet.runtime.liveliness import LivelinessWatcher
+from fleet.runtime.pacing import Wake
 from fleet.runtime.ratelimit import RateLimitedLog
 from fleet.runtime.references import Chosen, ReferenceSource
 from fleet.runtime.zenoh_session import Replies, get_all, robot_identity
@@ -70,24 +77,21 @@ REFERENCE_RING = 4
 
 
 class ReferenceInbox:
-    """One ancestor's references, taken by a callback as they arrive (with their arrival time on
-    `monotonic`), and a wake for the loop when they come from the ancestor the robot builds on.
+    """The references of the ancestor the robot builds on, taken by a callback as they arrive (with
+    their arrival time on `monotonic`), each arrival waking the loop.
 
     A callback rather than a channel so that the loop can step at once (`Pacer.wait(wake=...)`):
-    the callback only keeps the bytes and sets an event; decoding stays on the loop's thread."""
+    the callback only keeps the bytes and sets the wake; decoding stays on the loop's thread."""
 
-    def __init__(self, number: int, wake: threading.Event, monotonic: Clock) -> None:
+    def __init__(self, number: int, wake: Wake, monotonic: Clock) -> None:
         self.number = number
         self._wake = wake
         self._monotonic = monotonic
-        self.wakes = False
-        """Whether an arrival wakes the loop (set by the link for the ancestor currently built on)."""
         self._waiting: deque[tuple[bytes, float]] = deque(maxlen=REFERENCE_RING)
 
     def __call__(self, sample: zenoh.Sample) -> None:
         self._waiting.append((sample.payload.to_bytes(), self._monotonic()))
-        if self.wakes:
-            self._wake.set()
+        self._wake.set()
 
     def take(self) -> tuple[bytes, float] | None:
         """The oldest waiting payload and when it arrived, or None."""
@@ -145,9 +149,9 @@ class FleetLink:
         """Delay of this robot's status and sync times, so that many agents in one host spread them."""
         self._reference_subs: dict[int, Samples] = {}
         self.wake_on_reference = False
-        """Set before `declare()` (an agent in its own process): references arrive by callback and set
-        `arrived` when they come from the ancestor built on, so the loop steps at once (the cascade)."""
-        self.arrived = threading.Event()
+        """Set before `declare()` (an agent in its own process): the references of the ancestor built on
+        arrive by callback and set `arrived`, so the loop steps at once (the cascade)."""
+        self.arrived = Wake()
         self.syncs = True
         """Whether this link declares the formation queryable and asks for the formation (set False before
         `declare()` for every hosted robot but the one that syncs for the host)."""
@@ -165,12 +169,16 @@ class FleetLink:
         self.lazy_references = False
         """Keep each ancestor's newest reference undecoded until needed (a vectorised host, where a robot
         mostly builds on its in-host parent's virtual leader of the same period)."""
+        self.eager_reference: int | None = None
+        """An ancestor whose references are decoded as they come even with lazy references (an agent's
+        parent: every payload of the one it builds on is judged, a bad one counted; the others wait)."""
         self._pending_references: dict[int, tuple[bytes, float]] = {}
         self._last_now = 0.0
-        self._inboxes: dict[int, ReferenceInbox] = {}
-        self._inbox_subs: list[zenoh.Subscriber[None]] = []
+        self._inbox: ReferenceInbox | None = None
+        """The ancestor built on, by callback (`wake_on_reference`); its ring is undeclared meanwhile."""
+        self._inbox_sub: zenoh.Subscriber[None] | None = None
         self.arrival_s: dict[int, tuple[float, float]] = {}
-        """Per ancestor, the `t` of its newest reference taken and when it arrived (callback mode)."""
+        """Per ancestor, the `t` of its newest reference taken and when it arrived (by the inbox)."""
         self._parent_pose_sub: Samples | None = None
         self._teleop_sub: Samples | None = None
         self._ever_alive: set[int] = set()
@@ -205,14 +213,7 @@ class FleetLink:
             if self.hears:
                 self._mission_sub = s.declare_subscriber(k.mission, zenoh.handlers.RingChannel(4))
                 for ancestor in self.source.ancestors:  # nearest first; any of them can stand in
-                    key = k.reference(robots[ancestor].label)
-                    if self.wake_on_reference:
-                        inbox = self._inboxes[ancestor] = ReferenceInbox(ancestor, self.arrived, self.monotonic)
-                        # Called on zenoh's own thread (no Python thread of its own): it only keeps bytes.
-                        handler = zenoh.handlers.Callback(inbox, indirect=False)
-                        self._inbox_subs.append(s.declare_subscriber(key, handler))
-                    else:
-                        self._reference_subs[ancestor] = s.declare_subscriber(key, zenoh.handlers.RingChannel(4))
+                    self._reference_subs[ancestor] = self._reference_ring(ancestor)
                 self.wake_from(None)
             if self.book.formation.level_of(self.robot.number).reference == "actual":
                 parent = robots[self.source.parent]  # type: ignore[index]
@@ -232,10 +233,31 @@ class FleetLink:
         self._token.undeclare()
 
     def wake_from(self, number: int | None) -> None:
-        """Let arrivals from ancestor `number` (None: the parent) wake the loop, and no other's."""
+        """Let arrivals from ancestor `number` (None: the parent) wake the loop, and no other's: its ring
+        gives way to a callback inbox, and the inbox of the one that woke it so far to a ring again."""
         wanted = self.source.parent if number is None else number
-        for ancestor, inbox in self._inboxes.items():
-            inbox.wakes = ancestor == wanted
+        if not self.wake_on_reference or wanted is None or (self._inbox is not None and self._inbox.number == wanted):
+            return
+        ring = self._reference_subs.pop(wanted, None)
+        if ring is None:  # not an ancestor of this robot
+            return
+        now = self._last_now
+        while (sample := ring.try_recv()) is not None:  # what waits in the ring is kept, not lost
+            self._keep_reference(wanted, sample.payload.to_bytes(), now, 0.0)
+        ring.undeclare()
+        if self._inbox is not None:
+            self._take_inbox(now)
+            self._inbox_sub.undeclare()  # type: ignore[union-attr]
+            self._reference_subs[self._inbox.number] = self._reference_ring(self._inbox.number)
+        self._inbox = ReferenceInbox(wanted, self.arrived, self.monotonic)
+        # Called on zenoh's own thread (no Python thread of its own): it only keeps bytes and wakes.
+        handler = zenoh.handlers.Callback(self._inbox, indirect=False)
+        key = self.keys.reference(self.hierarchy.robots[wanted].label)
+        self._inbox_sub = self.session.declare_subscriber(key, handler)
+
+    def _reference_ring(self, ancestor: int) -> Samples:
+        key = self.keys.reference(self.hierarchy.robots[ancestor].label)
+        return self.session.declare_subscriber(key, zenoh.handlers.RingChannel(REFERENCE_RING))
 
     def _sync_formation(self) -> None:
         """Ask for every level's commands, saying what this robot holds: whoever holds the same stays quiet."""
@@ -308,22 +330,10 @@ class FleetLink:
         self._answer_queries()
         self.arrived.clear()  # what arrives from here on is news for the next step
         self._last_now = now
-        to_fleet_s = None  # arrivals are stamped on the monotonic clock (cheap on zenoh's thread)
-        pending = self._pending_references if self.lazy_references else None
-        for ancestor, inbox in self._inboxes.items():
-            while (waiting := inbox.take()) is not None:
-                if pending is not None:  # the newest waits for the step; older ones are superseded
-                    pending[ancestor] = waiting
-                    continue
-                if to_fleet_s is None:
-                    to_fleet_s = self.clock() - self.monotonic()
-                self._offer_reference(ancestor, waiting[0], now, waiting[1] + to_fleet_s)
+        self._take_inbox(now)
         for ancestor, subscriber in self._reference_subs.items():
             while (sample := subscriber.try_recv()) is not None:
-                if pending is not None:
-                    pending[ancestor] = (sample.payload.to_bytes(), 0.0)
-                    continue
-                self._offer_reference(ancestor, sample.payload.to_bytes(), now)
+                self._keep_reference(ancestor, sample.payload.to_bytes(), now, 0.0)
         while self._parent_pose_sub is not None and (sample := self._parent_pose_sub.try_recv()) is not None:
             try:
                 if not self.source.offer_parent_pose(decode(Pose, sample.payload.to_bytes()), now):
@@ -346,6 +356,23 @@ class FleetLink:
             if self._drain_replies(replies, now, budget) and tick < deadline
         ]
 
+    def _take_inbox(self, now: float) -> None:
+        """The references the inbox took since the last period, their arrivals made fleet time."""
+        if self._inbox is None:
+            return
+        to_fleet_s = None  # arrivals are stamped on the monotonic clock (cheap on zenoh's thread)
+        while (waiting := self._inbox.take()) is not None:
+            if to_fleet_s is None:
+                to_fleet_s = self.clock() - self.monotonic()
+            self._keep_reference(self._inbox.number, waiting[0], now, waiting[1] + to_fleet_s)
+
+    def _keep_reference(self, ancestor: int, payload: bytes, now: float, arrived_s: float) -> None:
+        """Offer a reference now, or (lazy references) keep it undecoded as the newest of its ancestor."""
+        if self.lazy_references and ancestor != self.eager_reference:  # the newest waits; older ones are superseded
+            self._pending_references[ancestor] = (payload, arrived_s)
+        else:
+            self._offer_reference(ancestor, payload, now, arrived_s)
+
     @property
     def waiting_references(self) -> list[int]:
         """The ancestors whose newest reference waits undecoded (lazy references)."""
@@ -355,8 +382,7 @@ class FleetLink:
         """Decode and offer the newest reference of `ancestor` kept lazily, if one waits."""
         waiting = self._pending_references.pop(ancestor, None)
         if waiting is not None:
-            arrived_s = waiting[1] + self.clock() - self.monotonic() if waiting[1] else 0.0
-            self._offer_reference(ancestor, waiting[0], now, arrived_s)
+            self._offer_reference(ancestor, waiting[0], now, waiting[1])
 
     def take_references(self, now: float) -> None:
         """Decode and offer every reference kept lazily (before a choice among all the ancestors)."""
@@ -401,7 +427,7 @@ class FleetLink:
 
     def _offer_reference(self, ancestor: int, payload: bytes, now: float, arrived_s: float = 0.0) -> None:
         try:
-            reference = decode(Reference, payload) if self.decode_reference is None else self.decode_reference(payload)
+            reference = decode_reference(payload) if self.decode_reference is None else self.decode_reference(payload)
             if not self.source.offer(ancestor, reference, now):
                 raise WireError("timestamp in the future")
         except WireError as error:
@@ -414,6 +440,7 @@ class FleetLink:
         self.counters.rejected += 1
         self.warnings.warning(what, f"rejected {what}: {error}", now)
 
+    # ----- what a host heard for this robot (hears = False) -------------------------------
     def hear_formation(self, key: str, payload: bytes, now: float) -> None:
         """A formation command heard by the host: into the books of `syncs_for` (a rejection counted here)."""
         self._accept_formation(key, payload, now, self.syncs_for)

@@ -18,7 +18,7 @@ from typing import Protocol
 import numpy as np
 
 from fleet.contract.bridge import MeasuredPose
-from fleet.contract.wire import Pose, Reference
+from fleet.contract.wire import Pose, ReferenceLike
 from fleet.core.formation import Formation, Heading
 from fleet.core.virtual_leader import (
     Kinematics,
@@ -34,7 +34,7 @@ from fleet.core.virtual_leader import (
 FUTURE_TOLERANCE_S = 1.0
 
 
-def kinematics_of(reference: Reference) -> Kinematics:
+def kinematics_of(reference: ReferenceLike) -> Kinematics:
     return Kinematics(
         np.array([reference.x, reference.y]),
         np.array([reference.vx, reference.vy]),
@@ -42,7 +42,7 @@ def kinematics_of(reference: Reference) -> Kinematics:
     )
 
 
-def heading_of(reference: Reference, dt_s: float) -> Heading:
+def heading_of(reference: ReferenceLike, dt_s: float) -> Heading:
     """The fleet leader's heading carried by a reference message, extrapolated by dt."""
     return Heading(
         reference.leader_theta + reference.leader_omega * dt_s + 0.5 * reference.leader_domega * dt_s * dt_s,
@@ -54,16 +54,38 @@ def heading_of(reference: Reference, dt_s: float) -> Heading:
 @dataclass(frozen=True)
 class Chosen:
     """A robot's virtual leader for one period: the point T is applied to, the unicycle pose
-    tracked, and the fleet leader's heading (for "leader"-frame levels below)."""
+    tracked, and the fleet leader's heading (for "leader"-frame levels below).
 
-    point: Kinematics
-    pose: UnicyclePose
+    Given in plain floats (`floats`), the point and pose arrays are built only when read: an agent
+    in its own process steers and publishes from the floats, and eight small numpy arrays a period
+    are a cost that shows (each period runs on caches other processes have emptied)."""
+
+    _point: Kinematics | None
+    _pose: UnicyclePose | None
     heading: Heading
     source: int | None = None  # the ancestor whose reference was used (None: the leader's own)
     age_s: float = 0.0  # how old that reference was
     paused: bool = False  # the leader's path, held still while its fleet is out of sight
     floats: tuple[float, ...] | None = None
     """The same virtual leader in plain floats (x, y, vx, vy, ax, ay, θ, v, ω) when the chooser has them."""
+
+    def __post_init__(self) -> None:
+        if self.floats is None and (self._point is None or self._pose is None):
+            raise ValueError("a Chosen needs its point and pose, or its floats")
+
+    @property
+    def point(self) -> Kinematics:
+        if self._point is None:
+            f = self.floats
+            object.__setattr__(self, "_point", kinematics_of_point(f[:6]))  # type: ignore[index,arg-type]
+        return self._point  # type: ignore[return-value]
+
+    @property
+    def pose(self) -> UnicyclePose:
+        if self._pose is None:
+            f = self.floats
+            object.__setattr__(self, "_pose", unicycle_pose_of((f[0], f[1], f[6], f[7], f[8])))  # type: ignore[index]
+        return self._pose  # type: ignore[return-value]
 
     def reference_values(self, t_s: float) -> tuple[float, ...]:
         """The Reference at `t_s` of this virtual leader as `encode_fields` takes it (plain floats)."""
@@ -101,7 +123,7 @@ class ReferenceSource:
         self.stale_after_s = stale_after_s
         self.ancestors = [robot.number for robot in formation.hierarchy.ancestors(number)]
         self.parent = self.ancestors[0] if self.ancestors else None
-        self.latest: dict[int, Reference] = {}
+        self.latest: dict[int, ReferenceLike] = {}
         self.parent_pose: Pose | None = None
         self.departed: set[int] = set()
         # The robots between each ancestor and this one, top-down, ending with this robot.
@@ -117,7 +139,7 @@ class ReferenceSource:
                 self._steps[node] = (level, spec.reference == "actual", (hx, hy))
         self._matrices: dict[int, tuple[tuple[np.ndarray, ...], tuple[Matrix, Matrix, Matrix]]] = {}
 
-    def offer(self, ancestor: int, reference: Reference, now_s: float) -> bool:
+    def offer(self, ancestor: int, reference: ReferenceLike, now_s: float) -> bool:
         """Keep a reference; False (and ignored) if its timestamp lies in the future."""
         if reference.t - now_s > FUTURE_TOLERANCE_S:
             return False
@@ -168,7 +190,7 @@ class ReferenceSource:
             if len(self._paths[ancestor]) < 2:  # cannot happen: every path ends with this robot
                 raise RuntimeError(f"no path from robot {ancestor} to robot {self.number}")
             floats = (*point, *pose[2:])
-            return Chosen(kinematics_of_point(point), unicycle_pose_of(pose), heading, ancestor, dt, floats=floats)
+            return Chosen(None, None, heading, ancestor, dt, floats=floats)  # the arrays when read
         return None
 
     def _transform(self, level: int, now_s: float, heading: Heading) -> tuple[Matrix, Matrix, Matrix]:
