@@ -6,7 +6,11 @@ ancestors' references and the parent's pose into the reference source, the fleet
 mission are answered. A payload that does not decode is counted as rejected and logged (rate
 limited). Who is alive comes from one `LivelinessWatcher`. Status goes out every
 STATUS_PERIOD_S, and the formation (and, until the fleet has started, the mission) is asked for
-again every SYNC_PERIOD_S, so a robot that missed a command or the start learns it.
+again, so a robot that missed a command or the start learns it: SYNC_PERIOD_S after the last time,
+an interval that doubles up to SYNC_MAX_PERIOD_S while nothing changes and starts again from
+SYNC_PERIOD_S when this robot's book changes or a robot comes or goes (a restart, a partition
+healed: when commands are missed). Every robot's sync reaches every robot, N² queries over the
+interval: at 100 agents and 3 s, a third of a query a period for each of them to take and close.
 
 The formation sync asks with the digest of its own book (`formation/*?digest=<hex>`): a robot
 whose book has the same digest has nothing to teach and does not answer, so a fleet in agreement
@@ -64,6 +68,8 @@ log = logging.getLogger(__name__)
 
 STATUS_PERIOD_S = 0.5
 SYNC_PERIOD_S = 3.0
+SYNC_MAX_PERIOD_S = 24.0
+"""The longest interval between formation syncs, reached while nothing changes (3, 6, 12, 24 s)."""
 QUERY_TIMEOUT_S = 1.0
 REPLIES_PER_PERIOD = 32
 """Query replies taken per period at most: a flood of replies waits (and expires), the loop keeps its period."""
@@ -185,6 +191,8 @@ class FleetLink:
         self._pending_replies: list[tuple[float, Replies]] = []
         self._next_status = 0.0
         self._next_sync = 0.0
+        self._sync_interval_s = SYNC_PERIOD_S
+        self._synced_digest = ""
 
     # ----- set-up -------------------------------------------------------------------------
     def declare(self) -> None:
@@ -260,8 +268,13 @@ class FleetLink:
         return self.session.declare_subscriber(key, zenoh.handlers.RingChannel(REFERENCE_RING))
 
     def _sync_formation(self) -> None:
-        """Ask for every level's commands, saying what this robot holds: whoever holds the same stays quiet."""
-        self._query(f"{self.keys.every_formation}?{SYNC_DIGEST}={self.book.digest()}")
+        """Ask for every level's commands, saying what this robot holds: whoever holds the same stays quiet.
+        A book that changed since the last sync starts the interval again (`sync_soon`)."""
+        digest = self.book.digest()
+        if digest != self._synced_digest:
+            self._synced_digest = digest
+            self._sync_interval_s = SYNC_PERIOD_S
+        self._query(f"{self.keys.every_formation}?{SYNC_DIGEST}={digest}")
 
     def _query(self, selector: str) -> None:
         replies = get_all(self.session, selector, QUERY_TIMEOUT_S)
@@ -314,7 +327,14 @@ class FleetLink:
                 self._sync_formation()
             if self.mission_t0 is None and not self.is_leader and self.hears:
                 self._query(self.keys.mission)
-            self._next_sync = tick + SYNC_PERIOD_S
+            self._next_sync = tick + self._sync_interval_s
+            self._sync_interval_s = min(2.0 * self._sync_interval_s, SYNC_MAX_PERIOD_S)
+
+    def sync_soon(self) -> None:
+        """Ask for the formation again SYNC_PERIOD_S from now (or sooner, when due sooner), and back off
+        from there: something changed, so something may have been missed."""
+        self._sync_interval_s = SYNC_PERIOD_S
+        self._next_sync = min(self._next_sync, self.monotonic() + SYNC_PERIOD_S)
 
     # ----- what comes in ------------------------------------------------------------------
     def drain(self, now: float) -> None:
@@ -348,6 +368,7 @@ class FleetLink:
         alive = self.liveliness.take_change() if self.hears else None
         if alive is not None:
             self._update_departed(alive)
+            self.sync_soon()
         tick = self.monotonic()
         budget = [REPLIES_PER_PERIOD]
         self._pending_replies = [
@@ -453,6 +474,7 @@ class FleetLink:
     def hear_alive(self, alive: frozenset[Label]) -> None:
         """Liveliness changed, as the host's watcher saw it: who among this robot's ancestors left."""
         self._update_departed(alive)
+        self.sync_soon()
 
     def hear_reference(self, ancestor: int, payload: bytes, now: float) -> None:
         """A reference of `ancestor` heard by the host: kept undecoded (lazy references) or offered now."""

@@ -7,6 +7,7 @@ and reads what the agent says back.
 
 from __future__ import annotations
 
+import itertools
 import logging
 
 import pytest
@@ -342,3 +343,30 @@ def test_fleet_time_looser_than_the_bound_holds_the_robot_still() -> None:
     status = scene.statuses(FOLLOWER)[-1]
     assert "500 ms > 100 ms" in status.detail
     assert status.clock_uncertainty_s == pytest.approx(0.5)
+
+
+def test_the_formation_sync_backs_off_while_nothing_changes_and_starts_again_when_a_robot_comes() -> None:
+    scene = Scene(config(), FOLLOWER)
+    asked: list[float] = []
+    scene.fleet.declare_queryable(scene.keys.every_formation, lambda query: asked.append(scene.now))
+    scene.agent.declare()
+
+    def gaps_over(seconds: float) -> list[float]:
+        start = len(asked)
+        for _ in range(round(seconds / PERIOD_S)):
+            scene.period()
+        times = asked[start - 1 :] if start else asked
+        return [round(b - a, 1) for a, b in itertools.pairwise(times)]
+
+    assert len(asked) == 1, "asked once when it came up"
+    # Its own token's appearance is a change too: from there 3 s, then doubling up to SYNC_MAX_PERIOD_S
+    # (each a period late at most: the sync goes out in the first period after it is due).
+    gaps = gaps_over(3 + 3 + 6 + 12 + 24 + 24 + 1)
+    assert gaps == pytest.approx([3.0, 3.0, 6.0, 12.0, 24.0, 24.0], abs=PERIOD_S + 1e-9)
+    token = scene.fleet.liveliness().declare_token(scene.keys.alive(Label(1, 0, 2)))  # a robot comes
+    scene.period()
+    came = scene.now
+    for _ in range(round(3.5 / PERIOD_S)):
+        scene.period()
+    assert came < asked[-1] <= came + 3.0 + PERIOD_S, "asked again within SYNC_PERIOD_S of the change"
+    token.undeclare()
