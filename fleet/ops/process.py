@@ -34,8 +34,11 @@ a group's weight is 1024 at nice 0, 110 at 10, 36 at 15, 15 at 19; with 100 agen
 router (about 0.3 of a core for 100 agents), beside the launcher's group, gets 1024 / (2 × 1024 +
 100 × w) of two cores: 0.16 of a core at 10, too little (all 100 tokens went at once in one of two
 runs), 0.36 at 15; at 19 the four agents importing leave the running ones too little for their
-own keep-alives (33 drops while starting, against 1 at 15). A process started from a shell shares
-that shell's group and leaves it alone. $FLEET_SESSION_NICE overrides it (0: off)."""
+own keep-alives (33 drops while starting, against 1 at 15). Only a process `fleet launch` started
+(many robots on one machine) does it: a robot's agent started by systemd on its own computer leads
+its session too, and there the control loop must not yield to the robot's other software; a process
+started from a shell shares that shell's group and leaves it alone. $FLEET_SESSION_NICE overrides
+it (0: off)."""
 SESSION_NICE_ENV = "FLEET_SESSION_NICE"
 _AUTOGROUP = "/proc/self/autogroup"
 
@@ -133,11 +136,12 @@ def session_nice() -> int:
 
 
 def lower_own_session(nice: int) -> bool:
-    """Put this process's session group (Linux autogroup) at `nice` if this process leads the
-    session and the group is not lower already; whether it did. The kernel lets anyone lower their
+    """Put this process's session group (Linux autogroup) at `nice` if `fleet launch` started this
+    process, it leads the session and the group is not lower already; whether it did. The kernel lets anyone lower their
     own group but takes one change a tenth of a second machine-wide without privilege: a hundred
     agents coming up at once retry."""
-    if nice <= 0 or not os.path.exists(_AUTOGROUP) or os.getsid(0) != os.getpid():
+    launched = LAUNCHER_PID_ENV in os.environ
+    if nice <= 0 or not launched or not os.path.exists(_AUTOGROUP) or os.getsid(0) != os.getpid():
         return False
     deadline = time.monotonic() + 2.0
     while True:

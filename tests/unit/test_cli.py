@@ -15,6 +15,7 @@ from fleet.config import load_config
 from fleet.ops.process import (
     CONTROL_NICE,
     CONTROL_NICE_ENV,
+    LAUNCHER_PID_ENV,
     SESSION_NICE_ENV,
     control_nice,
     lower_own_session,
@@ -133,7 +134,10 @@ print(json.dumps({"lowered": lowered, "group": open("/proc/self/autogroup").read
 """
 
 
-def _session_group(nice: int, new_session: bool) -> dict[str, object]:
+def _session_group(nice: int, new_session: bool, launched: bool = True) -> dict[str, object]:
+    env = {k: v for k, v in os.environ.items() if k != LAUNCHER_PID_ENV}
+    if launched:  # as `fleet launch` marks every process it starts
+        env[LAUNCHER_PID_ENV] = str(os.getpid())
     result = subprocess.run(
         [sys.executable, "-c", _SESSION_GROUP, str(nice)],
         capture_output=True,
@@ -141,6 +145,7 @@ def _session_group(nice: int, new_session: bool) -> dict[str, object]:
         timeout=60,
         cwd=REPO,
         start_new_session=new_session,
+        env=env,
     )
     assert result.returncode == 0, result.stderr
     report: dict[str, object] = json.loads(result.stdout)
@@ -151,12 +156,15 @@ def _session_group(nice: int, new_session: bool) -> dict[str, object]:
 def test_a_process_leading_its_own_session_lowers_its_group_and_one_from_a_shell_does_not() -> None:
     """Linux shares the CPU between sessions' groups before threads' nice values count: an agent
     `fleet launch` started (its own session) goes below the router and the launcher; one started
-    from a shell leaves the shell's group alone."""
+    from a shell leaves the shell's group alone, and so does one leading its own session that no
+    launcher started (systemd on the robot's own computer: its control loop must not yield)."""
     own = _session_group(6, new_session=True)
     assert own["lowered"] is True and own["group"][-2:] == ["nice", "6"], own  # type: ignore[index]
     shared = _session_group(6, new_session=False)
     assert shared["lowered"] is False, shared
     assert shared["group"] == open("/proc/self/autogroup").read().split(), shared
+    alone = _session_group(6, new_session=True, launched=False)
+    assert alone["lowered"] is False and alone["group"][-2:] == ["nice", "0"], alone  # type: ignore[index]
 
 
 @pytest.mark.parametrize("name", [CONTROL_NICE_ENV, SESSION_NICE_ENV])
