@@ -68,6 +68,11 @@ class LeaderMission:
         waited = self.link.monotonic() - self.started_s
         if missing and waited < self.config.fleet.start_timeout_s:
             return
+        if str(self.link.label) in missing:  # its own token out of its own view: its session has no router
+            self.link.warnings.warning(
+                "own token", "not setting off: this robot's own token is not in sight (no router)", now
+            )
+            return
         if missing:
             log.warning("setting off after %.0f s without %s", waited, ", ".join(missing))
         self.link.announce_mission(now)

@@ -247,6 +247,22 @@ def test_the_leader_sets_off_without_the_missing_after_its_timeout(caplog: pytes
     assert "setting off after 1 s without 1/0/1, 1/0/2" in caplog.text
 
 
+def test_the_leader_does_not_set_off_while_its_own_token_is_out_of_its_sight(caplog: pytest.LogCaptureFixture) -> None:
+    """Its session without a router (on an overloaded machine, its lease gone): a start announced
+    then reaches no one, and it would drive off alone."""
+    scene = Scene(config(fleet="start_timeout_s = 1.0"), LEADER)
+    scene.agent.declare()
+    scene.bridge.place(scene.now, 0.0, 0.0, 0.0)
+    scene.agent.link._token.undeclare()  # as its own view has it when the session is down
+    for _ in range(20):
+        scene.period()
+    assert scene.agent.mission_t0 is None
+    assert "not setting off: this robot's own token is not in sight" in caplog.text
+    scene.agent.link._token = scene.network.session().liveliness().declare_token(scene.keys.alive(LEADER))
+    scene.period()
+    assert scene.agent.mission_t0 is not None, "back in sight, past its timeout: it sets off without the missing"
+
+
 def test_the_leader_pauses_while_no_robot_is_in_sight_and_carries_on_after() -> None:
     scene = Scene(config(), LEADER)
     scene.agent.declare()
