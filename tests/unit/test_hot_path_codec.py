@@ -67,37 +67,14 @@ def test_decode_reference_refuses_what_decode_refuses(bad: float, field: str) ->
     assert decode_reference(payload)._asdict() == expected  # type: ignore[union-attr]
 
 
+OLDER_SENDER = {name: 0.0 for name in NAMES[Reference][:10]} | {"t": 1.7e9}  # no leader_* fields
+
+
 @pytest.mark.parametrize(
     "payload",
     [
-        msgpack.packb(
-            {
-                "t": 1.7e9,
-                "x": 1,
-                "y": 2,
-                "vx": 0.0,
-                "vy": 0.0,
-                "ax": 0.0,
-                "ay": 0.0,
-                "theta": 0.0,
-                "v": 0.0,
-                "omega": 0.0,
-            }
-        ),
-        msgpack.packb(
-            {
-                "y": 2.0,
-                "x": 1.0,
-                "t": 1.7e9,
-                "vx": 0.0,
-                "vy": 0.0,
-                "ax": 0.0,
-                "ay": 0.0,
-                "theta": 0.0,
-                "v": 0.0,
-                "omega": 0.0,
-            }
-        ),
+        msgpack.packb(OLDER_SENDER | {"x": 1, "y": 2}),
+        msgpack.packb(dict(reversed(list(OLDER_SENDER.items())))),
         b"\xc1 not msgpack at all",
         encode_fields(Reference, (1.7e9, *[0.0] * 12))[:-1],
     ],
