@@ -17,25 +17,17 @@ from __future__ import annotations
 
 from collections import deque
 from collections.abc import Sequence
-from typing import Protocol
 
 import zenoh
 
 from fleet.contract.keys import Keys
-from fleet.contract.wire import Reference, WireError, decode
+from fleet.contract.wire import ReferenceLike, WireError, decode_reference
 from fleet.runtime.link import QUERY_TIMEOUT_S, REFERENCE_RING, REPLIES_PER_PERIOD, SYNC_PERIOD_S, FleetLink
 from fleet.runtime.liveliness import LivelinessWatcher
+from fleet.runtime.pacing import Wake
 from fleet.runtime.zenoh_session import Replies, get_all
 
 Samples = zenoh.Subscriber[zenoh.handlers.Handler[zenoh.Sample]]
-
-
-class Wake(Protocol):
-    """The host loop's wake (what `Pacer.periods` waits on besides its period): set here, cleared per period."""
-
-    def set(self) -> None: ...
-
-    def clear(self) -> None: ...
 
 
 class _WakingInbox:
@@ -66,13 +58,13 @@ class ReferenceDecoder:
     is still refused by each, with the same error)."""
 
     def __init__(self) -> None:
-        self._decoded: dict[bytes, Reference | WireError] = {}
+        self._decoded: dict[bytes, ReferenceLike | WireError] = {}
 
-    def __call__(self, payload: bytes) -> Reference:
+    def __call__(self, payload: bytes) -> ReferenceLike:
         decoded = self._decoded.get(payload)
         if decoded is None:
             try:
-                decoded = decode(Reference, payload)
+                decoded = decode_reference(payload)
             except WireError as error:
                 decoded = error
             if len(self._decoded) >= DECODED_KEEP:

@@ -47,6 +47,7 @@ from fleet.contract.wire import (
     Mission,
     Pose,
     Reference,
+    ReferenceLike,
     Status,
     Teleop,
     WireError,
@@ -169,7 +170,7 @@ class FleetLink:
         each of its robots: the host hears each of those keys once for all of them (and asks for the
         mission once), gives each link its watcher as `liveliness` and hands it what it heard
         (`hear_formation`, `hear_mission`, `hear_alive`, `hear_reference`)."""
-        self.decode_reference: Callable[[bytes], Reference] | None = None
+        self.decode_reference: Callable[[bytes], ReferenceLike] | None = None
         """How a reference's payload is decoded (None: `decode`); a host gives its robots one that decodes each
         payload once for all of them (the same bytes reach every robot that builds on that ancestor)."""
         self.lazy_references = False
