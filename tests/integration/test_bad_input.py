@@ -3,14 +3,13 @@
 from __future__ import annotations
 
 import json
-import math
 import random
 import time
 from pathlib import Path
 
 import msgpack
 import pytest
-from fleet_harness import launched, processes_mentioning, run_fleet, watching, write_config
+from fleet_harness import launched, processes_mentioning, run_fleet, slot_distance, watching, write_config
 
 from fleet.config import load_config
 from fleet.contract.keys import Keys
@@ -90,12 +89,7 @@ def test_garbage_everywhere_is_rejected_counted_and_changes_nothing(tmp_path: Pa
             for label in labels:
                 assert processes_mentioning(f"{config_path} --robot {label}"), f"agent {label} died"
             for label in labels:
-                pose, reference = w.latest(label)
-                dt = pose.t - reference.t
-                assert (
-                    math.hypot(pose.x - reference.x - reference.vx * dt, pose.y - reference.y - reference.vy * dt)
-                    < 0.05
-                )
+                assert slot_distance(*w.latest(label)) < 0.05, label
             # The rejections are counted where they were heard.
             for label in victims:
                 assert w.statuses[label][-1].rejected > 50, (label, w.statuses[label][-1])

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from fleet_harness import REPO, fleet_cmd, launched, watching, write_config
+from fleet_harness import REPO, fleet_cmd, launched, slot_distance, watching, write_config
 
 from fleet.config import load_config
 from fleet.core.hierarchy import LEADER
@@ -43,9 +43,7 @@ def test_the_fleet_follows_an_external_leader(tmp_path: Path) -> None:
                 assert references and min(r.v for r in references) > 0.5, f"{label} had no moving reference"
                 times = np.array([r.t for r in references])
                 for pose in (p for p in w.poses[label] if times[0] < p.t < times[-1]):
-                    r = references[int(np.argmin(np.abs(times - pose.t)))]
-                    dt = pose.t - r.t
-                    worst = max(worst, math.hypot(pose.x - r.x - r.vx * dt, pose.y - r.y - r.vy * dt))
+                    worst = max(worst, slot_distance(pose, references[int(np.argmin(np.abs(times - pose.t)))]))
             # The robots start on their slots; the leader's start and its estimated v̇ shake them a little.
             assert worst < 0.1, f"worst slot distance while the leader was driven: {worst:.3f} m"
             # After the driver lets go the references rest and the robots park on their slots.

@@ -13,7 +13,17 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from fleet_harness import REPO, Watcher, fleet_cmd, launched, run_fleet, terminate, watching, write_config
+from fleet_harness import (
+    REPO,
+    Watcher,
+    fleet_cmd,
+    launched,
+    run_fleet,
+    slot_distance,
+    terminate,
+    watching,
+    write_config,
+)
 
 from fleet.config import load_config
 from fleet.contract.keys import Keys
@@ -57,8 +67,7 @@ def formation_errors(watcher: Watcher, labels: list) -> np.ndarray:  # type: ign
         if pose is None or reference is None:
             errors.append(math.inf)
             continue
-        dt = pose.t - reference.t
-        errors.append(math.hypot(pose.x - reference.x - reference.vx * dt, pose.y - reference.y - reference.vy * dt))
+        errors.append(slot_distance(pose, reference))
     return np.array(errors)
 
 
