@@ -183,8 +183,10 @@ class Agent:
         nearest fresh ancestor), at one decode a period instead of one per ancestor. (A hosted agent may
         keep even its parent's undecoded: it is taken first.)"""
         link, source, parent = self.link, self.source, self.source.parent
-        link.take_reference(parent, now)  # type: ignore[arg-type]
-        latest = source.latest.get(parent)  # type: ignore[arg-type]
+        if parent is None:  # the leader: no ancestors
+            return
+        link.take_reference(parent, now)
+        latest = source.latest.get(parent)
         if latest is None or parent in source.departed or not source.fresh(latest.t, now):
             link.take_references(now)
 

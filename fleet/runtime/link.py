@@ -171,8 +171,8 @@ class FleetLink:
         mission once), gives each link its watcher as `liveliness` and hands it what it heard
         (`hear_formation`, `hear_mission`, `hear_alive`, `hear_reference`)."""
         self.decode_reference: Callable[[bytes], ReferenceLike] | None = None
-        """How a reference's payload is decoded (None: `decode`); a host gives its robots one that decodes each
-        payload once for all of them (the same bytes reach every robot that builds on that ancestor)."""
+        """How a reference's payload is decoded (None: `decode_reference`); a host gives its robots one that
+        decodes each payload once for all of them (the same bytes reach every robot that builds on that ancestor)."""
         self.lazy_references = False
         """Keep each ancestor's newest reference undecoded until needed (a vectorised host, where a robot
         mostly builds on its in-host parent's virtual leader of the same period)."""

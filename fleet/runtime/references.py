@@ -13,7 +13,7 @@ No zenoh here: the agent feeds in what it hears and asks for the reference at it
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Protocol, cast
 
 import numpy as np
 
@@ -75,17 +75,21 @@ class Chosen:
 
     @property
     def point(self) -> Kinematics:
-        if self._point is None:
-            f = self.floats
-            object.__setattr__(self, "_point", kinematics_of_point(f[:6]))  # type: ignore[index,arg-type]
-        return self._point  # type: ignore[return-value]
+        point = self._point
+        if point is None:
+            f = cast(tuple[float, ...], self.floats)  # given when the arrays are not (__post_init__)
+            point = kinematics_of_point((f[0], f[1], f[2], f[3], f[4], f[5]))
+            object.__setattr__(self, "_point", point)
+        return point
 
     @property
     def pose(self) -> UnicyclePose:
-        if self._pose is None:
-            f = self.floats
-            object.__setattr__(self, "_pose", unicycle_pose_of((f[0], f[1], f[6], f[7], f[8])))  # type: ignore[index]
-        return self._pose  # type: ignore[return-value]
+        pose = self._pose
+        if pose is None:
+            f = cast(tuple[float, ...], self.floats)
+            pose = unicycle_pose_of((f[0], f[1], f[6], f[7], f[8]))
+            object.__setattr__(self, "_pose", pose)
+        return pose
 
     def reference_values(self, t_s: float) -> tuple[float, ...]:
         """The Reference at `t_s` of this virtual leader as `encode_fields` takes it (plain floats)."""
