@@ -207,12 +207,17 @@ class TimeClient:
         self.close()
 
     # ----- reading ------------------------------------------------------------------------
+    def _carried(self, now_s: float) -> Estimate | None:
+        """The carried estimate if it may still be read at `now_s` (at most ESTIMATE_REUSE_S on); hold the lock."""
+        cached = self._cached
+        return cached if cached is not None and 0.0 <= now_s - cached.at_s <= ESTIMATE_REUSE_S else None
+
     def estimate(self, now_s: float | None = None) -> Estimate | None:
         """The estimate at monotonic `now_s` (now by default), or None before any answer."""
         now = self._monotonic() if now_s is None else now_s
         with self._lock:
-            cached = self._cached
-            if cached is not None and 0.0 <= now - cached.at_s <= ESTIMATE_REUSE_S:
+            cached = self._carried(now)
+            if cached is not None:
                 return aged(cached, now, self.sync.max_drift)
             self._cached = estimate = self.sync.estimate(now)
             return estimate
@@ -224,8 +229,8 @@ class TimeClient:
         """Fleet time at monotonic `now_s`, or None before any answer: the carried estimate read without
         building its aged copy (ageing widens the bound, not the time; read several times a period)."""
         with self._lock:
-            cached = self._cached
-            if cached is not None and 0.0 <= now_s - cached.at_s <= ESTIMATE_REUSE_S:
+            cached = self._carried(now_s)
+            if cached is not None:
                 return cached.fleet_time_s(now_s)
         estimate = self.estimate(now_s)
         return None if estimate is None else estimate.fleet_time_s(now_s)
@@ -234,10 +239,10 @@ class TimeClient:
         """Fleet time and its bound at monotonic `now_s` from the carried estimate, without building its
         aged copy (`check` runs every period); None when the estimate must be built afresh."""
         with self._lock:
-            cached = self._cached
-            dt = now_s - cached.at_s if cached is not None else -1.0
-            if cached is not None and 0.0 <= dt <= ESTIMATE_REUSE_S:
-                return cached.fleet_time_s(now_s), cached.uncertainty_s + 2.0 * self.sync.max_drift * dt
+            cached = self._carried(now_s)
+            if cached is not None:
+                widened_s = 2.0 * self.sync.max_drift * (now_s - cached.at_s)  # as `aged` widens it
+                return cached.fleet_time_s(now_s), cached.uncertainty_s + widened_s
         return None
 
     def clock_offset_s(self) -> float | None:

@@ -15,37 +15,26 @@ one key comes by callback (it keeps the bytes and sets the host's wake), the oth
 
 from __future__ import annotations
 
-from collections import deque
+import time
 from collections.abc import Sequence
 
 import zenoh
 
 from fleet.contract.keys import Keys
 from fleet.contract.wire import ReferenceLike, WireError, decode_reference
-from fleet.runtime.link import QUERY_TIMEOUT_S, REFERENCE_RING, REPLIES_PER_PERIOD, SYNC_PERIOD_S, FleetLink
+from fleet.runtime.link import (
+    QUERY_TIMEOUT_S,
+    REFERENCE_RING,
+    REPLIES_PER_PERIOD,
+    SYNC_PERIOD_S,
+    FleetLink,
+    ReferenceInbox,
+)
 from fleet.runtime.liveliness import LivelinessWatcher
 from fleet.runtime.pacing import Wake
 from fleet.runtime.zenoh_session import Replies, get_all
 
 Samples = zenoh.Subscriber[zenoh.handlers.Handler[zenoh.Sample]]
-
-
-class _WakingInbox:
-    """The references of the ancestor a host's top robots build on, by callback: bytes kept, loop woken."""
-
-    def __init__(self, wake: Wake) -> None:
-        self._wake = wake
-        self._waiting: deque[bytes] = deque(maxlen=REFERENCE_RING)
-
-    def __call__(self, sample: zenoh.Sample) -> None:
-        self._waiting.append(sample.payload.to_bytes())
-        self._wake.set()
-
-    def take(self) -> bytes | None:
-        try:
-            return self._waiting.popleft()
-        except IndexError:
-            return None
 
 
 DECODED_KEEP = 64
@@ -98,7 +87,7 @@ class HostEars:
                     self.listeners.setdefault(ancestor, []).append(link)
         self.followers = [link for link in self.links if not link.is_leader]
         self._rings: dict[int, Samples] = {}
-        self._inbox: _WakingInbox | None = None
+        self._inbox: ReferenceInbox | None = None
         self._inbox_sub: zenoh.Subscriber[None] | None = None
         self._mission_query: tuple[float, Replies] | None = None
         self._next_mission_query = 0.0
@@ -118,7 +107,7 @@ class HostEars:
         for ancestor in self.listeners:
             key = k.reference(robots[ancestor].label)
             if ancestor == self.waker and self._wake is not None:
-                self._inbox = inbox = _WakingInbox(self._wake)
+                self._inbox = inbox = ReferenceInbox(ancestor, self._wake, time.monotonic)  # arrivals unused
                 # Called on zenoh's own thread: it only keeps the bytes and wakes the loop.
                 self._inbox_sub = s.declare_subscriber(key, zenoh.handlers.Callback(inbox, indirect=False))
             else:
@@ -163,7 +152,7 @@ class HostEars:
         if self._inbox is not None and self.waker is not None:
             self._wake.clear()  # type: ignore[union-attr]  # what arrives from here on is news for the next step
             while (waiting := self._inbox.take()) is not None:
-                self._hand(self.waker, waiting, now)
+                self._hand(self.waker, waiting[0], now)
         for ancestor, ring in self._rings.items():
             while (sample := ring.try_recv()) is not None:
                 self._hand(ancestor, sample.payload.to_bytes(), now)
