@@ -173,6 +173,7 @@ class Agent:
         chosen = self.chooser.choose(now, pose)
         if self.follower is not None:  # the next arrival from the ancestor built on begins the next step
             self.link.wake_from(self.follower.number)
+            self.link.watch_parent(chosen, now)  # the ancestors above the parent heard while it ails
         self.control.command(now, pose, chosen)
         if self._trace_pub is not None:
             self._publish_trace(self.clock())
@@ -229,10 +230,11 @@ class Agent:
         """Run until `stop` is set (or for `duration_s`), then stop the vehicle and undeclare.
 
         A follower steps as soon as the reference it builds on arrives (the cascade: a command reaches
-        level k in about k transports, not k periods); its period bounds the wait when none comes."""
+        level k in about k transports, not k periods); its period bounds the wait when none comes. It
+        hears the ancestors above its parent only while the parent ails (`FleetLink.watch_parent`)."""
         wake = None
         if self.follower is not None:
-            self.link.wake_on_reference = True
+            self.link.wake_on_reference = self.link.stand_by_on_demand = True
             wake = self.link.arrived
         self.declare()
         try:

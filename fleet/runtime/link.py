@@ -27,6 +27,12 @@ receiving thread never takes the GIL for them. Two options change what is done w
 - `lazy_references` (a vectorised host): the newest payload of each ancestor waits undecoded until
   the step needs it (`take_reference`), or the next status period at the latest, when it is decoded
   (and a bad one rejected and counted).
+- `stand_by_on_demand` (an agent in its own process): the ancestors above the parent are heard only
+  while the parent ails (`watch_parent`: not heard yet, departed, or its newest reference older than
+  `standby_after_s`, well before it is stale), and let go once it has served STANDBY_HOLD_S on end.
+  Every robot below level 1 is spared a reference a period from each of them (and the router the
+  forwarding: the leader's went to every robot of the fleet). While the one standing in is not yet
+  heard, the departed parent's last reference serves a little longer (`references.HANDOVER_S`).
 """
 
 from __future__ import annotations
@@ -76,6 +82,17 @@ REPLIES_PER_PERIOD = 32
 """Query replies taken per period at most: a flood of replies waits (and expires), the loop keeps its period."""
 SYNC_DIGEST = "digest"
 """The sync query's selector parameter: the asker's `FormationBook.digest()`."""
+STANDBY_HOLD_S = 5.0
+"""How long the parent must serve on end before the ancestors standing by for it are let go (a parent
+late now and then under load does not make the subscriptions come and go every period)."""
+
+
+def standby_after_s(period_s: float, stale_after_s: float) -> float:
+    """How old the parent's newest reference may be before its ancestors are heard too: three of its
+    periods, or half the stale bound if that is sooner, so that the ones standing in are flowing well
+    before the parent's reference goes stale."""
+    return min(3.0 * period_s, 0.5 * stale_after_s)
+
 
 Samples = zenoh.Subscriber[zenoh.handlers.Handler[zenoh.Sample]]
 Queries = zenoh.Queryable[zenoh.handlers.Handler[zenoh.Query]]
@@ -159,6 +176,12 @@ class FleetLink:
         """Set before `declare()` (an agent in its own process): the references of the ancestor built on
         arrive by callback and set `arrived`, so the loop steps at once (the cascade)."""
         self.arrived = Wake()
+        self.stand_by_on_demand = False
+        """Set before `declare()` (an agent in its own process): the ancestors above the parent are heard
+        only while the parent ails (`watch_parent`)."""
+        self.standby_after_s = standby_after_s(config.period_s, config.fleet.stale_after_s)
+        self._standing_by = True  # until the parent has served: it has not been heard yet
+        self._parent_ailed_s = -float("inf")
         self.syncs = True
         """Whether this link declares the formation queryable and asks for the formation (set False before
         `declare()` for every hosted robot but the one that syncs for the host)."""
@@ -263,6 +286,43 @@ class FleetLink:
         handler = zenoh.handlers.Callback(self._inbox, indirect=False)
         key = self.keys.reference(self.hierarchy.robots[wanted].label)
         self._inbox_sub = self.session.declare_subscriber(key, handler)
+
+    def watch_parent(self, chosen: Chosen | None, now: float) -> None:
+        """After a step (`stand_by_on_demand`): hear the ancestors above the parent while it ails (the
+        reference chosen is not its own, it departed, or its reference is older than `standby_after_s`),
+        and let them go once it has served STANDBY_HOLD_S on end."""
+        parent = self.source.parent
+        if not self.stand_by_on_demand or parent is None:
+            return
+        serving = (
+            chosen is not None
+            and chosen.source == parent
+            and chosen.age_s <= self.standby_after_s
+            and parent not in self.source.departed
+        )
+        if not serving:
+            self._parent_ailed_s = now
+            if not self._standing_by:
+                self._standing_by = True
+                log.info("parent %s ails: hearing its ancestors too", self.hierarchy.robots[parent].label)
+                inbox = None if self._inbox is None else self._inbox.number
+                for ancestor in self.source.ancestors[1:]:
+                    if ancestor not in self._reference_subs and ancestor != inbox:
+                        self._reference_subs[ancestor] = self._reference_ring(ancestor)
+        elif self._standing_by and now - self._parent_ailed_s >= STANDBY_HOLD_S:
+            self._standing_by = False
+            log.debug("parent serves again: its ancestors let go")
+            for ancestor in self.source.ancestors[1:]:
+                ring = self._reference_subs.pop(ancestor, None)
+                if ring is not None:
+                    ring.undeclare()
+                self._pending_references.pop(ancestor, None)
+
+    @property
+    def standing_by(self) -> list[int]:
+        """The ancestors above the parent that this link hears now."""
+        inbox = None if self._inbox is None else self._inbox.number
+        return [a for a in self.source.ancestors[1:] if a in self._reference_subs or a == inbox]
 
     def _reference_ring(self, ancestor: int) -> Samples:
         key = self.keys.reference(self.hierarchy.robots[ancestor].label)

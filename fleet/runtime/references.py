@@ -32,6 +32,11 @@ from fleet.core.virtual_leader import (
 )
 
 FUTURE_TOLERANCE_S = 1.0
+HANDOVER_S = 0.3
+"""A departed ancestor's last reference still serves this long after it was stamped, while no living
+ancestor's is fresh and a living one above it may stand in: that one may be heard only once the
+departure is seen (`FleetLink.watch_parent`), and its first reference takes a period or two to come.
+With nobody above to stand in (the leader departed) the robot stops at once, as ever."""
 
 
 def kinematics_of(reference: ReferenceLike) -> Kinematics:
@@ -162,40 +167,54 @@ class ReferenceSource:
         return now_s - t_s <= self.stale_after_s
 
     def choose(self, now_s: float, actual_position_m: np.ndarray | None = None) -> Chosen | None:
-        """The virtual leader at now from the nearest ancestor that is alive and fresh.
+        """The virtual leader at now from the nearest ancestor that is alive and fresh (or, while none
+        is, from a departed one's last reference for HANDOVER_S, until the living one above it is heard).
 
         One robot's chain in plain floats (`place_one`, `pose_of_one`): the same virtual leader as
         `Formation.slot` applied level by level, without numpy's cost per call on one number."""
         for ancestor in self.ancestors:
             reference = self.latest.get(ancestor)
-            if reference is None or ancestor in self.departed or not self.fresh(reference.t, now_s):
+            if reference is not None and ancestor not in self.departed and self.fresh(reference.t, now_s):
+                return self._chosen(ancestor, reference, now_s, actual_position_m)
+        # Nobody living is fresh: a departed one's last, for a moment, if a living one above may stand in.
+        handover_s = min(HANDOVER_S, self.stale_after_s)
+        for k, ancestor in enumerate(self.ancestors):
+            reference = self.latest.get(ancestor)
+            if reference is None or ancestor not in self.departed or now_s - reference.t > handover_s:
                 continue
-            r = reference
-            dt = now_s - r.t
-            half_dt_sq = 0.5 * dt * dt
-            point: Point = (
-                r.x + r.vx * dt + r.ax * half_dt_sq,
-                r.y + r.vy * dt + r.ay * half_dt_sq,
-                r.vx + r.ax * dt,
-                r.vy + r.ay * dt,
-                r.ax,
-                r.ay,
-            )
-            heading = heading_of(r, dt)
-            pose = (r.x, r.y, r.theta, r.v, r.omega)
-            for node in self._paths[ancestor][1:]:
-                # Only the robot's own step may use the parent's measured position.
-                level, frame_actual, offset = self._steps[node]
-                if frame_actual and actual_position_m is not None and node == self.number and ancestor == self.parent:
-                    point = (float(actual_position_m[0]), float(actual_position_m[1]), *point[2:])
-                f, f_dot, f_ddot = self._transform(level, now_s, heading)
-                point = place_one(point, f, f_dot, f_ddot, offset)
-                pose = pose_of_one(point, pose[2])
-            if len(self._paths[ancestor]) < 2:  # cannot happen: every path ends with this robot
-                raise RuntimeError(f"no path from robot {ancestor} to robot {self.number}")
-            floats = (*point, *pose[2:])
-            return Chosen(None, None, heading, ancestor, dt, floats=floats)  # the arrays when read
+            if any(above not in self.departed for above in self.ancestors[k + 1 :]):
+                return self._chosen(ancestor, reference, now_s, actual_position_m)
         return None
+
+    def _chosen(
+        self, ancestor: int, reference: ReferenceLike, now_s: float, actual_position_m: np.ndarray | None
+    ) -> Chosen:
+        """The virtual leader at now built on `ancestor`'s reference, level by level down to this robot."""
+        r = reference
+        dt = now_s - r.t
+        half_dt_sq = 0.5 * dt * dt
+        point: Point = (
+            r.x + r.vx * dt + r.ax * half_dt_sq,
+            r.y + r.vy * dt + r.ay * half_dt_sq,
+            r.vx + r.ax * dt,
+            r.vy + r.ay * dt,
+            r.ax,
+            r.ay,
+        )
+        heading = heading_of(r, dt)
+        pose = (r.x, r.y, r.theta, r.v, r.omega)
+        for node in self._paths[ancestor][1:]:
+            # Only the robot's own step may use the parent's measured position.
+            level, frame_actual, offset = self._steps[node]
+            if frame_actual and actual_position_m is not None and node == self.number and ancestor == self.parent:
+                point = (float(actual_position_m[0]), float(actual_position_m[1]), *point[2:])
+            f, f_dot, f_ddot = self._transform(level, now_s, heading)
+            point = place_one(point, f, f_dot, f_ddot, offset)
+            pose = pose_of_one(point, pose[2])
+        if len(self._paths[ancestor]) < 2:  # cannot happen: every path ends with this robot
+            raise RuntimeError(f"no path from robot {ancestor} to robot {self.number}")
+        floats = (*point, *pose[2:])
+        return Chosen(None, None, heading, ancestor, dt, floats=floats)  # the arrays when read
 
     def _transform(self, level: int, now_s: float, heading: Heading) -> tuple[Matrix, Matrix, Matrix]:
         """The formation's F, Ḟ, F̈ of `level` as plain floats; converted again only when the formation

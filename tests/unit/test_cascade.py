@@ -1,4 +1,5 @@
-"""The cascade: a follower in its own process steps when the reference it builds on arrives.
+"""The cascade: a follower in its own process steps when the reference it builds on arrives, and
+hears the ancestors above its parent only while the parent ails.
 
 The in-memory session delivers on the caller's thread, so an arrival's wake is seen at once;
 the Pacer is driven on the real clock with short periods, bounds checked loosely.
@@ -17,7 +18,9 @@ from fleet.contract.keys import Keys
 from fleet.contract.wire import Mission, Reference, Trace, decode, encode
 from fleet.core.hierarchy import LEADER, Label
 from fleet.runtime.agent import Agent
+from fleet.runtime.link import STANDBY_HOLD_S
 from fleet.runtime.pacing import WAKE_SLACK, Pacer
+from fleet.runtime.references import HANDOVER_S, ReferenceSource
 
 LEVEL_1 = Label(1, 0, 1)
 LEVEL_2 = Label(2, 1, 1)
@@ -122,3 +125,76 @@ def test_when_the_parent_is_stale_the_grandparents_reference_wakes_the_loop() ->
     fleet.put(keys.reference(LEVEL_1), encode(Mission(t0=clock())))
     agent.tick()
     assert agent.counters.rejected == 2, "bad payloads by callback are refused and counted as from a channel"
+
+
+def test_the_ancestors_above_the_parent_are_heard_only_while_it_ails() -> None:
+    """A follower hears its grandparent only while its parent ails: not heard yet, frozen (its reference
+    older than `standby_after_s`, well before stale) or departed; STANDBY_HOLD_S after the parent serves
+    again it lets the grandparent go. At no step of the way does the robot stop for want of a reference:
+    a frozen parent's ancestors flow before it goes stale, and a departed parent's last reference serves
+    until its stand-in's first one comes."""
+    config = chain()
+    clock, network, bridge = VirtualClock(), MemoryZenoh(), MemoryBridge()
+    agent = Agent(config, LEVEL_2, network.session(), bridge, clock, clock)
+    agent.link.wake_on_reference = agent.link.stand_by_on_demand = True
+    fleet, keys = network.session(), Keys(config.fleet.name)
+    parent_token = fleet.liveliness().declare_token(keys.alive(LEVEL_1))
+    agent.declare()
+    fleet.put(keys.mission, encode(Mission(t0=clock())))
+    parent, period_s = config.hierarchy.by_label(LEVEL_1).number, config.period_s
+
+    def hears_leader() -> bool:
+        return any(str(s.key_expr) == keys.reference(LEADER) for s in network.subscribers)
+
+    def periods(seconds: float, parent_publishes: bool = True) -> list[tuple[int | None, bool, str]]:
+        seen = []
+        for _ in range(round(seconds / period_s)):
+            clock.advance(period_s)
+            bridge.place(clock(), -4.0, 0.0, 0.0)
+            fleet.put(keys.reference(LEADER), reference(clock()))
+            if parent_publishes:
+                fleet.put(keys.reference(LEVEL_1), reference(clock()))
+            agent.tick()
+            seen.append((agent.reference_source, hears_leader(), agent.state.value))
+        return seen
+
+    assert hears_leader(), "the parent is not heard yet: its ancestors stand by"
+    seen = periods(STANDBY_HOLD_S + 1.0)
+    assert all(source == parent for source, _, _ in seen)
+    assert not seen[-1][1], f"the parent served {STANDBY_HOLD_S + 1.0:.0f} s: its ancestors let go"
+    assert agent.link.standing_by == []
+
+    frozen = periods(1.0, parent_publishes=False)  # stale after 0.5 s
+    standby_s = agent.link.standby_after_s
+    first_heard = next(k for k, (_, heard, _) in enumerate(frozen) if heard)
+    first_leader = next(k for k, (source, _, _) in enumerate(frozen) if source == 0)
+    assert (first_heard + 1) * period_s <= standby_s + period_s + 1e-9, "heard once the parent is late"
+    assert first_heard < first_leader, "the grandparent flows before the parent's reference goes stale"
+    assert all(state == "running" for _, _, state in frozen), "no step without a reference"
+
+    periods(STANDBY_HOLD_S + 1.0)  # the parent is back and serves: let go again
+    assert not hears_leader() and agent.reference_source == parent
+    parent_token.undeclare()  # it leaves: its last reference bridges until the grandparent's comes
+    clock.advance(period_s)
+    bridge.place(clock(), -4.0, 0.0, 0.0)
+    agent.tick()
+    assert hears_leader(), "the departure seen: the grandparent heard at once"
+    assert agent.reference_source == parent and agent.state.value == "running", "the departed parent's last"
+    after = periods(0.5, parent_publishes=False)
+    assert all(source == 0 and state == "running" for source, _, state in after)
+    assert HANDOVER_S < config.fleet.stale_after_s + 1e-9
+
+
+def test_a_departed_ancestors_last_reference_bridges_only_to_a_living_one_above() -> None:
+    config = chain()
+    formation = config.formation()
+    source = ReferenceSource(formation, config.hierarchy.by_label(LEVEL_2).number, config.fleet.stale_after_s)
+    parent = config.hierarchy.by_label(LEVEL_1).number
+    t0 = VirtualClock()()
+    source.offer(parent, decode(Reference, reference(t0)), t0)
+    source.departed = {parent}
+    chosen = source.choose(t0 + 0.1)
+    assert chosen is not None and chosen.source == parent, "the leader lives: the parent's last bridges"
+    assert source.choose(t0 + HANDOVER_S + 0.01) is None, "for HANDOVER_S, not until stale"
+    source.departed = {parent, 0}
+    assert source.choose(t0 + 0.1) is None, "nobody above to stand in: no bridge, the robot stops at once"
