@@ -26,11 +26,11 @@ def test_arc_ends_on_the_circle_of_radius_v_over_omega(
         np.testing.assert_allclose(
             [x1, y1], [centre[0] + r * math.sin(theta1), centre[1] - r * math.cos(theta1)], atol=1e-9
         )
-    else:  # nearly straight: the chord of length v·dt along the mid-way heading
+    else:  # nearly straight: the chord along the mid-way heading, of length v·dt·sin(h)/h, h = ω·dt/2
+        h = 0.5 * omega * dt
+        chord = v * dt * (math.sin(h) / h if h != 0.0 else 1.0)
         np.testing.assert_allclose(
-            [x1, y1],
-            [x + v * dt * math.cos(theta + 0.5 * omega * dt), y + v * dt * math.sin(theta + 0.5 * omega * dt)],
-            atol=1e-9,
+            [x1, y1], [x + chord * math.cos(theta + h), y + chord * math.sin(theta + h)], atol=1e-9
         )
 
 
