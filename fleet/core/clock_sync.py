@@ -25,6 +25,7 @@ from __future__ import annotations
 import math
 from collections import deque
 from dataclasses import dataclass
+from functools import cached_property
 
 DEFAULT_MAX_DRIFT_PPM = 200.0
 """Two crystals of ±100 ppm each: the largest relative drift the bound assumes."""
@@ -32,7 +33,10 @@ DEFAULT_MAX_DRIFT_PPM = 200.0
 
 @dataclass(frozen=True)
 class Exchange:
-    """One question and answer: t1 and t4 on the asker's monotonic clock, t2 and t3 in fleet time."""
+    """One question and answer: t1 and t4 on the asker's monotonic clock, t2 and t3 in fleet time.
+
+    Its θ, δ and midpoint are worked out once (an exchange is read by every estimate while it is kept,
+    some hundred times)."""
 
     t1_s: float
     t2_s: float
@@ -42,17 +46,17 @@ class Exchange:
     server_uncertainty_s: float = 0.0
     """How far the server's own fleet time may be from the fleet's (0 for the fleet's root)."""
 
-    @property
+    @cached_property
     def offset_s(self) -> float:
         """θ: fleet time minus the asker's monotonic clock, at the exchange."""
         return ((self.t2_s - self.t1_s) + (self.t3_s - self.t4_s)) / 2.0
 
-    @property
+    @cached_property
     def delay_s(self) -> float:
         """δ: the round trip, without the server's time between receiving and answering."""
         return (self.t4_s - self.t1_s) - (self.t3_s - self.t2_s)
 
-    @property
+    @cached_property
     def mid_s(self) -> float:
         """When the exchange happened, on the asker's monotonic clock."""
         return (self.t1_s + self.t4_s) / 2.0

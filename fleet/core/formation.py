@@ -88,7 +88,8 @@ class Formation:
     def transform_at(self, level: int, t_s: float, heading: Heading = Heading()) -> tuple[Array, Array, Array]:
         """F, Ḟ, F̈ of `level` at time t, in the world frame (turned with `heading` if the level asks).
 
-        The arrays are read-only: they are handed out again while the level's F stays the same.
+        The arrays are read-only: they (and the tuple of them) are handed out again while the level's F
+        stays the same.
         """
         state = self.timeline(level).at(t_s)
         turned = self.levels[level - 1].frame == "leader"
@@ -103,8 +104,9 @@ class Formation:
             )
         for m in (f, f_dot, f_ddot):
             m.flags.writeable = False
-        self._transform_cache[level - 1] = (key, (f, f_dot, f_ddot))
-        return f, f_dot, f_ddot
+        transforms = (f, f_dot, f_ddot)
+        self._transform_cache[level - 1] = (key, transforms)
+        return transforms
 
     def slot(
         self,

@@ -134,10 +134,11 @@ class Control:
         self.bridge.send(v_mps, omega_radps)
         self.last_error_m = error_m
         health = self.bridge.health()
-        state = RobotState.PAUSED if chosen.paused else RobotState.RUNNING if health.ok else RobotState.DEGRADED
+        ok = health.ok
+        state = RobotState.PAUSED if chosen.paused else RobotState.RUNNING if ok else RobotState.DEGRADED
         if state != self.state:
             log.info("%s: tracking %s", state, "the leader's path" if self.link.is_leader else "its virtual leader")
-        self.state, self.detail = state, "" if health.ok else health.detail
+        self.state, self.detail = state, "" if ok else health.detail
 
     def hold_without_time(self, detail: str) -> None:
         """No fleet time within its bound: hold still rather than drive on a guess."""

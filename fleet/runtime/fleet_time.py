@@ -208,7 +208,8 @@ class TimeClient:
 
     # ----- reading ------------------------------------------------------------------------
     def _carried(self, now_s: float) -> Estimate | None:
-        """The carried estimate if it may still be read at `now_s` (at most ESTIMATE_REUSE_S on); hold the lock."""
+        """The carried estimate if it may still be read at `now_s` (at most ESTIMATE_REUSE_S on). No lock is
+        needed to read it: an Estimate is immutable and is replaced whole (one attribute store)."""
         cached = self._cached
         return cached if cached is not None and 0.0 <= now_s - cached.at_s <= ESTIMATE_REUSE_S else None
 
@@ -228,21 +229,19 @@ class TimeClient:
     def fleet_time_at(self, now_s: float) -> float | None:
         """Fleet time at monotonic `now_s`, or None before any answer: the carried estimate read without
         building its aged copy (ageing widens the bound, not the time; read several times a period)."""
-        with self._lock:
-            cached = self._carried(now_s)
-            if cached is not None:
-                return cached.fleet_time_s(now_s)
+        cached = self._carried(now_s)
+        if cached is not None:
+            return cached.fleet_time_s(now_s)
         estimate = self.estimate(now_s)
         return None if estimate is None else estimate.fleet_time_s(now_s)
 
     def carried_at(self, now_s: float) -> tuple[float, float] | None:
         """Fleet time and its bound at monotonic `now_s` from the carried estimate, without building its
         aged copy (`check` runs every period); None when the estimate must be built afresh."""
-        with self._lock:
-            cached = self._carried(now_s)
-            if cached is not None:
-                widened_s = 2.0 * self.sync.max_drift * (now_s - cached.at_s)  # as `aged` widens it
-                return cached.fleet_time_s(now_s), cached.uncertainty_s + widened_s
+        cached = self._carried(now_s)
+        if cached is not None:
+            widened_s = 2.0 * self.sync.max_drift * (now_s - cached.at_s)  # as `aged` widens it
+            return cached.fleet_time_s(now_s), cached.uncertainty_s + widened_s
         return None
 
     def clock_offset_s(self) -> float | None:

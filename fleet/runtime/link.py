@@ -430,6 +430,8 @@ class FleetLink:
         if alive is not None:
             self._update_departed(alive)
             self.sync_soon()
+        if not self._pending_replies:
+            return
         tick = self.monotonic()
         budget = [REPLIES_PER_PERIOD]
         self._pending_replies = [
@@ -444,8 +446,8 @@ class FleetLink:
             return
         to_fleet_s = None  # arrivals are stamped on the monotonic clock (cheap on zenoh's thread)
         while (waiting := self._inbox.take()) is not None:
-            if to_fleet_s is None:
-                to_fleet_s = self.clock() - self.monotonic()
+            if to_fleet_s is None:  # `now` was read a moment ago: microseconds off, for the trace only
+                to_fleet_s = now - self.monotonic()
             self._keep_reference(self._inbox.number, waiting[0], now, waiting[1] + to_fleet_s)
 
     def _keep_reference(self, ancestor: int, payload: bytes, now: float, arrived_s: float) -> None:

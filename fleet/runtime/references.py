@@ -56,7 +56,7 @@ def heading_of(reference: ReferenceLike, dt_s: float) -> Heading:
     )
 
 
-@dataclass(frozen=True)
+@dataclass(slots=True)
 class Chosen:
     """A robot's virtual leader for one period: the point T is applied to, the unicycle pose
     tracked, and the fleet leader's heading (for "leader"-frame levels below).
@@ -84,7 +84,7 @@ class Chosen:
         if point is None:
             f = cast(tuple[float, ...], self.floats)  # given when the arrays are not (__post_init__)
             point = kinematics_of_point((f[0], f[1], f[2], f[3], f[4], f[5]))
-            object.__setattr__(self, "_point", point)
+            self._point = point
         return point
 
     @property
@@ -93,7 +93,7 @@ class Chosen:
         if pose is None:
             f = cast(tuple[float, ...], self.floats)
             pose = unicycle_pose_of((f[0], f[1], f[6], f[7], f[8]))
-            object.__setattr__(self, "_pose", pose)
+            self._pose = pose
         return pose
 
     def reference_values(self, t_s: float) -> tuple[float, ...]:
@@ -218,10 +218,10 @@ class ReferenceSource:
 
     def _transform(self, level: int, now_s: float, heading: Heading) -> tuple[Matrix, Matrix, Matrix]:
         """The formation's F, Ḟ, F̈ of `level` as plain floats; converted again only when the formation
-        hands out new arrays (it reuses them while the level's F stays the same)."""
+        hands out new ones (it hands out the same tuple while the level's F stays the same)."""
         arrays = self.formation.transform_at(level, now_s, heading)
         cached = self._matrices.get(level)
-        if cached is not None and all(a is b for a, b in zip(cached[0], arrays, strict=True)):
+        if cached is not None and cached[0] is arrays:
             return cached[1]
         matrices = tuple(_matrix(a) for a in arrays)
         self._matrices[level] = (arrays, matrices)  # type: ignore[assignment]
