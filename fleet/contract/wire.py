@@ -10,6 +10,7 @@ Keys and what each carries: `fleet.contract.keys`.
 
 from __future__ import annotations
 
+import re
 import struct
 from enum import StrEnum
 from typing import Annotated, Any, NamedTuple, TypeVar
@@ -278,14 +279,14 @@ FAST_FIELDS: dict[type[Message], tuple[tuple[str, tuple[float, float]], ...]] = 
 def encode_fields(model: type[Message], values: tuple[float, ...]) -> bytes:
     """`encode(model(**fields))` for a model of FAST_FIELDS given its values in order, without pydantic's
     cost on the hot path (a robot puts a pose and a reference every period); same bytes, same errors."""
-    names, bounds = _FAST[model]
-    if len(values) == len(names):
-        for value, (low, high) in zip(values, bounds):  # noqa: B905 (lengths checked above)
+    layout = _LAYOUTS[model]
+    if len(values) == len(layout.names):
+        for value, (low, high) in zip(values, layout.bounds):  # noqa: B905 (lengths checked above)
             if type(value) is not float or not low <= value <= high:  # NaN fails both comparisons
                 break
         else:
-            return msgpack.packb(dict(zip(names, values)), use_bin_type=True)  # noqa: B905
-    return encode(model(**dict(zip(names, values, strict=False))))
+            return layout.write(values)
+    return encode(model(**dict(zip(layout.names, values, strict=False))))
 
 
 _FAST = {model: (tuple(n for n, _ in fields), tuple(b for _, b in fields)) for model, fields in FAST_FIELDS.items()}
@@ -315,36 +316,56 @@ ReferenceLike = Reference | ReferenceValues
 
 class _Layout:
     """The exact bytes `encode_fields` writes for a model: a map of its fields in order, each a short
-    string and a float64. One struct unpack reads them; the keys and type markers must match."""
+    string and a float64 (msgpack's fixmap, fixstr and float 64). Everything but the floats is the same
+    in every payload (`skeleton`): a payload is read by matching it whole against the skeleton and
+    unpacking the floats alone (no object made for a key), and written by one pack of the keys and the
+    floats: a few C calls each way, where msgpack builds and walks a map. On the cold caches an agent's
+    period runs on, each object a period touches is a cost that shows."""
 
     def __init__(self, model: type[Message]) -> None:
-        names, self.bounds = _FAST[model]
-        self.struct = struct.Struct(">B" + "".join(f"{1 + len(name)}sBd" for name in names))
-        self.header = 0x80 | len(names)
-        self.keys = tuple(bytes([0xA0 | len(name)]) + name.encode() for name in names)
-        self.markers = (0xCB,) * len(names)
+        self.names, self.bounds = _FAST[model]
+        keys = [bytes([0xA0 | len(name)]) + name.encode() + b"\xcb" for name in self.names]  # fixstr, float 64
+        keys[0] = bytes([0x80 | len(self.names)]) + keys[0]  # the fixmap's header before the first key
+        self.floats = struct.Struct(">" + "".join(f"{len(key)}xd" for key in keys))
+        """The floats alone, the rest skipped."""
+        self.size = self.floats.size
+        self.skeleton = re.compile(b"".join(re.escape(key) + b".{8}" for key in keys), re.DOTALL)
+        """Everything but the floats, which may be any eight bytes."""
+        self._whole = struct.Struct(">" + "".join(f"{len(key)}sd" for key in keys))
+        self._parts: list[bytes | float] = [part for key in keys for part in (key, 0.0)]
+        """Each key and a float after it: `write` puts the values in the floats' places."""
+
+    def read(self, payload: bytes) -> tuple[float, ...] | None:
+        """The floats of a payload laid out exactly so, every one within its field's bounds; else None."""
+        if len(payload) != self.size or self.skeleton.fullmatch(payload) is None:
+            return None
+        values: tuple[float, ...] = self.floats.unpack(payload)
+        for value, (low, high) in zip(values, self.bounds):  # noqa: B905 (one per field by the layout)
+            if not low <= value <= high:  # NaN fails both comparisons
+                return None
+        return values
+
+    def write(self, values: tuple[float, ...]) -> bytes:
+        """The payload of `values`: floats within their bounds, in the fields' order (the caller checks)."""
+        parts = self._parts.copy()
+        parts[1::2] = values
+        return self._whole.pack(*parts)
 
 
-_REFERENCE_LAYOUT = _Layout(Reference)
+_LAYOUTS = {model: _Layout(model) for model in FAST_FIELDS}
+_REFERENCE_LAYOUT = _LAYOUTS[Reference]
 
 
 def decode_reference(payload: bytes) -> ReferenceLike:
     """`decode(Reference, payload)` for the hot path. A payload laid out exactly as `encode_fields`
-    writes it, every value a float within its field's bounds, is read with one struct unpack into
-    `ReferenceValues`: msgpack's map and pydantic's validator are a large share of an agent's period
-    when it runs on cold caches (a period's work is about six times its warm cost in a fleet of
-    processes). Any other payload (another encoder's layout, ints, an older sender's missing fields,
-    a value out of bounds, garbage) goes through `decode`, which accepts it or says why not."""
-    layout = _REFERENCE_LAYOUT
-    if len(payload) == layout.struct.size:
-        fields = layout.struct.unpack(payload)
-        if fields[0] == layout.header and fields[1::3] == layout.keys and fields[2::3] == layout.markers:
-            values = fields[3::3]
-            for value, (low, high) in zip(values, layout.bounds):  # noqa: B905 (one per field by the layout)
-                if not low <= value <= high:  # NaN fails both comparisons
-                    break
-            else:
-                return ReferenceValues._make(values)
+    writes it, every value a float within its field's bounds, is read into `ReferenceValues` without
+    msgpack's map or pydantic's validator, a large share of an agent's period when it runs on cold
+    caches (a period's work is about six times its warm cost in a fleet of processes). Any other
+    payload (another encoder's layout, ints, an older sender's missing fields, a value out of bounds,
+    garbage) goes through `decode`, which accepts it or says why not."""
+    values = _REFERENCE_LAYOUT.read(payload)
+    if values is not None:
+        return ReferenceValues._make(values)
     return decode(Reference, payload)
 
 

@@ -16,6 +16,7 @@ the order is (start, target), never arrival.
 from __future__ import annotations
 
 import bisect
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -65,6 +66,10 @@ class ParamsState:
 _ZERO = TransformParams(0.0, 0.0, 0.0, 0.0)
 
 
+STEP_BELOW_S = 1e-6
+"""A command shorter than this is a step to its target: a min-jerk curve over less would ask for
+accelerations no vehicle has, and below about 1e-154 s its duration squared underflows to 0 (NaN)."""
+
 MAX_COMMANDS = 64
 """Commands one timeline holds at most when fed from the wire (`add` with `now_s`): beyond, the
 latest-starting ones are refused. A config's own schedule, added without `now_s`, is not capped."""
@@ -87,6 +92,9 @@ class Timeline:
     _origins: list[NDArray[np.float64]] = field(default_factory=list)
     _starts: list[float] = field(default_factory=list)
     _floor: FormationCommand | None = None
+    _settled: tuple[float, float, ParamsState] | None = field(default=None, compare=False, repr=False)
+    """A state that holds from one time until another: before the first command, or once a command has
+    ended and until the next begins. Every robot reads its levels every period, mostly while they hold."""
 
     def __post_init__(self) -> None:
         validate(self.initial)
@@ -117,6 +125,7 @@ class Timeline:
             return False
         self._commands.insert(index, command)
         self._starts.insert(index, command.start_s)
+        self._settled = None
         del self._origins[max(index, 1 if self._floor is not None else 0) :]
         if capped and len(self._commands) > MAX_COMMANDS:
             self._commands.pop()
@@ -141,6 +150,7 @@ class Timeline:
             return 0
         origin = self._origin(anchor)
         del commands[:anchor], self._starts[:anchor]
+        self._settled = None
         self._origins = [origin]
         self._floor = commands[0]
         return anchor
@@ -164,7 +174,7 @@ class Timeline:
         command = self._commands[k]
         origin = self._origin(k)
         delta = command.target.as_array() - origin
-        if command.duration_s <= 0.0:
+        if command.duration_s < STEP_BELOW_S:
             zero = np.zeros(4)
             return command.target.as_array(), zero, zero
         u = (t - command.start_s) / command.duration_s
@@ -177,15 +187,25 @@ class Timeline:
 
     def at(self, t: float) -> ParamsState:
         """The parameters, rates and accelerations at time t."""
+        settled = self._settled
+        if settled is not None and settled[0] <= t < settled[1]:
+            return settled[2]
         k = bisect.bisect_right(self._starts, t) - 1
+        until_s = self._starts[k + 1] if k + 1 < len(self._starts) else math.inf
         if k < 0:
-            return ParamsState(self.initial, _ZERO, _ZERO)
+            state = ParamsState(self.initial, _ZERO, _ZERO)
+            self._settled = (-math.inf, until_s, state)
+            return state
         value, rate, acceleration = self._evaluate(k, t)
-        return ParamsState(
+        state = ParamsState(
             TransformParams.from_array(value),
             TransformParams.from_array(rate),
             TransformParams.from_array(acceleration),
         )
+        command = self._commands[k]
+        if command.duration_s < STEP_BELOW_S or (t - command.start_s) / command.duration_s >= 1.0:
+            self._settled = (t, until_s, state)  # ended: the same from t (u only grows) to the next start
+        return state
 
     def target_at(self, t: float) -> TransformParams:
         """Where the level is heading at time t: the latest started command's target."""

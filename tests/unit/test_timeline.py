@@ -1,5 +1,7 @@
 import numpy as np
 import pytest
+from hypothesis import given
+from hypothesis import strategies as st
 
 from fleet.core.timeline import FormationCommand, Timeline, min_jerk
 from fleet.core.transform import InvalidTransform, TransformParams
@@ -59,3 +61,24 @@ def test_rate_estimator_follows_a_ramp_and_ignores_repeats() -> None:
         rate = estimator.update(0.02 * k, 0.5 * 0.02 * k)  # a signal rising at 0.5 per second
     assert rate == pytest.approx(0.5, rel=1e-3)
     assert estimator.update(0.02 * 199, 99.0) == rate  # the same instant again changes nothing
+
+
+@given(
+    st.lists(st.tuples(st.floats(0.0, 10.0), st.floats(0.5, 2.0), st.floats(0.0, 3.0)), min_size=0, max_size=4),
+    st.lists(st.floats(-1.0, 16.0), min_size=1, max_size=30),
+)
+def test_a_held_state_read_again_is_the_state_computed_afresh(
+    commands: list[tuple[float, float, float]], times: list[float]
+) -> None:
+    """What `at` keeps while a level holds (before the first command, after one ends) is what a timeline
+    that keeps nothing gives, read in any order, with commands arriving between the reads."""
+    kept = Timeline(TransformParams(0.0, 1.0, 1.0, 0.0))
+    for k, t in enumerate(sorted(times) + times):
+        if k < len(commands):
+            start, alpha, duration = commands[k]
+            command = FormationCommand(start, TransformParams(0.1 * k, alpha, 1.0, 0.0), duration)
+            kept.add(command)
+        fresh = Timeline(kept.initial)
+        for command in kept.commands:
+            fresh.add(command)
+        assert kept.at(t) == fresh.at(t)
