@@ -69,7 +69,7 @@ from fleet.runtime.liveliness import LivelinessWatcher
 from fleet.runtime.pacing import Wake
 from fleet.runtime.ratelimit import RateLimitedLog
 from fleet.runtime.references import Chosen, ReferenceSource
-from fleet.runtime.zenoh_session import Replies, get_all, robot_identity
+from fleet.runtime.zenoh_session import Replies, get_all, keep_thread_state, robot_identity
 
 log = logging.getLogger(__name__)
 
@@ -116,6 +116,7 @@ class ReferenceInbox:
     def __call__(self, sample: zenoh.Sample) -> None:
         self._waiting.append((sample.payload.to_bytes(), self._monotonic()))
         self._wake.set()
+        keep_thread_state()  # zenoh's thread keeps its Python thread state: not one made per reference
 
     def take(self) -> tuple[bytes, float] | None:
         """The oldest waiting payload and when it arrived, or None."""

@@ -12,6 +12,7 @@ fleet's key directory; the router also gets the access-control rules built here.
 
 from __future__ import annotations
 
+import ctypes
 import json
 import logging
 import os
@@ -448,3 +449,24 @@ def get_all(session: zenoh.Session, selector: str, timeout_s: float) -> Replies:
     replies = Replies()
     session.get(selector, replies.handler(), consolidation=zenoh.ConsolidationMode.NONE, timeout=timeout_s)
     return replies
+
+
+_kept = threading.local()
+
+
+def keep_thread_state() -> None:
+    """Keep the calling thread's Python thread state for the life of the process; call it from a zenoh
+    callback that comes every period (an agent's parent's reference).
+
+    A callback runs on one of zenoh's own threads, which Python does not know: for each call the binding
+    creates a Python thread state and destroys it after (PyGILState_Ensure and Release: a 16 KB mmap and
+    munmap, strace shows them once a period). One more Ensure, never released, keeps the state, and every
+    later callback on that thread, of any subscriber, reuses it: 4-7 % of an agent's CPU, side by side.
+    Once per thread (a thread-local lives in the thread state); a no-op where the C API is not at hand."""
+    if getattr(_kept, "state", False):
+        return
+    _kept.state = True
+    try:
+        ctypes.pythonapi.PyGILState_Ensure()
+    except AttributeError:  # not CPython
+        pass
