@@ -193,10 +193,13 @@ class Agent:
 
     def tick(self) -> None:
         """One control period: the leader's duties, the control step, status and sync when due."""
+        now = None
         if self.fleet_time is not None:
             self.time_check = self.fleet_time.check()
+            if self.clock is self.fleet_time:  # its own check's reading of its clock, a moment ago
+                now = self.time_check.fleet_time_s
         if self.time_check.ok:
-            now = self.clock()
+            now = self.clock() if now is None else now
             if self.mission is not None:
                 self.mission.tick(now)
             self.step(now)

@@ -463,6 +463,8 @@ class TimeCheck(NamedTuple):
     clock_offset_s: float
     uncertainty_s: float
     detail: str
+    fleet_time_s: float | None = None
+    """Fleet time at the check, when it was read from the carried estimate (the period's `now`)."""
 
 
 class FleetTime:
@@ -504,7 +506,7 @@ class FleetTime:
             mono = self._monotonic()
             carried = self._carried_at(mono)
             if carried is not None and carried[1] <= self.max_uncertainty_s:
-                return TimeCheck(True, self.wall() - carried[0], carried[1], "")
+                return TimeCheck(True, self.wall() - carried[0], carried[1], "", carried[0])
         estimate = self._estimate()
         if estimate is None:
             return TimeCheck(False, 0.0, 0.0, "no fleet time: no time server heard")
