@@ -39,6 +39,7 @@ bench: $(VENV)/.installed
 	$(PY) bench/latency.py
 	$(PY) bench/accuracy.py
 	$(PY) bench/scale.py
+	$(PY) bench/agent_cost.py
 	$(PY) bench/fleet_time.py
 	$(PY) bench/links.py
 	$(PY) bench/safety.py

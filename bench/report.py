@@ -99,6 +99,25 @@ def main() -> None:
                     f"{r['cpu_per_robot_over_floor']:.2f}x ({r['cpu_percent_of_core_per_robot']:.2f} % / "
                     f"{f['cpu_percent_of_core_per_process']:.2f} %) | {load_note(doc)} |"
                 )
+    if doc := load("agent_cost"):
+        machine = machine or doc["machine"]
+        r = doc["results"]
+        if "error" in r:
+            lines.append(
+                f"| agent cost | agents beside floor processes in one fleet | {r['error']} | {load_note(doc)} |"
+            )
+        else:
+            ratio, threads = r["agent_over_floor"], r["percent_of_core_by_thread"]
+            split = "; ".join(
+                f"{kind}: " + " / ".join(f"{threads[kind][name]:.2f}" for name in ("python", "zenoh rx", "other"))
+                for kind in ("agent", "floor")
+            )
+            lines.append(
+                f"| agent cost | {r['agents_compared']} followers as agents beside {r['floors_compared']} as floor "
+                f"processes, one fleet: agent / floor CPU, mean (windows min-max); % of a core by thread "
+                f"(Python loop / zenoh rx / other) | {ratio['mean']:.2f}x ({ratio['min']:.2f}-{ratio['max']:.2f}x); "
+                f"{split} | {load_note(doc)} |"
+            )
     if doc := load("sim_throughput"):
         machine = machine or doc["machine"]
         for r in doc["results"]["sizes"]:
