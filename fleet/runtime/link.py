@@ -19,11 +19,12 @@ is answered in full as ever. In a host, one link (`syncs_for`) answers and asks 
 host's robots, and what it learns goes into each of their books.
 
 References come one way: each ancestor's on a ring channel, drained every period, so zenoh's
-receiving thread never takes the GIL for them. Two options change what is done with them:
+receiving thread never takes the GIL for them. Three options change what is done with them:
 - `wake_on_reference` (an agent in its own process, a host's top robots): the ancestor currently
   built on comes by callback instead (`ReferenceInbox`), which stamps its arrival and wakes the loop,
   so the robot steps as soon as it arrives (the cascade). Only that one ancestor: a callback from
-  zenoh's thread costs a Python thread state and a GIL hand-over per message, the rings cost none.
+  zenoh's thread costs a GIL hand-over per message (and kept its thread's Python thread state:
+  `zenoh_session.keep_thread_state`), the rings cost none.
 - `lazy_references` (a vectorised host): the newest payload of each ancestor waits undecoded until
   the step needs it (`take_reference`), or the next status period at the latest, when it is decoded
   (and a bad one rejected and counted).
