@@ -154,9 +154,9 @@ class Host:
         first.syncs_for = [agent.link for agent in self.agents]  # one formation queryable and sync a process
         for agent in self.agents[1:]:
             agent.link.syncs = False
-        if vectorised:  # a reference is decoded when a step reads it (most build on an in-host parent's)
-            for agent in self.agents:
-                agent.link.lazy_references = True
+        if vectorised:  # a reference is decoded when a step reads it (most build on an in-host parent's),
+            for agent in self.agents:  # the parent's too: a batch step takes it first
+                agent.link.lazy_references, agent.link.eager_reference = True, None
         waker = self._waker()
         self.wake = None if waker is None else Wake()
         """Set when the reference the host's top robots build on arrives (None: the host has the leader)."""

@@ -542,11 +542,8 @@ class FleetLink:
         self.sync_soon()
 
     def hear_reference(self, ancestor: int, payload: bytes, now: float) -> None:
-        """A reference of `ancestor` heard by the host: kept undecoded (lazy references) or offered now."""
-        if self.lazy_references:
-            self._pending_references[ancestor] = (payload, 0.0)
-        else:
-            self._offer_reference(ancestor, payload, now)
+        """A reference of `ancestor` heard by the host, kept as one this link heard itself would be."""
+        self._keep_reference(ancestor, payload, now, 0.0)
 
     def _accept_formation(self, key: str, payload: bytes, now: float, links: list[FleetLink] | None = None) -> None:
         """Decode a formation command once and offer it to this link's book, or to each of `links`' books
