@@ -177,13 +177,22 @@ def test_secured_fleet_converges_refuses_intruders_and_obeys_the_operator(tmp_pa
                             ),
                         )
                         time.sleep(0.02)
-                    # What the access rules cannot stop: a compromised robot lies about its own pose.
-                    intruder.put(
-                        keys.status(Label(2, 1, 1)),
-                        msgpack.packb(
-                            {"t": time.time(), "state": "lying", "detail": "", "tracking_error_m": 0.0, "rejected": 0}
-                        ),
-                    )
+                    # What the access rules cannot stop: a compromised robot lies about its own pose. Said a
+                    # few times: one put just before the session closes may not leave it (a CI run lost it).
+                    for _ in range(5):
+                        intruder.put(
+                            keys.status(Label(2, 1, 1)),
+                            msgpack.packb(
+                                {
+                                    "t": time.time(),
+                                    "state": "lying",
+                                    "detail": "",
+                                    "tracking_error_m": 0.0,
+                                    "rejected": 0,
+                                }
+                            ),
+                        )
+                        time.sleep(0.05)
                 # The tools identity reads but may not command either.
                 with open_session(config.zenoh, identity="tools") as tools:
                     tools.put(keys.formation(2), spoof_command(2))
