@@ -293,9 +293,9 @@ class FleetLink:
         """After a step (`stand_by_on_demand`): hear the ancestors above the parent while it ails (the
         reference chosen is not its own, it departed, or its reference is older than `standby_after_s`),
         and let them go once it has served STANDBY_HOLD_S on end."""
-        parent = self.source.parent
-        if not self.stand_by_on_demand or parent is None:
+        if not self.stand_by_on_demand or len(self.source.ancestors) < 2:  # nobody above the parent to hear
             return
+        parent = self.source.ancestors[0]
         serving = (
             chosen is not None
             and chosen.source == parent

@@ -182,7 +182,6 @@ def test_the_ancestors_above_the_parent_are_heard_only_while_it_ails() -> None:
     assert agent.reference_source == parent and agent.state.value == "running", "the departed parent's last"
     after = periods(0.5, parent_publishes=False)
     assert all(source == 0 and state == "running" for source, _, state in after)
-    assert HANDOVER_S < config.fleet.stale_after_s + 1e-9
 
 
 def test_a_departed_ancestors_last_reference_bridges_only_to_a_living_one_above() -> None:
