@@ -38,6 +38,31 @@ log = logging.getLogger(__name__)
 
 Reading = Callable[[], float]
 
+TOGETHER_S = 5e-5
+"""Half-gap between two monotonic readings around a wall reading under which `read_together` stops
+looking for a tighter pair (reads of an undisturbed thread lie about a microsecond apart)."""
+
+
+def read_together(monotonic: Reading, wall: Reading, tries: int = 3) -> tuple[float, float, float]:
+    """The monotonic and the wall clock as at one instant: (monotonic, wall, how far apart in time the
+    two readings may be).
+
+    The wall clock is read between two monotonic readings and paired with their midpoint, so a thread
+    preempted between its reads (a robot's loop runs below zenoh's threads; 18 ms between two reads was
+    seen in a host under load) pairs readings of two moments by at most half the gap, which the caller
+    adds to its bound. Of `tries` attempts the tightest pair is kept; one within TOGETHER_S ends them."""
+    best = (0.0, 0.0, math.inf)
+    for _ in range(tries):
+        before = monotonic()
+        wall_s = wall()
+        half_gap_s = 0.5 * (monotonic() - before)
+        if half_gap_s < best[2]:
+            best = (before + half_gap_s, wall_s, half_gap_s)
+        if half_gap_s <= TOGETHER_S:
+            break
+    return best
+
+
 ESTIMATE_REUSE_S = 1.0
 """An estimate (a walk over every exchange kept: about half of an agent's period in CPU) is computed
 when an exchange arrives (every 0.5 s) and carried forward until the next, at most this long (`aged`)."""
@@ -76,8 +101,8 @@ class SystemTime:
         self._monotonic, self._wall = monotonic, wall
 
     def estimate(self) -> Estimate:
-        mono = self._monotonic()
-        return Estimate(self._wall() - mono, 0.0, 0.0, "system", 0, mono, 0.0)
+        mono, wall, apart_s = read_together(self._monotonic, self._wall)
+        return Estimate(wall - mono, apart_s, 0.0, "system", 0, mono, 0.0)
 
     def fleet_time_s(self) -> float:
         return self._wall()
@@ -246,7 +271,7 @@ class TimeClient:
 
     def clock_offset_s(self) -> float | None:
         """How far this host's wall clock is ahead of fleet time (the status's `clock_offset_s`)."""
-        now, wall = self._monotonic(), self._wall()
+        now, wall, _ = read_together(self._monotonic, self._wall)
         estimate = self.estimate(now)
         return None if estimate is None else estimate.clock_offset_s(now, wall)
 
@@ -502,21 +527,23 @@ class FleetTime:
         return self.wall() if estimate is None else estimate.fleet_time_s(self._monotonic())
 
     def check(self) -> TimeCheck:
+        """Whether fleet time is known well enough to drive on, and the clock offset and its bound for the
+        status (the bound also covers how far apart the wall and monotonic readings lay)."""
+        mono, wall, apart_s = read_together(self._monotonic, self.wall)
         if self._carried_at is not None:  # a TimeClient: the carried estimate read as floats
-            mono = self._monotonic()
             carried = self._carried_at(mono)
             if carried is not None and carried[1] <= self.max_uncertainty_s:
-                return TimeCheck(True, self.wall() - carried[0], carried[1], "", carried[0])
+                return TimeCheck(True, wall - carried[0], carried[1] + apart_s, "", carried[0])
         estimate = self._estimate()
         if estimate is None:
             return TimeCheck(False, 0.0, 0.0, "no fleet time: no time server heard")
-        offset = estimate.clock_offset_s(self._monotonic(), self.wall())
+        offset = estimate.clock_offset_s(mono, wall)
         if estimate.uncertainty_s > self.max_uncertainty_s:
             detail = (
                 f"fleet time uncertain: ±{estimate.uncertainty_s * 1e3:.0f} ms > {self.max_uncertainty_s * 1e3:.0f} ms"
             )
-            return TimeCheck(False, offset, estimate.uncertainty_s, detail)
-        return TimeCheck(True, offset, estimate.uncertainty_s, "")
+            return TimeCheck(False, offset, estimate.uncertainty_s + apart_s, detail)
+        return TimeCheck(True, offset, estimate.uncertainty_s + apart_s, "")
 
     def close(self) -> None:
         close = getattr(self.source, "close", None)

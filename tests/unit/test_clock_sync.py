@@ -24,6 +24,7 @@ from fleet.runtime.fleet_time import (
     SystemTime,
     TimeCheck,
     injected_wall,
+    read_together,
     time_key,
 )
 
@@ -293,6 +294,35 @@ def test_fleet_time_reads_the_wall_clock_until_known_then_the_estimate_and_check
     assert check.ok and check.clock_offset_s == pytest.approx(2e9 - 1.7e9)
     fleet.attach(_Fixed(Estimate(1.7e9, 0.06, 0.0, "router", 4, 50.0, 0.0)))
     assert not fleet.check().ok and "60 ms > 50 ms" in fleet.check().detail
+
+
+def test_a_thread_preempted_between_its_clock_reads_pairs_them_within_the_bound_it_states() -> None:
+    """The wall clock runs 2e9 s ahead of the monotonic one. The first pair of reads is torn apart by
+    18 ms (the thread lost the CPU after reading the monotonic clock), the second by 2 ms: the
+    tighter is kept, and the offset a status reports lies within the bound it states of the truth."""
+    true_mono = [100.0]
+    gaps = iter([0.018, 0.0, 0.002, 0.0, 0.002, 0.0])
+
+    def monotonic() -> float:
+        reading = true_mono[0]
+        true_mono[0] += next(gaps, 0.0)  # the thread sleeps after this read, before the next
+        return reading
+
+    def wall() -> float:
+        return 2e9 + true_mono[0]
+
+    mono, wall_s, apart_s = read_together(monotonic, wall)
+    assert apart_s == pytest.approx(0.001)
+    assert abs((wall_s - mono) - 2e9) <= apart_s + TOLERANCE_S
+    true_mono[0], gaps = 100.0, iter([0.018, 0.0, 0.018, 0.0, 0.018, 0.0])
+    fleet = FleetTime(
+        0.05, wall=wall, monotonic=monotonic, source=_Fixed(Estimate(1.7e9, 0.001, 0.0, "r", 4, 100.0, 0.0))
+    )
+    check = fleet.check()  # every try torn: the bound grows by half the gap
+    assert check.ok and check.uncertainty_s == pytest.approx(0.001 + 0.009)
+    assert abs(check.clock_offset_s - (2e9 - 1.7e9)) <= check.uncertainty_s
+    true_mono[0], gaps = 100.0, iter([])
+    assert read_together(monotonic, wall) == (100.0, 2e9 + 100.0, 0.0)
 
 
 class _Fixed:
