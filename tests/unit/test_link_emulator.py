@@ -159,7 +159,9 @@ def test_a_stall_holds_data_then_releases_all_of_it() -> None:
     assert max(gaps) >= 0.35, f"no gap of the stall's length: {max(gaps):.3f} s"
     assert sum(gap > 0.2 for gap in gaps) == 1, "one stall, one gap"
     worst = max(got - sent for _, sent, got in received)
-    assert 0.35 <= worst < 0.7, worst
+    # Held for the stall's 0.4 s, and not for good; a loaded machine delays the emulator's threads on
+    # top of it (by up to 0.38 s, measured at a 1-minute load of 10).
+    assert 0.35 <= worst < 0.4 + 0.5, worst
 
 
 def test_random_stalls_follow_their_probability() -> None:
