@@ -65,8 +65,9 @@ def worker(config_path: str, number: int) -> None:
     from fleet.contract.keys import Keys
     from fleet.contract.wire import Pose, Reference, Status
     from fleet.runtime.pacing import Pacer
-    from fleet.runtime.zenoh_session import open_session
+    from fleet.runtime.zenoh_session import open_session, use_robot_runtime
 
+    use_robot_runtime()  # zenoh's threads as an agent has them
     config = load_config(config_path)
     hierarchy = config.hierarchy
     label, parent = hierarchy.robots[number].label, hierarchy.parent(number)

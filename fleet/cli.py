@@ -106,12 +106,13 @@ def cmd_agent(args: argparse.Namespace) -> int:
     from fleet.runtime.agent import Agent
     from fleet.runtime.bridge_factory import make_bridge
     from fleet.runtime.fleet_time import attach_source
-    from fleet.runtime.zenoh_session import open_session, robot_identity
+    from fleet.runtime.zenoh_session import open_session, robot_identity, use_robot_runtime
 
     config = _config(args.config)
     label = _label(config, args.robot)
     _positive("--duration", args.duration)
     priorities = _priorities()
+    use_robot_runtime()
     stop = supervised()
     fleet_time = _fleet_time(config)
     bridge = make_bridge(config, label, fleet_time)
@@ -148,7 +149,7 @@ def cmd_host(args: argparse.Namespace) -> int:
     from fleet.runtime.bridge_factory import make_bridge
     from fleet.runtime.fleet_time import attach_source
     from fleet.runtime.host import Host, parse_robots
-    from fleet.runtime.zenoh_session import identity_for_robots, open_session
+    from fleet.runtime.zenoh_session import identity_for_robots, open_session, use_robot_runtime
 
     config = _config(args.config)
     try:
@@ -157,6 +158,7 @@ def cmd_host(args: argparse.Namespace) -> int:
         raise UsageError(f"--robots: {error}") from None
     _positive("--duration", args.duration)
     priorities = _priorities()
+    use_robot_runtime()
     stop = supervised()
     fleet_time = _fleet_time(config)
     bridges = [make_bridge(config, label, fleet_time) for label in labels]

@@ -324,6 +324,24 @@ def build_config(
     return config
 
 
+RUNTIME_ENV = "ZENOH_RUNTIME"
+ROBOT_RUNTIME = "(rx: (handover: app), acc: (handover: app), net: (handover: app))"
+"""zenoh's thread pools in a robot process (zenoh reads $ZENOH_RUNTIME, in RON, once: when the
+process first needs them, at its first session). By default a session runs five tokio runtimes
+with six worker threads (app, acc, tx, net, two rx), each parking and waking on its own timers and
+I/O. A robot's client session has one link and a few hundred small messages a second: here
+receiving (and the callbacks it runs), accepting and network tasks share the app runtime's one
+worker, and sending keeps its own, whose task also sends the keep-alives, so that they go out even
+while a callback waits for the interpreter lock. Side by side it takes 11-14 % off an agent's CPU,
+and as much off a floor process (docs/benchmarks.md)."""
+
+
+def use_robot_runtime() -> str:
+    """Give this process zenoh's `ROBOT_RUNTIME` unless $ZENOH_RUNTIME already says what it wants;
+    call it before the process's first session (later, zenoh has read it). Returns the one in effect."""
+    return os.environ.setdefault(RUNTIME_ENV, ROBOT_RUNTIME)
+
+
 def open_session(
     table: ZenohTable,
     wait_s: float = 10.0,
