@@ -1,14 +1,16 @@
 """An agent's CPU beside the floor's, in one fleet: the agent / floor ratio taken at the same moment.
 
-A fleet of 1 leader, 3 sub-leaders and 3 × F followers runs on one `fleet router`. Every other
-follower is a `fleet agent` (sim bridge), the others are floor processes (bench/floor.py's worker:
-the same client session, the same 50 Hz pacer, a 75 B pose and a 190 B reference a period, a token
-and a status every 0.5 s), so both kinds hear the same parent through the same router under the same
-load. Over several windows of steady running it measures each process's utime + stime and reports
-the followers' mean CPU, agents against floor processes, window by window: a ratio that holds on any
-machine and at any load, where figures measured one after the other (scale.py's floor, then its case)
-move by a third between runs. It also splits one agent's and one floor process's CPU by thread (its
-Python loop, zenoh's receiving threads, the rest) and counts the agents' missed periods.
+A fleet of 1 leader, 3 sub-leaders and 3 × F followers runs on one `fleet router`. Every third
+follower is a `fleet agent` (sim bridge), the others are floor processes (bench/floor.py's worker: the
+same client session, the same 50 Hz pacer, a 75 B pose and a 190 B reference a period, a token and a
+status every 0.5 s): half of them with zenoh's threads as an agent has them
+(`zenoh_session.ROBOT_RUNTIME`), the floor, and half with zenoh's defaults, the bare floor. All hear
+the same parent through the same router under the same load. Over several windows of steady running
+it measures each process's utime + stime and reports the followers' mean CPU, agents against each
+floor, window by window: a ratio that holds on any machine and at any load, where figures measured
+one after the other (scale.py's floor, then its case) move by a third between runs. It also splits
+one process of each kind's CPU by thread (its Python loop, zenoh's receiving threads, zenoh's sending
+thread, the rest) and counts the agents' missed periods.
 
     .venv/bin/python bench/agent_cost.py --followers 8 --windows 3 --window 10
 """
@@ -16,6 +18,7 @@ Python loop, zenoh's receiving threads, the rest) and counts the agents' missed 
 from __future__ import annotations
 
 import argparse
+import os
 import signal
 import statistics
 import subprocess
@@ -33,19 +36,27 @@ from floor import TICKS, cpu_seconds
 
 from fleet.config import load_config
 from fleet.contract.wire import RobotState, Status, WireError, decode
-from fleet.runtime.zenoh_session import open_session
+from fleet.runtime.zenoh_session import RUNTIME_ENV, open_session
+
+KINDS = ("agent", "floor", "bare floor")
+"""The followers compared, in turn: an agent, a floor process with the agents' zenoh threads, one
+with zenoh's defaults."""
+BARE_RUNTIME = "()"
+"""$ZENOH_RUNTIME for zenoh's default thread pools (an empty RON struct)."""
+THREAD_KINDS = {"python": ("python",), "zenoh rx": ("rx-", "app-"), "zenoh tx": ("tx-",), "other": ()}
 
 
 def thread_seconds(pid: int) -> dict[str, float]:
-    """CPU seconds of each thread of `pid` by kind: the Python loop, zenoh's receiving threads, the rest."""
-    kinds = {"python": 0.0, "zenoh rx": 0.0, "other": 0.0}
+    """CPU seconds of each thread of `pid` by kind: the Python loop, zenoh's receiving threads (rx, or
+    app where rx is handed over to it), zenoh's sending thread (tx), the rest."""
+    kinds = dict.fromkeys(THREAD_KINDS, 0.0)
     for task in Path(f"/proc/{pid}/task").iterdir():
         try:
             name = (task / "comm").read_text().strip()
             fields = (task / "stat").read_text().rsplit(")", 1)[1].split()
         except OSError:
             continue
-        kind = "python" if name == "python" else "zenoh rx" if name.startswith("rx-") else "other"
+        kind = next((kind for kind, prefixes in THREAD_KINDS.items() if name.startswith(prefixes)), "other")
         kinds[kind] += (int(fields[11]) + int(fields[12])) / TICKS
     return kinds
 
@@ -64,7 +75,7 @@ def measure(followers: int, windows: int, window_s: float, rate_hz: float, direc
         with lock:
             statuses[str(sample.key_expr).split("/status/", 1)[1]] = status
 
-    kinds: dict[str, str] = {}  # label -> "agent" | "floor" (the followers compared)
+    kinds: dict[str, str] = {}  # label -> one of KINDS (the followers compared)
     processes: dict[str, subprocess.Popen[bytes]] = {}
     with benchlib.Router(config_path, directory / "router.log") as router:
         try:
@@ -72,15 +83,18 @@ def measure(followers: int, windows: int, window_s: float, rate_hz: float, direc
             for robot in config.hierarchy.robots:
                 label = str(robot.label)
                 argv = benchlib.fleet_argv("agent", str(config_path), "--robot", label)
+                env = dict(os.environ)
                 if robot.label.level == 2:
-                    kinds[label] = "agent" if followers_seen % 2 == 0 else "floor"
+                    kinds[label] = KINDS[followers_seen % len(KINDS)]
                     followers_seen += 1
-                    if kinds[label] == "floor":
+                    if kinds[label] != "agent":
                         argv = [sys.executable, str(Path(__file__).with_name("floor.py")), "--worker"]
                         argv += [str(config_path), str(robot.number)]
+                    if kinds[label] == "bare floor":
+                        env[RUNTIME_ENV] = BARE_RUNTIME
                 with (directory / f"{label.replace('/', '-')}.log").open("wb") as log:
                     processes[label] = subprocess.Popen(
-                        argv, cwd=benchlib.REPO, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT
+                        argv, cwd=benchlib.REPO, env=env, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT
                     )
             agents = [label for label, kind in kinds.items() if kind == "agent"]
             with open_session(config.zenoh, wait_s=30.0) as session:
@@ -97,10 +111,7 @@ def measure(followers: int, windows: int, window_s: float, rate_hz: float, direc
                     why = f"{running} of {len(agents)} agents running"
                     return {"error": why + (f"; exited: {', '.join(exited[:5])}" if exited else "")}
                 time.sleep(3.0)  # past the start's own hiccups (the sync's first rounds)
-                one = {
-                    kind: processes[next(lab for lab, k in kinds.items() if k == kind)].pid
-                    for kind in ("agent", "floor")
-                }
+                one = {kind: processes[next(lab for lab, k in kinds.items() if k == kind)].pid for kind in KINDS}
                 rows = []
                 threads_before = {kind: thread_seconds(pid) for kind, pid in one.items()}
                 with lock:
@@ -115,13 +126,17 @@ def measure(followers: int, windows: int, window_s: float, rate_hz: float, direc
                     share = {label: 100.0 * (after[label] - before[label]) / elapsed for label in processes}
                     mean = {
                         kind: statistics.fmean(share[label] for label, k in kinds.items() if k == kind)
-                        for kind in ("agent", "floor")
+                        for kind in KINDS
                     }
                     rows.append(
                         {
                             "agent_percent_of_core": round(mean["agent"], 3),
                             "floor_percent_of_core": round(mean["floor"], 3),
+                            "bare_floor_percent_of_core": round(mean["bare floor"], 3),
                             "agent_over_floor": round(mean["agent"] / mean["floor"], 3) if mean["floor"] else None,
+                            "agent_over_bare_floor": (
+                                round(mean["agent"] / mean["bare floor"], 3) if mean["bare floor"] else None
+                            ),
                             "router_percent_of_core": round(100.0 * (router_after - router_before) / elapsed, 2),
                             "load_1min": benchlib.loadavg()[0],
                         }
@@ -144,20 +159,22 @@ def measure(followers: int, windows: int, window_s: float, rate_hz: float, direc
             for process in processes.values():
                 benchlib.stop_process(process)
     benchlib.assert_gone(str(config_path))
-    ratios = [r["agent_over_floor"] for r in rows if r["agent_over_floor"] is not None]
     periods = total_s * rate_hz
+
+    def spread(name: str) -> dict[str, float]:
+        ratios = [r[name] for r in rows if r[name] is not None]
+        return {"mean": round(statistics.fmean(ratios), 3), "min": min(ratios), "max": max(ratios)}
+
     return {
         "robots": len(processes),
         "agents_compared": len(agents),
-        "floors_compared": len(kinds) - len(agents),
+        "floors_compared": sum(1 for kind in kinds.values() if kind == "floor"),
+        "bare_floors_compared": sum(1 for kind in kinds.values() if kind == "bare floor"),
         "rate_hz": rate_hz,
         "window_s": window_s,
         "windows": rows,
-        "agent_over_floor": {
-            "mean": round(statistics.fmean(ratios), 3),
-            "min": min(ratios),
-            "max": max(ratios),
-        },
+        "agent_over_floor": spread("agent_over_floor"),
+        "agent_over_bare_floor": spread("agent_over_bare_floor"),
         "percent_of_core_by_thread": threads,
         "agents_missed_fraction_worst": round(max(missed, default=0) / periods, 5),
     }
@@ -165,7 +182,7 @@ def measure(followers: int, windows: int, window_s: float, rate_hz: float, direc
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--followers", type=int, default=8, help="followers per sub-leader (half agents, half floor)")
+    parser.add_argument("--followers", type=int, default=8, help="followers per sub-leader (a third of each kind)")
     parser.add_argument("--windows", type=int, default=3)
     parser.add_argument("--window", type=float, default=10.0, help="seconds per window")
     parser.add_argument("--rate-hz", type=float, default=50.0)
@@ -176,10 +193,11 @@ def main() -> None:
     if "error" in result:
         summary = result["error"]
     else:
-        r = result["agent_over_floor"]
+        r, bare = result["agent_over_floor"], result["agent_over_bare_floor"]
         summary = (
             f"agent / floor side by side {r['mean']:.2f}x (windows {r['min']:.2f}-{r['max']:.2f}x), "
-            f"{result['agents_compared']} agents beside {result['floors_compared']} floor processes"
+            f"/ bare floor {bare['mean']:.2f}x, {result['agents_compared']} agents beside "
+            f"{result['floors_compared']} + {result['bare_floors_compared']} floor processes"
         )
     run.finish(result, summary)
 

@@ -31,6 +31,17 @@ def loadavg() -> tuple[float, float, float]:
     return float(one), float(five), float(fifteen)
 
 
+def cpu_jiffies() -> tuple[int, int]:
+    """All CPU time of the machine since boot and the part a hypervisor took for other guests
+    (steal), in clock ticks: /proc/stat's first line. On a virtual machine steal is CPU this machine
+    was due and did not get; (0, 0) where there is no /proc/stat."""
+    try:
+        fields = [int(v) for v in Path("/proc/stat").read_text().split("\n", 1)[0].split()[1:]]
+    except (OSError, ValueError):
+        return 0, 0
+    return sum(fields[:8]), fields[7] if len(fields) > 7 else 0  # user..steal; guest is inside user
+
+
 def machine() -> dict[str, Any]:
     """The machine a figure was taken on."""
     import numpy
@@ -62,6 +73,7 @@ class Run:
         self.name = name
         self.started = time.time()
         self.load_start = loadavg()
+        self.jiffies_start = cpu_jiffies()
         # SIGTERM (a stopped `make bench`) unwinds like Ctrl-C, so that the `with` blocks stop
         # the routers and fleets this benchmark started instead of leaving them running.
         signal.signal(signal.SIGTERM, lambda signum, frame: sys.exit(128 + signum))
@@ -71,18 +83,22 @@ class Run:
         # The load at the start says whether something else was running; the load at the end
         # mostly measures the benchmark itself (a 100-process fleet loads two cores by design).
         disturbed = self.load_start[0] > DISTURBED_LOAD
+        total, steal = (end - start for end, start in zip(cpu_jiffies(), self.jiffies_start, strict=True))
+        steal_percent = round(100.0 * steal / total, 1) if total > 0 else None
         document = {
             "benchmark": self.name,
             "when": time.strftime("%Y-%m-%dT%H:%M:%S%z", time.localtime(self.started)),
             "wall_s": round(time.time() - self.started, 1),
             "machine": machine(),
             "load": {"start": self.load_start, "end": load_end, "disturbed": disturbed},
+            "steal_percent": steal_percent,
             "results": results,
         }
         RESULTS.mkdir(parents=True, exist_ok=True)
         path = RESULTS / f"{self.name}.json"
         path.write_text(json.dumps(document, indent=2) + "\n")
-        note = f" [load {self.load_start[0]:.2f}->{load_end[0]:.2f}{', DISTURBED' if disturbed else ''}]"
+        stolen = f", steal {steal_percent:g} %" if steal_percent else ""
+        note = f" [load {self.load_start[0]:.2f}->{load_end[0]:.2f}{stolen}{', DISTURBED' if disturbed else ''}]"
         print(f"{self.name}: {summary}{note}", flush=True)
         return path
 

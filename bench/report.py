@@ -17,11 +17,16 @@ def load(name: str) -> dict[str, Any] | None:
 def load_note(doc: dict[str, Any]) -> str:
     load = doc["load"]
     text = f"{load['start'][0]:.2f} -> {load['end'][0]:.2f}"
+    if doc.get("steal_percent"):  # the hypervisor's share of this machine's CPU during the run
+        text += f", steal {doc['steal_percent']:g} %"
     return text + (" (disturbed)" if load["disturbed"] else "")
 
 
 def main() -> None:
-    lines = ["| benchmark | figure | value | load 1-min (start -> end) |", "|---|---|---|---|"]
+    lines = [
+        "| benchmark | figure | value | load 1-min (start -> end), CPU stolen by the hypervisor |",
+        "|---|---|---|---|",
+    ]
     machine = None
     if doc := load("latency"):
         machine = doc["machine"]
@@ -107,16 +112,17 @@ def main() -> None:
                 f"| agent cost | agents beside floor processes in one fleet | {r['error']} | {load_note(doc)} |"
             )
         else:
-            ratio, threads = r["agent_over_floor"], r["percent_of_core_by_thread"]
+            ratio, bare, threads = r["agent_over_floor"], r["agent_over_bare_floor"], r["percent_of_core_by_thread"]
+            names = ("python", "zenoh rx", "zenoh tx", "other")
             split = "; ".join(
-                f"{kind}: " + " / ".join(f"{threads[kind][name]:.2f}" for name in ("python", "zenoh rx", "other"))
-                for kind in ("agent", "floor")
+                f"{kind}: " + " / ".join(f"{threads[kind][name]:.2f}" for name in names) for kind in threads
             )
             lines.append(
-                f"| agent cost | {r['agents_compared']} followers as agents beside {r['floors_compared']} as floor "
-                f"processes, one fleet: agent / floor CPU, mean (windows min-max); % of a core by thread "
-                f"(Python loop / zenoh rx / other) | {ratio['mean']:.2f}x ({ratio['min']:.2f}-{ratio['max']:.2f}x); "
-                f"{split} | {load_note(doc)} |"
+                f"| agent cost | {r['agents_compared']} followers as agents beside {r['floors_compared']} floor "
+                f"and {r['bare_floors_compared']} bare-floor processes (zenoh's default threads), one fleet: "
+                f"agent / floor CPU, mean (windows min-max), agent / bare floor; % of a core by thread "
+                f"(Python loop / zenoh rx / zenoh tx / other) | {ratio['mean']:.2f}x "
+                f"({ratio['min']:.2f}-{ratio['max']:.2f}x), {bare['mean']:.2f}x; {split} | {load_note(doc)} |"
             )
     if doc := load("sim_throughput"):
         machine = machine or doc["machine"]
