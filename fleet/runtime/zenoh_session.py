@@ -19,6 +19,7 @@ import os
 import socket
 import threading
 import time
+from collections.abc import MutableMapping
 from pathlib import Path
 from typing import Any
 
@@ -332,14 +333,14 @@ with six worker threads (app, acc, tx, net, two rx), each parking and waking on 
 I/O. A robot's client session has one link and a few hundred small messages a second: here
 receiving (and the callbacks it runs), accepting and network tasks share the app runtime's one
 worker, and sending keeps its own, whose task also sends the keep-alives, so that they go out even
-while a callback waits for the interpreter lock. Side by side it takes 11-14 % off an agent's CPU,
-and as much off a floor process (docs/benchmarks.md)."""
+while a callback waits for the interpreter lock. Side by side it takes 10-13 % off an agent's CPU
+and 16 % off a floor process (docs/benchmarks.md, section 3)."""
 
 
-def use_robot_runtime() -> str:
+def use_robot_runtime(environ: MutableMapping[str, str] = os.environ) -> str:
     """Give this process zenoh's `ROBOT_RUNTIME` unless $ZENOH_RUNTIME already says what it wants;
     call it before the process's first session (later, zenoh has read it). Returns the one in effect."""
-    return os.environ.setdefault(RUNTIME_ENV, ROBOT_RUNTIME)
+    return environ.setdefault(RUNTIME_ENV, ROBOT_RUNTIME)
 
 
 def open_session(

@@ -46,8 +46,8 @@ def test_launched_agents_receive_on_the_app_runtime_and_send_on_their_own(tmp_pa
     assert {"rx", "tx"} <= pools[routers[0]], f"the router keeps zenoh's pools: {pools[routers[0]]}"
 
 
-def test_a_runtime_the_user_set_is_kept(monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.delenv(RUNTIME_ENV, raising=False)
-    assert use_robot_runtime() == ROBOT_RUNTIME
-    monkeypatch.setenv(RUNTIME_ENV, "(rx: (worker_threads: 1))")
-    assert use_robot_runtime() == "(rx: (worker_threads: 1))"
+def test_a_runtime_the_user_set_is_kept() -> None:
+    environ: dict[str, str] = {}
+    assert use_robot_runtime(environ) == ROBOT_RUNTIME and environ == {RUNTIME_ENV: ROBOT_RUNTIME}
+    environ = {RUNTIME_ENV: "(rx: (worker_threads: 1))"}
+    assert use_robot_runtime(environ) == "(rx: (worker_threads: 1))"
