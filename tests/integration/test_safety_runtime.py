@@ -36,10 +36,15 @@ pytestmark = pytest.mark.integration
 SEPARATION_M = 0.5
 OBSTACLE_RADIUS_M = 0.4
 STEP_S = 0.02
+CARRY_S = 0.25
+"""How long a pose stands for its robot on the grid, carried along its heading (at 1 m/s and the
+formation's turn rates a few mm off the arc). On a loaded 2-core machine poses through the router
+come with gaps of over 0.1 s (DROP under back-pressure, a late loop): with 0.1 s a fifth of the
+instants lacked some robot's pose in CI."""
 
 
 def positions_on_a_grid(watcher: Watcher, labels: list, t_from: float, t_to: float) -> np.ndarray:  # type: ignore[type-arg]
-    """Every robot's position at each instant of a 20 ms grid, carried from its newest pose (NaN: none in 0.1 s)."""
+    """Every robot's position at each instant of a 20 ms grid, carried from its newest pose (NaN: none in CARRY_S)."""
     grid = np.arange(t_from, t_to, STEP_S)
     out = np.full((len(grid), len(labels), 2), np.nan)
     with watcher.lock:
@@ -51,7 +56,7 @@ def positions_on_a_grid(watcher: Watcher, labels: list, t_from: float, t_to: flo
         t = np.array([p.t for p in poses])
         rows = np.array([(p.x, p.y, p.theta, p.v) for p in poses])
         k = np.searchsorted(t, grid, side="right") - 1
-        ok = (k >= 0) & (grid - t[np.maximum(k, 0)] <= 0.1)
+        ok = (k >= 0) & (grid - t[np.maximum(k, 0)] <= CARRY_S)
         dt = grid[ok] - t[k[ok]]
         x, y, theta, v = rows[k[ok]].T
         out[ok, n, 0] = x + v * dt * np.cos(theta)
@@ -144,9 +149,11 @@ def test_robots_keep_their_distance_whatever_is_commanded_and_the_formation_retu
             to_obstacle_m = float(np.nanmin(np.hypot(xy[known, :, 0] - ox, xy[known, :, 1] - oy))) - OBSTACLE_RADIUS_M
             with watcher.lock:
                 active = sum(1 for series in watcher.statuses.values() for s in series if s.safety_active)
+            heard_fraction = float(np.isfinite(xy).all(axis=-1).mean())
             print(f"\nclosest pair {closest_pair_m:.3f} m, closest to the obstacle's edge {to_obstacle_m:.3f} m, "
-                  f"{active} statuses with the filter active, recovered in {t_end - conflict_until:.1f} s")  # fmt: skip
+                  f"{active} statuses with the filter active, recovered in {t_end - conflict_until:.1f} s, "
+                  f"every robot's pose within {CARRY_S} s at {heard_fraction:.0%} of the instants")  # fmt: skip
             assert closest_pair_m >= 0.9 * SEPARATION_M
             assert to_obstacle_m >= 0.9 * SEPARATION_M / 2
             assert active > 0, "the commands conflicted: some robot's filter must have acted"
-            assert np.isfinite(xy).all(axis=-1).mean() > 0.9, "every robot's poses heard for most of the run"
+            assert heard_fraction > 0.9, "every robot's poses heard for most of the run"

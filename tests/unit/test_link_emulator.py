@@ -160,7 +160,7 @@ def test_a_stall_holds_data_then_releases_all_of_it() -> None:
     assert sum(gap > 0.2 for gap in gaps) == 1, "one stall, one gap"
     worst = max(got - sent for _, sent, got in received)
     # Held for the stall's 0.4 s, and not for good; a loaded machine delays the emulator's threads on
-    # top of it (by up to 0.38 s, measured at a 1-minute load of 10).
+    # top of it (0.38 s more was measured in a CI run beside other work).
     assert 0.35 <= worst < 0.4 + 0.5, worst
 
 
