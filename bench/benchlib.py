@@ -31,14 +31,20 @@ def loadavg() -> tuple[float, float, float]:
     return float(one), float(five), float(fifteen)
 
 
+def machine_jiffies() -> list[int]:
+    """The whole machine's CPU time since boot by state, in clock ticks: /proc/stat's first line
+    (user, nice, system, idle, iowait, irq, softirq, steal, ...); [] where there is none."""
+    try:
+        return [int(v) for v in Path("/proc/stat").read_text().split("\n", 1)[0].split()[1:]]
+    except (OSError, ValueError):
+        return []
+
+
 def cpu_jiffies() -> tuple[int, int]:
     """All CPU time of the machine since boot and the part a hypervisor took for other guests
-    (steal), in clock ticks: /proc/stat's first line. On a virtual machine steal is CPU this machine
-    was due and did not get; (0, 0) where there is no /proc/stat."""
-    try:
-        fields = [int(v) for v in Path("/proc/stat").read_text().split("\n", 1)[0].split()[1:]]
-    except (OSError, ValueError):
-        return 0, 0
+    (steal), in clock ticks. On a virtual machine steal is CPU this machine was due and did not get;
+    (0, 0) where there is no /proc/stat."""
+    fields = machine_jiffies()
     return sum(fields[:8]), fields[7] if len(fields) > 7 else 0  # user..steal; guest is inside user
 
 

@@ -51,7 +51,7 @@ def cpu_seconds(pids: list[int]) -> float:
 
 def machine_busy_s() -> float:
     """CPU seconds the whole machine has spent not idle since boot (all cores, from /proc/stat)."""
-    fields = [int(x) for x in Path("/proc/stat").read_text().splitlines()[0].split()[1:]]
+    fields = benchlib.machine_jiffies()
     idle = fields[3] + (fields[4] if len(fields) > 4 else 0)
     return (sum(fields[:8]) - idle) / TICKS
 
