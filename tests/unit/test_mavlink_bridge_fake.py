@@ -85,6 +85,11 @@ def test_nobody_listening_fails_within_the_connect_timeout() -> None:
     assert time.monotonic() - started < 3.0
 
 
+def reader_noticed_the_loss(bridge: MavlinkBridge) -> bool:
+    health = bridge.health()
+    return health.state == "lost" and "reconnecting" in health.detail
+
+
 def test_a_silent_vehicle_is_lost_then_reconnected() -> None:
     rover = FakeRover(DATUM.to_geodetic(0.0, 0.0))
     bridge = bridge_for(rover)
@@ -92,10 +97,13 @@ def test_a_silent_vehicle_is_lost_then_reconnected() -> None:
         bridge.start()
         rover.silent.set()
         silenced = time.monotonic()
-        while bridge.health().state != "lost" and time.monotonic() - silenced < 5.0:
+        # health() says lost as soon as the heartbeat is older than silent_after_s, even before the
+        # reader thread notices (it checks between 50 ms reads). Stay silent until the reader has
+        # noticed and dropped the link: a heartbeat that came back first would keep the old link.
+        while not reader_noticed_the_loss(bridge) and time.monotonic() - silenced < 5.0:
             bridge.send(0.5, 0.0)
             time.sleep(0.02)
-        assert bridge.health().state == "lost", bridge.health()
+        assert reader_noticed_the_loss(bridge), bridge.health()
         assert time.monotonic() - silenced < 1.0 + 1.5
         rover.mode, rover.armed = 4, False
         rover.silent.clear()
@@ -103,6 +111,7 @@ def test_a_silent_vehicle_is_lost_then_reconnected() -> None:
             bridge.send(0.5, 0.0)
             time.sleep(0.02)
         assert bridge.health().state == "ok", bridge.health()
+        assert bridge.health().extra["connects"] == 2.0
         assert rover.mode == 15 and rover.armed
     finally:
         bridge.stop()
