@@ -21,6 +21,7 @@ import logging
 import re
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -50,7 +51,7 @@ from fleet.observe.scene_foxglove import (
     schema_record,
 )
 from fleet.runtime.liveliness import LivelinessWatcher
-from fleet.runtime.zenoh_session import open_session
+from fleet.runtime.zenoh_session import Replies, get_all, open_session
 
 log = logging.getLogger("fleet.observe.record")
 
@@ -237,6 +238,27 @@ def _map_or_none(payload: bytes) -> dict[str, Any] | None:
     return data if isinstance(data, dict) else None
 
 
+def _ask_for_the_mission(
+    session: zenoh.Session,
+    keys: Keys,
+    asked: Replies | None,
+    heard: threading.Event,
+    on_sample: Callable[[zenoh.Sample], None],
+) -> Replies | None:
+    """Until the fleet's start is in the recording, ask the fleet for it each flush: a recorder started
+    after the leader set off, or one whose copy of the single put was dropped on the way, still gets
+    it from an agent's answer. Returns the query under way (None once it is heard)."""
+    if asked is not None:
+        for reply in asked.take():
+            if reply.ok is not None and not heard.is_set():
+                on_sample(reply.ok)
+    if heard.is_set():
+        return None
+    if asked is None or asked.complete:
+        return get_all(session, keys.mission, FLUSH_PERIOD_S)
+    return asked
+
+
 def record_fleet(config: FleetConfig, path: str | Path, stop: threading.Event, config_text: str | None = None) -> int:
     """`fleet record`: every key of the fleet into `path` until `stop`; returns messages written.
 
@@ -248,11 +270,15 @@ def record_fleet(config: FleetConfig, path: str | Path, stop: threading.Event, c
     keys = Keys(config.fleet.name)
     cell_prefix = keys.every_cell.removesuffix("**")
 
+    mission_heard = threading.Event()
+
     def on_sample(sample: zenoh.Sample) -> None:
         nonlocal rejected
         key = str(sample.key_expr)
         if key.startswith(cell_prefix):  # a pose again under its spatial cell: recorded once, as `pose/...`
             return
+        if key == keys.mission:
+            mission_heard.set()
         model = model_for_key(key)
         if model is None:
             data = _map_or_none(sample.payload.to_bytes())
@@ -279,7 +305,9 @@ def record_fleet(config: FleetConfig, path: str | Path, stop: threading.Event, c
             LivelinessWatcher(session, keys, on_change=on_alive)
             token = session.liveliness().declare_token(keys.recorder)
             log.info("recording %s to %s", keys.everything, path)
+            asked = _ask_for_the_mission(session, keys, None, mission_heard, on_sample)
             while not stop.wait(FLUSH_PERIOD_S):
+                asked = _ask_for_the_mission(session, keys, asked, mission_heard, on_sample)
                 recording.flush()
             token.undeclare()
     finally:

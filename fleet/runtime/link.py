@@ -367,7 +367,8 @@ class FleetLink:
     def announce_mission(self, t0: float) -> None:
         """The leader's start: kept, published, and from now on the answer to mission queries."""
         self.mission_t0 = t0
-        self.session.put(self.keys.mission, encode(Mission(t0=t0)))
+        # a command, not a stream: a router whose queue to a busy subscriber is full waits, not drops
+        self.session.put(self.keys.mission, encode(Mission(t0=t0)), congestion_control=zenoh.CongestionControl.BLOCK)
 
     def publish_command(self, level: int, message: FormationMsg, now: float) -> None:
         """Publish a formation command as an operator would, and take it into this robot's own book."""

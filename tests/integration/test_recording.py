@@ -87,6 +87,13 @@ def test_launch_record_and_a_sigkilled_recorder(tmp_path: Path) -> None:
             watcher.wait_for(
                 lambda: all(watcher.latest(label)[0] is not None for label in labels), 60, "every robot's pose"
             )
+            watcher.wait_for(  # set off: the mission's one put is gone, a later recorder must ask for it
+                lambda: all(
+                    watcher.statuses[label] and watcher.statuses[label][-1].state == "running" for label in labels
+                ),
+                30,
+                "every robot running",
+            )
         recorder = subprocess.Popen(
             fleet_cmd("record", str(config), "-o", str(killed)),
             cwd=REPO,
@@ -122,6 +129,7 @@ def test_launch_record_and_a_sigkilled_recorder(tmp_path: Path) -> None:
             pass
     for label in labels:
         assert poses[keys.pose(label)] >= 25, f"{label}: {poses[keys.pose(label)]} poses survived the kill"
+    assert poses[keys.mission] >= 1, "the recorder started after the set-off has no mission (asked for each flush)"
     picture = tmp_path / "killed.png"
     result = run_fleet("plot", str(killed), "-o", str(picture))
     assert result.returncode == 0, result.stderr
