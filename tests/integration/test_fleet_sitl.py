@@ -214,12 +214,20 @@ def test_a_rover_that_goes_silent_mid_run_is_reported_and_rejoins(tmp_path: Path
                 lambda: watcher.statuses[victim][-1].bridge == "ok", 20.0, f"{victim}'s bridge to reconnect"
             )
             back_s = time.monotonic() - resumed
-            time.sleep(15.0)
-            error = slot_distance(*watcher.latest(victim))  # type: ignore[arg-type]
-        assert launcher.wait(timeout=60) == 0
+
+            def error_m() -> float:
+                return slot_distance(*watcher.latest(victim))  # type: ignore[arg-type]
+
+            try:
+                watcher.wait_for(lambda: error_m() < SETTLED_M, 20.0, f"{victim} back within {SETTLED_M} m of its slot")
+            finally:
+                settled_s = time.monotonic() - resumed
+            time.sleep(2.0)  # and stays there
+            error = error_m()
+        assert terminate(launcher, 30.0) == 0  # the rest of --duration would prove nothing more
     assert agents_alive, "every agent keeps publishing its status while one rover is silent"
     print(
         f"{victim}: bridge lost {lost_s:.1f} s after SIGSTOP, ok {back_s:.1f} s after SIGCONT, "
-        f"{error:.3f} m off its slot 15 s later"
+        f"within {SETTLED_M} m of its slot {settled_s:.1f} s after it, {error:.3f} m 2 s later"
     )
-    assert error < SETTLED_M, f"{victim} did not return to its slot: {error:.3f} m"
+    assert error < SETTLED_M, f"{victim} did not stay in its slot: {error:.3f} m"
