@@ -247,7 +247,7 @@ def _ask_for_the_mission(
 ) -> Replies | None:
     """Until the fleet's start is in the recording, ask the fleet for it each flush: a recorder started
     after the leader set off, or one whose copy of the single put was dropped on the way, still gets
-    it from an agent's answer. Returns the query under way (None once it is heard)."""
+    it from the leader's answer. Returns the query under way (None once it is heard)."""
     if asked is not None:
         for reply in asked.take():
             if reply.ok is not None and not heard.is_set():
