@@ -26,6 +26,7 @@ import sys
 import tempfile
 import threading
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -43,22 +44,41 @@ KINDS = ("agent", "floor", "bare floor")
 with zenoh's defaults."""
 BARE_RUNTIME = "()"
 """$ZENOH_RUNTIME for zenoh's default thread pools (an empty RON struct)."""
+SWITCH_FIELDS = ("voluntary_ctxt_switches:", "nonvoluntary_ctxt_switches:")
+"""The fields of /proc/<pid>/task/<tid>/status that count a thread's context switches."""
 THREAD_KINDS = {"python": ("python",), "zenoh rx": ("rx-", "app-"), "zenoh tx": ("tx-",), "other": ()}
+
+
+def task_files(pid: int, *names: str) -> Iterator[list[str]]:
+    """The text of the files `names` of each thread of `pid` (/proc/<pid>/task/<tid>/...); a thread
+    that ends meanwhile is skipped."""
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        try:
+            yield [(task / name).read_text() for name in names]
+        except OSError:
+            continue
 
 
 def thread_seconds(pid: int) -> dict[str, float]:
     """CPU seconds of each thread of `pid` by kind: the Python loop, zenoh's receiving threads (rx, or
     app where rx is handed over to it), zenoh's sending thread (tx), the rest."""
     kinds = dict.fromkeys(THREAD_KINDS, 0.0)
-    for task in Path(f"/proc/{pid}/task").iterdir():
-        try:
-            name = (task / "comm").read_text().strip()
-            fields = (task / "stat").read_text().rsplit(")", 1)[1].split()
-        except OSError:
-            continue
+    for comm, stat in task_files(pid, "comm", "stat"):
+        name, fields = comm.strip(), stat.rsplit(")", 1)[1].split()
         kind = next((kind for kind, prefixes in THREAD_KINDS.items() if name.startswith(prefixes)), "other")
         kinds[kind] += (int(fields[11]) + int(fields[12])) / TICKS
     return kinds
+
+
+def context_switches(pid: int) -> int:
+    """Voluntary and involuntary context switches of every thread of `pid` so far: each is a wake (a
+    timer, a lock handed over, the interpreter lock) and, among many processes, caches refilled."""
+    return sum(
+        int(line.split()[1])
+        for (status,) in task_files(pid, "status")
+        for line in status.splitlines()
+        if line.startswith(SWITCH_FIELDS)
+    )
 
 
 def measure(followers: int, windows: int, window_s: float, rate_hz: float, directory: Path) -> dict[str, Any]:
@@ -114,6 +134,7 @@ def measure(followers: int, windows: int, window_s: float, rate_hz: float, direc
                 one = {kind: processes[next(lab for lab, k in kinds.items() if k == kind)].pid for kind in KINDS}
                 rows = []
                 threads_before = {kind: thread_seconds(pid) for kind, pid in one.items()}
+                switches_before = {kind: context_switches(pid) for kind, pid in one.items()}
                 with lock:
                     missed_before = {a: statuses[a].missed_periods for a in agents}
                 started = time.monotonic()
@@ -150,6 +171,10 @@ def measure(followers: int, windows: int, window_s: float, rate_hz: float, direc
                     }
                     for kind, pid in one.items()
                 }
+                switches = {
+                    kind: round((context_switches(pid) - switches_before[kind]) / (total_s * rate_hz), 2)
+                    for kind, pid in one.items()
+                }
                 with lock:
                     missed = [statuses[a].missed_periods - missed_before[a] for a in agents]
         finally:
@@ -176,6 +201,7 @@ def measure(followers: int, windows: int, window_s: float, rate_hz: float, direc
         "agent_over_floor": spread("agent_over_floor"),
         "agent_over_bare_floor": spread("agent_over_bare_floor"),
         "percent_of_core_by_thread": threads,
+        "context_switches_per_period": switches,
         "agents_missed_fraction_worst": round(max(missed, default=0) / periods, 5),
     }
 

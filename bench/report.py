@@ -117,12 +117,18 @@ def main() -> None:
             split = "; ".join(
                 f"{kind}: " + " / ".join(f"{threads[kind][name]:.2f}" for name in names) for kind in threads
             )
+            switches = r.get("context_switches_per_period")  # since 21 Dec
+            woken = (
+                "; context switches a period " + ", ".join(f"{k} {v:.1f}" for k, v in switches.items())
+                if switches
+                else ""
+            )
             lines.append(
                 f"| agent cost | {r['agents_compared']} followers as agents beside {r['floors_compared']} floor "
                 f"and {r['bare_floors_compared']} bare-floor processes (zenoh's default threads), one fleet: "
                 f"agent / floor CPU, mean (windows min-max), agent / bare floor; % of a core by thread "
                 f"(Python loop / zenoh rx / zenoh tx / other) | {ratio['mean']:.2f}x "
-                f"({ratio['min']:.2f}-{ratio['max']:.2f}x), {bare['mean']:.2f}x; {split} | {load_note(doc)} |"
+                f"({ratio['min']:.2f}-{ratio['max']:.2f}x), {bare['mean']:.2f}x; {split}{woken} | {load_note(doc)} |"
             )
     if doc := load("sim_throughput"):
         machine = machine or doc["machine"]
