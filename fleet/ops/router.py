@@ -18,10 +18,12 @@ log = logging.getLogger("fleet.ops.router")
 def run_router(config: FleetConfig, stop: threading.Event, site: str | None = None) -> None:
     """Run until `stop`; `site` picks a `[zenoh.sites.NAME]` (one router per host).
 
-    On the way out the router does not close its session: a router holds nothing to flush, its
-    clients see the sockets close exactly as they would after a close, and zenoh's close was
-    seen to hang (rarely) in a router linked to another router across hosts. So the process
-    ends here, once its logs are out.
+    On the way out the router does not close its session, nor undeclare its time server's queryable:
+    a router holds nothing to flush, its clients see the sockets close exactly as they would after a
+    close, and zenoh's close was seen to hang (rarely) in a router linked to another router across
+    hosts, as was the process on its way out of `TimeServer.close` (site B's router in test_netns,
+    SIGKILLed after 15 s, when the hypervisor took a third of the CPU). So the process ends here,
+    once its logs are out.
     """
     table = config.zenoh.at_site(site)
     session = open_router(config, site)
@@ -31,7 +33,7 @@ def run_router(config: FleetConfig, stop: threading.Event, site: str | None = No
         log.info("connecting to routers %s", ", ".join(table.routers))
     server = TimeServer(session, Keys(config.fleet.name)).start()
     stop.wait()
-    server.close()
+    server.halt()
     log.info("router stopped")
     logging.shutdown()
     os._exit(0)

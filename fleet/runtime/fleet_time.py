@@ -435,10 +435,15 @@ class TimeServer:
                 return
             self.update(self._monotonic())
 
-    def close(self) -> None:
+    def halt(self) -> None:
+        """Stop asking upstream, and leave the queryable declared: for a process that ends right after
+        (a router), whose declarations go with it."""
         self._stop.set()
         if self._thread is not None:
             self._thread.join(timeout=2.0)
+
+    def close(self) -> None:
+        self.halt()
         if self._queryable is not None:
             self._queryable.undeclare()
             self._queryable = None

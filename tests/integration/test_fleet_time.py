@@ -14,7 +14,7 @@ from fleet_harness import write_config
 
 from fleet.config import FleetConfig, load_config
 from fleet.contract.keys import Keys
-from fleet.runtime.fleet_time import TimeClient, TimeServer
+from fleet.runtime.fleet_time import TimeClient, TimeServer, aged
 from fleet.runtime.zenoh_session import open_router, open_session
 
 pytestmark = pytest.mark.integration
@@ -106,7 +106,12 @@ def test_when_the_root_server_goes_a_follower_answers_and_fleet_time_does_not_ju
                             time.sleep(0.05)
                         assert previous.source == follower.server_id
                         now = time.monotonic()
-                        assert abs(previous.fleet_time_s(now) - before.fleet_time_s(now)) < 0.002
+                        # Over the whole failover the estimate kept within what both claim: the one before,
+                        # carried to now (its bound widened by the largest drift), and the follower's.
+                        carried = aged(before, now, client.sync.max_drift)
+                        drift_s = abs(previous.fleet_time_s(now) - carried.fleet_time_s(now))
+                        assert drift_s <= carried.uncertainty_s + previous.uncertainty_s, (drift_s, carried, previous)
+                        assert drift_s < 0.005, "a few ms at most on one machine"
                         print(f"\nmeasured: worst step of fleet time on failover {worst_jump * 1e6:.0f} µs")
                 finally:
                     follower.close()
