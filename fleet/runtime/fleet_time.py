@@ -1,8 +1,10 @@
 """Fleet time over zenoh: time servers answer on `fleet/<name>/time`, clients estimate from them.
 
-A client (every agent and tool) asks every `period_s` (every `fast_period_s` for its first
-`fast_count` questions), stamps each answer on arrival with its monotonic clock and feeds the
-estimator (`fleet.core.clock_sync.ClockSync`). Fleet time is read as monotonic + offset; the
+A client (every agent and tool) asks every `fast_period_s` for its first `fast_count` questions,
+then every `period_s`, and backs off to `max_period_s` while every server it hears answers each
+question, as NTP lengthens its poll; a question that one of them leaves unanswered brings the
+client back to `period_s` at once. It stamps each answer on arrival with its monotonic clock and
+feeds the estimator (`fleet.core.clock_sync.ClockSync`). Fleet time is read as monotonic + offset; the
 wall clock enters only in `clock_offset_s`, the robot's clock against fleet time.
 
 A time server (meant for every router process) answers with its fleet time. The first server
@@ -63,9 +65,14 @@ def read_together(monotonic: Reading, wall: Reading, tries: int = 3) -> tuple[fl
     return best
 
 
-ESTIMATE_REUSE_S = 1.0
+ESTIMATE_REUSE_S = 2.5
 """An estimate (a walk over every exchange kept: about half of an agent's period in CPU) is computed
-when an exchange arrives (every 0.5 s) and carried forward until the next, at most this long (`aged`)."""
+when an exchange arrives (every 0.5 to 2 s) and carried forward until the next, at most this long
+(`aged`: its bound widened by 2 · max_drift a second, 0.4 ms a second at 200 ppm)."""
+
+HEARD_RECENTLY_S = 5.0
+"""A server heard within this long that leaves a question unanswered brings a client back to its
+`period_s` (the source timeout, 3 s, is judged on those faster answers); one silent longer is gone."""
 
 
 def aged(estimate: Estimate, now_s: float, max_drift: float) -> Estimate:
@@ -127,6 +134,7 @@ class TimeClient:
         monotonic: Reading = time.monotonic,
         wall: Reading = time.time,
         accept: Callable[[TimeReply], bool] | None = None,
+        max_period_s: float = 2.0,
     ) -> None:
         self._session, self._key = session, time_key(keys)
         self.sync = sync or ClockSync()
@@ -137,6 +145,12 @@ class TimeClient:
             fast_count,
             timeout_s,
         )
+        self.max_period_s = max(max_period_s, period_s)
+        self._interval_s = 0.5 * period_s
+        """The last steady wait: the first is `period_s`, each doubles it up to `max_period_s` (`next_interval`)."""
+        self._last_t1: float | None = None
+        self._answered_last: set[str] = set()
+        """The servers that answered the latest question."""
         self._monotonic, self._wall = monotonic, wall
         self.accept = accept
         self._lock = threading.Lock()
@@ -157,6 +171,7 @@ class TimeClient:
             self._pending = {t: None for t in self._pending if t > t1 - self.timeout_s}
             self._pending[t1] = None
             self._asked += 1
+            self._last_t1, self._answered_last = t1, set()
         handler = zenoh.handlers.Callback(self._on_reply, indirect=False)
         self._session.get(
             self._key,
@@ -189,6 +204,8 @@ class TimeClient:
                 self.rejected += 1
                 return
             self._heard[answer.server] = (answer, t4)
+            if answer.t1 == self._last_t1:
+                self._answered_last.add(answer.server)
             if self.accept is not None and not self.accept(answer):
                 return
             exchange = Exchange(answer.t1, answer.t2, answer.t3, t4, answer.server, answer.uncertainty_s)
@@ -203,20 +220,34 @@ class TimeClient:
             self.sync.reset()
 
     def start(self) -> TimeClient:
-        """Ask from a thread until `close()`: fast at first, then every `period_s`."""
+        """Ask from a thread until `close()`: fast at first, then every `period_s` to `max_period_s`."""
         self._thread = threading.Thread(target=self._run, name="fleet-time-client", daemon=True)
         self._thread.start()
         return self
 
+    def next_interval(self) -> float:
+        """How long to wait before the next question, judged on the answers to the latest one: fast at
+        first; then twice as long as the last wait (up to `max_period_s`) when every server heard
+        within HEARD_RECENTLY_S answered it, `period_s` again when one did not (or none answered)."""
+        if self._asked < self.fast_count:
+            return self.fast_period_s
+        now = self._monotonic()
+        with self._lock:
+            recent = {server for server, (_, t4) in self._heard.items() if now - t4 <= HEARD_RECENTLY_S}
+            all_answered = bool(self._answered_last) and recent <= self._answered_last
+        self._interval_s = min(2.0 * self._interval_s, self.max_period_s) if all_answered else self.period_s
+        return self._interval_s
+
     def _run(self) -> None:
+        interval = self.fast_period_s
         while True:
             try:
                 self.ask()
             except zenoh.ZError as error:  # the session closing under us
                 log.debug("time query failed: %s", error)
-            period = self.fast_period_s if self._asked < self.fast_count else self.period_s
-            if self._stop.wait(period):
+            if self._stop.wait(interval):
                 return
+            interval = self.next_interval()
 
     def close(self) -> None:
         self._stop.set()
