@@ -48,6 +48,26 @@ def cpu_jiffies() -> tuple[int, int]:
     return sum(fields[:8]), fields[7] if len(fields) > 7 else 0  # user..steal; guest is inside user
 
 
+def wait_until_quiet(busy_below: float = 0.15, probe_s: float = 1.0, max_wait_s: float = 60.0) -> dict[str, float]:
+    """Wait until the machine's CPUs were busy less than `busy_below` of the time over one `probe_s`
+    (at most `max_wait_s`): a case that follows one which filled the machine (100 agent processes
+    ending, their memory given back) starts on a machine at rest, not on the last one's tail. The
+    1-minute load lags by minutes and cannot say so. Returns how long it waited and the last probe."""
+    started = time.monotonic()
+    while True:
+        before = machine_jiffies()
+        time.sleep(probe_s)
+        after = machine_jiffies()
+        if not before or not after:
+            return {"quiet_wait_s": 0.0, "busy_fraction": float("nan")}
+        delta = [b - a for a, b in zip(before, after, strict=False)][:8]
+        total = sum(delta)
+        busy = 0.0 if total <= 0 else (total - delta[3] - delta[4] - delta[7]) / total  # not idle, iowait, steal
+        waited = time.monotonic() - started
+        if busy < busy_below or waited >= max_wait_s:
+            return {"quiet_wait_s": round(waited, 1), "busy_fraction": round(busy, 3)}
+
+
 def machine() -> dict[str, Any]:
     """The machine a figure was taken on."""
     import numpy

@@ -273,9 +273,12 @@ def main() -> None:
             # or one per host), measured the same way, just before it; once per size in a run.
             processes = math.ceil(robots / per_process)
             if not args.no_floor and processes not in floors:
+                benchlib.wait_until_quiet()
                 floors[processes] = floor.floor_cpu(processes, args.window, args.rate_hz)
                 print(f"  floor {floors[processes]}", flush=True)
+            quiet = benchlib.wait_until_quiet()  # not on the tail of the case before (100 processes ending)
             row = measure(followers, per_process, args.window, args.rate_hz, Path(tmp), args.start_wait, args.log_dir)
+            row.update(quiet)
             if processes in floors:
                 row = with_floor(row, floors[processes])
             rows.append(row)
