@@ -4,8 +4,8 @@ A client (every agent and tool) asks every `fast_period_s` for its first `fast_c
 then every `period_s`, and backs off to `max_period_s` while every server it hears answers each
 question, as NTP lengthens its poll; a question that one of them leaves unanswered brings the
 client back to `period_s` at once. It stamps each answer on arrival with its monotonic clock and
-feeds the estimator (`fleet.core.clock_sync.ClockSync`). Fleet time is read as monotonic + offset; the
-wall clock enters only in `clock_offset_s`, the robot's clock against fleet time.
+feeds the estimator (`fleet.core.clock_sync.ClockSync`). Fleet time is read as monotonic + offset;
+the wall clock enters only in `clock_offset_s`, the robot's clock against fleet time.
 
 A time server (meant for every router process) answers with its fleet time. The first server
 of a fleet is the root: it serves its own wall clock as read when it started, carried on by its
