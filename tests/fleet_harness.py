@@ -205,6 +205,43 @@ class Watcher:
             time.sleep(0.1)
         raise AssertionError(f"timed out after {timeout_s:.0f} s waiting for {what}; heard so far:\n{self.summary()}")
 
+    def slot_errors(self, labels: list[Label]) -> dict[Label, float]:
+        """Each robot's distance from its slot now (`slot_distance` of its latest pose and reference)."""
+        latest = {label: self.latest(label) for label in labels}
+        missing = [str(label) for label, (pose, reference) in latest.items() if pose is None or reference is None]
+        if missing:
+            raise AssertionError(f"no pose or no reference yet from {', '.join(missing)}:\n{self.summary()}")
+        return {label: slot_distance(pose, reference) for label, (pose, reference) in latest.items()}  # type: ignore[arg-type]
+
+    def wait_settled(
+        self, labels: list[Label], bound_m: float, timeout_s: float, hold_s: float = 3.0
+    ) -> dict[Label, float]:
+        """Wait until every robot has been within `bound_m` of its slot for `hold_s` on end (a robot
+        that leaves the bound, as followers do while the leader still accelerates, starts the hold
+        again); returns each robot's worst distance over that hold. A test settles as soon as the
+        fleet has, instead of sleeping the longest it might take; the bound is the same."""
+        deadline = time.monotonic() + timeout_s
+        since: float | None = None
+        worst: dict[Label, float] = {}
+        errors: dict[Label, float] | None = None
+        while time.monotonic() < deadline:
+            now = time.monotonic()
+            errors = self.slot_errors(labels) if all(all(self.latest(label)) for label in labels) else None
+            if errors is None or max(errors.values()) >= bound_m:
+                since = None
+            elif since is None:
+                since, worst = now, errors
+            else:
+                worst = {label: max(worst[label], error_m) for label, error_m in errors.items()}
+                if now - since >= hold_s:
+                    return worst
+            time.sleep(0.1)
+        last = "" if errors is None else ", ".join(f"{label} {e:.3f}" for label, e in errors.items())
+        raise AssertionError(
+            f"not every robot within {bound_m} m of its slot for {hold_s:.0f} s on end within {timeout_s:.0f} s;"
+            f" last distances: {last}\n{self.summary()}"
+        )
+
     def summary(self) -> str:
         """One line per robot of the config: what was heard from it, its last status."""
         lines = []

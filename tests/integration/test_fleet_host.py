@@ -6,7 +6,7 @@ import time
 from pathlib import Path
 
 import pytest
-from fleet_harness import launched, processes_mentioning, run_fleet, slot_distance, watching, write_config
+from fleet_harness import launched, processes_mentioning, run_fleet, slot_distance, terminate, watching, write_config
 
 from fleet.config import load_config
 
@@ -16,20 +16,15 @@ pytestmark = pytest.mark.integration
 def test_launch_with_three_robots_per_process_converges(tmp_path: Path) -> None:
     config_path = write_config(tmp_path, fleet={"robots_per_process": 3})
     labels = load_config(config_path).robot_labels()
-    with launched(config_path, "--duration", "30", log_dir=tmp_path / "logs") as launcher:
+    with launched(config_path, "--duration", "60", log_dir=tmp_path / "logs") as launcher:
         with watching(config_path) as watcher:
             watcher.wait_for(lambda: all(watcher.latest(label)[0] for label in labels), 60, "a pose from every robot")
             hosts = [p for p in processes_mentioning(str(config_path)) if " host " in p[1]]
             assert len(hosts) == 3, f"9 robots at 3 per process make 3 hosts: {hosts}"
-            time.sleep(22.0)
-            errors = {}
-            for label in labels:
-                pose, reference = watcher.latest(label)
-                assert pose is not None and reference is not None
-                errors[label] = slot_distance(pose, reference)
+            errors = watcher.wait_settled(labels, 0.05, 35.0)
             with watcher.lock:
                 statuses = {label: watcher.statuses[label][-1] for label in labels if watcher.statuses.get(label)}
-        assert launcher.wait(timeout=60) == 0
+        assert terminate(launcher, 30.0) == 0, "fleet launch stops its hosts cleanly on SIGTERM"
     assert max(errors.values()) < 0.05, f"formation error after settling: {errors}"
     assert set(statuses) == set(labels), "every hosted robot publishes its own status"
 

@@ -3,12 +3,11 @@
 from __future__ import annotations
 
 import math
-import time
 from pathlib import Path
 
 import numpy as np
 import pytest
-from fleet_harness import launched, run_fleet, slot_distance, watching, write_config
+from fleet_harness import launched, run_fleet, slot_distance, terminate, watching, write_config
 from mcap.reader import make_reader
 
 from fleet.config import load_config
@@ -27,7 +26,7 @@ def test_example1_converges_with_every_robot_in_its_own_process(tmp_path: Path) 
     config_path = write_config(tmp_path)
     config = load_config(config_path)
     labels = config.robot_labels()
-    with launched(config_path, "--duration", "40", log_dir=tmp_path / "logs") as launcher:
+    with launched(config_path, "--duration", "60", log_dir=tmp_path / "logs") as launcher:
         with watching(config_path) as watcher:
             watcher.wait_for(
                 lambda: all(all(watcher.latest(label)) for label in labels),
@@ -36,13 +35,12 @@ def test_example1_converges_with_every_robot_in_its_own_process(tmp_path: Path) 
             )
             # Every robot is its own process: nine agents besides the router.
             start_errors = [slot_distance(*watcher.latest(label)) for label in labels[1:]]
-            time.sleep(25.0)
-            errors = {label: slot_distance(*watcher.latest(label)) for label in labels}
-        assert launcher.wait(timeout=60) == 0, "fleet launch --duration must end by itself with status 0"
-    # The followers start 0.58 m off their slots; the ideal run is within 1 mm after 20 s.
+            # The followers start 0.58 m off their slots; the ideal run is within 1 mm after 20 s.
+            errors = watcher.wait_settled(labels, 0.05, 35.0)
+        # The rest of --duration would prove nothing more (test_sim_and_launch_agree waits it out).
+        assert terminate(launcher, 30.0) == 0, "fleet launch stops cleanly on SIGTERM"
     assert min(start_errors) > 0.3, f"followers should start off their slots: {start_errors}"
-    worst = max(errors.values())
-    assert worst < 0.05, f"formation error after settling: {errors}"
+    assert max(errors.values()) < 0.05, f"formation error after settling: {errors}"
     assert errors[LEADER] < 0.05
 
 
