@@ -26,13 +26,12 @@ import sys
 import tempfile
 import threading
 import time
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import benchlib
 import zenoh
-from fleet_harness import write_config
+from fleet_harness import task_files, write_config
 from floor import TICKS, cpu_seconds
 
 from fleet.config import load_config
@@ -47,16 +46,6 @@ BARE_RUNTIME = "()"
 SWITCH_FIELDS = ("voluntary_ctxt_switches:", "nonvoluntary_ctxt_switches:")
 """The fields of /proc/<pid>/task/<tid>/status that count a thread's context switches."""
 THREAD_KINDS = {"python": ("python",), "zenoh rx": ("rx-", "app-"), "zenoh tx": ("tx-",), "other": ()}
-
-
-def task_files(pid: int, *names: str) -> Iterator[list[str]]:
-    """The text of the files `names` of each thread of `pid` (/proc/<pid>/task/<tid>/...); a thread
-    that ends meanwhile is skipped."""
-    for task in Path(f"/proc/{pid}/task").iterdir():
-        try:
-            yield [(task / name).read_text() for name in names]
-        except OSError:
-            continue
 
 
 def thread_seconds(pid: int) -> dict[str, float]:

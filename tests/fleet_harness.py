@@ -100,6 +100,16 @@ def processes_mentioning(marker: str) -> list[tuple[int, str]]:
     return found
 
 
+def task_files(pid: int, *names: str) -> Iterator[list[str]]:
+    """The text of the files `names` of each thread of `pid` (/proc/<pid>/task/<tid>/...); a thread
+    that ends meanwhile is skipped."""
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        try:
+            yield [(task / name).read_text() for name in names]
+        except OSError:
+            continue
+
+
 def assert_no_processes(marker: str, within_s: float = 10.0) -> None:
     deadline = time.monotonic() + within_s
     while (left := processes_mentioning(marker)) and time.monotonic() < deadline:

@@ -5,7 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
-from fleet_harness import launched, processes_mentioning, watching, write_config
+from fleet_harness import launched, processes_mentioning, task_files, watching, write_config
 
 from fleet.config import load_config
 from fleet.runtime.zenoh_session import ROBOT_RUNTIME, RUNTIME_ENV, use_robot_runtime
@@ -14,13 +14,7 @@ pytestmark = pytest.mark.integration
 
 
 def thread_names(pid: int) -> list[str]:
-    names = []
-    for task in Path(f"/proc/{pid}/task").iterdir():
-        try:
-            names.append((task / "comm").read_text().strip())
-        except OSError:  # the thread has just ended
-            continue
-    return names
+    return [comm.strip() for (comm,) in task_files(pid, "comm")]
 
 
 def zenoh_pools(names: list[str]) -> set[str]:
