@@ -77,9 +77,12 @@ def test_a_lost_sub_leaders_children_keep_their_slots_and_it_takes_its_place_aga
                 )
                 - killed_at
             )
-            # Liveliness sees a killed process leave in milliseconds; status comes at 2 Hz.
+            # Liveliness sees a killed process leave in milliseconds; a frozen one's references go stale
+            # after stale_after_s (0.5 s) and the leader's, on stand-by, must then be heard; status comes at
+            # 2 Hz. Frozen: 2.04 s was measured while the hypervisor took a quarter of the CPU.
             print(f"\nmeasured: children noticed their sub-leader's loss ({sig.name}) after {noticed_s:.3f} s")
-            assert noticed_s < 1.5, f"children noticed after {noticed_s:.2f} s"
+            bound_s = 1.5 if sig == signal.SIGKILL else 3.0
+            assert noticed_s < bound_s, f"children noticed after {noticed_s:.2f} s ({sig.name})"
             worst = 0.0
             for _ in range(25):
                 time.sleep(0.2)
