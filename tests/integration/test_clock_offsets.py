@@ -35,8 +35,8 @@ pytestmark = pytest.mark.integration
 
 OFFSETS_S = {Label(0, 0, 0): 120.0, Label(1, 0, 1): 3.0, Label(1, 0, 2): -0.4}
 STEPPED = Label(2, 1, 1)
-STEP_AT_S, STEP_S = 14.0, 5.0  # from the stepped agent's start
-SETTLE_S = 3.0  # after the step, before the window measured
+STEP_AT_S, STEP_S = 14.0, 5.0  # from when the stepped agent set its clock up
+SETTLE_S = 3.0  # after the step shows in the stepped robot's status, before the window measured
 WINDOW_S = 8.0
 RMS_BOUND_M = 0.03  # as with synchronised clocks (the ideal run is within 1 mm)
 
@@ -118,10 +118,16 @@ def test_robots_with_offset_and_stepped_clocks_hold_formation_and_report_their_o
         truth = stack.enter_context(TimeClient(session, keys))  # this host's clock against fleet time
         watcher = Watcher(config)
         session.declare_subscriber(keys.everything, watcher.on_sample)
-        started = time.monotonic()
         watcher.wait_for(lambda: all(all(watcher.latest(label)) for label in labels), 60, "every robot")
-        step_done = started + STEP_AT_S + SETTLE_S  # the stepped agent started before this test's clock
-        time.sleep(max(0.0, step_done - time.monotonic()))
+        # The stepped agent's clock steps STEP_AT_S after that agent set its clock up, which on a loaded
+        # machine comes seconds after its process started (a window begun on this test's own clock once
+        # held a status from before the step): the window begins SETTLE_S after its status shows the step.
+        watcher.wait_for(
+            lambda: bool(watcher.statuses[STEPPED]) and watcher.statuses[STEPPED][-1].clock_offset_s > STEP_S / 2,
+            STEP_AT_S + 30.0,
+            f"robot {STEPPED}'s status to show its clock stepped by {STEP_S:+.0f} s",
+        )
+        time.sleep(SETTLE_S)
         since = truth.fleet_time_s()
         assert since is not None, "the test's own client has no fleet time"
         # Statuses are taken by arrival, not by their `t`: a robot that had no fleet time yet
