@@ -21,11 +21,10 @@ def test_launch_with_three_robots_per_process_converges(tmp_path: Path) -> None:
             watcher.wait_for(lambda: all(watcher.latest(label)[0] for label in labels), 60, "a pose from every robot")
             hosts = [p for p in processes_mentioning(str(config_path)) if " host " in p[1]]
             assert len(hosts) == 3, f"9 robots at 3 per process make 3 hosts: {hosts}"
-            errors = watcher.wait_settled(labels, 0.05, 35.0)
+            watcher.wait_settled(labels, 0.05, 35.0)  # raises, with every distance, if they do not
             with watcher.lock:
                 statuses = {label: watcher.statuses[label][-1] for label in labels if watcher.statuses.get(label)}
         assert terminate(launcher, 30.0) == 0, "fleet launch stops its hosts cleanly on SIGTERM"
-    assert max(errors.values()) < 0.05, f"formation error after settling: {errors}"
     assert set(statuses) == set(labels), "every hosted robot publishes its own status"
 
 
@@ -68,10 +67,9 @@ def test_one_host_for_the_whole_fleet_cascades_each_period_and_converges(tmp_pat
         assert shared >= 75, f"robot {robot.label} and its parent {parent}: {shared} of {len(own)} periods shared"
     not_running = {str(label): (s.state, s.detail) for label, s in statuses.items() if s.state != "running"}
     assert not not_running, f"every hosted robot running: {not_running}"
-    # Missed periods are judged in bench/scale.py; here only a host that no longer keeps up fails (it has
-    # run about 750 periods). The two checks were one (`missed_periods < 50`), which failed once while the
-    # hypervisor took a quarter of the CPU without saying which part: now each says what it saw.
+    # The two checks were one, which failed once while the hypervisor took a quarter of the CPU without
+    # saying which part: now each says what it saw.
     missed = {str(label): s.missed_periods for label, s in statuses.items()}
-    assert max(missed.values()) < 200, f"missed periods: {missed}"
+    assert max(missed.values()) < 50, f"missed periods: {missed}"
     assert set(statuses) == set(labels), "every hosted robot publishes its own status"
     assert max(errors.values()) < 0.05, f"formation error after settling: {errors}"

@@ -11,7 +11,6 @@ from fleet_harness import launched, run_fleet, slot_distance, terminate, watchin
 from mcap.reader import make_reader
 
 from fleet.config import load_config
-from fleet.core.hierarchy import LEADER
 
 pytestmark = pytest.mark.integration
 
@@ -36,12 +35,11 @@ def test_example1_converges_with_every_robot_in_its_own_process(tmp_path: Path) 
             # Every robot is its own process: nine agents besides the router.
             start_errors = [slot_distance(*watcher.latest(label)) for label in labels[1:]]
             # The followers start 0.58 m off their slots; the ideal run is within 1 mm after 20 s.
-            errors = watcher.wait_settled(labels, 0.05, 35.0)
+            # Every robot, the leader included, within 5 cm for 3 s on end; raises with every distance if not.
+            watcher.wait_settled(labels, 0.05, 35.0)
         # The rest of --duration would prove nothing more (test_sim_and_launch_agree waits it out).
         assert terminate(launcher, 30.0) == 0, "fleet launch stops cleanly on SIGTERM"
     assert min(start_errors) > 0.3, f"followers should start off their slots: {start_errors}"
-    assert max(errors.values()) < 0.05, f"formation error after settling: {errors}"
-    assert errors[LEADER] < 0.05
 
 
 def test_three_levels_track_a_scheduled_change_at_two_levels(tmp_path: Path) -> None:
