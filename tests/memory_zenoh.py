@@ -5,7 +5,9 @@ hear each other, and themselves, as clients of one router do: a put reaches ever
 whose key expression intersects its key (`*` and `**` matched by `zenoh.KeyExpr`, a local
 object), a query reaches every matching queryable, liveliness tokens are seen coming (PUT) and
 going (DELETE) by liveliness subscribers, with the tokens already up when `history=True`.
-Samples carry `.key_expr`, `.payload.to_bytes()` and `.kind`; replies `.ok` (or `.err`).
+Samples carry `.key_expr`, `.payload.to_bytes()` and `.kind`; replies `.ok` (or `.err`). A
+publisher's matching status says whether any subscriber's key intersects its key, and its matching
+listeners are told each change (and, as zenoh does, the first status when it is True).
 
 Where it differs from zenoh, on purpose, so that a test can reason period by period:
 - delivery is immediate, on the caller's thread (a put has reached everyone when it returns);
@@ -93,6 +95,10 @@ class Endpoint:
             self._registry.remove(self)
             if self._drop is not None:
                 self._drop()
+            self._changed()
+
+    def _changed(self) -> None:
+        """Set by the network for its subscribers: matching listeners are told when one comes or goes."""
 
 
 class MemoryQuery:
@@ -147,6 +153,28 @@ class PendingGet:
             self._done()
 
 
+@dataclass(frozen=True)
+class MemoryMatchingStatus:
+    matching: bool
+
+
+class MatchingListener:
+    def __init__(self, publisher: Publisher, handler: Any) -> None:
+        self.push, _, _ = _handler(handler)
+        self._publisher = publisher
+        self.told: bool | None = None
+
+    def tell(self) -> None:
+        matching = self._publisher.matching_status.matching
+        if matching != (self.told or False):
+            self.told = matching
+            self.push(MemoryMatchingStatus(matching))
+
+    def undeclare(self) -> None:
+        if self in self._publisher._session.network.matching_listeners:
+            self._publisher._session.network.matching_listeners.remove(self)
+
+
 class Publisher:
     def __init__(self, session: MemorySession, key_expr: str) -> None:
         self._session = session
@@ -154,6 +182,17 @@ class Publisher:
 
     def put(self, payload: bytes, **_options: Any) -> None:
         self._session.put(str(self.key_expr), payload)
+
+    @property
+    def matching_status(self) -> MemoryMatchingStatus:
+        subscribers = self._session.network.subscribers
+        return MemoryMatchingStatus(any(s.key_expr.intersects(self.key_expr) for s in subscribers))
+
+    def declare_matching_listener(self, handler: Any) -> MatchingListener:
+        listener = MatchingListener(self, handler)
+        self._session.network.matching_listeners.append(listener)
+        listener.tell()
+        return listener
 
     def undeclare(self) -> None:
         pass
@@ -198,7 +237,10 @@ class MemorySession:
         return Publisher(self, key_expr)
 
     def declare_subscriber(self, key_expr: str, handler: Any, **_options: Any) -> Endpoint:
-        return Endpoint(self.network.subscribers, key_expr, handler)
+        subscriber = Endpoint(self.network.subscribers, key_expr, handler)
+        subscriber._changed = self.network.subscribers_changed  # type: ignore[method-assign]
+        self.network.subscribers_changed()
+        return subscriber
 
     def declare_queryable(self, key_expr: str, handler: Any, **_options: Any) -> Endpoint:
         return Endpoint(self.network.queryables, key_expr, handler)
@@ -250,8 +292,13 @@ class MemoryZenoh:
         self.queryables: list[Endpoint] = []
         self.liveliness_subscribers: list[Endpoint] = []
         self.tokens: list[Token] = []
+        self.matching_listeners: list[MatchingListener] = []
         self.puts: list[tuple[str, bytes]] = []
         """Every (key, payload) put on this network, in order."""
+
+    def subscribers_changed(self) -> None:
+        for listener in list(self.matching_listeners):
+            listener.tell()
 
     def session(self) -> MemorySession:
         return MemorySession(self)
@@ -269,6 +316,11 @@ class MemoryZenoh:
         for subscriber in list(self.liveliness_subscribers):
             if subscriber.key_expr.intersects(key):
                 subscriber.push(MemorySample(key, zenoh.ZBytes(b""), kind))
+
+    def observe(self, key_expr: str) -> None:
+        """Subscribe as a viewer would, keeping nothing: publishers whose key matches are heard (a robot's
+        reference goes out only while someone subscribes to it); `published` reads what they put."""
+        self.session().declare_subscriber(key_expr, lambda _sample: None)
 
     def published(self, key_expr: str) -> list[bytes]:
         """The payloads put on keys matching `key_expr`, oldest first."""

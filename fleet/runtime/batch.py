@@ -253,7 +253,11 @@ class BatchedStep:
         return drive
 
     def _publish_references(self, now: float, ks: list[int]) -> None:
-        """The references of a group's driving robots `ks`, encoded at once and put."""
+        """The references of a group's driving robots `ks` that someone hears (`FleetLink.reference_heard`),
+        encoded at once and put."""
+        ks = [k for k in ks if self.agents[k].link.reference_heard]
+        if not ks:
+            return
         values = np.empty((len(ks), 13))
         values[:, 0] = now
         index = np.array(ks, dtype=np.intp)

@@ -34,6 +34,12 @@ receiving thread never takes the GIL for them. Three options change what is done
   Every robot below level 1 is spared a reference a period from each of them (and the router the
   forwarding: the leader's went to every robot of the fleet). While the one standing in is not yet
   heard, the departed parent's last reference serves a little longer (`references.HANDOVER_S`).
+
+A robot's own reference goes out only while someone subscribes to its key (`reference_heard`, from
+zenoh's matching status): its children, an ancestor standing by for them, a recorder or a viewer.
+A robot without children, watched by nobody, skips encoding and putting it (half of what a leaf
+publishes); the first subscriber is told to zenoh at once (a matching listener) and hears the next
+period's. Poses, the fleet's output to the world, go out always.
 """
 
 from __future__ import annotations
@@ -205,6 +211,11 @@ class FleetLink:
         """An ancestor whose references are decoded as they come even with lazy references (an agent's
         parent: every payload of the one it builds on is judged, a bad one counted; the others wait)."""
         self._pending_references: dict[int, tuple[bytes, float]] = {}
+        self.reference_heard = True
+        """Whether anyone subscribes to this robot's reference (zenoh's matching status); while nobody does,
+        `publish_reference` and `put_reference` do nothing. True until zenoh has said otherwise."""
+        self._matching_events = 0
+        self._reference_matching: zenoh.MatchingListener[None] | None = None
         self._last_now = 0.0
         self._inbox: ReferenceInbox | None = None
         """The ancestor built on, by callback (`wake_on_reference`); its ring is undeclared meanwhile."""
@@ -227,6 +238,9 @@ class FleetLink:
         drop = zenoh.CongestionControl.DROP
         self._pose_pub = s.declare_publisher(k.pose(self.label), congestion_control=drop, express=True)
         self._reference_pub = s.declare_publisher(k.reference(self.label), congestion_control=drop, express=True)
+        # On zenoh's own thread, as the inbox (no Python thread of its own): it only sets a flag.
+        matching = zenoh.handlers.Callback(self._on_reference_matching, indirect=False)
+        self._reference_matching = self._reference_pub.declare_matching_listener(matching)
         self._status_pub = s.declare_publisher(k.status(self.label), congestion_control=drop)
         if self.hears:
             self._formation_sub = s.declare_subscriber(k.every_formation, zenoh.handlers.FifoChannel(256))
@@ -265,6 +279,23 @@ class FleetLink:
     def close(self) -> None:
         """Undeclare the liveliness token: the fleet sees this robot leave at once."""
         self._token.undeclare()
+        if self._reference_matching is not None:
+            self._reference_matching.undeclare()
+            self._reference_matching = None
+
+    def _on_reference_matching(self, status: zenoh.MatchingStatus) -> None:
+        """Someone began to subscribe to this robot's reference, or the last one stopped (zenoh's thread)."""
+        self._matching_events += 1
+        self.reference_heard = status.matching
+
+    def _read_reference_matching(self) -> None:
+        """Read the matching status (the listener tells changes, but nothing when nobody was there from the
+        start); a change told while reading wins over what was read."""
+        events = self._matching_events
+        # The stub says bool; zenoh 1.10 returns a MatchingStatus (test_memory_zenoh holds it to that).
+        heard = self._reference_pub.matching_status.matching  # type: ignore[attr-defined]
+        if events == self._matching_events:
+            self.reference_heard = heard
 
     def wake_from(self, number: int | None) -> None:
         """Let arrivals from ancestor `number` (None: the parent) wake the loop, and no other's: its ring
@@ -351,6 +382,8 @@ class FleetLink:
         return payload
 
     def publish_reference(self, now: float, chosen: Chosen) -> None:
+        if not self.reference_heard:
+            return
         self._reference_pub.put(encode_fields(Reference, chosen.reference_values(now)))  # reference_message's bytes
 
     def put_pose(self, payload: bytes) -> None:
@@ -358,8 +391,9 @@ class FleetLink:
         self._pose_pub.put(payload)
 
     def put_reference(self, payload: bytes) -> None:
-        """Put a reference encoded already (a vectorised host encodes all its robots' at once)."""
-        self._reference_pub.put(payload)
+        """Put a reference encoded already (a vectorised host encodes all its robots' at once, those heard)."""
+        if self.reference_heard:
+            self._reference_pub.put(payload)
 
     def publish_status(self, status: Status) -> None:
         self._status_pub.put(encode(status))
@@ -385,6 +419,7 @@ class FleetLink:
             if self._pending_references:  # lazily kept references are checked at least this often
                 self.take_references(self._last_now)
             self.publish_status(status())
+            self._read_reference_matching()
             self._next_status = tick + STATUS_PERIOD_S
         if tick >= self._next_sync:
             if self.syncs:

@@ -65,10 +65,12 @@ kind = "sim"
 class Scene:
     """One agent under test, and a second session from which the test plays everyone else."""
 
-    def __init__(self, cfg: FleetConfig, label: Label) -> None:
+    def __init__(self, cfg: FleetConfig, label: Label, observed: bool = True) -> None:
         self.config = cfg
         self.clock = VirtualClock()
         self.network = MemoryZenoh()
+        if observed:  # the test reads every robot's references, as a viewer subscribed to them would
+            self.network.observe(f"fleet/{cfg.fleet.name}/reference/**")
         self.bridge = MemoryBridge()
         self.agent = Agent(cfg, label, self.network.session(), self.bridge, self.clock, self.clock)
         self.fleet: MemorySession = self.network.session()
@@ -100,8 +102,8 @@ class Scene:
         return [decode(Status, p) for p in self.published(self.keys.status(label))]
 
 
-def follower_scene() -> Scene:
-    scene = Scene(config(), FOLLOWER)
+def follower_scene(observed: bool = True) -> Scene:
+    scene = Scene(config(), FOLLOWER, observed)
     scene.agent.declare()
     scene.fleet.put(scene.keys.mission, encode(Mission(t0=scene.now)))
     scene.bridge.place(scene.now, 0.0, 2.0, 0.0)
@@ -145,6 +147,28 @@ def test_a_stale_reference_stops_the_robot_and_fresh_data_starts_it_again(caplog
     scene.period()
     assert scene.agent.state == RobotState.RUNNING
     assert scene.bridge.last_command is not None and scene.bridge.last_command[0] > 0.5
+
+
+def test_a_reference_nobody_subscribes_to_is_not_put_until_someone_does() -> None:
+    scene = follower_scene(observed=False)
+    t0 = scene.now
+    for _ in range(30):
+        scene.publish_leader_reference(x_m=scene.now - t0)
+        scene.period()
+    before = len(scene.references(FOLLOWER))
+    assert before == 1, "put once: in the first period, before its first status read the matching status"
+    poses = len(scene.published(scene.keys.pose(FOLLOWER)))
+    viewer = scene.network.session().declare_subscriber(scene.keys.reference(FOLLOWER), lambda _sample: None)
+    for _ in range(3):
+        scene.publish_leader_reference(x_m=scene.now - t0)
+        scene.period()
+    heard = scene.references(FOLLOWER)[before:]
+    assert [r.t for r in heard] == pytest.approx([t0 + PERIOD_S * n for n in (31, 32, 33)]), "every period, at once"
+    assert len(scene.published(scene.keys.pose(FOLLOWER))) == poses + 3, "its pose goes out every period regardless"
+    viewer.undeclare()
+    scene.period()
+    assert len(scene.references(FOLLOWER)) == before + 3, "and none once the last subscriber has gone"
+    assert scene.agent.state == RobotState.RUNNING
 
 
 def test_a_rejected_formation_command_is_counted_and_changes_nothing() -> None:

@@ -19,6 +19,7 @@ def hosted_fleet(
     """Every robot of the config in one host on virtual time; with `time_source`, on fleet time from it."""
     cfg = config()
     clock, network = VirtualClock(), MemoryZenoh()
+    network.observe(f"fleet/{cfg.fleet.name}/reference/**")  # the tests read every robot's references
     labels = cfg.robot_labels()
     bridges = [MemoryBridge() for _ in labels]
     for number, bridge in enumerate(bridges):

@@ -14,6 +14,7 @@ from fleet.contract.wire import FormationMsg, Reference, RobotState, Trace, deco
 from fleet.core.hierarchy import Label
 from fleet.runtime.bridge_factory import make_bridge
 from fleet.runtime.host import Host
+from fleet.runtime.link import STATUS_PERIOD_S
 
 PERIOD_S = 0.1
 LATE_S = 0.03  # each pose is measured this long before the period (the extrapolation path)
@@ -53,8 +54,10 @@ kind = "sim"
 class Run:
     """One fleet on one in-memory network: hosts of the given groups of robots, per-agent or vectorised."""
 
-    def __init__(self, cfg: FleetConfig, groups: list[list[Label]], vectorised: bool) -> None:
+    def __init__(self, cfg: FleetConfig, groups: list[list[Label]], vectorised: bool, observed: bool = True) -> None:
         self.config, self.clock, self.network = cfg, VirtualClock(), MemoryZenoh()
+        if observed:  # the tests read every robot's references, as a viewer subscribed to them would
+            self.network.observe(f"fleet/{cfg.fleet.name}/reference/**")
         self.bridges: dict[Label, MemoryBridge] = {}
         self.hosts = []
         for group in groups:
@@ -201,3 +204,19 @@ def test_a_vectorised_host_hears_each_key_once_and_asks_for_a_missed_start_once(
     assert all(agent.mission_t0 == leader.mission_t0 for agent in late.agents), "each robot heard the start"
     late.close()
     assert len(network.subscribers) == subscribers and len(network.liveliness_subscribers) == watchers
+
+
+@pytest.mark.parametrize("vectorised", [False, True], ids=["per-agent", "vectorised"])
+def test_only_the_references_someone_subscribes_to_go_on_the_wire(vectorised: bool) -> None:
+    cfg = config()
+    labels = cfg.robot_labels()
+    run = Run(cfg, [labels[:3], labels[3:]], vectorised, observed=False)
+    run.periods(20)
+    put = {str(label): len(run.references(label)) for label in labels}
+    # The leader and the sub-leaders: the level-2 robots of the other host build on them (and stand by on the leader).
+    assert [put[str(label)] for label in labels[:3]] == [20, 20, 20], put
+    # Level 2, nobody's parent, watched by nobody: put only until each one's first status read the matching status.
+    assert all(put[str(label)] <= STATUS_PERIOD_S / PERIOD_S + 1 for label in labels[3:]), put
+    for label in labels:
+        assert any(v != 0.0 for v, _ in run.bridges[label].commands[5:]), f"robot {label} drove"
+    assert all(agent.state == RobotState.RUNNING for host in run.hosts for agent in host.agents)

@@ -11,7 +11,7 @@ from collections.abc import Callable
 from typing import Any
 
 import zenoh
-from local_zenoh import local_router
+from local_zenoh import local_client, local_router, loopback_port
 from memory_zenoh import MemoryZenoh
 
 from fleet.runtime.zenoh_session import get_all
@@ -99,3 +99,41 @@ def test_sessions_of_one_network_hear_each_other_and_a_closed_one_leaves() -> No
     assert nobody.complete and nobody.take() == [], "a query no queryable matches completes at once"
     robot.close()
     assert changes == [("f/a/alive/0/0/0", True), ("f/a/alive/0/0/0", False)]
+
+
+def matching_scenario(robot: Any, viewer: Any) -> dict[str, Any]:
+    """What a robot's reference publisher is told as a viewer (another process) subscribes and leaves."""
+    publisher = robot.declare_publisher("f/a/reference/2/1/1")
+    told: list[bool] = []
+    listener = publisher.declare_matching_listener(
+        zenoh.handlers.Callback(lambda status: told.append(status.matching), indirect=False)
+    )
+    eventually(lambda: False, 0.2)
+    seen: dict[str, Any] = {"alone": (publisher.matching_status.matching, list(told))}
+    other = viewer.declare_subscriber("f/a/pose/**", zenoh.handlers.RingChannel(4))
+    eventually(lambda: False, 0.2)
+    seen["another_key"] = (publisher.matching_status.matching, list(told))
+    subscriber = viewer.declare_subscriber("f/a/reference/**", zenoh.handlers.RingChannel(4))
+    eventually(lambda: told == [True])
+    seen["subscribed"] = (publisher.matching_status.matching, list(told))
+    subscriber.undeclare()
+    eventually(lambda: told == [True, False])
+    seen["left"] = (publisher.matching_status.matching, list(told))
+    for declared in (listener, other):
+        declared.undeclare()
+    return seen
+
+
+def test_a_publisher_is_told_who_matches_as_a_real_one_is() -> None:
+    port = loopback_port()
+    with local_router(port), local_client(port) as robot, local_client(port) as viewer:
+        real = matching_scenario(robot, viewer)
+    network = MemoryZenoh()
+    fake = matching_scenario(network.session(), network.session())
+    assert real == fake
+    assert fake == {
+        "alone": (False, []),
+        "another_key": (False, []),
+        "subscribed": (True, [True]),
+        "left": (False, [True, False]),
+    }

@@ -97,6 +97,7 @@ def nine_agents(text: str) -> tuple[float, np.ndarray, np.ndarray]:
     t0 = 1.8e9
     clock = VirtualClock(t0)
     network = MemoryZenoh()
+    network.observe(f"fleet/{config.fleet.name}/reference/**")  # the test reads every robot's slot
     keys = Keys(config.fleet.name)
     agents, bridges = [], []
     for n, robot in enumerate(config.hierarchy.robots):
