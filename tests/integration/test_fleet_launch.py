@@ -2,15 +2,21 @@
 
 from __future__ import annotations
 
+import itertools
 import math
+import time
 from pathlib import Path
 
 import numpy as np
 import pytest
+import zenoh
 from fleet_harness import launched, run_fleet, slot_distance, terminate, watching, write_config
 from mcap.reader import make_reader
 
 from fleet.config import load_config
+from fleet.contract.keys import Keys
+from fleet.contract.wire import Reference, RobotState, Status, decode
+from fleet.runtime.zenoh_session import open_session
 
 pytestmark = pytest.mark.integration
 
@@ -40,6 +46,50 @@ def test_example1_converges_with_every_robot_in_its_own_process(tmp_path: Path) 
         # The rest of --duration would prove nothing more (test_sim_and_launch_agree waits it out).
         assert terminate(launcher, 30.0) == 0, "fleet launch stops cleanly on SIGTERM"
     assert min(start_errors) > 0.3, f"followers should start off their slots: {start_errors}"
+
+
+def test_a_reference_nobody_heard_reaches_a_subscriber_that_comes_late(tmp_path: Path) -> None:
+    """A robot without children, watched by nobody, does not put its reference (zenoh's matching status);
+    a subscriber that comes mid-run hears it within a few periods, every period from then on."""
+    config_path = write_config(tmp_path)
+    config = load_config(config_path)
+    hierarchy = config.hierarchy
+    leaf = next(r.label for r in reversed(hierarchy.robots) if not hierarchy.children(r.number))
+    keys = Keys(config.fleet.name)
+    statuses: dict[str, Status] = {}
+    references: list[tuple[float, Reference]] = []
+
+    def on_status(sample: zenoh.Sample) -> None:
+        statuses[str(sample.key_expr)] = decode(Status, sample.payload.to_bytes())
+
+    def on_reference(sample: zenoh.Sample) -> None:
+        references.append((time.monotonic(), decode(Reference, sample.payload.to_bytes())))
+
+    with launched(config_path, "--duration", "60", log_dir=tmp_path / "logs") as launcher:
+        with open_session(config.zenoh, wait_s=20.0) as session:
+            session.declare_subscriber(f"fleet/{config.fleet.name}/status/**", on_status)
+            deadline = time.monotonic() + 60.0
+            while time.monotonic() < deadline and not (
+                len(statuses) == len(hierarchy.robots)
+                and all(s.state == RobotState.RUNNING for s in list(statuses.values()))
+            ):
+                time.sleep(0.1)
+            assert len(statuses) == len(hierarchy.robots), f"statuses from {sorted(statuses)}"
+            running = {key: s.state for key, s in statuses.items()}
+            assert all(state == RobotState.RUNNING for state in running.values()), running
+            time.sleep(1.0)  # past every robot's next status, which reads the matching status too
+            subscribed = time.monotonic()
+            session.declare_subscriber(keys.reference(leaf), on_reference)
+            time.sleep(2.0)
+            heard = list(references)
+        assert terminate(launcher, 30.0) == 0, "fleet launch stops cleanly on SIGTERM"
+    assert heard, f"no reference of {leaf} in 2 s after subscribing"
+    first_s = heard[0][0] - subscribed
+    assert first_s < 0.3, f"the first reference of {leaf} came {first_s:.2f} s after subscribing"
+    period_s = config.period_s
+    gaps = [b.t - a.t for (_, a), (_, b) in itertools.pairwise(heard)]
+    assert len(heard) >= 0.5 * (2.0 - first_s) / period_s, f"{len(heard)} references in 2 s: {gaps}"
+    assert max(gaps) < 5 * period_s, f"references of {leaf} stopped coming: gaps {gaps}"
 
 
 def test_three_levels_track_a_scheduled_change_at_two_levels(tmp_path: Path) -> None:
