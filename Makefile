@@ -40,6 +40,7 @@ bench: $(VENV)/.installed
 	$(PY) bench/accuracy.py
 	$(PY) bench/scale.py
 	$(PY) bench/agent_cost.py
+	$(PY) bench/agent_cost.py --watch-references
 	$(PY) bench/fleet_time.py
 	$(PY) bench/links.py
 	$(PY) bench/safety.py

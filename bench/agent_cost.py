@@ -12,6 +12,12 @@ one after the other (scale.py's floor, then its case) move by a third between ru
 one process of each kind's CPU by thread (its Python loop, zenoh's receiving threads, zenoh's sending
 thread, the rest) and counts the agents' missed periods.
 
+A robot's reference goes out only while someone subscribes to it (`FleetLink.reference_heard`); the
+followers here have no children, so an agent puts its pose alone where a floor process puts both.
+`--watch-references` subscribes this benchmark's session to every reference, as a viewer would (a
+ring channel never read: no Python per message), so that the agents put theirs as the floor does;
+it writes `agent_cost_watched.json`.
+
     .venv/bin/python bench/agent_cost.py --followers 8 --windows 3 --window 10
 """
 
@@ -70,7 +76,9 @@ def context_switches(pid: int) -> int:
     )
 
 
-def measure(followers: int, windows: int, window_s: float, rate_hz: float, directory: Path) -> dict[str, Any]:
+def measure(
+    followers: int, windows: int, window_s: float, rate_hz: float, directory: Path, watch_references: bool = False
+) -> dict[str, Any]:
     config_path = write_config(directory, benchlib.fleet_dict([3, followers], rate_hz=rate_hz))
     config = load_config(config_path)
     statuses: dict[str, Status] = {}
@@ -108,6 +116,8 @@ def measure(followers: int, windows: int, window_s: float, rate_hz: float, direc
             agents = [label for label, kind in kinds.items() if kind == "agent"]
             with open_session(config.zenoh, wait_s=30.0) as session:
                 session.declare_subscriber(f"fleet/{config.fleet.name}/status/**", on_status)
+                if watch_references:
+                    session.declare_subscriber(f"fleet/{config.fleet.name}/reference/**", zenoh.handlers.RingChannel(1))
                 deadline = time.monotonic() + 120.0
                 while time.monotonic() < deadline:
                     with lock:
@@ -181,6 +191,7 @@ def measure(followers: int, windows: int, window_s: float, rate_hz: float, direc
 
     return {
         "robots": len(processes),
+        "references_watched": watch_references,
         "agents_compared": len(agents),
         "floors_compared": sum(1 for kind in kinds.values() if kind == "floor"),
         "bare_floors_compared": sum(1 for kind in kinds.values() if kind == "bare floor"),
@@ -201,10 +212,13 @@ def main() -> None:
     parser.add_argument("--windows", type=int, default=3)
     parser.add_argument("--window", type=float, default=10.0, help="seconds per window")
     parser.add_argument("--rate-hz", type=float, default=50.0)
+    parser.add_argument(
+        "--watch-references", action="store_true", help="this benchmark subscribes to every reference, as a viewer"
+    )
     args = parser.parse_args()
-    run = benchlib.Run("agent_cost")
+    run = benchlib.Run("agent_cost_watched" if args.watch_references else "agent_cost")
     with tempfile.TemporaryDirectory(prefix="bench-agent-cost-") as tmp:
-        result = measure(args.followers, args.windows, args.window, args.rate_hz, Path(tmp))
+        result = measure(args.followers, args.windows, args.window, args.rate_hz, Path(tmp), args.watch_references)
     if "error" in result:
         summary = result["error"]
     else:
@@ -213,6 +227,7 @@ def main() -> None:
             f"agent / floor side by side {r['mean']:.2f}x (windows {r['min']:.2f}-{r['max']:.2f}x), "
             f"/ bare floor {bare['mean']:.2f}x, {result['agents_compared']} agents beside "
             f"{result['floors_compared']} + {result['bare_floors_compared']} floor processes"
+            + (", every reference watched" if args.watch_references else "")
         )
     run.finish(result, summary)
 

@@ -104,13 +104,15 @@ def main() -> None:
                     f"{r['cpu_per_robot_over_floor']:.2f}x ({r['cpu_percent_of_core_per_robot']:.2f} % / "
                     f"{f['cpu_percent_of_core_per_process']:.2f} %) | {load_note(doc)} |"
                 )
-    if doc := load("agent_cost"):
+    for name, watched in (("agent_cost", ""), ("agent_cost_watched", ", every reference watched by a viewer")):
+        doc = load(name)
+        if not doc:
+            continue
         machine = machine or doc["machine"]
         r = doc["results"]
         if "error" in r:
-            lines.append(
-                f"| agent cost | agents beside floor processes in one fleet | {r['error']} | {load_note(doc)} |"
-            )
+            what = f"agents beside floor processes in one fleet{watched}"
+            lines.append(f"| agent cost | {what} | {r['error']} | {load_note(doc)} |")
         else:
             ratio, bare, threads = r["agent_over_floor"], r["agent_over_bare_floor"], r["percent_of_core_by_thread"]
             names = ("python", "zenoh rx", "zenoh tx", "other")
@@ -125,7 +127,7 @@ def main() -> None:
             )
             lines.append(
                 f"| agent cost | {r['agents_compared']} followers as agents beside {r['floors_compared']} floor "
-                f"and {r['bare_floors_compared']} bare-floor processes (zenoh's default threads), one fleet: "
+                f"and {r['bare_floors_compared']} bare-floor processes (zenoh's default threads), one fleet{watched}: "
                 f"agent / floor CPU, mean (windows min-max), agent / bare floor; % of a core by thread "
                 f"(Python loop / zenoh rx / zenoh tx / other) | {ratio['mean']:.2f}x "
                 f"({ratio['min']:.2f}-{ratio['max']:.2f}x), {bare['mean']:.2f}x; {split}{woken} | {load_note(doc)} |"
