@@ -38,8 +38,9 @@ receiving thread never takes the GIL for them. Three options change what is done
 A robot's own reference goes out only while someone subscribes to its key (`reference_heard`, from
 zenoh's matching status): its children, an ancestor standing by for them, a recorder or a viewer.
 A robot without children, watched by nobody, skips encoding and putting it (half of what a leaf
-publishes); the first subscriber is told to zenoh at once (a matching listener) and hears the next
-period's. Poses, the fleet's output to the world, go out always.
+publishes). Zenoh tells the link at once when the first subscriber comes (a matching listener), and
+that subscriber hears the next period's reference. Poses, the fleet's output to the world, go out
+always.
 """
 
 from __future__ import annotations
