@@ -74,11 +74,17 @@ def _handler(handler: Any) -> tuple[Push, Channel | None, Callable[[], None] | N
 class Endpoint:
     """A subscriber or queryable: its key expression, and the handler its items go to."""
 
-    def __init__(self, registry: list[Endpoint], key_expr: str, handler: Any) -> None:
+    def __init__(
+        self, registry: list[Endpoint], key_expr: str, handler: Any, on_change: Callable[[], None] | None = None
+    ) -> None:
         self.key_expr = zenoh.KeyExpr(key_expr)
         self.push, self._channel, self._drop = _handler(handler)
         self._registry = registry
+        self._on_change = on_change
+        """Called after this endpoint is declared and after it is undeclared (a subscriber: matching listeners)."""
         registry.append(self)
+        if on_change is not None:
+            on_change()
 
     def try_recv(self) -> Any:
         if self._channel is None:
@@ -95,10 +101,8 @@ class Endpoint:
             self._registry.remove(self)
             if self._drop is not None:
                 self._drop()
-            self._changed()
-
-    def _changed(self) -> None:
-        """Set by the network for its subscribers: matching listeners are told when one comes or goes."""
+            if self._on_change is not None:
+                self._on_change()
 
 
 class MemoryQuery:
@@ -237,10 +241,7 @@ class MemorySession:
         return Publisher(self, key_expr)
 
     def declare_subscriber(self, key_expr: str, handler: Any, **_options: Any) -> Endpoint:
-        subscriber = Endpoint(self.network.subscribers, key_expr, handler)
-        subscriber._changed = self.network.subscribers_changed  # type: ignore[method-assign]
-        self.network.subscribers_changed()
-        return subscriber
+        return Endpoint(self.network.subscribers, key_expr, handler, self.network.subscribers_changed)
 
     def declare_queryable(self, key_expr: str, handler: Any, **_options: Any) -> Endpoint:
         return Endpoint(self.network.queryables, key_expr, handler)

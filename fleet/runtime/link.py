@@ -214,7 +214,8 @@ class FleetLink:
         self._pending_references: dict[int, tuple[bytes, float]] = {}
         self.reference_heard = True
         """Whether anyone subscribes to this robot's reference (zenoh's matching status); while nobody does,
-        `publish_reference` and `put_reference` do nothing. True until zenoh has said otherwise."""
+        `publish_reference` does nothing (and a host encodes and puts no reference for it). True until zenoh
+        has said otherwise."""
         self._matching_events = 0
         self._reference_matching: zenoh.MatchingListener[None] | None = None
         self._last_now = 0.0
@@ -392,9 +393,9 @@ class FleetLink:
         self._pose_pub.put(payload)
 
     def put_reference(self, payload: bytes) -> None:
-        """Put a reference encoded already (a vectorised host encodes all its robots' at once, those heard)."""
-        if self.reference_heard:
-            self._reference_pub.put(payload)
+        """Put a reference encoded already: a vectorised host encodes at once those of its robots whose
+        reference is heard (`reference_heard`, looked at before encoding)."""
+        self._reference_pub.put(payload)
 
     def publish_status(self, status: Status) -> None:
         self._status_pub.put(encode(status))

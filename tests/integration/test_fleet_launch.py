@@ -10,12 +10,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zenoh
-from fleet_harness import launched, run_fleet, slot_distance, terminate, watching, write_config
+from fleet_harness import Watcher, launched, run_fleet, slot_distance, terminate, watching, write_config
 from mcap.reader import make_reader
 
 from fleet.config import load_config
 from fleet.contract.keys import Keys
-from fleet.contract.wire import Reference, RobotState, Status, decode
+from fleet.contract.wire import Reference, RobotState, decode
 from fleet.runtime.zenoh_session import open_session
 
 pytestmark = pytest.mark.integration
@@ -55,28 +55,23 @@ def test_a_reference_nobody_heard_reaches_a_subscriber_that_comes_late(tmp_path:
     config = load_config(config_path)
     hierarchy = config.hierarchy
     leaf = next(r.label for r in reversed(hierarchy.robots) if not hierarchy.children(r.number))
+    labels = config.robot_labels()
     keys = Keys(config.fleet.name)
-    statuses: dict[str, Status] = {}
+    watcher = Watcher(config)  # statuses only: a subscription to everything would hear every reference
     references: list[tuple[float, Reference]] = []
-
-    def on_status(sample: zenoh.Sample) -> None:
-        statuses[str(sample.key_expr)] = decode(Status, sample.payload.to_bytes())
 
     def on_reference(sample: zenoh.Sample) -> None:
         references.append((time.monotonic(), decode(Reference, sample.payload.to_bytes())))
 
+    def running() -> bool:
+        with watcher.lock:
+            latest = [watcher.statuses[label][-1] for label in labels if watcher.statuses.get(label)]
+        return len(latest) == len(labels) and all(s.state == RobotState.RUNNING for s in latest)
+
     with launched(config_path, "--duration", "60", log_dir=tmp_path / "logs") as launcher:
         with open_session(config.zenoh, wait_s=20.0) as session:
-            session.declare_subscriber(f"fleet/{config.fleet.name}/status/**", on_status)
-            deadline = time.monotonic() + 60.0
-            while time.monotonic() < deadline and not (
-                len(statuses) == len(hierarchy.robots)
-                and all(s.state == RobotState.RUNNING for s in list(statuses.values()))
-            ):
-                time.sleep(0.1)
-            assert len(statuses) == len(hierarchy.robots), f"statuses from {sorted(statuses)}"
-            running = {key: s.state for key, s in statuses.items()}
-            assert all(state == RobotState.RUNNING for state in running.values()), running
+            session.declare_subscriber(keys.every("status"), watcher.on_sample)
+            watcher.wait_for(running, 60.0, "every robot running")
             time.sleep(1.0)  # past every robot's next status, which reads the matching status too
             subscribed = time.monotonic()
             session.declare_subscriber(keys.reference(leaf), on_reference)
