@@ -10,7 +10,6 @@ import copy
 import math
 import os
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -26,9 +25,11 @@ from typing import Any
 
 import tomli_w
 import zenoh
+from loopback_ports import free_tcp_port
 
 from fleet.config import FleetConfig, load_config
 from fleet.contract.keys import Keys
+from fleet.contract.tcp import accepts
 from fleet.contract.wire import Pose, Reference, Status, WireError, decode
 from fleet.core.hierarchy import Label
 from fleet.runtime.zenoh_session import open_session
@@ -37,19 +38,9 @@ REPO = Path(__file__).resolve().parents[1]
 CONFIGS = REPO / "configs"
 
 
-def free_tcp_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 def listening(port: int, host: str = "127.0.0.1") -> bool:
     """Whether something accepts TCP connections on `host:port` (a SITL rover, a router)."""
-    try:
-        with socket.create_connection((host, port), timeout=0.5):
-            return True
-    except OSError:
-        return False
+    return accepts((host, port))
 
 
 def _merge(base: dict[str, Any], overrides: dict[str, Any]) -> dict[str, Any]:

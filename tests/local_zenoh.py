@@ -5,16 +5,9 @@ what is tested runs on zenoh's receiving threads)."""
 from __future__ import annotations
 
 import json
-import socket
 
 import zenoh
-
-
-def loopback_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port: int = s.getsockname()[1]
-        return port
+from loopback_ports import free_tcp_port
 
 
 def local_router(port: int | None = None) -> zenoh.Session:
@@ -22,7 +15,7 @@ def local_router(port: int | None = None) -> zenoh.Session:
     config = zenoh.Config()
     config.insert_json5("mode", json.dumps("router"))
     config.insert_json5("scouting/multicast/enabled", "false")
-    config.insert_json5("listen/endpoints", json.dumps([f"tcp/127.0.0.1:{port or loopback_port()}"]))
+    config.insert_json5("listen/endpoints", json.dumps([f"tcp/127.0.0.1:{port or free_tcp_port()}"]))
     return zenoh.open(config)
 
 

@@ -24,6 +24,8 @@ os.environ.setdefault("MAVLINK20", "1")
 
 from pymavlink import mavutil
 
+from fleet.contract import tcp
+
 mavutil.set_dialect("ardupilotmega")
 mavlink: Any = mavutil.mavlink
 
@@ -70,7 +72,7 @@ class _BoundedTcp(mavutil.mavtcp):  # type: ignore[misc]
         super().__init__(address, autoreconnect=False, retries=0, **kwargs)
 
     def do_connect(self) -> None:
-        self.port = socket.create_connection(self.destination_addr, timeout=self._connect_timeout_s)
+        self.port = tcp.connect(self.destination_addr, self._connect_timeout_s)
         self.port.setblocking(False)
         self.port.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         mavutil.set_close_on_exec(self.port.fileno())

@@ -16,7 +16,6 @@ from __future__ import annotations
 import logging
 import os
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -29,6 +28,7 @@ import zenoh
 
 from fleet.config import FleetConfig
 from fleet.contract.keys import Keys
+from fleet.contract.tcp import accepts
 from fleet.contract.wire import Mission, WireError, decode
 from fleet.core.hierarchy import Label
 from fleet.ops.process import LAUNCHER_PID_ENV
@@ -230,14 +230,6 @@ def rover_address(config: FleetConfig, number: int, label: Label) -> tuple[str, 
     return "127.0.0.1", config.bridge.port_for(number)
 
 
-def _accepts(address: tuple[str, int]) -> bool:
-    try:
-        with socket.create_connection(address, timeout=0.5):
-            return True
-    except OSError:
-        return False
-
-
 def _start_rovers(config: FleetConfig, config_path: str, supervisor: Supervisor, stop: threading.Event) -> bool:
     """One `fleet sitl` per robot, then wait (bounded) until each one's port accepts connections."""
     robots = config.hierarchy.robots
@@ -251,7 +243,7 @@ def _start_rovers(config: FleetConfig, config_path: str, supervisor: Supervisor,
     deadline = time.monotonic() + SITL_WAIT_S
     waiting = list(rovers)
     while waiting and not stop.is_set():
-        waiting = [(child, address) for child, address in waiting if not _accepts(address)]
+        waiting = [(child, address) for child, address in waiting if not accepts(address)]
         for child, _ in waiting:
             if child.process.poll() is not None:
                 log.error("%s exited with %s before listening:\n%s", child.name, child.process.returncode, child.tail())

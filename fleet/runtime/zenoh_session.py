@@ -16,7 +16,6 @@ import ctypes
 import json
 import logging
 import os
-import socket
 import threading
 import time
 from collections.abc import MutableMapping
@@ -27,6 +26,7 @@ import zenoh
 
 from fleet.config import ConfigError, FleetConfig, SecurityTable, ZenohTable
 from fleet.contract.keys import Keys
+from fleet.contract.tcp import accepts
 from fleet.core.hierarchy import LEADER, Label
 
 log = logging.getLogger(__name__)
@@ -374,9 +374,9 @@ def answering(table: ZenohTable, timeout_s: float = 0.5) -> str | None:
         _, _, address = endpoint.partition("/")
         host, _, port = address.split("#")[0].rpartition(":")
         try:
-            with socket.create_connection((host.strip("[]"), int(port)), timeout=timeout_s):
+            if accepts((host.strip("[]"), int(port)), timeout_s):
                 return endpoint
-        except (OSError, ValueError):
+        except ValueError:
             continue
     return None
 

@@ -6,9 +6,7 @@ rovers someone else started (`fleet sitl CONFIG`), exactly as they would reach r
 
 from __future__ import annotations
 
-import random
 import signal
-import socket
 import subprocess
 import time
 from pathlib import Path
@@ -19,6 +17,7 @@ from fleet_harness import (
     Watcher,
     assert_no_processes,
     fleet_cmd,
+    free_tcp_port,
     launched,
     listening,
     processes_mentioning,
@@ -53,25 +52,6 @@ def require_sitl() -> None:
     )
 
 
-def free_port_block(count: int, step: int = 10) -> int:
-    """A base port with base + step·k free on loopback for k < count."""
-    for _ in range(200):
-        base = random.randrange(20000, 60000 - step * count)
-        sockets = []
-        try:
-            for k in range(count):
-                s = socket.socket()
-                sockets.append(s)
-                s.bind(("127.0.0.1", base + step * k))
-            return base
-        except OSError:
-            continue
-        finally:
-            for s in sockets:
-                s.close()
-    raise AssertionError("no block of free ports on loopback")
-
-
 def run_and_measure(
     config_path: Path, config: FleetConfig, tmp_path: Path
 ) -> tuple[list[float], dict[Label, float], Watcher]:
@@ -104,7 +84,7 @@ def run_and_measure(
 
 def test_example1_converges_on_sitl_rovers_started_by_launch(tmp_path: Path) -> None:
     require_sitl()
-    config_path = write_config(tmp_path, bridge={"kind": "sitl", "base_port": free_port_block(9)}, sitl=FAST_SITL)
+    config_path = write_config(tmp_path, bridge={"kind": "sitl", "base_port": free_tcp_port(9)}, sitl=FAST_SITL)
     config = load_config(config_path)
     labels = config.robot_labels()
     seen: list[tuple[int, str]] = []
@@ -143,7 +123,7 @@ def run_and_measure_with(config_path: Path, config: FleetConfig, tmp_path: Path,
 
 def test_example1_converges_over_mavlink_on_rovers_started_apart(tmp_path: Path) -> None:
     require_sitl()
-    config_path = write_config(tmp_path, bridge={"kind": "mavlink", "base_port": free_port_block(9)}, sitl=FAST_SITL)
+    config_path = write_config(tmp_path, bridge={"kind": "mavlink", "base_port": free_tcp_port(9)}, sitl=FAST_SITL)
     config = load_config(config_path)
     # The rovers read a copy of the config, so that `launched` (which checks that nothing started
     # with the fleet's config outlives it) tells the rovers, which must outlive it, from the fleet.
@@ -179,7 +159,7 @@ def test_a_rover_that_goes_silent_mid_run_is_reported_and_rejoins(tmp_path: Path
     lost, and once the rover continues the bridge reconnects and the robot returns to its slot."""
     require_sitl()
     config_path = write_config(
-        tmp_path, bridge={"kind": "sitl", "base_port": free_port_block(9), "silent_after_s": 1.5}, sitl=FAST_SITL
+        tmp_path, bridge={"kind": "sitl", "base_port": free_tcp_port(9), "silent_after_s": 1.5}, sitl=FAST_SITL
     )
     config = load_config(config_path)
     labels = config.robot_labels()

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import math
 import os
-import random
 import socket
 import subprocess
 import time
@@ -24,7 +23,16 @@ import numpy as np
 import pytest
 
 os.environ.setdefault("MAVLINK20", "1")
-from fleet_harness import REPO, assert_no_processes, fleet_cmd, listening, processes_mentioning, terminate, write_config
+from fleet_harness import (
+    REPO,
+    assert_no_processes,
+    fleet_cmd,
+    free_tcp_port,
+    listening,
+    processes_mentioning,
+    terminate,
+    write_config,
+)
 from pymavlink import mavutil
 
 from fleet.config import FleetConfig, load_config
@@ -44,24 +52,6 @@ DATUM = (47.397742, 8.545594)
 
 
 # ----- helpers ----------------------------------------------------------------------------------
-def _port_free(port: int) -> bool:
-    with socket.socket() as s:
-        try:
-            s.bind(("127.0.0.1", port))
-        except OSError:
-            return False
-    return True
-
-
-def free_base_port(numbers: list[int]) -> int:
-    """A base port in a high random range with base + 10 × number free for every number."""
-    for _ in range(200):
-        base = random.randrange(20000, 60000 - 10 * max(numbers))
-        if all(_port_free(base + 10 * n) for n in numbers):
-            return base
-    raise AssertionError("no free port range found for the SITL rovers")
-
-
 @dataclass
 class Rover:
     config_path: Path
@@ -85,7 +75,7 @@ def rover(tmp_path: Path, robot: str = "0/0/0", env: dict[str, str] | None = Non
     probe = load_config(write_config(tmp_path, **tables))
     label = Label.parse(robot)
     number = next(r.number for r in probe.hierarchy.robots if r.label == label)
-    bridge = {"base_port": free_base_port([number]), **tables.pop("bridge", {})}
+    bridge = {"base_port": free_tcp_port(number + 1), **tables.pop("bridge", {})}
     config_path = write_config(tmp_path, bridge=bridge, **tables)
     config = load_config(config_path)
     port = config.bridge.port_for(number)
@@ -486,7 +476,8 @@ def test_signing_refuses_unsigned_and_wrongly_signed_commands(tmp_path: Path) ->
 def test_fleet_sitl_supervises_one_rover_per_robot(tmp_path: Path) -> None:
     probe = load_config(write_config(tmp_path))
     numbers = [r.number for r in probe.hierarchy.robots]
-    config_path = write_config(tmp_path, bridge={"base_port": free_base_port(numbers)}, sitl={"ekf_ready_s": 0.0})
+    base_port = free_tcp_port(max(numbers) + 1)
+    config_path = write_config(tmp_path, bridge={"base_port": base_port}, sitl={"ekf_ready_s": 0.0})
     config = load_config(config_path)
     log = (tmp_path / "sitl-fleet.log").open("wb")
     process = subprocess.Popen(

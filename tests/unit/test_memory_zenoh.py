@@ -11,7 +11,8 @@ from collections.abc import Callable
 from typing import Any
 
 import zenoh
-from local_zenoh import local_client, local_router, loopback_port
+from local_zenoh import local_client, local_router
+from loopback_ports import free_tcp_port
 from memory_zenoh import MemoryZenoh
 
 from fleet.runtime.zenoh_session import get_all
@@ -125,7 +126,7 @@ def matching_scenario(robot: Any, viewer: Any) -> dict[str, Any]:
 
 
 def test_a_publisher_is_told_who_matches_as_a_real_one_is() -> None:
-    port = loopback_port()
+    port = free_tcp_port()
     with local_router(port), local_client(port) as robot, local_client(port) as viewer:
         real = matching_scenario(robot, viewer)
     network = MemoryZenoh()

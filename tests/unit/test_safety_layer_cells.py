@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import socket
 import threading
 import time
 from pathlib import Path
@@ -11,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zenoh
+from loopback_ports import free_tcp_port
 from memory_bridge import MemoryBridge, VirtualClock
 from memory_zenoh import MemoryZenoh
 from small_fleet import small_fleet_toml
@@ -203,9 +203,7 @@ def test_an_external_leaders_teleop_passes_the_safety_filter() -> None:
 
 
 def test_the_recorder_keeps_each_pose_once_not_its_cell_copy(tmp_path: Path) -> None:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        endpoint = f"tcp/127.0.0.1:{s.getsockname()[1]}"
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
     conf = zenoh.Config()
     conf.insert_json5("mode", json.dumps("router"))
     conf.insert_json5("scouting/multicast/enabled", "false")

@@ -6,6 +6,8 @@ import socket
 from collections.abc import Iterator
 from contextlib import contextmanager
 
+from loopback_ports import free_tcp_port
+
 from fleet.config import ZenohTable
 from fleet.runtime.zenoh_session import reachable
 
@@ -19,17 +21,11 @@ def _listening() -> Iterator[int]:
         yield int(server.getsockname()[1])
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 def test_a_router_in_the_connect_list_is_reachable_though_router_names_another_port() -> None:
     with _listening() as port:
         table = ZenohTable(
-            router=f"tcp/127.0.0.1:{_free_port()}",
-            connect=[f"tcp/127.0.0.1:{_free_port()}", f"tcp/127.0.0.1:{port}"],
+            router=f"tcp/127.0.0.1:{free_tcp_port()}",
+            connect=[f"tcp/127.0.0.1:{free_tcp_port()}", f"tcp/127.0.0.1:{port}"],
         )
         assert reachable(table)
 
@@ -42,9 +38,9 @@ def test_router_alone_is_probed_without_a_connect_list() -> None:
 def test_a_router_not_in_the_connect_list_does_not_count() -> None:
     """Agents connect to `connect` only: a router answering at `router` is of no use to them."""
     with _listening() as port:
-        table = ZenohTable(router=f"tcp/127.0.0.1:{port}", connect=[f"tcp/127.0.0.1:{_free_port()}"])
+        table = ZenohTable(router=f"tcp/127.0.0.1:{port}", connect=[f"tcp/127.0.0.1:{free_tcp_port()}"])
         assert not reachable(table)
 
 
 def test_nothing_listening_is_unreachable() -> None:
-    assert not reachable(ZenohTable(router=f"tcp/127.0.0.1:{_free_port()}"), timeout_s=0.2)
+    assert not reachable(ZenohTable(router=f"tcp/127.0.0.1:{free_tcp_port()}"), timeout_s=0.2)

@@ -11,7 +11,8 @@ import threading
 import time
 
 import zenoh
-from local_zenoh import local_client, local_router, loopback_port
+from local_zenoh import local_client, local_router
+from loopback_ports import free_tcp_port
 
 from fleet.runtime.zenoh_session import keep_thread_state
 
@@ -37,7 +38,7 @@ def callbacks_that_find_their_thread_local(keep: bool) -> tuple[int, int]:
             seen_threads.add(native)
         local.mark = True
 
-    port = loopback_port()
+    port = free_tcp_port()
     with local_router(port) as router:
         with local_client(port) as client:
             # On zenoh's own thread, as the agents' inboxes (a plain callable would get a Python thread).
