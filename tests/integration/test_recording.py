@@ -39,14 +39,34 @@ def _summary(path: Path) -> tuple[dict[str, str], Counter[str], dict[str, dict[s
     return topics, counts, metadata
 
 
-def _assert_fleet_recorded(path: Path, config_path: Path, min_poses: int) -> None:
+def _pose_spans_s(path: Path, topics: set[str]) -> dict[str, float]:
+    """How long each of `topics` was recorded: its last message's log time less its first's."""
+    first: dict[str, int] = {}
+    last: dict[str, int] = {}
+    with path.open("rb") as stream:
+        for _schema, channel, message in make_reader(stream).iter_messages(topics=sorted(topics)):
+            first.setdefault(channel.topic, message.log_time)
+            last[channel.topic] = message.log_time
+    return {topic: (last[topic] - first[topic]) * 1e-9 for topic in first}
+
+
+def _assert_fleet_recorded(path: Path, config_path: Path, min_poses: int = 0, min_span_s: float = 0.0) -> None:
+    """Every robot's poses and references, the formation, the mission, the scene and the config are in
+    the file: at least `min_poses` of each robot's poses and references, and, over the `min_span_s` or
+    more that its poses cover, at least 80 % of the poses its agent published at [fleet] rate_hz."""
     config = load_config(config_path)
     keys = Keys(config.fleet.name)
     topics, counts, metadata = _summary(path)
+    spans_s = _pose_spans_s(path, {keys.pose(label) for label in config.robot_labels()})
     for label in config.robot_labels():
-        assert topics.get(keys.pose(label)) == "Pose", f"no poses of {label}"
-        assert counts[keys.pose(label)] >= min_poses, f"{label}: {counts[keys.pose(label)]} poses"
-        assert counts[keys.reference(label)] >= min_poses
+        pose, reference = keys.pose(label), keys.reference(label)
+        assert topics.get(pose) == "Pose", f"no poses of {label}"
+        assert counts[pose] >= min_poses, f"{label}: {counts[pose]} poses"
+        assert counts[reference] >= min_poses, f"{label}: {counts[reference]} references"
+        span_s = spans_s.get(pose, 0.0)
+        assert span_s >= min_span_s, f"{label}: poses over {span_s:.2f} s only"
+        assert counts[pose] >= 0.8 * config.fleet.rate_hz * span_s, f"{label}: {counts[pose]} poses in {span_s:.2f} s"
+        assert counts[reference] >= 0.8 * counts[pose], f"{label}: {counts[reference]} references"
         assert topics.get(keys.alive(label)) == "Liveliness"
     assert topics.get(keys.formation(1)) == "FormationMsg" and counts[keys.formation(1)] >= 1
     assert counts[keys.mission] >= 1
@@ -115,7 +135,7 @@ def test_launch_record_and_a_sigkilled_recorder(tmp_path: Path) -> None:
         launch.wait(timeout=90)  # --duration ends it
         assert launch.returncode == 0
     assert_no_processes(str(config))
-    _assert_fleet_recorded(live, config, min_poses=300)
+    _assert_fleet_recorded(live, config, min_span_s=4.0)  # of the 9 s, after every process is up
 
     # The killed recorder's file: no footer, yet mcap's stream reader yields messages to its last flush.
     assert size_at_kill > 20_000
