@@ -22,7 +22,8 @@ def ephemeral_low() -> int:
         return 32768
 
 
-def _bindable(port: int) -> bool:
+def bindable(port: int) -> bool:
+    """Whether a socket can bind 127.0.0.1:`port` now (nothing bound there, no TIME_WAIT)."""
     with socket.socket() as s:
         try:
             s.bind(("127.0.0.1", port))
@@ -39,6 +40,6 @@ def free_tcp_port(count: int = 1, step: int = 10) -> int:
         raise AssertionError(f"the ephemeral range starts at {ephemeral_low()}: no room below it for {count} ports")
     for _ in range(200):
         base = random.randrange(LOWEST_PORT, top)
-        if all(_bindable(base + step * k) for k in range(count)):
+        if all(bindable(base + step * k) for k in range(count)):
             return base
     raise AssertionError(f"no {count} free ports {step} apart on loopback below {ephemeral_low()}")

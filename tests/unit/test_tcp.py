@@ -5,7 +5,7 @@ from __future__ import annotations
 import socket
 
 import pytest
-from loopback_ports import free_tcp_port
+from loopback_ports import bindable, free_tcp_port
 
 from fleet.contract.tcp import accepts, connect, refuse_itself
 
@@ -20,28 +20,18 @@ def _connected_to_itself(port: int) -> socket.socket:
     return sock
 
 
-def _server_can_listen(port: int) -> bool:
-    with socket.socket() as server:
-        try:
-            server.bind(("127.0.0.1", port))
-        except OSError:
-            return False
-        server.listen(1)
-        return True
-
-
 def test_a_socket_connected_to_itself_is_refused_and_its_port_is_free_at_once() -> None:
     port = free_tcp_port()
     with pytest.raises(ConnectionRefusedError, match=f"127.0.0.1:{port}"):
         refuse_itself(_connected_to_itself(port))
-    assert _server_can_listen(port), "the reset should leave no TIME_WAIT on the port"
+    assert bindable(port), "the reset should leave no TIME_WAIT on the port"
 
 
 def test_closed_the_usual_way_a_socket_connected_to_itself_keeps_its_port_from_a_server() -> None:
     """Why `refuse_itself` resets: this is what a plain probe did to a SITL rover starting on that port."""
     port = free_tcp_port()
     _connected_to_itself(port).close()
-    assert not _server_can_listen(port)
+    assert not bindable(port)
 
 
 def test_a_listening_server_accepts_and_connect_reaches_it() -> None:
