@@ -5,8 +5,10 @@ Per profile: the fleet starts with every follower on its slot; after SETTLE_S of
 the emulated robot's poses are compared for WINDOW_S with its ideal slot (the formation's
 virtual leader from the leader's path at the pose's time, as bench/accuracy.py computes it):
 RMS and worst. Stale: the fraction of its statuses (2 Hz) that say `stale`, and how often its
-log said it stopped for a stale reference; missing: the fraction of its control periods without
-a virtual leader of its own heard (stale, or a period its loop missed on a loaded machine).
+log said it stopped for a stale reference; without fleet time: the fraction that say `no-time`
+(its bound went over `[time] max_uncertainty_s`: it held still), with the bound its statuses
+stated; missing: the fraction of its control periods without a virtual leader of its own heard
+(stale, no fleet time, or a period its loop missed on a loaded machine).
 Its sibling 2/1/1, on loopback in the same run, is the control. About 4 minutes on 2 cores.
 """
 
@@ -75,6 +77,14 @@ def summary(errors: list[float]) -> dict[str, float | int]:
     }
 
 
+def spread_ms(values_s: list[float]) -> dict[str, float]:
+    """The median and the largest of `values_s`, in ms (empty without values)."""
+    if not values_s:
+        return {}
+    ordered = sorted(values_s)
+    return {"p50": round(1e3 * ordered[len(ordered) // 2], 1), "max": round(1e3 * ordered[-1], 1)}
+
+
 def run_profile(name: str, profile: LinkProfile, seed: int, window_s: float) -> dict[str, Any]:
     with tempfile.TemporaryDirectory() as directory, wifi_fleet(Path(directory), ROBOT, profile, seed=seed) as fleet:
         t0 = mission_t0(fleet)
@@ -84,9 +94,11 @@ def run_profile(name: str, profile: LinkProfile, seed: int, window_s: float) -> 
         result: dict[str, Any] = {
             "profile": dataclasses.asdict(profile),
             "robot": summary(slot_errors(fleet, ROBOT, t0, since, until)),
-            "stale_fraction": round(fleet.stale_fraction(since, until), 4),
+            "stale_fraction": round(fleet.state_fraction("stale", since, until), 4),
+            "no_time_fraction": round(fleet.state_fraction("no-time", since, until), 4),
+            "clock_uncertainty_ms": spread_ms(fleet.clock_uncertainties_s(since, until)),
             "sibling_on_loopback": summary(slot_errors(fleet, SIBLING, t0, since, until)),
-            "sibling_stale_fraction": round(fleet.stale_fraction(since, until, SIBLING), 4),
+            "sibling_stale_fraction": round(fleet.state_fraction("stale", since, until, SIBLING), 4),
             "missing_fraction": round(fleet.missing_fraction(since, until), 4),
             "sibling_missing_fraction": round(fleet.missing_fraction(since, until, SIBLING), 4),
             "stale_transitions": fleet.agent_log.read_text(errors="replace").count("stale: stopping"),
@@ -96,9 +108,12 @@ def run_profile(name: str, profile: LinkProfile, seed: int, window_s: float) -> 
                 "down": round(fleet.emulator.stats.bytes_down / (time.time() - t0)),
             },
         }
+    bound = result["clock_uncertainty_ms"]
     print(
         f"  {name}: RMS {result['robot'].get('rms_mm')} mm, worst {result['robot'].get('worst_mm')} mm, "
-        f"stale {result['stale_fraction']:.2%} (loopback sibling RMS {result['sibling_on_loopback'].get('rms_mm')} mm)",
+        f"stale {result['stale_fraction']:.2%}, no fleet time {result['no_time_fraction']:.2%} "
+        f"(bound p50 {bound.get('p50')} ms, max {bound.get('max')} ms), "
+        f"loopback sibling RMS {result['sibling_on_loopback'].get('rms_mm')} mm",
         flush=True,
     )
     return result
@@ -112,7 +127,9 @@ def main() -> None:
     run = benchlib.Run("links")
     rows = {name: run_profile(name, profile, args.seed, args.window) for name, profile in PROFILES.items()}
     line = "; ".join(
-        f"{name}: {row['robot'].get('rms_mm')} mm RMS, {row['stale_fraction']:.1%} stale" for name, row in rows.items()
+        f"{name}: {row['robot'].get('rms_mm')} mm RMS, {row['stale_fraction']:.1%} stale, "
+        f"{row['no_time_fraction']:.1%} without fleet time"
+        for name, row in rows.items()
     )
     run.finish({"settle_s": SETTLE_S, "window_s": args.window, "robot": str(ROBOT), "profiles": rows}, line)
 

@@ -171,10 +171,14 @@ def main() -> None:
     if doc := load("links"):
         machine = machine or doc["machine"]
         for name, r in doc["results"]["profiles"].items():
+            bound = r.get("clock_uncertainty_ms", {})
             lines.append(
-                f"| links | {name}: error RMS / worst; stale; periods without a reference | "
+                f"| links | {name}: error RMS / worst; stale; without fleet time (its bound p50 / max); "
+                f"periods without a reference | "
                 f"{r['robot']['rms_mm']:.2f} / {r['robot']['worst_mm']:.2f} mm; "
-                f"{100 * r['stale_fraction']:.1f} %; {100 * r['missing_fraction']:.1f} % | {load_note(doc)} |"
+                f"{100 * r['stale_fraction']:.1f} %; {100 * r.get('no_time_fraction', 0.0):.1f} % "
+                f"({bound.get('p50', '-')} / {bound.get('max', '-')} ms); "
+                f"{100 * r['missing_fraction']:.1f} % | {load_note(doc)} |"
             )
     if doc := load("safety"):
         machine = machine or doc["machine"]

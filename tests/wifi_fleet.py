@@ -14,6 +14,7 @@ import tomllib
 from collections.abc import Iterator
 from contextlib import ExitStack, contextmanager
 from dataclasses import dataclass
+from itertools import pairwise
 from pathlib import Path
 from typing import Any
 
@@ -71,24 +72,37 @@ class WifiFleet:
                 errors.append(slot_distance(pose, references[k]))
         return errors
 
-    def stale_fraction(self, since_s: float, until_s: float, label: Label | None = None) -> float:
+    def state_fraction(self, state: str, since_s: float, until_s: float, label: Label | None = None) -> float:
         """The fraction of a robot's (default: the emulated one's) statuses stamped in [since, until]
-        that say `stale`: statuses come at 2 Hz, so over a long window this is the time it was stale."""
+        that say `state` (`stale`, `no-time`): statuses come at 2 Hz, so over a long window this is
+        the time it spent so."""
         label = self.robot if label is None else label
         with self.watcher.lock:
             states = [s.state for s in self.watcher.statuses.get(label, []) if since_s <= s.t <= until_s]
-        return sum(state == "stale" for state in states) / len(states) if states else 0.0
+        return sum(s == state for s in states) / len(states) if states else 0.0
+
+    def clock_uncertainties_s(self, since_s: float, until_s: float, label: Label | None = None) -> list[float]:
+        """The fleet-time bounds a robot's (default: the emulated one's) statuses in [since, until] state."""
+        label = self.robot if label is None else label
+        with self.watcher.lock:
+            return [s.clock_uncertainty_s for s in self.watcher.statuses.get(label, []) if since_s <= s.t <= until_s]
 
     def missing_fraction(self, since_s: float, until_s: float, label: Label | None = None) -> float:
         """The fraction of a robot's control periods in [since, until] without a virtual leader of
-        its own heard: an agent publishes one every period it has a fresh reference, none while stale,
-        and none for a period its loop missed (a loaded machine). Ask only for a window whose
-        references had time to arrive."""
+        its own heard: an agent publishes one every period it has a fresh reference, none while stale
+        or without fleet time, and none for a period its loop missed (a loaded machine). Counted in
+        the gaps between its references longer than two periods, not by the number of references: a
+        follower woken by each arrival steps more often than its rate when arrivals jitter (a step at
+        least every 1.25 periods), and those extra steps must not hide the periods without one. Ask
+        only for a window whose references had time to arrive."""
         label = self.robot if label is None else label
+        period_s = 1.0 / self.config.fleet.rate_hz
         with self.watcher.lock:
-            stamps = [r.t for r in self.watcher.references.get(label, []) if since_s <= r.t <= until_s]
-        expected = (until_s - since_s) * self.config.fleet.rate_hz
-        return max(0.0, 1.0 - len(stamps) / expected) if expected > 0 else 0.0
+            stamps = sorted(r.t for r in self.watcher.references.get(label, []) if since_s <= r.t <= until_s)
+        edges = [since_s, *stamps, until_s]
+        gaps_s = [b - a for a, b in pairwise(edges)]
+        missing = sum(gap_s / period_s - 1.0 for gap_s in gaps_s if gap_s > 2.0 * period_s)
+        return missing * period_s / (until_s - since_s) if until_s > since_s else 0.0
 
 
 def _start(args: list[str], log: Path) -> subprocess.Popen[bytes]:

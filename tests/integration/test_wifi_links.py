@@ -25,7 +25,7 @@ def test_the_formation_holds_at_30_ms_with_10_ms_of_jitter(tmp_path: Path) -> No
         start = time.time()
         time.sleep(10.0)
         errors = fleet.slot_errors(start, time.time())
-        stale = fleet.stale_fraction(start, time.time() - 0.5)
+        stale = fleet.state_fraction("stale", start, time.time() - 0.5)
         assert fleet.emulator.stats.bytes_up > 0 and fleet.emulator.stats.bytes_down > 0, "not through the link"
     assert len(errors) > 200, f"too few of the robot's poses were heard: {len(errors)}"
     rms = math.sqrt(sum(e * e for e in errors) / len(errors))
