@@ -3,6 +3,12 @@
 A loop may also be woken early (`wake`): a follower steps as soon as the reference it builds on
 arrives, not up to a period later, so a command cascades down the hierarchy in the time of its
 transport. Its period stays the bound: without a wake the loop steps on its deadlines as before.
+And its rate stays the rate: a loop keeps at most BURST_STEPS steps in hand, one more each
+period, and a wake with none in hand waits (at most a period) for the next. Without that cap a
+follower whose references arrive unevenly steps on each arrival and on each deadline between
+them: 1.27 times its rate behind a link of 100 ± 30 ms, and under load, where every level's
+late steps add to its children's, 1.5 times the leader's steps at the median of 103 agents
+(two times at the most), on a machine already short of CPU.
 """
 
 from __future__ import annotations
@@ -15,6 +21,9 @@ from typing import Protocol
 WAKE_SLACK = 0.25
 """After an early step the next deadline is a period and this fraction of one later: the next
 reference normally comes a period after the last, and a deadline just before it would step twice."""
+BURST_STEPS = 2.0
+"""The steps a woken loop may take ahead of its rate, one period's worth each: references that
+come together after a delay are stepped on at once, but not more often than the rate over time."""
 
 
 class Wake:
@@ -61,12 +70,18 @@ class Pacer:
     def __init__(self, period_s: float) -> None:
         self.period_s = period_s
         self._next = time.monotonic()
+        self._in_hand = BURST_STEPS
+        """Steps the loop may take now without going over its rate (at most BURST_STEPS)."""
+        self._counted_s = self._next
         self.woken = 0
         """Periods begun early, by a wake."""
+        self.held_s = 0.0
+        """How long wakes waited for the rate, in all."""
 
     def wait(self, stop: threading.Event, wake: WakeLike | None = None) -> int:
         """Sleep until the next period (or until `stop`, or `wake` is set: then the period begins at
-        once and the deadlines are laid from now); returns how many periods were missed."""
+        once, or as soon as the rate allows, and the deadlines are laid from then); returns how many
+        periods were missed."""
         self._next += self.period_s
         delay = self._next - time.monotonic()
         missed = 0
@@ -78,9 +93,20 @@ class Pacer:
             stop.wait(delay)
         elif wake.wait(delay) and not stop.is_set():  # `stop` is looked at by the caller within a period
             wake.clear()
+            early_s = (1.0 - self._count(time.monotonic())) * self.period_s
+            if early_s > 0.0:  # no step in hand: the wake waits for the rate (what woke it is kept)
+                stop.wait(early_s)
+                self.held_s += early_s
             self._next = time.monotonic() + WAKE_SLACK * self.period_s
             self.woken += 1
+        self._in_hand = self._count(time.monotonic()) - 1.0
         return missed
+
+    def _count(self, now_s: float) -> float:
+        """The steps in hand at `now_s`: one more for every period since they were last counted."""
+        self._in_hand = min(BURST_STEPS, self._in_hand + (now_s - self._counted_s) / self.period_s)
+        self._counted_s = now_s
+        return self._in_hand
 
     def periods(
         self, stop: threading.Event, duration_s: float | None = None, wake: WakeLike | None = None

@@ -19,7 +19,7 @@ from fleet.contract.wire import Mission, Reference, Trace, decode, encode
 from fleet.core.hierarchy import LEADER, Label
 from fleet.runtime.agent import Agent
 from fleet.runtime.link import STANDBY_HOLD_S
-from fleet.runtime.pacing import WAKE_SLACK, Pacer
+from fleet.runtime.pacing import BURST_STEPS, WAKE_SLACK, Pacer, Wake
 from fleet.runtime.references import HANDOVER_S, ReferenceSource
 
 LEVEL_1 = Label(1, 0, 1)
@@ -197,3 +197,32 @@ def test_a_departed_ancestors_last_reference_bridges_only_to_a_living_one_above(
     assert source.choose(t0 + HANDOVER_S + 0.01) is None, "for HANDOVER_S, not until stale"
     source.departed = {parent, 0}
     assert source.choose(t0 + 0.1) is None, "nobody above to stand in: no bridge, the robot stops at once"
+
+
+def test_wakes_faster_than_the_rate_step_the_loop_at_its_rate() -> None:
+    """References that arrive unevenly (or a parent that steps more often than its rate) must not
+    make a follower step more often than its own rate: a few at once, then one a period."""
+    stop, wake = threading.Event(), Wake()
+    period_s, run_s = 0.05, 1.0
+    pacer = Pacer(period_s)
+
+    def keep_waking() -> None:
+        while not stop.is_set():
+            wake.set()
+            time.sleep(0.002)
+
+    waker = threading.Thread(target=keep_waking)
+    waker.start()
+    begun: list[float] = []
+    try:
+        for _ in pacer.periods(stop, duration_s=run_s, wake=wake):
+            begun.append(time.monotonic())
+    finally:
+        stop.set()
+        waker.join()
+    steps = len(begun)
+    # Without the cap: a step every 2 ms, about 500. With it: the rate, and the steps held in hand.
+    assert run_s / period_s - 3 <= steps <= run_s / period_s + BURST_STEPS + 2, steps
+    assert pacer.held_s > 0.5 * run_s, "the wakes should have waited for the rate"
+    gaps = [b - a for a, b in zip(begun[int(BURST_STEPS) :], begun[int(BURST_STEPS) + 1 :], strict=False)]
+    assert min(gaps) > 0.5 * period_s, f"two steps {min(gaps) * 1e3:.1f} ms apart once the steps in hand were spent"
