@@ -3,8 +3,8 @@
 A loop may also be woken early (`wake`): a follower steps as soon as the reference it builds on
 arrives, not up to a period later, so a command cascades down the hierarchy in the time of its
 transport. Its period stays the bound: without a wake the loop steps on its deadlines as before.
-And its rate stays the rate: a loop keeps at most BURST_STEPS steps in hand, one more each
-period, and a wake with none in hand waits (at most a period) for the next. Without that cap a
+And its rate stays about the rate: a loop keeps at most BURST_STEPS steps in hand, one more
+(and RATE_MARGIN) each period, and a wake with none in hand waits (at most a period) for the next. Without that cap a
 follower whose references arrive unevenly steps on each arrival and on each deadline between
 them: 1.27 times its rate behind a link of 100 ± 30 ms, and under load, where every level's
 late steps add to its children's, 1.5 times the leader's steps at the median of 103 agents
@@ -22,8 +22,13 @@ WAKE_SLACK = 0.25
 """After an early step the next deadline is a period and this fraction of one later: the next
 reference normally comes a period after the last, and a deadline just before it would step twice."""
 BURST_STEPS = 2.0
-"""The steps a woken loop may take ahead of its rate, one period's worth each: references that
-come together after a delay are stepped on at once, but not more often than the rate over time."""
+"""The steps a woken loop may take ahead of its rate: references that come together after a delay
+are stepped on at once, but not much more often than the rate over time."""
+RATE_MARGIN = 0.1
+"""Steps come back into hand this much faster than the rate: a loop that spent its steps (a burst
+of late references) and then hears one reference a period, just after each of its steps, would
+otherwise hold every arrival for most of a period for good; with the margin it is back to
+stepping on arrival within some ten periods. Over time it steps at most this much above its rate."""
 
 
 class Wake:
@@ -103,8 +108,9 @@ class Pacer:
         return missed
 
     def _count(self, now_s: float) -> float:
-        """The steps in hand at `now_s`: one more for every period since they were last counted."""
-        self._in_hand = min(BURST_STEPS, self._in_hand + (now_s - self._counted_s) / self.period_s)
+        """The steps in hand at `now_s`: one more (and the margin) for every period since they were last counted."""
+        earned = (1.0 + RATE_MARGIN) * (now_s - self._counted_s) / self.period_s
+        self._in_hand = min(BURST_STEPS, self._in_hand + earned)
         self._counted_s = now_s
         return self._in_hand
 

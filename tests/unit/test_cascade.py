@@ -19,7 +19,7 @@ from fleet.contract.wire import Mission, Reference, Trace, decode, encode
 from fleet.core.hierarchy import LEADER, Label
 from fleet.runtime.agent import Agent
 from fleet.runtime.link import STANDBY_HOLD_S
-from fleet.runtime.pacing import BURST_STEPS, WAKE_SLACK, Pacer, Wake
+from fleet.runtime.pacing import BURST_STEPS, RATE_MARGIN, WAKE_SLACK, Pacer, Wake
 from fleet.runtime.references import HANDOVER_S, ReferenceSource
 
 LEVEL_1 = Label(1, 0, 1)
@@ -222,7 +222,7 @@ def test_wakes_faster_than_the_rate_step_the_loop_at_its_rate() -> None:
         waker.join()
     steps = len(begun)
     # Without the cap: a step every 2 ms, about 500. With it: the rate, and the steps held in hand.
-    assert run_s / period_s - 3 <= steps <= run_s / period_s + BURST_STEPS + 2, steps
+    assert run_s / period_s - 3 <= steps <= (1.0 + RATE_MARGIN) * run_s / period_s + BURST_STEPS + 2, steps
     assert pacer.held_s > 0.5 * run_s, "the wakes should have waited for the rate"
     gaps = [b - a for a, b in zip(begun[int(BURST_STEPS) :], begun[int(BURST_STEPS) + 1 :], strict=False)]
     assert min(gaps) > 0.5 * period_s, f"two steps {min(gaps) * 1e3:.1f} ms apart once the steps in hand were spent"
