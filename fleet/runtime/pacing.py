@@ -3,12 +3,10 @@
 A loop may also be woken early (`wake`): a follower steps as soon as the reference it builds on
 arrives, not up to a period later, so a command cascades down the hierarchy in the time of its
 transport. Its period stays the bound: without a wake the loop steps on its deadlines as before.
-And its rate stays about the rate: a loop keeps at most BURST_STEPS steps in hand, one more
-(and RATE_MARGIN) each period, and a wake with none in hand waits (at most a period) for the next. Without that cap a
-follower whose references arrive unevenly steps on each arrival and on each deadline between
-them: 1.27 times its rate behind a link of 100 ± 30 ms, and under load, where every level's
-late steps add to its children's, 1.5 times the leader's steps at the median of 103 agents
-(two times at the most), on a machine already short of CPU.
+And its rate stays about the rate: a loop keeps at most BURST_STEPS steps in hand, earns one
+(and RATE_MARGIN) a period, and a wake with none in hand waits (at most a period) for the next.
+Without that cap a follower whose references arrive unevenly steps on each arrival and on each
+deadline between them: 1.27 times its rate behind an emulated link of 100 ± 30 ms (1.10 with it).
 """
 
 from __future__ import annotations
@@ -98,7 +96,7 @@ class Pacer:
             stop.wait(delay)
         elif wake.wait(delay) and not stop.is_set():  # `stop` is looked at by the caller within a period
             wake.clear()
-            early_s = (1.0 - self._count(time.monotonic())) * self.period_s
+            early_s = (1.0 - self._count(time.monotonic())) * self.period_s / (1.0 + RATE_MARGIN)
             if early_s > 0.0:  # no step in hand: the wake waits for the rate (what woke it is kept)
                 stop.wait(early_s)
                 self.held_s += early_s
@@ -108,7 +106,7 @@ class Pacer:
         return missed
 
     def _count(self, now_s: float) -> float:
-        """The steps in hand at `now_s`: one more (and the margin) for every period since they were last counted."""
+        """The steps in hand at `now_s`: 1 + RATE_MARGIN more for every period since they were last counted."""
         earned = (1.0 + RATE_MARGIN) * (now_s - self._counted_s) / self.period_s
         self._in_hand = min(BURST_STEPS, self._in_hand + earned)
         self._counted_s = now_s

@@ -226,3 +226,39 @@ def test_wakes_faster_than_the_rate_step_the_loop_at_its_rate() -> None:
     assert pacer.held_s > 0.5 * run_s, "the wakes should have waited for the rate"
     gaps = [b - a for a, b in zip(begun[int(BURST_STEPS) :], begun[int(BURST_STEPS) + 1 :], strict=False)]
     assert min(gaps) > 0.5 * period_s, f"two steps {min(gaps) * 1e3:.1f} ms apart once the steps in hand were spent"
+
+
+def test_a_loop_that_spent_its_steps_steps_on_arrival_again_within_some_periods() -> None:
+    """A parent's references one a period, each coming just after the loop's own step, once the
+    loop's steps in hand are spent (a burst of late references): the margin brings it back to
+    stepping on arrival, where steps earned at exactly the rate would hold every arrival for most
+    of a period for good."""
+    stop, wake = threading.Event(), Wake()
+    period_s, arrivals = 0.05, 30
+    pacer = Pacer(period_s)
+    pacer._in_hand = 0.0  # as after a burst of late references
+    sent: list[float] = []
+
+    def parent() -> None:  # on its own clock: a reference every period, 4 ms after the loop's first step
+        first = time.monotonic() + 0.004
+        for k in range(arrivals):
+            time.sleep(max(0.0, first + k * period_s - time.monotonic()))
+            sent.append(time.monotonic())
+            wake.set()
+
+    thread = threading.Thread(target=parent)
+    delays: list[float] = []
+    try:
+        for k, _ in enumerate(pacer.periods(stop, wake=wake)):
+            if k == 0:
+                thread.start()
+            elif sent:
+                delays.append(time.monotonic() - sent[-1])
+            if len(sent) == arrivals:
+                break
+    finally:
+        stop.set()
+        thread.join()
+    assert sorted(delays[:3])[1] > 0.5 * period_s, f"with no step in hand the first arrivals should wait: {delays[:3]}"
+    late = sorted(delays[-10:])
+    assert late[len(late) // 2] < 0.2 * period_s, f"still held {late[len(late) // 2] * 1e3:.0f} ms after 20 periods"
