@@ -93,8 +93,9 @@ class WifiFleet:
         or without fleet time, and none for a period its loop missed (a loaded machine). Counted in
         the gaps between its references longer than two periods, not by the number of references: a
         follower woken by each arrival steps more often than its rate when arrivals jitter (a step at
-        least every 1.25 periods), and those extra steps must not hide the periods without one. Ask
-        only for a window whose references had time to arrive."""
+        least every 1.25 periods; up to 1.1 times its rate over time, `fleet.runtime.pacing`), and
+        those extra steps must not hide the periods without one. Ask only for a window whose
+        references had time to arrive."""
         label = self.robot if label is None else label
         period_s = 1.0 / self.config.fleet.rate_hz
         with self.watcher.lock:
