@@ -1,1 +1,2 @@
-"""The contracts between the parts: the wire (keys, payloads, codec) and the bridge every vehicle implements."""
+"""The contracts between the parts: the wire (keys, payloads, codec), the bridge every vehicle implements,
+and the TCP connects by which our processes find each other (`tcp`)."""
