@@ -332,7 +332,8 @@ def least_violation(a: Array, b: Array, limit_a: Array, limit_b: Array) -> tuple
     h = np.concatenate((b, limit_b))
     idx = _triples(len(h), m)
     mats, rhs = g[idx], h[idx]
-    det = np.linalg.det(mats)
+    with np.errstate(divide="ignore", invalid="ignore"):  # triples of parallel rows are singular: left out next
+        det = np.linalg.det(mats)
     good = np.abs(det) > _PARALLEL_TOL
     z = np.linalg.solve(mats[good], rhs[good][..., None])[..., 0]
     feasible = np.all(z @ g.T - h <= FEASIBILITY_TOL * (1.0 + np.abs(h)), axis=1)
