@@ -77,14 +77,6 @@ def summary(errors: list[float]) -> dict[str, float | int]:
     }
 
 
-def spread_ms(values_s: list[float]) -> dict[str, float]:
-    """The median and the largest of `values_s`, in ms (empty without values)."""
-    if not values_s:
-        return {}
-    ordered = sorted(values_s)
-    return {"p50": round(1e3 * ordered[len(ordered) // 2], 1), "max": round(1e3 * ordered[-1], 1)}
-
-
 def run_profile(name: str, profile: LinkProfile, seed: int, window_s: float) -> dict[str, Any]:
     with tempfile.TemporaryDirectory() as directory, wifi_fleet(Path(directory), ROBOT, profile, seed=seed) as fleet:
         t0 = mission_t0(fleet)
@@ -96,7 +88,7 @@ def run_profile(name: str, profile: LinkProfile, seed: int, window_s: float) -> 
             "robot": summary(slot_errors(fleet, ROBOT, t0, since, until)),
             "stale_fraction": round(fleet.state_fraction("stale", since, until), 4),
             "no_time_fraction": round(fleet.state_fraction("no-time", since, until), 4),
-            "clock_uncertainty_ms": spread_ms(fleet.clock_uncertainties_s(since, until)),
+            "clock_uncertainty_ms": benchlib.percentiles(fleet.clock_uncertainties_s(since, until), 1e3),
             "sibling_on_loopback": summary(slot_errors(fleet, SIBLING, t0, since, until)),
             "sibling_stale_fraction": round(fleet.state_fraction("stale", since, until, SIBLING), 4),
             "missing_fraction": round(fleet.missing_fraction(since, until), 4),
@@ -112,7 +104,7 @@ def run_profile(name: str, profile: LinkProfile, seed: int, window_s: float) -> 
     print(
         f"  {name}: RMS {result['robot'].get('rms_mm')} mm, worst {result['robot'].get('worst_mm')} mm, "
         f"stale {result['stale_fraction']:.2%}, no fleet time {result['no_time_fraction']:.2%} "
-        f"(bound p50 {bound.get('p50')} ms, max {bound.get('max')} ms), "
+        f"(bound p50 {bound.get('p50', 0.0):.1f} ms, max {bound.get('max', 0.0):.1f} ms), "
         f"loopback sibling RMS {result['sibling_on_loopback'].get('rms_mm')} mm",
         flush=True,
     )

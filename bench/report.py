@@ -171,7 +171,8 @@ def main() -> None:
     if doc := load("links"):
         machine = machine or doc["machine"]
         for name, r in doc["results"]["profiles"].items():
-            bound = r.get("clock_uncertainty_ms", {})
+            stated = r.get("clock_uncertainty_ms", {})
+            bound = {k: f"{stated[k]:.1f}" for k in ("p50", "max") if k in stated}
             lines.append(
                 f"| links | {name}: error RMS / worst; stale; without fleet time (its bound p50 / max); "
                 f"periods without a reference | "

@@ -102,7 +102,8 @@ class Pacer:
                 self.held_s += early_s
             self._next = time.monotonic() + WAKE_SLACK * self.period_s
             self.woken += 1
-        self._in_hand = self._count(time.monotonic()) - 1.0
+        if wake is not None:  # only a woken loop can step faster than its rate
+            self._in_hand = self._count(time.monotonic()) - 1.0
         return missed
 
     def _count(self, now_s: float) -> float:

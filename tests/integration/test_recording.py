@@ -135,7 +135,7 @@ def test_launch_record_and_a_sigkilled_recorder(tmp_path: Path) -> None:
         launch.wait(timeout=90)  # --duration ends it
         assert launch.returncode == 0
     assert_no_processes(str(config))
-    _assert_fleet_recorded(live, config, min_span_s=4.0)  # of the 9 s, after every process is up
+    _assert_fleet_recorded(live, config, min_span_s=5.0)  # of the 9 s, after every process is up
 
     # The killed recorder's file: no footer, yet mcap's stream reader yields messages to its last flush.
     assert size_at_kill > 20_000

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import threading
 import time
+from itertools import pairwise
 
 from memory_bridge import MemoryBridge, VirtualClock
 from memory_zenoh import MemoryZenoh
@@ -224,7 +225,7 @@ def test_wakes_faster_than_the_rate_step_the_loop_at_its_rate() -> None:
     # Without the cap: a step every 2 ms, about 500. With it: the rate, and the steps held in hand.
     assert run_s / period_s - 3 <= steps <= (1.0 + RATE_MARGIN) * run_s / period_s + BURST_STEPS + 2, steps
     assert pacer.held_s > 0.5 * run_s, "the wakes should have waited for the rate"
-    gaps = [b - a for a, b in zip(begun[int(BURST_STEPS) :], begun[int(BURST_STEPS) + 1 :], strict=False)]
+    gaps = [b - a for a, b in pairwise(begun[int(BURST_STEPS) :])]
     assert min(gaps) > 0.5 * period_s, f"two steps {min(gaps) * 1e3:.1f} ms apart once the steps in hand were spent"
 
 
