@@ -365,7 +365,7 @@ def decode_reference(payload: bytes) -> ReferenceLike:
     garbage) goes through `decode`, which accepts it or says why not."""
     values = _REFERENCE_LAYOUT.read(payload)
     if values is not None:
-        return ReferenceValues._make(values)
+        return tuple.__new__(ReferenceValues, values)  # `_make` without its Python frame: read has counted them
     return decode(Reference, payload)
 
 

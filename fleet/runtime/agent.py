@@ -92,7 +92,7 @@ class Agent:
         self.neighbourhood = Neighbourhood(config, self.counters) if neighbourhood is None else neighbourhood
         if config.safety.on(config.robot):
             self.control.safety = SafetyLayer(config, self.robot.number, self.neighbourhood)
-        self.trace = trace
+        self.trace = self.link.stamp_arrivals = trace
         """Publish a Trace per step (bench/latency.py): when it began and commanded, and from what."""
         self._trace_pub: zenoh.Publisher | None = None
         self._step_s = 0.0

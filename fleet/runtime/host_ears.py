@@ -15,7 +15,6 @@ one key comes by callback (it keeps the bytes and sets the host's wake), the oth
 
 from __future__ import annotations
 
-import time
 from collections.abc import Sequence
 
 import zenoh
@@ -107,8 +106,8 @@ class HostEars:
         for ancestor in self.listeners:
             key = k.reference(robots[ancestor].label)
             if ancestor == self.waker and self._wake is not None:
-                self._inbox = inbox = ReferenceInbox(ancestor, self._wake, time.monotonic)  # arrivals unused
-                # Called on zenoh's own thread: it only keeps the bytes and wakes the loop.
+                self._inbox = inbox = ReferenceInbox(ancestor, self._wake)  # arrivals not stamped
+                # Called on zenoh's own thread: it only keeps the sample and wakes the loop.
                 self._inbox_sub = s.declare_subscriber(key, zenoh.handlers.Callback(inbox, indirect=False))
             else:
                 self._rings[ancestor] = s.declare_subscriber(key, zenoh.handlers.RingChannel(REFERENCE_RING))

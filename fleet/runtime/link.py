@@ -3,8 +3,9 @@
 Each period the agent drains the link: formation commands go into the formation book, the
 ancestors' references and the parent's pose into the reference source, the fleet's start into
 `mission_t0` and a driver's teleop into `teleop`; queries for the commands held and for the
-mission are answered. A payload that does not decode is counted as rejected and logged (rate
-limited). Who is alive comes from one `LivelinessWatcher`. Status goes out every
+mission are answered (these seldom come: they wait in `Mailbox`es, looked into only in a period
+when one of them took something). A payload that does not decode is counted as rejected and
+logged (rate limited). Who is alive comes from one `LivelinessWatcher`. Status goes out every
 STATUS_PERIOD_S, and the formation (and, until the fleet has started, the mission) is asked for
 again, so a robot that missed a command or the start learns it: SYNC_PERIOD_S after the last time,
 an interval that doubles up to SYNC_MAX_PERIOD_S while nothing changes and starts again from
@@ -50,6 +51,7 @@ import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any, Generic, TypeVar
 
 import zenoh
 
@@ -102,36 +104,67 @@ def standby_after_s(period_s: float, stale_after_s: float) -> float:
     return min(3.0 * period_s, 0.5 * stale_after_s)
 
 
+T = TypeVar("T")
 Samples = zenoh.Subscriber[zenoh.handlers.Handler[zenoh.Sample]]
-Queries = zenoh.Queryable[zenoh.handlers.Handler[zenoh.Query]]
 REFERENCE_RING = 4
 """References of one ancestor waiting for the loop at most (newest kept), as its RingChannel did."""
 
 
 class ReferenceInbox:
-    """The references of the ancestor the robot builds on, taken by a callback as they arrive (with
-    their arrival time on `monotonic`), each arrival waking the loop.
+    """The references of the ancestor the robot builds on, taken by a callback as they arrive, each
+    arrival waking the loop (and stamped with its arrival time on `monotonic`, when given: the trace).
 
-    A callback rather than a channel so that the loop can step at once (`Pacer.wait(wake=...)`):
-    the callback only keeps the bytes and sets the wake; decoding stays on the loop's thread."""
+    A callback rather than a channel so that the loop can step at once (`Pacer.wait(wake=...)`). It runs
+    on zenoh's thread, cold, once a period: it keeps the sample and sets the wake, no more; the bytes are
+    taken out on the loop's thread, in the middle of its period (`take`)."""
 
-    def __init__(self, number: int, wake: Wake, monotonic: Clock) -> None:
+    def __init__(self, number: int, wake: Wake, monotonic: Clock | None = None) -> None:
         self.number = number
-        self._wake = wake
+        self._set = wake.set
         self._monotonic = monotonic
-        self._waiting: deque[tuple[bytes, float]] = deque(maxlen=REFERENCE_RING)
+        self._waiting: deque[tuple[zenoh.Sample, float]] = deque(maxlen=REFERENCE_RING)
 
     def __call__(self, sample: zenoh.Sample) -> None:
-        self._waiting.append((sample.payload.to_bytes(), self._monotonic()))
-        self._wake.set()
+        self._waiting.append((sample, 0.0 if self._monotonic is None else self._monotonic()))
+        self._set()
         keep_thread_state()  # zenoh's thread keeps its Python thread state: not one made per reference
 
     def take(self) -> tuple[bytes, float] | None:
-        """The oldest waiting payload and when it arrived, or None."""
-        try:
-            return self._waiting.popleft()
-        except IndexError:
+        """The oldest waiting payload and when it arrived (0.0: not stamped), or None (only this loop takes:
+        a deque that is not empty stays so until it does)."""
+        if not self._waiting:
             return None
+        sample, arrived_s = self._waiting.popleft()
+        return sample.payload.to_bytes(), arrived_s
+
+
+class News:
+    """Whether any of a link's mailboxes took something since the loop last looked."""
+
+    __slots__ = ("up",)
+
+    def __init__(self) -> None:
+        self.up = False
+
+
+class Mailbox(Generic[T]):
+    """What a key that seldom speaks brings (formation commands, the mission, queries for them), kept by a
+    callback on zenoh's thread in a bounded deque (the oldest gives way, as in a ring channel) and flagged
+    in `news`, which a link's mailboxes share: the loop looks into them only in a period when something
+    came. Polling a channel costs a call into zenoh each period, on the cold caches an agent's period
+    starts on (docs/benchmarks.md), for each channel; an idle mailbox costs nothing."""
+
+    def __init__(self, news: News, size: int) -> None:
+        self._news = news
+        self._items: deque[T] = deque(maxlen=size)
+
+    def __call__(self, item: T) -> None:
+        self._items.append(item)
+        self._news.up = True  # after the append: the loop clears the flag before it takes
+
+    def try_recv(self) -> T | None:
+        """The oldest item waiting, or None."""
+        return self._items.popleft() if self._items else None
 
 
 @dataclass
@@ -181,6 +214,7 @@ class FleetLink:
         self.status_phase_s = 0.0
         """Delay of this robot's status and sync times, so that many agents in one host spread them."""
         self._reference_subs: dict[int, Samples] = {}
+        self._news = News()
         self.wake_on_reference = False
         """Set before `declare()` (an agent in its own process): the references of the ancestor built on
         arrive by callback and set `arrived`, so the loop steps at once (the cascade)."""
@@ -222,6 +256,8 @@ class FleetLink:
         self._inbox: ReferenceInbox | None = None
         """The ancestor built on, by callback (`wake_on_reference`); its ring is undeclared meanwhile."""
         self._inbox_sub: zenoh.Subscriber[None] | None = None
+        self.stamp_arrivals = False
+        """Set before `declare()`: the inbox stamps each reference's arrival, kept in `arrival_s` (the trace)."""
         self.arrival_s: dict[int, tuple[float, float]] = {}
         """Per ancestor, the `t` of its newest reference taken and when it arrived (by the inbox)."""
         self._parent_pose_sub: Samples | None = None
@@ -244,24 +280,29 @@ class FleetLink:
         matching = zenoh.handlers.Callback(self._on_reference_matching, indirect=False)
         self._reference_matching = self._reference_pub.declare_matching_listener(matching)
         self._status_pub = s.declare_publisher(k.status(self.label), congestion_control=drop)
+        # Commands, the mission and the queries for them wait in mailboxes (`Mailbox`), bounded as rings: a
+        # full FifoChannel would block whoever delivers, which can be this loop itself in a host (see
+        # `Replies`); a dropped query ends unanswered by this robot, and the asker has every other robot's
+        # answer and asks again.
         if self.hears:
-            self._formation_sub = s.declare_subscriber(k.every_formation, zenoh.handlers.FifoChannel(256))
-        # Queries wait in rings: a full FifoChannel would block whoever delivers, which can be
-        # this loop itself in a host (see `Replies`); a dropped query ends unanswered by this
-        # robot, and the asker has every other robot's answer and asks again.
-        self._formation_queryable: Queries | None = None
+            self._formations = Mailbox[zenoh.Sample](self._news, 256)
+            self._formation_sub = s.declare_subscriber(k.every_formation, self._callback(self._formations))
+        self._formation_queries: Mailbox[zenoh.Query] | None = None
         if self.syncs:
-            self._formation_queryable = s.declare_queryable(k.every_formation, zenoh.handlers.RingChannel(64))
+            self._formation_queries = Mailbox[zenoh.Query](self._news, 64)
+            self._formation_queryable = s.declare_queryable(k.every_formation, self._callback(self._formation_queries))
         if self.hears:
             self.liveliness = LivelinessWatcher(s, k)
         if self.is_leader:
-            self._mission_queryable = s.declare_queryable(k.mission, zenoh.handlers.RingChannel(64))
+            self._mission_queries = Mailbox[zenoh.Query](self._news, 64)
+            self._mission_queryable = s.declare_queryable(k.mission, self._callback(self._mission_queries))
             if self.external:
                 self._teleop_sub = s.declare_subscriber(k.teleop(self.label), zenoh.handlers.RingChannel(4))
         else:
             robots = self.hierarchy.robots
             if self.hears:
-                self._mission_sub = s.declare_subscriber(k.mission, zenoh.handlers.RingChannel(4))
+                self._missions = Mailbox[zenoh.Sample](self._news, 4)
+                self._mission_sub = s.declare_subscriber(k.mission, self._callback(self._missions))
                 for ancestor in self.source.ancestors:  # nearest first; any of them can stand in
                     self._reference_subs[ancestor] = self._reference_ring(ancestor)
                 self.wake_from(None)
@@ -284,6 +325,11 @@ class FleetLink:
         if self._reference_matching is not None:
             self._reference_matching.undeclare()
             self._reference_matching = None
+
+    @staticmethod
+    def _callback(mailbox: Mailbox[Any]) -> zenoh.handlers.Callback[Any]:
+        """A handler that hands each arrival to `mailbox` on zenoh's own thread (no Python thread of its own)."""
+        return zenoh.handlers.Callback(mailbox, indirect=False)
 
     def _on_reference_matching(self, status: zenoh.MatchingStatus) -> None:
         """Someone began to subscribe to this robot's reference, or the last one stopped (zenoh's thread)."""
@@ -316,7 +362,7 @@ class FleetLink:
             self._take_inbox(now)
             self._inbox_sub.undeclare()  # type: ignore[union-attr]
             self._reference_subs[self._inbox.number] = self._reference_ring(self._inbox.number)
-        self._inbox = ReferenceInbox(wanted, self.arrived, self.monotonic)
+        self._inbox = ReferenceInbox(wanted, self.arrived, self.monotonic if self.stamp_arrivals else None)
         # Called on zenoh's own thread (no Python thread of its own): it only keeps bytes and wakes.
         handler = zenoh.handlers.Callback(self._inbox, indirect=False)
         key = self.keys.reference(self.hierarchy.robots[wanted].label)
@@ -414,6 +460,10 @@ class FleetLink:
         self.session.put(key, encode(message), congestion_control=zenoh.CongestionControl.BLOCK)
         self._accept_formation(key, encode(message), now)
 
+    def status_due(self) -> bool:
+        """Whether `after_period` will publish the status at the end of this period."""
+        return self.monotonic() >= self._next_status
+
     def after_period(self, status: Callable[[], Status]) -> None:
         """Publish `status()` and ask again for commands (and the mission) when each is due."""
         tick = self.monotonic()
@@ -443,12 +493,14 @@ class FleetLink:
         if not (self.hears or self.is_leader or self.syncs or self._parent_pose_sub or self._pending_replies):
             self._last_now = now  # a hosted robot with nothing of its own to take: its host hears for it
             return
-        while self.hears and (sample := self._formation_sub.try_recv()) is not None:
-            self._accept_formation(str(sample.key_expr), sample.payload.to_bytes(), now)
-        if not self.is_leader and self.hears:  # the leader owns the mission; nobody else may restart its clock
-            while (sample := self._mission_sub.try_recv()) is not None:
-                self._accept_mission(sample.payload.to_bytes(), now)
-        self._answer_queries()
+        if self._news.up:  # a command, the mission or a query came
+            self._news.up = False  # before taking: what comes meanwhile raises it again
+            while self.hears and (sample := self._formations.try_recv()) is not None:
+                self._accept_formation(str(sample.key_expr), sample.payload.to_bytes(), now)
+            if not self.is_leader and self.hears:  # the leader owns the mission; nobody else may restart its clock
+                while (sample := self._missions.try_recv()) is not None:
+                    self._accept_mission(sample.payload.to_bytes(), now)
+            self._answer_queries()
         self.arrived.clear()  # what arrives from here on is news for the next step
         self._last_now = now
         self._take_inbox(now)
@@ -484,11 +536,14 @@ class FleetLink:
         """The references the inbox took since the last period, their arrivals made fleet time."""
         if self._inbox is None:
             return
-        to_fleet_s = None  # arrivals are stamped on the monotonic clock (cheap on zenoh's thread)
+        to_fleet_s = None
         while (waiting := self._inbox.take()) is not None:
-            if to_fleet_s is None:  # `now` was read a moment ago: microseconds off, for the trace only
-                to_fleet_s = now - self.monotonic()
-            self._keep_reference(self._inbox.number, waiting[0], now, waiting[1] + to_fleet_s)
+            payload, arrived_s = waiting
+            if arrived_s:  # stamped on the monotonic clock (cheap on zenoh's thread), made fleet time here:
+                if to_fleet_s is None:  # `now` was read a moment ago: microseconds off, for the trace only
+                    to_fleet_s = now - self.monotonic()
+                arrived_s += to_fleet_s
+            self._keep_reference(self._inbox.number, payload, now, arrived_s)
 
     def _keep_reference(self, ancestor: int, payload: bytes, now: float, arrived_s: float) -> None:
         """Offer a reference now, or (lazy references) keep it undecoded as the newest of its ancestor."""
@@ -515,7 +570,7 @@ class FleetLink:
 
     def _answer_queries(self) -> None:
         own_digest = None
-        while self._formation_queryable is not None and (query := self._formation_queryable.try_recv()) is not None:
+        while self._formation_queries is not None and (query := self._formation_queries.try_recv()) is not None:
             with query:
                 asked = query.parameters.get(SYNC_DIGEST)
                 if asked is not None:
@@ -528,7 +583,7 @@ class FleetLink:
                         for message in self.book.history(level):
                             query.reply(key, encode(message))
         if self.is_leader:
-            while (query := self._mission_queryable.try_recv()) is not None:
+            while (query := self._mission_queries.try_recv()) is not None:
                 with query:
                     if self.mission_t0 is not None:
                         query.reply(self.keys.mission, encode(Mission(t0=self.mission_t0)))

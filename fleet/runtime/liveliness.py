@@ -57,7 +57,10 @@ class LivelinessWatcher:
             return len(self._alive) if labels is None else sum(1 for label in labels if label in self._alive)
 
     def take_change(self) -> frozenset[Label] | None:
-        """The robots alive now if anything changed since the last call, else None."""
+        """The robots alive now if anything changed since the last call, else None. Called every period: the
+        flag is read first without the lock (a bool read whole; one set meanwhile is taken next period)."""
+        if not self._changed:
+            return None
         with self._lock:
             if not self._changed:
                 return None

@@ -10,7 +10,7 @@ from test_host_batch import PERIOD_S, Run, config
 
 from fleet.contract.keys import Keys
 from fleet.contract.wire import FormationMsg, Reference, encode
-from fleet.runtime.link import QUERY_TIMEOUT_S, SYNC_DIGEST, SYNC_PERIOD_S
+from fleet.runtime.link import QUERY_TIMEOUT_S, SYNC_DIGEST, SYNC_PERIOD_S, Mailbox, News
 from fleet.runtime.zenoh_session import get_all
 
 KEYS = Keys("mem")
@@ -111,3 +111,16 @@ def test_a_host_without_the_leader_wakes_when_its_top_robots_reference_arrives()
     assert host.wake.is_set()
     host.tick()
     assert not host.wake.is_set(), "what arrived before the step is taken by it"
+
+
+def test_a_mailbox_keeps_the_newest_as_a_ring_and_raises_the_news_its_link_shares() -> None:
+    news = News()
+    commands, queries = Mailbox[int](news, 3), Mailbox[str](news, 2)
+    assert commands.try_recv() is None and not news.up, "nothing came: the loop does not look"
+    for n in range(5):
+        commands(n)
+    assert news.up
+    news.up = False  # as the loop does before it takes
+    assert [commands.try_recv() for _ in range(4)] == [2, 3, 4, None], "the oldest gave way"
+    queries("who holds level 2?")
+    assert news.up and queries.try_recv() == "who holds level 2?"
