@@ -195,9 +195,15 @@ class Agent:
         """One control period: the leader's duties, the control step, status and sync when due."""
         now = None
         if self.fleet_time is not None:
-            self.time_check = self.fleet_time.check()
-            if self.clock is self.fleet_time:  # its own check's reading of its clock, a moment ago
+            # Fleet time alone while it holds (a third of the check's cost); the whole check, wall clock and
+            # all, for the status and when fleet time is unknown, too loose, or back after it was.
+            if self.time_check.ok and not self.link.status_due():
+                now = self.fleet_time.known_now()
+            if now is None:
+                self.time_check = self.fleet_time.check()
                 now = self.time_check.fleet_time_s
+            if self.clock is not self.fleet_time:  # a host's step clock: the reading is its own
+                now = None
         if self.time_check.ok:
             now = self.clock() if now is None else now
             if self.mission is not None:

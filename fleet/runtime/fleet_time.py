@@ -562,6 +562,15 @@ class FleetTime:
         estimate = self._estimate()
         return self.wall() if estimate is None else estimate.fleet_time_s(self._monotonic())
 
+    def known_now(self) -> float | None:
+        """Fleet time now if the carried estimate holds it within `max_uncertainty_s`, else None (`check`
+        then says why): the decision `check` makes, without the wall clock, which only the status needs.
+        An agent's period reads this, and the whole check when its status is due or this says None."""
+        if self._carried_at is None:
+            return None
+        carried = self._carried_at(self._monotonic())
+        return carried[0] if carried is not None and carried[1] <= self.max_uncertainty_s else None
+
     def check(self) -> TimeCheck:
         """Whether fleet time is known well enough to drive on, and the clock offset and its bound for the
         status (the bound also covers how far apart the wall and monotonic readings lay)."""

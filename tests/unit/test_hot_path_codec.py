@@ -149,3 +149,30 @@ def test_fleet_time_read_without_an_estimate_is_the_estimates_reading() -> None:
         estimate = client.estimate(mono[0])
         assert estimate is not None
         assert clock() == client.fleet_time_at(mono[0]) == estimate.fleet_time_s(mono[0])
+
+
+def test_known_now_makes_the_checks_decision_on_the_estimate_alone() -> None:
+    """An agent's period reads `known_now` (no wall clock), the whole `check` only for its status: the two
+    agree on whether fleet time may be driven on, and on the time, as the carried bound widens with silence."""
+    from memory_zenoh import MemoryZenoh
+
+    from fleet.contract.keys import Keys
+    from fleet.core.clock_sync import Exchange
+    from fleet.runtime.fleet_time import ESTIMATE_REUSE_S, FleetTime, TimeClient
+
+    mono = [50.0]
+    client = TimeClient(MemoryZenoh().session(), Keys("hot"), monotonic=lambda: mono[0])
+    clock = FleetTime(0.0023, wall=lambda: 2e9, monotonic=lambda: mono[0], source=client)  # 1.75 ms, +0.4 ms a s
+    assert clock.known_now() is None and not clock.check().ok, "unknown before any answer"
+    assert FleetTime(0.1, wall=lambda: 2e9).known_now() is None, "no source: the check decides"
+    client.sync.add(Exchange(49.998, 1.7e9 + 49.999, 1.7e9 + 49.9995, 50.0, "router", 0.001))
+    assert clock.known_now() is None, "an estimate not built yet: the check builds it"
+    decisions = []
+    for dt in (0.0, 0.5, 1.0, 2.0, ESTIMATE_REUSE_S * 0.99, ESTIMATE_REUSE_S * 1.5):
+        mono[0] = 50.0 + dt
+        check, known = clock.check(), clock.known_now()
+        assert (known is not None) == check.ok, f"{dt} s after the answer"
+        if known is not None:
+            assert known == client.fleet_time_at(mono[0]) and check.fleet_time_s in (None, known)
+        decisions.append(check.ok)
+    assert decisions == [True, True, True, False, False, False], "the bound crossed as it widened, both saw it"
