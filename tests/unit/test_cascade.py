@@ -237,7 +237,9 @@ def test_a_loop_that_spent_its_steps_steps_on_arrival_again_within_some_periods(
     stop, wake = threading.Event(), Wake()
     period_s, arrivals = 0.05, 30
     pacer = Pacer(period_s)
-    pacer._in_hand = 0.0  # as after a burst of late references
+    for _ in range(int(BURST_STEPS) + 1):  # a burst of late references: it spends the steps in hand
+        wake.set()
+        pacer.wait(stop, wake)
     sent: list[float] = []
 
     def parent() -> None:  # on its own clock: a reference every period, 4 ms after the loop's first step
