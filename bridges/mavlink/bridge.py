@@ -129,6 +129,7 @@ class MavlinkBridge(Bridge):
                     state, detail = "degraded", "; ".join(problems)
             extra = {
                 "connects": float(reader.connects),
+                "losses": float(reader.losses),
                 "signed_received": float(vehicle.signed_received),
                 "unsigned_received": float(reader.link.unsigned_received if reader.link is not None else 0),
             }

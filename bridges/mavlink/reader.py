@@ -55,6 +55,8 @@ class Reader:
         self.ready = False
         """Armed in GUIDED (or, observing, hearing the vehicle) on the current link."""
         self.connects = 0
+        self.losses = 0
+        """Links this reader dropped because the vehicle fell silent or the link closed."""
         self._lost_at_mono: float | None = None
         self._loss_reason = ""
         self.reconnect_times_s: list[float] = []
@@ -195,6 +197,7 @@ class Reader:
                 if self.closing.is_set():
                     return False
                 self._lost_at_mono = now
+                self.losses += 1
                 self.ready = False
                 self._loss_reason = closed or f"no HEARTBEAT from {self.url} for {silent_s:.1f} s"
                 detail = f"{self._loss_reason}; reconnecting"

@@ -40,6 +40,7 @@ class BridgeHealth:
     link_age_s: float = 0.0
     detail: str = ""
     extra: dict[str, float] = field(default_factory=dict)
+    """Counters of the bridge's own (the MAVLink bridge: connects, losses, signed and unsigned received)."""
 
     @property
     def ok(self) -> bool:

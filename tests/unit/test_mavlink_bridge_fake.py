@@ -87,7 +87,7 @@ def test_nobody_listening_fails_within_the_connect_timeout() -> None:
 
 def reader_noticed_the_loss(bridge: MavlinkBridge) -> bool:
     health = bridge.health()
-    return health.state == "lost" and "reconnecting" in health.detail
+    return health.state == "lost" and health.extra["losses"] == 1.0  # the reader dropped the link
 
 
 def test_a_silent_vehicle_is_lost_then_reconnected() -> None:
