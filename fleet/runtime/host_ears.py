@@ -10,7 +10,7 @@ drains each once a period and hands each robot's link what is its own (`FleetLin
 `hears` False so the link declares none of its own). The wire is unchanged: same keys, same tokens.
 
 A host without the leader steps as soon as the reference its top robots build on arrives: that
-one key comes by callback (it keeps the bytes and sets the host's wake), the others on rings.
+one key comes by callback (it keeps the sample and sets the host's wake), the others on rings.
 """
 
 from __future__ import annotations

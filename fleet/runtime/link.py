@@ -22,10 +22,11 @@ host's robots, and what it learns goes into each of their books.
 References come one way: each ancestor's on a ring channel, drained every period, so zenoh's
 receiving thread never takes the GIL for them. Three options change what is done with them:
 - `wake_on_reference` (an agent in its own process, a host's top robots): the ancestor currently
-  built on comes by callback instead (`ReferenceInbox`), which stamps its arrival and wakes the loop,
-  so the robot steps as soon as it arrives (the cascade). Only that one ancestor: a callback from
-  zenoh's thread costs a GIL hand-over per message (and kept its thread's Python thread state:
-  `zenoh_session.keep_thread_state`), the rings cost none.
+  built on comes by callback instead (`ReferenceInbox`), which keeps the sample and wakes the loop
+  (and, for the trace, stamps its arrival), so the robot steps as soon as it arrives (the
+  cascade). Only that one ancestor: a callback from zenoh's thread costs a GIL hand-over per
+  message (and kept its thread's Python thread state: `zenoh_session.keep_thread_state`), the
+  rings cost none.
 - `lazy_references` (a vectorised host): the newest payload of each ancestor waits undecoded until
   the step needs it (`take_reference`), or the next status period at the latest, when it is decoded
   (and a bad one rejected and counted).
@@ -363,7 +364,7 @@ class FleetLink:
             self._inbox_sub.undeclare()  # type: ignore[union-attr]
             self._reference_subs[self._inbox.number] = self._reference_ring(self._inbox.number)
         self._inbox = ReferenceInbox(wanted, self.arrived, self.monotonic if self.stamp_arrivals else None)
-        # Called on zenoh's own thread (no Python thread of its own): it only keeps bytes and wakes.
+        # Called on zenoh's own thread (no Python thread of its own): it only keeps the sample and wakes.
         handler = zenoh.handlers.Callback(self._inbox, indirect=False)
         key = self.keys.reference(self.hierarchy.robots[wanted].label)
         self._inbox_sub = self.session.declare_subscriber(key, handler)
