@@ -1,7 +1,7 @@
 # Everything a fresh machine with Python 3.11+ needs: `make demo`, `make test`, `make bench`.
 # The venv is made from the distribution's Python where it is 3.11+ with venv (Debian's is linked
-# statically and built with PGO and LTO: on it an agent costs about half the CPU it costs on a
-# default source build such as pyenv's, docs/benchmarks.md), else from the first python3 on PATH;
+# statically and built with PGO and LTO: on it an agent costs 35-50 % less CPU than on a default
+# source build such as pyenv's, docs/benchmarks.md), else from the first python3 on PATH;
 # `make PYTHON=...` chooses another.
 SYSTEM_PYTHON := $(shell /usr/bin/python3 -c 'import sys, ensurepip; sys.exit(sys.version_info < (3, 11))' 2>/dev/null && echo /usr/bin/python3)
 PYTHON ?= $(or $(SYSTEM_PYTHON),python3)

@@ -91,10 +91,16 @@ def main() -> None:
                 continue
             lines.append(
                 f"| scale | {r['robots']} robots, {r['robots_per_process']}/process: "
-                "missed periods mean / worst; CPU; Pss/robot; start-up | "
+                "missed periods mean / worst; CPU; Pss/robot; start-up; largest tracking error | "
                 f"{100 * r['missed_fraction_mean']:.2f} % / {100 * r['missed_fraction_worst']:.2f} %; "
                 f"{r['cpu_cores']:.2f} cores ({r['cpu_percent_of_core_per_robot']:.1f} %/robot); "
-                f"{r['pss_mb_per_robot']:.1f} MB; {r['startup_s']:.1f} s | {load_note(doc)} |"
+                f"{r['pss_mb_per_robot']:.1f} MB; {r['startup_s']:.1f} s; "
+                + (
+                    f"{1e3 * r['tracking_error_worst_m']:.1f} mm ({r['tracking_error_robots']} robots running)"
+                    if "tracking_error_worst_m" in r
+                    else "not measured"
+                )
+                + f" | {load_note(doc)} |"
             )
             if "cpu_per_robot_over_floor" in r:
                 f = r["floor"]

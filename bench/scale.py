@@ -10,6 +10,8 @@ processes of several robots each (`[fleet] robots_per_process`), and measures:
 - CPU: utime + stime of every process of the fleet (launcher, router, agents or hosts) over
   the window, as a share of one core, and per robot;
 - memory: proportional set size (Pss, so shared pages are split) of those processes, per robot;
+- the formation: the largest tracking error (distance to its virtual leader) any running robot's
+  status reported over the window;
 - the floor beside it (bench/floor.py, just before the case, as many bare-zenoh processes as the
   case starts, measured the same way): CPU per robot / floor CPU per process;
 - start-up in detail: CPU seconds each process had spent when its liveliness token appeared,
@@ -138,13 +140,19 @@ def measure(
     lock = threading.Lock()
     tokens = Tokens(config_path)
 
+    worst_error_m: dict[str, float] = {}  # over the window, each running robot's largest tracking error
+    measuring = threading.Event()
+
     def on_status(sample: zenoh.Sample) -> None:
         try:
             status = decode(Status, sample.payload.to_bytes())
         except WireError:
             return
+        who = str(sample.key_expr).split("/status/", 1)[1]
         with lock:
-            statuses[str(sample.key_expr).split("/status/", 1)[1]] = status
+            statuses[who] = status
+            if measuring.is_set() and status.state == RobotState.RUNNING:
+                worst_error_m[who] = max(worst_error_m.get(who, 0.0), status.tracking_error_m)
 
     def on_mission(sample: zenoh.Sample) -> None:
         try:
@@ -214,7 +222,9 @@ def measure(
             with lock:
                 before = {key: s.missed_periods for key, s in statuses.items()}
             cpu_before, wall_before = cpu_seconds(pids), time.monotonic()
+            measuring.set()
             time.sleep(window_s)
+            measuring.clear()
             cpu_after, wall_after = cpu_seconds(pids), time.monotonic()
             row["pss_mb_total"] = round(pss_mb(pids), 1)
             row["dropped_during_window"] = tokens.drops_since(wall_before)
@@ -233,6 +243,8 @@ def measure(
         cpu_cores=round((cpu_after - cpu_before) / elapsed, 3),
         cpu_percent_of_core_per_robot=round(100.0 * (cpu_after - cpu_before) / elapsed / len(labels), 2),
         pss_mb_per_robot=round(row["pss_mb_total"] / len(labels), 2),
+        tracking_error_worst_m=round(max(worst_error_m.values(), default=0.0), 4),
+        tracking_error_robots=len(worst_error_m),
     )
     return row
 
