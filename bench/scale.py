@@ -234,12 +234,15 @@ def measure(
     benchlib.assert_gone(str(config_path))
     elapsed = wall_after - wall_before
     periods = elapsed * rate_hz
-    missed = [after[key] - before[key] for key in after if key in before]
+    missed_by = {key: after[key] - before[key] for key in after if key in before}
+    missed = list(missed_by.values())
+    worst = sorted(missed_by.items(), key=lambda item: -item[1])[:3]
     row.update(
         robots_heard=len(missed),
         running=sum(1 for s in states if s == RobotState.RUNNING),
         missed_fraction_mean=round(sum(missed) / max(1, len(missed)) / periods, 5),
         missed_fraction_worst=round(max(missed, default=0) / periods, 5),
+        missed_worst_robots={key: round(count / periods, 5) for key, count in worst if count},
         cpu_cores=round((cpu_after - cpu_before) / elapsed, 3),
         cpu_percent_of_core_per_robot=round(100.0 * (cpu_after - cpu_before) / elapsed / len(labels), 2),
         pss_mb_per_robot=round(row["pss_mb_total"] / len(labels), 2),
