@@ -1,5 +1,12 @@
 """The control loop's clock: periods on absolute deadlines, missed ones counted, never drifting.
 
+A period whose deadline has passed when the loop comes to wait for it (a step that overran, or a
+loop woken late by a busy machine) begins at once: it is late, not missed. Only the periods an
+overrun passed wholly are missed and skipped, and the deadlines stay on their grid. Skipping a
+period late by a fraction of one would lose a step for a delay the next step makes good: with 103
+agent processes on 2 cores, nine in ten periods that had been counted missed were late by less
+than one period (docs/benchmarks.md).
+
 A loop may also be woken early (`wake`): a follower steps as soon as the reference it builds on
 arrives, not up to a period later, so a command cascades down the hierarchy in the time of its
 transport. Its period stays the bound: without a wake the loop steps on its deadlines as before.
@@ -68,7 +75,7 @@ class WakeLike(Protocol):
 
 
 class Pacer:
-    """Wait for the next period boundary; a loop that overran skips the periods it missed."""
+    """Wait for the next period boundary; a period come late begins at once, one overrun wholly is skipped."""
 
     def __init__(self, period_s: float) -> None:
         self.period_s = period_s
@@ -80,19 +87,23 @@ class Pacer:
         """Periods begun early, by a wake."""
         self.held_s = 0.0
         """How long wakes waited for the rate, in all."""
+        self.late = 0
+        """Periods begun after their deadline (at once, when the loop came to wait for them)."""
 
     def wait(self, stop: threading.Event, wake: WakeLike | None = None) -> int:
         """Sleep until the next period (or until `stop`, or `wake` is set: then the period begins at
         once, or as soon as the rate allows, and the deadlines are laid from then); returns how many
-        periods were missed."""
+        periods were missed. A period whose deadline has passed begins at once, without waiting."""
         self._next += self.period_s
         delay = self._next - time.monotonic()
         missed = 0
-        if delay < 0.0:
-            missed = int(-delay / self.period_s) + 1
+        if delay < 0.0:  # late: this period begins now; those passed wholly are missed
+            missed = int(-delay / self.period_s)
             self._next += missed * self.period_s
-            delay += missed * self.period_s
-        if wake is None:
+            self.late += 1
+            if wake is not None:
+                wake.clear()  # what woke it, if anything did, is stepped on now
+        elif wake is None:
             stop.wait(delay)
         elif wake.wait(delay) and not stop.is_set():  # `stop` is looked at by the caller within a period
             wake.clear()
