@@ -91,9 +91,11 @@ def main() -> None:
                 continue
             lines.append(
                 f"| scale | {r['robots']} robots, {r['robots_per_process']}/process: "
-                "missed periods mean / worst; CPU; Pss/robot; start-up; largest tracking error | "
+                "missed periods mean / worst; slowest robot's step rate; CPU; Pss/robot; start-up; "
+                "largest tracking error | "
                 f"{100 * r['missed_fraction_mean']:.2f} % / {100 * r['missed_fraction_worst']:.2f} %; "
-                f"{r['cpu_cores']:.2f} cores ({r['cpu_percent_of_core_per_robot']:.1f} %/robot); "
+                + (f"{r['rate_hz_slowest']:.2f} Hz; " if r.get("rate_hz_slowest") is not None else "not measured; ")
+                + f"{r['cpu_cores']:.2f} cores ({r['cpu_percent_of_core_per_robot']:.1f} %/robot); "
                 f"{r['pss_mb_per_robot']:.1f} MB; {r['startup_s']:.1f} s; "
                 + (
                     f"{1e3 * r['tracking_error_worst_m']:.1f} mm ({r['tracking_error_robots']} robots running)"

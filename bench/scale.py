@@ -7,6 +7,8 @@ processes of several robots each (`[fleet] robots_per_process`), and measures:
   every robot's liveliness token is seen);
 - missed control periods over a window of steady running: the increase of each robot's
   Status.missed_periods over the window, divided by the periods in it (window × rate);
+- each robot's step rate over the window: the increase of its Status.periods between its first
+  and last status in the window over their time apart; the slowest robots are named;
 - CPU: utime + stime of every process of the fleet (launcher, router, agents or hosts) over
   the window, as a share of one core, and per robot;
 - memory: proportional set size (Pss, so shared pages are split) of those processes, per robot;
@@ -39,6 +41,17 @@ from floor import cpu_seconds
 from fleet.config import load_config
 from fleet.contract.wire import Mission, RobotState, Status, WireError, decode
 from fleet.runtime.zenoh_session import open_session
+
+
+class StepRate:
+    """A robot's first and last status in the window: the periods it stepped between them, per second."""
+
+    def __init__(self, first: Status) -> None:
+        self.first = self.last = first
+
+    def rate_hz(self) -> float | None:
+        span_s = self.last.t - self.first.t
+        return (self.last.periods - self.first.periods) / span_s if span_s > 1.0 else None
 
 
 def pss_mb(pids: list[int]) -> float:
@@ -141,6 +154,7 @@ def measure(
     tokens = Tokens(config_path)
 
     worst_error_m: dict[str, float] = {}  # over the window, each running robot's largest tracking error
+    windows: dict[str, StepRate] = {}  # each robot's first and last status in the window
     measuring = threading.Event()
 
     def on_status(sample: zenoh.Sample) -> None:
@@ -153,6 +167,8 @@ def measure(
             statuses[who] = status
             if measuring.is_set() and status.state == RobotState.RUNNING:
                 worst_error_m[who] = max(worst_error_m.get(who, 0.0), status.tracking_error_m)
+            if measuring.is_set():
+                windows.setdefault(who, StepRate(status)).last = status
 
     def on_mission(sample: zenoh.Sample) -> None:
         try:
@@ -226,23 +242,27 @@ def measure(
             time.sleep(window_s)
             measuring.clear()
             cpu_after, wall_after = cpu_seconds(pids), time.monotonic()
-            row["pss_mb_total"] = round(pss_mb(pids), 1)
-            row["dropped_during_window"] = tokens.drops_since(wall_before)
-            with lock:
+            with lock:  # before Pss: reading a process's smaps stalls it
                 after = {key: s.missed_periods for key, s in statuses.items()}
                 states = [s.state for s in statuses.values()]
+                rates = {key: s.rate_hz() for key, s in windows.items()}
+            row["pss_mb_total"] = round(pss_mb(pids), 1)
+            row["dropped_during_window"] = tokens.drops_since(wall_before)
     benchlib.assert_gone(str(config_path))
     elapsed = wall_after - wall_before
     periods = elapsed * rate_hz
     missed_by = {key: after[key] - before[key] for key in after if key in before}
     missed = list(missed_by.values())
     worst = sorted(missed_by.items(), key=lambda item: -item[1])[:3]
+    slowest = sorted((rate, key) for key, rate in rates.items() if rate is not None)[:3]
     row.update(
         robots_heard=len(missed),
         running=sum(1 for s in states if s == RobotState.RUNNING),
         missed_fraction_mean=round(sum(missed) / max(1, len(missed)) / periods, 5),
         missed_fraction_worst=round(max(missed, default=0) / periods, 5),
         missed_worst_robots={key: round(count / periods, 5) for key, count in worst if count},
+        rate_hz_slowest=round(slowest[0][0], 2) if slowest else None,
+        rate_hz_slowest_robots={key: round(rate, 2) for rate, key in slowest},
         cpu_cores=round((cpu_after - cpu_before) / elapsed, 3),
         cpu_percent_of_core_per_robot=round(100.0 * (cpu_after - cpu_before) / elapsed / len(labels), 2),
         pss_mb_per_robot=round(row["pss_mb_total"] / len(labels), 2),
@@ -298,8 +318,13 @@ def main() -> None:
                 row = with_floor(row, floors[processes])
             rows.append(row)
             print(f"  {rows[-1]}", flush=True)
-    carried = [
-        r for r in rows if "error" not in r and r["missed_fraction_worst"] < 0.01 and r["running"] == r["robots"]
+    carried = [  # every robot running, none missing 1 % of its periods, and none stepping below 99 % of the rate
+        r
+        for r in rows
+        if "error" not in r
+        and r["missed_fraction_worst"] < 0.01
+        and r["running"] == r["robots"]
+        and (r["rate_hz_slowest"] or 0.0) >= 0.99 * r["rate_hz"]
     ]
     best = {
         per: max((r["robots"] for r in carried if r["robots_per_process"] == per), default=0)
@@ -310,13 +335,14 @@ def main() -> None:
         + (
             r["error"]
             if "error" in r
-            else f"missed worst {100 * r['missed_fraction_worst']:.2f} %, {r['cpu_cores']:.2f} cores, "
+            else f"missed worst {100 * r['missed_fraction_worst']:.2f} %, slowest {r['rate_hz_slowest']} Hz, "
+            f"{r['cpu_cores']:.2f} cores, "
             f"{r['pss_mb_per_robot']:.1f} MB/robot, start-up {r['startup_s']:.1f} s"
             + (f", {r['cpu_per_robot_over_floor']:.2f}x floor" if "cpu_per_robot_over_floor" in r else "")
         )
         for r in rows
     )
-    run.finish({"cases": rows, "floors": list(floors.values()), "largest_under_1pct_missed": best}, summary)
+    run.finish({"cases": rows, "floors": list(floors.values()), "largest_carried": best}, summary)
 
 
 if __name__ == "__main__":

@@ -200,6 +200,9 @@ class Status(Message):
     mode: str = Field(default="", max_length=32)
     link_age_s: Annotated[float, Field(ge=0.0, allow_inf_nan=False)] = 0.0
     missed_periods: Annotated[int, Field(ge=0)] = 0
+    """Control periods the robot's loop skipped because an overrun passed them wholly (a late one is stepped)."""
+    periods: Annotated[int, Field(ge=0)] = 0
+    """Control periods it stepped since it started: over two statuses, its step rate."""
     reference_from: str = Field(default="", max_length=16)
     """The ancestor whose virtual leader this robot's is built on ("" for the leader or none)."""
     clock_offset_s: Annotated[float, Field(ge=-1.0e10, le=1.0e10, allow_inf_nan=False)] = 0.0

@@ -142,6 +142,7 @@ class Agent:
             mode=health.mode[:32],
             link_age_s=max(0.0, health.link_age_s),
             missed_periods=self.counters.missed_periods,
+            periods=self.counters.periods,
             reference_from="" if source is None else str(self.config.hierarchy.robots[source].label),
             clock_offset_s=check.clock_offset_s,
             clock_uncertainty_s=check.uncertainty_s,

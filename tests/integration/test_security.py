@@ -292,15 +292,14 @@ with open_session(config.zenoh, identity=sys.argv[2]) as session:
 """A robot's stolen credentials answering every formation query: forged commands, then a flood."""
 
 
-def loop_rates_hz(watcher, labels: list[Label], since_s: float, until_s: float, rate_hz: float) -> dict[Label, float]:  # type: ignore[no-untyped-def]
-    """Each robot's own control-loop rate over [since_s, until_s]: its periods less the ones its
-    status says it missed (the watcher's pose counts also lose what the network drops)."""
+def loop_rates_hz(watcher, labels: list[Label], since_s: float, until_s: float) -> dict[Label, float]:  # type: ignore[no-untyped-def]
+    """Each robot's own control-loop rate over [since_s, until_s]: the periods its statuses say it
+    stepped (the watcher's pose counts also lose what the network drops)."""
     rates = {}
     with watcher.lock:
         for label in labels:
             inside = [st for st in watcher.statuses[label] if since_s <= st.t <= until_s]
-            missed = inside[-1].missed_periods - inside[0].missed_periods
-            rates[label] = rate_hz - missed / (inside[-1].t - inside[0].t)
+            rates[label] = (inside[-1].periods - inside[0].periods) / (inside[-1].t - inside[0].t)
     return rates
 
 
@@ -319,7 +318,7 @@ def test_a_stolen_robot_key_can_neither_reshape_nor_stall_the_fleet(tmp_path: Pa
             )
             quiet_from = time.time()
             time.sleep(5.0)  # the scheduled command (at 2 s) is held by everyone and has ended
-            quiet = loop_rates_hz(watcher, labels, quiet_from, time.time(), config.fleet.rate_hz)
+            quiet = loop_rates_hz(watcher, labels, quiet_from, time.time())
             with subprocess.Popen(  # its own process, as on the robot's computer
                 [sys.executable, "-c", INTRUDER, str(config_path), "robot-1-0-1", "12"],
                 stdout=subprocess.PIPE,
@@ -333,7 +332,7 @@ def test_a_stolen_robot_key_can_neither_reshape_nor_stall_the_fleet(tmp_path: Pa
             answered = int(last[-1])
             time.sleep(1.0)
             poses = pose_rates_hz(watcher, labels, attack_from, attack_until)
-            rates = loop_rates_hz(watcher, labels, attack_from, attack_until, config.fleet.rate_hz)
+            rates = loop_rates_hz(watcher, labels, attack_from, attack_until)
             errors = {label: slot_distance(*watcher.latest(label)) for label in labels}
             with watcher.lock:
                 rejected = max(s.rejected for label in labels for s in watcher.statuses[label][-3:])
