@@ -35,7 +35,7 @@ from typing import Any
 import benchlib
 import floor
 import zenoh
-from fleet_harness import launched, processes_mentioning, write_config
+from fleet_harness import launched, processes_mentioning, robot_pids, write_config
 from floor import cpu_seconds
 
 from fleet.config import load_config
@@ -65,18 +65,6 @@ def pss_mb(pids: list[int]) -> float:
         except OSError:
             pass
     return total_kb / 1024.0
-
-
-def robot_pids(config_path: Path) -> dict[str, int]:
-    """The pid of the process running each robot (`--robot L/I/J` or `--robots L/I/J,...`)."""
-    found: dict[str, int] = {}
-    for pid, cmdline in processes_mentioning(str(config_path)):
-        words = cmdline.split()
-        for flag in ("--robot", "--robots"):
-            if flag in words and words.index(flag) + 1 < len(words):
-                for label in words[words.index(flag) + 1].split(","):
-                    found[label] = pid
-    return found
 
 
 class Tokens:

@@ -75,12 +75,14 @@ def _fleet_time(config: FleetConfig) -> FleetTime:
     return fleet_time_for(config, wall)
 
 
-def _priorities() -> tuple[int, int]:
-    """The nice steps of a robot process's control loop and of its session group (fleet.ops.process)."""
+def _priorities(parent: bool = False) -> tuple[int, int]:
+    """The nice steps of a robot process's control loop and of its session group (fleet.ops.process);
+    a `parent` (a robot that others build on) leaves its group alone."""
     try:
-        return control_nice(), session_nice()
+        threads, group = control_nice(), session_nice()
     except ValueError as error:
         raise UsageError(str(error)) from None
+    return threads, 0 if parent else group
 
 
 def _below_zenoh(priorities: tuple[int, int]) -> str:
@@ -111,7 +113,7 @@ def cmd_agent(args: argparse.Namespace) -> int:
     config = _config(args.config)
     label = _label(config, args.robot)
     _positive("--duration", args.duration)
-    priorities = _priorities()
+    priorities = _priorities(parent=bool(config.hierarchy.children(config.hierarchy.by_label(label).number)))
     use_robot_runtime()
     stop = supervised()
     fleet_time = _fleet_time(config)

@@ -91,6 +91,18 @@ def processes_mentioning(marker: str) -> list[tuple[int, str]]:
     return found
 
 
+def robot_pids(config_path: Path) -> dict[str, int]:
+    """The pid of the process running each robot (`--robot L/I/J` or `--robots L/I/J,...`)."""
+    found: dict[str, int] = {}
+    for pid, cmdline in processes_mentioning(str(config_path)):
+        words = cmdline.split()
+        for flag in ("--robot", "--robots"):
+            if flag in words and words.index(flag) + 1 < len(words):
+                for label in words[words.index(flag) + 1].split(","):
+                    found[label] = pid
+    return found
+
+
 def task_files(pid: int, *names: str) -> Iterator[list[str]]:
     """The text of the files `names` of each thread of `pid` (/proc/<pid>/task/<tid>/...); a thread
     that ends meanwhile is skipped."""

@@ -10,12 +10,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zenoh
-from fleet_harness import Watcher, launched, run_fleet, slot_distance, terminate, watching, write_config
+from fleet_harness import Watcher, launched, robot_pids, run_fleet, slot_distance, terminate, watching, write_config
 from mcap.reader import make_reader
 
 from fleet.config import load_config
 from fleet.contract.keys import Keys
 from fleet.contract.wire import Reference, RobotState, decode
+from fleet.ops.process import SESSION_NICE
 from fleet.runtime.zenoh_session import open_session
 
 pytestmark = pytest.mark.integration
@@ -40,12 +41,28 @@ def test_example1_converges_with_every_robot_in_its_own_process(tmp_path: Path) 
             )
             # Every robot is its own process: nine agents besides the router.
             start_errors = [slot_distance(*watcher.latest(label)) for label in labels[1:]]
+            groups = session_group_nices(config_path)
+            assert set(groups) == {str(label) for label in labels}, groups
             # The followers start 0.58 m off their slots; the ideal run is within 1 mm after 20 s.
             # Every robot, the leader included, within 5 cm for 3 s on end; raises with every distance if not.
             watcher.wait_settled(labels, 0.05, 35.0)
         # The rest of --duration would prove nothing more (test_sim_and_launch_agree waits it out).
         assert terminate(launcher, 30.0) == 0, "fleet launch stops cleanly on SIGTERM"
     assert min(start_errors) > 0.3, f"followers should start off their slots: {start_errors}"
+    # The leaves' scheduling groups go below the router's; those of the robots others build on do not.
+    parents = {str(label) for label in labels if config.hierarchy.children(config.hierarchy.by_label(label).number)}
+    assert parents == {"0/0/0", "1/0/1", "1/0/2"}, parents
+    assert {label: nice for label, nice in groups.items() if label in parents} == dict.fromkeys(parents, 0), groups
+    assert {nice for label, nice in groups.items() if label not in parents} == {SESSION_NICE}, groups
+
+
+def session_group_nices(config_path: Path) -> dict[str, int]:
+    """The nice of each robot process's scheduling group (Linux autogroup: "/autogroup-123 nice 15")."""
+    assert Path("/proc/self/autogroup").exists(), "this kernel has no autogroup scheduling (CONFIG_SCHED_AUTOGROUP)"
+    return {
+        label: int(Path(f"/proc/{pid}/autogroup").read_text().split()[-1])
+        for label, pid in robot_pids(config_path).items()
+    }
 
 
 def test_a_reference_nobody_heard_reaches_a_subscriber_that_comes_late(tmp_path: Path) -> None:
