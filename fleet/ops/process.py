@@ -40,9 +40,9 @@ its session too, and there the control loop must not yield to the robot's other 
 started from a shell shares that shell's group and leaves it alone. Nor does a robot that others
 build on (the leader, a sub-leader: `fleet agent` for a robot with children): every robot below it
 waits for its reference, so each period's cascade starts with it, and it uses little CPU. With the
-leader's group lowered as well, 103 agents on 2 cores ran the leader at 44-46 Hz in 2 runs of 7 (it
+leader's group lowered as well, 103 agents on 2 cores ran the leader at 44-49 Hz in 4 runs of 11 (it
 woke 20 ms late and more while the followers' steps of the period before still ran) and the
-formation's error grew to 0.16 m; with the four parents' groups at 0, in none of 5
+formation's error grew to 0.16 m; with the four parents' groups at 0, in none of 9
 (docs/benchmarks.md). $FLEET_SESSION_NICE overrides it for the others (0: off)."""
 SESSION_NICE_ENV = "FLEET_SESSION_NICE"
 _AUTOGROUP = "/proc/self/autogroup"
