@@ -36,6 +36,9 @@ class RobotStatus(BaseModel):
     label: str
     alive: bool
     pose_rate_hz: float
+    loop_rate_hz: float | None = None
+    """The periods its control loop stepped per second, from its statuses over the window (None: fewer
+    than two statuses in it, or an agent too old to count them); poses heard also lose what the network drops."""
     pose_age_s: float | None
     """Now minus the last pose's own time `t`; None if no pose was heard."""
     x_m: float | None
@@ -74,6 +77,8 @@ class _Heard:
     pose: Pose | None = None
     status: Status | None = None
     status_heard_s: float | None = None
+    statuses: deque[tuple[float, Status]] = field(default_factory=lambda: deque(maxlen=64))
+    """The recent statuses with when each was heard: the loop rate."""
     alive: bool = False
 
 
@@ -101,6 +106,7 @@ class Observations:
             heard = self._of(label)
             if heard is not None:
                 heard.status, heard.status_heard_s = status, heard_s
+                heard.statuses.append((heard_s, status))
 
     def liveliness(self, label: Label, alive: bool) -> None:
         with self._lock:
@@ -148,6 +154,7 @@ def _row(label: Label, heard: _Heard, now_s: float, window_s: float, stale_after
         label=label.key(),
         alive=heard.alive,
         pose_rate_hz=recent / window_s,
+        loop_rate_hz=_loop_rate_hz(heard, now_s, window_s),
         pose_age_s=pose_age,
         x_m=None if pose is None else pose.x,
         y_m=None if pose is None else pose.y,
@@ -166,6 +173,14 @@ def _row(label: Label, heard: _Heard, now_s: float, window_s: float, stale_after
         safety_active=None if status is None else status.safety_active,
         closest_m=None if status is None else status.closest_m,
     )
+
+
+def _loop_rate_hz(heard: _Heard, now_s: float, window_s: float) -> float | None:
+    """The periods stepped between the first and last status heard in the window, per second of their own times."""
+    inside = [status for heard_s, status in heard.statuses if now_s - heard_s <= window_s]
+    if len(inside) < 2 or inside[-1].t <= inside[0].t or inside[-1].periods == 0:
+        return None
+    return (inside[-1].periods - inside[0].periods) / (inside[-1].t - inside[0].t)
 
 
 # ----- the shell -------------------------------------------------------------------------------
@@ -243,6 +258,7 @@ def render_table(status: FleetStatus):  # type: ignore[no-untyped-def]
         "robot",
         "alive",
         "pose Hz",
+        "loop Hz",
         "pose age s",
         "error m",
         "state",
@@ -257,7 +273,9 @@ def render_table(status: FleetStatus):  # type: ignore[no-untyped-def]
     ):
         table.add_column(
             column,
-            justify="right" if column in ("pose Hz", "pose age s", "error m", "link s", "closest m") else "left",
+            justify="right"
+            if column in ("pose Hz", "loop Hz", "pose age s", "error m", "link s", "closest m")
+            else "left",
             no_wrap=column in ("robot", "alive"),
         )
     for robot in status.robots:
@@ -266,6 +284,7 @@ def render_table(status: FleetStatus):  # type: ignore[no-untyped-def]
             robot.label,
             "yes" if robot.alive else "no",
             number(robot.pose_rate_hz, 1),
+            number(robot.loop_rate_hz, 1),
             number(robot.pose_age_s),
             number(robot.tracking_error_m, 3),
             robot.state or "-",

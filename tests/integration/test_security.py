@@ -36,7 +36,7 @@ CHILD, PARENT, VICTIM = Label(2, 1, 2), Label(1, 0, 1), Label(2, 1, 3)
 H_CHILD = np.array([-2.0, 1.5])  # example1.toml's offset of child 2 at level 2
 SPOOF_X_M = 1234.5
 # The leader's schedule must still pass the access rules: one command on level 1 that keeps it as is.
-MIN_LOOP_HZ = 40.0  # of 50: a robot's own loop during an attack (its periods less those it missed)
+MIN_LOOP_HZ = 40.0  # of 50: a robot's own loop during an attack (the periods its statuses say it stepped)
 SCHEDULE = [{"at_s": 2.0, "level": 1, "transform": {"beta": 2.0}, "duration_s": 0.0}]
 
 

@@ -85,6 +85,7 @@ def test_view_serves_the_scene_and_status_lists_every_robot(tmp_path: Path) -> N
             for robot in document["robots"]:
                 assert robot["alive"], robot
                 assert robot["pose_rate_hz"] > 10.0, robot
+                assert robot["loop_rate_hz"] is not None and robot["loop_rate_hz"] > 25.0, robot  # 50 Hz asked
                 assert robot["pose_age_s"] is not None and robot["pose_age_s"] < 2.0, robot
                 assert robot["state"] is not None and robot["bridge"] is not None, robot
             assert document["alive"] == document["total"] == len(labels)

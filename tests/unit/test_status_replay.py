@@ -17,9 +17,13 @@ def test_summary_lists_every_robot_with_rates_ages_and_flags() -> None:
         t = T0 + 0.02 * k
         observations.pose(LEADER, Pose(t=t, x=0.0, y=0.0, theta=0.0, v=0.0, omega=0.0), t)
     observations.pose(FOLLOWER, Pose(t=T0, x=1.0, y=0.0, theta=0.0, v=0.0, omega=0.0), T0)
-    observations.status(
-        LEADER, Status(t=T0 + 1.9, state="running", tracking_error_m=0.01, armed=True, mode="GUIDED"), T0 + 1.9
-    )
+    for k, periods in enumerate([1000, 1024, 1048, 1072]):  # every 0.5 s at 48 Hz, the last at T0 + 1.9 s
+        t = T0 + 0.4 + 0.5 * k
+        observations.status(
+            LEADER,
+            Status(t=t, state="running", tracking_error_m=0.01, armed=True, mode="GUIDED", periods=periods),
+            t,
+        )
     observations.status(FOLLOWER, Status(t=T0 + 1.9, state="degraded", bridge="lost"), T0 + 1.9)
     observations.liveliness(LEADER, True)
     observations.liveliness(FOLLOWER, True)
@@ -29,6 +33,8 @@ def test_summary_lists_every_robot_with_rates_ages_and_flags() -> None:
     leader, follower, silent = status.robots
     assert 45.0 <= leader.pose_rate_hz <= 51.0 and not leader.stale and not leader.degraded and leader.flags == []
     assert leader.armed is True and leader.mode == "GUIDED" and leader.tracking_error_m == 0.01
+    assert leader.loop_rate_hz is not None and abs(leader.loop_rate_hz - 48.0) < 1e-9, leader.loop_rate_hz
+    assert follower.loop_rate_hz is None, "one status, or an agent that does not count its periods: no loop rate"
     assert follower.stale and follower.degraded and "bridge lost" in follower.flags
     assert silent.stale and not silent.alive and silent.pose_age_s is None and "no pose" in silent.flags
 
