@@ -40,18 +40,8 @@ from floor import cpu_seconds
 
 from fleet.config import load_config
 from fleet.contract.wire import Mission, RobotState, Status, WireError, decode
+from fleet.ops.status import loop_rate_hz
 from fleet.runtime.zenoh_session import open_session
-
-
-class StepRate:
-    """A robot's first and last status in the window: the periods it stepped between them, per second."""
-
-    def __init__(self, first: Status) -> None:
-        self.first = self.last = first
-
-    def rate_hz(self) -> float | None:
-        span_s = self.last.t - self.first.t
-        return (self.last.periods - self.first.periods) / span_s if span_s > 1.0 else None
 
 
 def pss_mb(pids: list[int]) -> float:
@@ -142,7 +132,7 @@ def measure(
     tokens = Tokens(config_path)
 
     worst_error_m: dict[str, float] = {}  # over the window, each running robot's largest tracking error
-    windows: dict[str, StepRate] = {}  # each robot's first and last status in the window
+    windows: dict[str, tuple[Status, Status]] = {}  # each robot's first and last status in the window
     measuring = threading.Event()
 
     def on_status(sample: zenoh.Sample) -> None:
@@ -156,7 +146,7 @@ def measure(
             if measuring.is_set() and status.state == RobotState.RUNNING:
                 worst_error_m[who] = max(worst_error_m.get(who, 0.0), status.tracking_error_m)
             if measuring.is_set():
-                windows.setdefault(who, StepRate(status)).last = status
+                windows[who] = (windows.get(who, (status,))[0], status)
 
     def on_mission(sample: zenoh.Sample) -> None:
         try:
@@ -233,7 +223,7 @@ def measure(
             with lock:  # before Pss: reading a process's smaps stalls it
                 after = {key: s.missed_periods for key, s in statuses.items()}
                 states = [s.state for s in statuses.values()]
-                rates = {key: s.rate_hz() for key, s in windows.items()}
+                rates = {key: loop_rate_hz(*pair) for key, pair in windows.items()}
             row["pss_mb_total"] = round(pss_mb(pids), 1)
             row["dropped_during_window"] = tokens.drops_since(wall_before)
     benchlib.assert_gone(str(config_path))

@@ -75,11 +75,17 @@ class FleetStatus(BaseModel):
 class _Heard:
     pose_times_s: deque[float] = field(default_factory=lambda: deque(maxlen=4096))
     pose: Pose | None = None
-    status: Status | None = None
-    status_heard_s: float | None = None
     statuses: deque[tuple[float, Status]] = field(default_factory=lambda: deque(maxlen=64))
-    """The recent statuses with when each was heard: the loop rate."""
+    """The recent statuses with when each was heard (the newest last)."""
     alive: bool = False
+
+    @property
+    def status(self) -> Status | None:
+        return self.statuses[-1][1] if self.statuses else None
+
+    @property
+    def status_heard_s(self) -> float | None:
+        return self.statuses[-1][0] if self.statuses else None
 
 
 class Observations:
@@ -105,7 +111,6 @@ class Observations:
         with self._lock:
             heard = self._of(label)
             if heard is not None:
-                heard.status, heard.status_heard_s = status, heard_s
                 heard.statuses.append((heard_s, status))
 
     def liveliness(self, label: Label, alive: bool) -> None:
@@ -175,12 +180,18 @@ def _row(label: Label, heard: _Heard, now_s: float, window_s: float, stale_after
     )
 
 
-def _loop_rate_hz(heard: _Heard, now_s: float, window_s: float) -> float | None:
-    """The periods stepped between the first and last status heard in the window, per second of their own times."""
-    inside = [status for heard_s, status in heard.statuses if now_s - heard_s <= window_s]
-    if len(inside) < 2 or inside[-1].t <= inside[0].t or inside[-1].periods == 0:
+def loop_rate_hz(first: Status, last: Status) -> float | None:
+    """A robot's control-loop rate between two of its statuses: the periods it stepped, per second of
+    their own times (None: no time between them, or an agent too old to count its periods)."""
+    if last.t <= first.t or last.periods == 0:
         return None
-    return (inside[-1].periods - inside[0].periods) / (inside[-1].t - inside[0].t)
+    return (last.periods - first.periods) / (last.t - first.t)
+
+
+def _loop_rate_hz(heard: _Heard, now_s: float, window_s: float) -> float | None:
+    """The loop rate between the first and last status heard in the window."""
+    inside = [status for heard_s, status in heard.statuses if now_s - heard_s <= window_s]
+    return loop_rate_hz(inside[0], inside[-1]) if len(inside) >= 2 else None
 
 
 # ----- the shell -------------------------------------------------------------------------------

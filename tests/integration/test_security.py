@@ -28,6 +28,7 @@ from fleet.config import FleetConfig, load_config
 from fleet.contract.keys import Keys
 from fleet.core.hierarchy import LEADER, Label
 from fleet.core.transform import TransformParams, matrix
+from fleet.ops.status import loop_rate_hz
 from fleet.runtime.zenoh_session import open_session
 
 pytestmark = pytest.mark.integration
@@ -299,7 +300,9 @@ def loop_rates_hz(watcher, labels: list[Label], since_s: float, until_s: float) 
     with watcher.lock:
         for label in labels:
             inside = [st for st in watcher.statuses[label] if since_s <= st.t <= until_s]
-            rates[label] = (inside[-1].periods - inside[0].periods) / (inside[-1].t - inside[0].t)
+            rate = loop_rate_hz(inside[0], inside[-1])
+            assert rate is not None, f"{label}: no loop rate from its statuses over the window: {inside}"
+            rates[label] = rate
     return rates
 
 
