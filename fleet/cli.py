@@ -138,7 +138,8 @@ def cmd_agent(args: argparse.Namespace) -> int:
     stop = supervised()
     fleet_time = _fleet_time(config)
     restarts = restarts_from_env()
-    bridge = make_bridge(config, label, fleet_time, kept=LAUNCHER_PID_ENV in os.environ, resume=restarts > 0)
+    kept = LAUNCHER_PID_ENV in os.environ  # under `fleet launch`: what a restart needs is kept in out/
+    bridge = make_bridge(config, label, fleet_time, kept=kept, resume=restarts > 0)
     table = config.zenoh.at_site(args.site)
     session = _session_unless_stopped(table, stop, args.identity or robot_identity(label))
     if session is None:
@@ -157,6 +158,7 @@ def cmd_agent(args: argparse.Namespace) -> int:
             trace=args.trace,
             alone=True,
             restarts=restarts,
+            kept=kept,
         )
         log.info(
             "robot %s (number %d) up, %s bridge, %.0f Hz, %s",
@@ -221,6 +223,7 @@ def cmd_host(args: argparse.Namespace) -> int:
             trace=args.trace,
             fleet_time=fleet_time,
             restarts=restarts_from_env(),
+            kept=LAUNCHER_PID_ENV in os.environ,
         )
         log.info(
             "robots %s up in one process, %s bridges, %.0f Hz, %s",

@@ -12,8 +12,9 @@ from __future__ import annotations
 
 import json
 import logging
-import os
 from pathlib import Path
+
+from fleet.contract.kept import write_whole
 
 log = logging.getLogger("sim.signing_state")
 
@@ -63,9 +64,7 @@ class SigningState:
         data = {"timestamp": self.timestamp, "streams": [[*key, stamp] for key, stamp in sorted(self.streams.items())]}
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)
-            temporary = self.path.with_suffix(".tmp")
-            temporary.write_text(json.dumps(data))
-            os.replace(temporary, self.path)
+            write_whole(self.path, json.dumps(data))
         except OSError as error:
             log.warning("%s: cannot save the signing state: %s", self.path, error.strerror)
             return

@@ -33,7 +33,7 @@ from fleet.runtime.commands import FormationBook
 from fleet.runtime.control import Control, FollowerReference
 from fleet.runtime.fleet_time import FleetTime, TimeCheck
 from fleet.runtime.link import STATUS_PERIOD_S, Counters, FleetLink, LinkMode
-from fleet.runtime.mission import ExternalLeader, LeaderMission, TeleopControl
+from fleet.runtime.mission import ExternalLeader, LeaderMission, MissionMemory, TeleopControl
 from fleet.runtime.pacing import Pacer
 from fleet.runtime.references import Chooser, Chosen, ReferenceSource
 from fleet.runtime.safety_layer import Neighbourhood, SafetyLayer
@@ -58,10 +58,12 @@ class Agent:
         alone: bool = False,
         link_mode: LinkMode | None = None,
         restarts: int = 0,
+        kept: bool = False,
     ) -> None:
         """`alone`: in a process of its own (`fleet agent`), a follower steps as soon as the reference it
         builds on arrives and hears the ancestors above its parent only while the parent ails
-        (`LinkMode.agent`); `link_mode` instead: how a host's robot hears."""
+        (`LinkMode.agent`); `link_mode` instead: how a host's robot hears. `kept`: the leader keeps its
+        place on its path on disk for a restart (`MissionMemory`)."""
         self.config = config
         self.restarts = restarts
         """How many times this robot's process was started again after failing (its status says it)."""
@@ -87,7 +89,10 @@ class Agent:
         )
         self.keys: Keys = self.link.keys
         self.is_leader = self.link.is_leader
-        self.mission: LeaderMission | None = LeaderMission(config, self.link) if self.is_leader else None
+        self.mission: LeaderMission | None = None
+        if self.is_leader:
+            memory = MissionMemory(MissionMemory.path_for(config.fleet.name)) if kept else None
+            self.mission = LeaderMission(config, self.link, memory)
         self.follower: FollowerReference | None = None
         self.chooser: Chooser
         if self.link.external:

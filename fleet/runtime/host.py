@@ -41,8 +41,10 @@ from typing import Any
 import zenoh
 
 from bridges.sim import SimBridge
+from bridges.sim_state import SAVE_PERIOD_S, state_path
 from fleet.config import FleetConfig
-from fleet.contract.bridge import Bridge
+from fleet.contract.bridge import Bridge, MeasuredPose
+from fleet.contract.kept import Kept
 from fleet.contract.wire import Reference, Trace, WireError, decode, encode
 from fleet.core.hierarchy import Label
 from fleet.runtime.agent import STATUS_PERIOD_S, Agent
@@ -132,7 +134,10 @@ class Host:
         fleet_time: FleetTime | None = None,
         vectorised: bool = True,
         restarts: int = 0,
+        kept: bool = False,
     ) -> None:
+        """`kept` (under `fleet launch`): what a restart needs is kept on disk, the vectorised vehicles'
+        poses and the leader's place on its path; with `restarts` too, they start from there."""
         if len(labels) != len(bridges) or not labels:
             raise ValueError("a host needs one bridge per robot and at least one robot")
         self.config = config
@@ -141,7 +146,8 @@ class Host:
         self._clock = clock
         self.hosted = []
         # Vectorised, the host's sim vehicles become one array of the same model (`sim_fleet.py`).
-        self.sim_fleet, self._sim_bridges = _sim_fleet(config, bridges, clock) if vectorised else (None, [])
+        sims = _sim_fleet(config, labels, bridges, clock, kept, restarts > 0) if vectorised else (None, [])
+        self.sim_fleet, self._sim_bridges = sims
         if self.sim_fleet is not None:
             vehicles = iter(self.sim_fleet.vehicles)
             bridges = [next(vehicles) if isinstance(b, SimBridge) else b for b in bridges]
@@ -165,6 +171,7 @@ class Host:
                 self.neighbourhood,
                 link_mode=mode,
                 restarts=restarts,
+                kept=kept,
             )
             self.hosted.append(_Hosted(agent, step_clock))
         self.agents = [h.agent for h in self.hosted]
@@ -313,14 +320,29 @@ def _link_mode(
 
 
 def _sim_fleet(
-    config: FleetConfig, bridges: Sequence[Bridge], clock: Callable[[], float]
+    config: FleetConfig,
+    labels: Sequence[Label],
+    bridges: Sequence[Bridge],
+    clock: Callable[[], float],
+    kept: bool,
+    resume: bool,
 ) -> tuple[SimFleet | None, list[SimBridge]]:
     """One array for the host's sim bridges, from where each vehicle stands, with the fleet's limits
-    (those `bridge_factory` gives every `SimBridge`); None when the host has none."""
+    (those `bridge_factory` gives every `SimBridge`); None when the host has none. `kept`: their poses
+    on disk in one file named for the host's first robot; `resume`: they start from there."""
     sims = [b for b in bridges if isinstance(b, SimBridge)]
     if not sims:
         return None, []
-    return SimFleet([b.latest_pose() for b in sims], config.robot.limits(), clock), sims
+    poses = [b.latest_pose() for b in sims]
+    if not kept:
+        return SimFleet(poses, config.robot.limits(), clock), sims
+    memory = Kept(state_path(config.fleet.name, f"host-{labels[0].key()}"), 3 * len(sims), SAVE_PERIOD_S)
+    stood = memory.load() if resume else None
+    if stood is not None:
+        xyt = [stood[3 * k : 3 * k + 3] for k in range(len(poses))]
+        poses = [MeasuredPose(p.t_s, x, y, theta, 0.0, 0.0) for p, (x, y, theta) in zip(poses, xyt, strict=True)]
+        log.info("the host's %d sim vehicles start where the last host left them", len(poses))
+    return SimFleet(poses, config.robot.limits(), clock, memory), sims
 
 
 def parse_robots(config: FleetConfig, text: str) -> list[Label]:

@@ -5,7 +5,9 @@ sets off, announces the fleet's start on `mission` and carries out the config's 
 publishing each formation command SCHEDULE_LEAD_S before it starts, on the same keys an operator
 would use. Its reference is its path at its own mission time, which only runs while it sees its
 fleet: cut off from every robot (its router gone, say), the leader stops too, and carries on
-from there when they return.
+from there when they return. Under `fleet launch` it keeps its place on its path on disk
+(`MissionMemory`): restarted, it takes the fleet's t0 and carries on from that place, its pauses
+and its own absence counted as paused, as its robots stood still meanwhile.
 
 An external leader (`[leader] path = "external"`) is driven by someone else: its own measured
 motion is the fleet's reference, and a driver's teleop is passed on to its vehicle.
@@ -14,11 +16,13 @@ motion is the fleet's reference, and a driver's teleop is passed on to its vehic
 from __future__ import annotations
 
 import logging
+from pathlib import Path
 
 import numpy as np
 
 from fleet.config import FleetConfig
 from fleet.contract.bridge import MeasuredPose
+from fleet.contract.kept import KEPT_DIR, Kept
 from fleet.contract.wire import SCHEDULE_LEAD_S, FormationMsg, RobotState
 from fleet.core.estimation import RateEstimator
 from fleet.core.formation import Heading
@@ -47,10 +51,26 @@ def _chosen(state: LeaderState, paused: bool = False, blocked: str = "") -> Chos
     )
 
 
-class LeaderMission:
-    """The leader's duties each period: set off when it may, publish the schedule when due."""
+class MissionMemory(Kept):
+    """The leader's place on its path, on disk: the fleet's t0, mission time, path time and path rate."""
 
-    def __init__(self, config: FleetConfig, link: FleetLink) -> None:
+    SAVE_PERIOD_S = 0.1
+    """A restarted leader resumes at most this far behind where its predecessor was (speed × 0.1 s)."""
+
+    def __init__(self, path: Path) -> None:
+        super().__init__(path, 4, self.SAVE_PERIOD_S)
+
+    @staticmethod
+    def path_for(fleet: str) -> Path:
+        """out/mission-state/<fleet>.json, beside the vehicles' out/sim-state/."""
+        return KEPT_DIR / "mission-state" / f"{fleet}.json"
+
+
+class LeaderMission:
+    """The leader's duties each period: set off when it may, publish the schedule when due. With
+    `memory`, its place on its path is kept there and a restart carries on from it."""
+
+    def __init__(self, config: FleetConfig, link: FleetLink, memory: MissionMemory | None = None) -> None:
         self.config = config
         self.link = link
         self.hierarchy = config.hierarchy
@@ -64,6 +84,9 @@ class LeaderMission:
         self.planner = LivePlanner(config, link, self.path) if config.planning else None
         self._mission_s = 0.0
         self._scheduled = False
+        self.memory = memory
+        self._resumed: tuple[float, float, float] | None = None
+        """Restarted: where its predecessor was (mission time, path time, path rate)."""
 
     def declare(self) -> None:
         if self.planner is not None:
@@ -77,16 +100,33 @@ class LeaderMission:
         t0 = self.link.mission_t0
         if t0 is None:
             self._maybe_set_off(now)
-        elif not self._scheduled:  # restarted mid-run: the schedule from the fleet's t0, what has not ended
-            self._scheduled = True
-            commands = self.config.schedule_commands(t0)
-            self._schedule = [(level, to_message(c)) for level, c in commands if c.start_s + c.duration_s > now]
-            log.info("the fleet set off at %.3f, before this leader started: carrying on its mission", t0)
+        elif not self._scheduled:
+            self._join(t0, now)
         self._publish_due_commands(now)
         if self.planner is not None and self.link.mission_t0 is not None:
             if self.planner.replanner is None:
-                self.planner.set_off(self.link.mission_t0)
+                self.planner.set_off(self.link.mission_t0, self._resumed)
             self.planner.tick(now, self._mission_s)
+
+    def _join(self, t0: float, now: float) -> None:
+        """Restarted mid-run: the schedule from the fleet's t0, what has not ended; the path from the
+        place its predecessor kept, if it kept one of this mission."""
+        self._scheduled = True
+        commands = self.config.schedule_commands(t0)
+        self._schedule = [(level, to_message(c)) for level, c in commands if c.start_s + c.duration_s > now]
+        log.info("the fleet set off at %.3f, before this leader started: carrying on its mission", t0)
+        kept = self.memory.load() if self.memory is not None else None
+        if kept is None or kept[0] != t0:
+            log.warning("no place on the path kept for this mission: the path goes on from the fleet's t0")
+            return
+        _, mission_s, tau_s, rate = kept
+        self._paused_total_s = max(0.0, now - t0 - mission_s)
+        self._resumed = (mission_s, tau_s, rate)
+        log.info(
+            "carrying on the path from mission time %.2f s, where the last leader was (%.1f s paused in all)",
+            mission_s,
+            self._paused_total_s,
+        )
 
     def _maybe_set_off(self, now: float) -> None:
         alive = self.link.liveliness.alive()
@@ -124,6 +164,8 @@ class LeaderMission:
         """The path at the leader's own mission time (0 until it sets off), held while paused."""
         path_time = 0.0
         t0 = self.link.mission_t0
+        if t0 is not None and not self._scheduled:  # heard in this period's intake, before the tick
+            self._join(t0, now_s)
         if t0 is not None:
             in_sight = self._fleet_in_sight()
             if not in_sight and not self.paused:
@@ -135,8 +177,11 @@ class LeaderMission:
             self.paused = not in_sight
             path_time = (self._paused_since if self.paused else now_s) - t0 - self._paused_total_s
         self._mission_s = path_time
-        planned = self.planner is not None and self.planner.replanner is not None
-        state = self.planner.leader(path_time) if planned and self.planner is not None else self.path.at(path_time)
+        replanner = self.planner.replanner if self.planner is not None else None
+        state = replanner.leader(path_time) if replanner is not None else self.path.at(path_time)
+        if t0 is not None and self.memory is not None:
+            tau_s, rate = (replanner.clock.tau(path_time), replanner.clock.rate_to) if replanner else (path_time, 1.0)
+            self.memory.save(now_s, t0, path_time, tau_s, rate)
         if self.paused:
             state = LeaderState(state.x_m, state.y_m, state.theta_rad, 0.0, 0.0, 0.0, 0.0)
         return _chosen(state, self.paused, self.planner.blocked if self.planner is not None else "")

@@ -23,6 +23,7 @@ from fleet.config import FleetConfig
 from fleet.contract.planning import heard_map
 from fleet.contract.wire import OBSTACLE_KEEP_S, SCHEDULE_LEAD_S, Obstacle, WireError, decode, encode, plan_message
 from fleet.core.paths import LeaderPath, LeaderState
+from fleet.core.planner.path_clock import PathClock
 from fleet.core.planner.replanner import Decision, Replanner
 from fleet.core.planner.world_map import WorldMap
 from fleet.core.timeline import Timeline
@@ -59,18 +60,17 @@ class LivePlanner:
         with self._lock:
             self._pending[str(sample.key_expr)] = sample.payload.to_bytes()
 
-    def set_off(self, t0_s: float) -> None:
-        """The fleet started at `t0_s`: the nominal shapes are the levels' and the schedule's from then."""
+    def set_off(self, t0_s: float, resumed: tuple[float, float, float] | None = None) -> None:
+        """The fleet started at `t0_s`: the nominal shapes are the levels' and the schedule's from then.
+        `resumed` (mission time, path time, rate): a restarted leader's path clock carries on from there."""
         nominal = [Timeline(level.transform.build()) for level in self.config.levels]
         for level, command in self.config.schedule_commands(t0_s):
             nominal[level - 1].add(command)
-        self.replanner = Replanner(self.link.book.formation, nominal, self.config.planner_settings(), self.path)
-
-    def leader(self, mission_s: float) -> LeaderState:
-        """The leader's reference at mission time: its path, at the rate the planner lets it drive."""
-        if self.replanner is None or self.path is None:
-            raise ValueError("the planner drives a path once the fleet has set off")
-        return self.replanner.leader(mission_s)
+        settings = self.config.planner_settings()
+        self.replanner = Replanner(self.link.book.formation, nominal, settings, self.path)
+        if resumed is not None:
+            mission_s, tau_s, rate = resumed
+            self.replanner.clock = PathClock.resumed(mission_s, tau_s, rate, settings.stop_s)
 
     def tick(self, now_s: float, mission_s: float, leader_now: LeaderState | None = None) -> None:
         """Take a finished step's decision; start the next step when one is due."""

@@ -13,14 +13,18 @@ import numpy as np
 
 from bridges.sim import HEALTH
 from fleet.contract.bridge import Bridge, BridgeHealth, Clock, MeasuredPose
+from fleet.contract.kept import Kept
 from fleet.core.arrays import Array
 from fleet.core.unicycle import VehicleLimits, VehicleState, step
 
 
 class SimFleet:
-    """The simulated vehicles of one host, starting at `poses`, with the vehicle `limits` of the fleet."""
+    """The simulated vehicles of one host, starting at `poses`, with the vehicle `limits` of the fleet;
+    with `memory`, every vehicle's x, y, θ kept there as they drive (one file for the host)."""
 
-    def __init__(self, poses: list[MeasuredPose], limits: VehicleLimits, clock: Clock) -> None:
+    def __init__(
+        self, poses: list[MeasuredPose], limits: VehicleLimits, clock: Clock, memory: Kept | None = None
+    ) -> None:
         if not poses:
             raise ValueError("a sim fleet needs at least one vehicle")
         self.state = VehicleState(
@@ -35,6 +39,7 @@ class SimFleet:
         self.v_cmd_mps = np.zeros(len(poses))
         self.omega_cmd_radps = np.zeros(len(poses))
         self.t_s: float | None = None
+        self.memory = memory
         self.vehicles = [SimVehicle(self, k) for k in range(len(poses))]
 
     def advance(self) -> float:
@@ -44,6 +49,9 @@ class SimFleet:
             self.t_s = now
         step(self.state, self.v_cmd_mps, self.omega_cmd_radps, now - self.t_s, self.limits)
         self.t_s = now
+        if self.memory is not None and now >= self.memory.due_s:
+            s = self.state
+            self.memory.save(now, *np.column_stack((s.x_m, s.y_m, s.theta_rad)).ravel().tolist())
         return now
 
     def pose_rows(self) -> Array:

@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import itertools
 import logging
+import math
+from pathlib import Path
 
 import pytest
 from memory_bridge import MemoryBridge, VirtualClock
@@ -313,6 +315,56 @@ def test_the_leader_pauses_while_no_robot_is_in_sight_and_carries_on_after() -> 
     assert (resumed.x, resumed.y) == pytest.approx((held[-1].x, held[-1].y))
     scene.period()
     assert scene.references(LEADER)[-1].x - resumed.x == pytest.approx(PERIOD_S, abs=0.01)
+
+
+def test_a_restarted_leader_carries_on_its_path_from_where_the_last_one_was(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Under `fleet launch` the leader keeps its place on its path on disk: restarted 10 s after a 3 s
+    pause and its own death, it carries on from that place, not from now − t0 (its robots stood still)."""
+    monkeypatch.chdir(tmp_path)  # out/mission-state/ goes here
+    cfg = config()
+    scene = Scene(cfg, LEADER)
+    scene.agent = Agent(cfg, LEADER, scene.network.session(), scene.bridge, scene.clock, scene.clock, kept=True)
+    scene.agent.declare()
+    scene.bridge.place(scene.now, 0.0, 0.0, 0.0)
+    followers = (FOLLOWER, Label(1, 0, 2))
+    tokens = [scene.fleet.liveliness().declare_token(scene.keys.alive(label)) for label in followers]
+    for _ in range(20):
+        scene.period()
+    t0 = scene.agent.mission_t0
+    assert t0 is not None and scene.agent.state == RobotState.RUNNING
+    for token in tokens:  # 3 s with no robot in sight: the leader's path pauses
+        token.undeclare()
+    for _ in range(30):
+        scene.period()
+    assert scene.agent.state == RobotState.PAUSED
+    tokens = [scene.fleet.liveliness().declare_token(scene.keys.alive(label)) for label in followers]
+    for _ in range(10):
+        scene.period()
+    last = scene.references(LEADER)[-1]
+    scene.agent.close()  # the leader dies; 10 s pass, and a robot that knows t0 answers the new one
+    scene.clock.advance(10.0)
+    follower = Agent(cfg, FOLLOWER, scene.network.session(), MemoryBridge(), scene.clock, scene.clock)
+    follower.declare()
+    scene.fleet.put(scene.keys.mission, encode(Mission(t0=t0)))
+    follower.step(scene.now)
+    scene.bridge = MemoryBridge()  # the vehicle where it stopped
+    scene.bridge.place(scene.now, last.x, last.y, last.theta)
+    restarted = Agent(
+        cfg, LEADER, scene.network.session(), scene.bridge, scene.clock, scene.clock, restarts=1, kept=True
+    )
+    scene.agent = restarted
+    restarted.declare()
+    for _ in range(5):
+        scene.period()
+        follower.step(scene.now)
+    assert restarted.mission_t0 == t0, "the fleet's t0, not a new start"
+    back = scene.references(LEADER)[-1]
+    assert math.hypot(back.x - last.x, back.y - last.y) < 1.0 * 6 * PERIOD_S, "a few periods on from the last"
+    forgetful = cfg.leader.build().at(scene.now - t0)  # a leader that forgot its pauses and its absence
+    assert math.hypot(back.x - forgetful.x_m, back.y - forgetful.y_m) > 5.0
+    assert len(tokens) == 2
 
 
 # ----- fleet time --------------------------------------------------------------------------------

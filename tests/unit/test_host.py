@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
+import numpy as np
 import pytest
 from memory_bridge import MemoryBridge, VirtualClock
 from memory_zenoh import MemoryZenoh
@@ -10,6 +13,7 @@ from test_agent import FLEET_EPOCH_S, PERIOD_S, FixedSource, config
 from fleet.contract.keys import Keys
 from fleet.contract.wire import Mission, Reference, RobotState, Status, Trace, decode
 from fleet.runtime.fleet_time import FleetTime
+from fleet.runtime.bridge_factory import make_bridge
 from fleet.runtime.host import Host
 
 
@@ -116,3 +120,46 @@ def test_a_tracing_host_without_fleet_time_holds_its_robots_and_still_traces_the
     source.set(FLEET_EPOCH_S, 0.001)  # fleet time arrives: the robots take their references again
     run_periods(host, bridges, clock, 3)
     assert all(agent.state != RobotState.NO_TIME for agent in host.agents)
+
+
+def test_a_restarted_hosts_sim_vehicles_start_where_the_last_host_left_them(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Under `fleet launch` a host keeps its vectorised vehicles' poses on disk (one file for the host);
+    one started again (restarts > 0) puts them there, not at the config's start."""
+    monkeypatch.chdir(tmp_path)  # out/sim-state/ goes here
+    cfg = config()
+    labels = cfg.robot_labels()
+    clock, network = VirtualClock(), MemoryZenoh()
+
+    def host(restarts: int) -> Host:
+        bridges = [make_bridge(cfg, label, clock) for label in labels]
+        return Host(cfg, labels, network.session(), bridges, clock, monotonic=clock, restarts=restarts, kept=True)
+
+    first = host(0)
+    first.declare()
+    for _ in range(30):
+        clock.advance(PERIOD_S)
+        first.tick()
+    assert first.sim_fleet is not None
+    driven = first.sim_fleet.pose_rows()[:, 1:4].copy()
+    assert np.linalg.norm(driven[:, :2] - [cfg.start_pose(n)[:2] for n in range(len(labels))], axis=1).min() > 1.0
+    first.close()
+    again = host(1)
+    again.declare()
+    assert again.sim_fleet is not None
+    np.testing.assert_allclose(again.sim_fleet.pose_rows()[:, 1:4], driven, atol=1.0 * PERIOD_S)
+    again.close()
+    fresh = Host(
+        cfg,
+        labels,
+        network.session(),
+        [make_bridge(cfg, label, clock) for label in labels],
+        clock,
+        monotonic=clock,
+        kept=True,
+    )
+    fresh.declare()
+    assert fresh.sim_fleet is not None, "not a restart: the config's start"
+    np.testing.assert_allclose(fresh.sim_fleet.pose_rows()[:, 1:3], [cfg.start_pose(n)[:2] for n in range(len(labels))])
+    fresh.close()

@@ -200,6 +200,14 @@ def test_the_path_clock_stops_and_goes_smoothly() -> None:
         clock.change(20.0, 1.5, 1.0)
 
 
+def test_a_resumed_path_clock_carries_on_from_its_place_from_rest() -> None:
+    """A restarted leader's clock: path time 6 s at mission time 20 s, from rest up to rate 1 over 2 s."""
+    clock = PathClock.resumed(20.0, 6.0, 1.0, 2.0)
+    assert clock.tau(20.0) == pytest.approx(6.0) and clock.rate(20.0) == (0.0, 0.0)
+    assert clock.tau(22.0) == pytest.approx(7.0), "half the ramp's time: a min-jerk ramp from 0 to 1"
+    assert clock.rate(22.0)[0] == 1.0 and clock.tau(25.0) == pytest.approx(10.0)
+
+
 # ----- the receding horizon ---------------------------------------------------------------------
 def test_the_corridor_fits_and_the_nominal_shape_comes_back() -> None:
     config = corridor()

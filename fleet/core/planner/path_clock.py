@@ -47,6 +47,12 @@ class PathClock:
 
     ramps: list[_Ramp] = field(default_factory=lambda: [_Ramp(0.0, 0.0, 1.0, 1.0, 0.0)])
 
+    @classmethod
+    def resumed(cls, mission_s: float, tau_s: float, rate: float, ramp_s: float) -> PathClock:
+        """A clock carrying on from path time `tau_s` at mission time `mission_s`, from rest up to `rate`
+        over `ramp_s` (a restarted leader: its fleet stood still while it was away)."""
+        return cls([_Ramp(mission_s, tau_s, 0.0, rate, max(0.0, ramp_s))])
+
     def _at(self, t_s: float) -> _Ramp:
         k = bisect.bisect_right([r.since_s for r in self.ramps], t_s) - 1
         return self.ramps[max(k, 0)]
