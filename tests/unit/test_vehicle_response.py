@@ -70,3 +70,45 @@ def test_lead_carries_the_reference_along_its_arc_or_at_its_acceleration() -> No
     assert (x, y) == pytest.approx((0.55, 0.025)) and v == pytest.approx(math.hypot(1.2, 0.1))
     assert theta == pytest.approx(math.atan2(0.1, 1.2))
     assert omega == pytest.approx((1.2 * 0.2 - 0.1 * 0.4) / (1.2**2 + 0.1**2))
+
+
+def swing(t_s: float) -> tuple[tuple[float, float, float, float, float], tuple[float, float, float, float]]:
+    """A slot driving along x at 0.8 m/s that swings 1 m ahead and 1.5 m to the left over 4 s from 5 s (a
+    min-jerk move, as a formation change's): its (x, y, θ, v̄, ω̄) and (vx, vy, ax, ay)."""
+    u = min(max((t_s - 5.0) / 4.0, 0.0), 1.0)
+    s = 10 * u**3 - 15 * u**4 + 6 * u**5
+    ds = (30 * u**2 - 60 * u**3 + 30 * u**4) / 4.0
+    dds = (60 * u - 180 * u**2 + 120 * u**3) / 16.0
+    vx, vy, ax, ay = SPEED_MPS + 1.0 * ds, 1.5 * ds, 1.0 * dds, 1.5 * dds
+    v = math.hypot(vx, vy)
+    return (SPEED_MPS * t_s + 1.0 * s, 1.5 * s, math.atan2(vy, vx), v, (vx * ay - vy * ax) / v**2), (vx, vy, ax, ay)
+
+
+def lagged_run(response: VehicleResponse, lag_s: float = 0.25) -> float:
+    """RMS distance from the swinging slot over 4-12 s, for a vehicle whose speed and turn rate follow its
+    command with a first-order lag of `lag_s` (ArduRover's speed: 0.25 s after 0.1 s of dead time)."""
+    (x, y, theta, v, omega), _ = swing(0.0)
+    gains, rest = Gains(1.0, 1.0, 1.0), RestPolicy()
+    squares = []
+    for k in range(round(12.0 / PERIOD_S)):
+        t = k * PERIOD_S
+        reference, point = swing(t)
+        v_cmd, omega_cmd, error = steer_one(x, y, theta, reference, gains, rest)
+        forward_v, forward_omega = response.feedforward(t, reference, point)
+        v_cmd, omega_cmd = v_cmd + forward_v, omega_cmd + forward_omega
+        blend = PERIOD_S / (lag_s + PERIOD_S)
+        v, omega = v + blend * (v_cmd - v), omega + blend * (omega_cmd - omega)
+        x, y, theta = arc_one(x, y, theta, v, omega, PERIOD_S)
+        if t >= 4.0:
+            squares.append(error * error)
+    return math.sqrt(sum(squares) / len(squares))
+
+
+def test_feedforward_lets_a_lagging_vehicle_follow_a_slot_that_speeds_up_and_turns() -> None:
+    assert VehicleResponse(0.0, 0.0, 2.0, 2.0).feedforward(0.0, *swing(6.0)) == (0.0, 0.0), "off by default"
+    late = lagged_run(VehicleResponse(0.0, 0.0, 2.0, 2.0))
+    forward = lagged_run(VehicleResponse(0.0, 0.0, 2.0, 2.0, feedforward_s=0.25))
+    ideal = lagged_run(VehicleResponse(0.0, 0.0, 2.0, 2.0), lag_s=0.0)
+    assert ideal < 0.01, f"no lag: millimetres, the law's own at 20 Hz through the swing ({ideal:.5f} m)"
+    assert late > 0.05, f"a 0.25 s lag through the swing: centimetres ({late:.4f} m)"
+    assert forward < 0.2 * late, f"with the feed-forward: {forward:.4f} m against {late:.4f} m"
