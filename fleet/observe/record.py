@@ -30,7 +30,7 @@ from pathlib import Path
 from typing import Any
 
 import zenoh
-from mcap.writer import CompressionType, Writer
+from mcap.writer import CompressionType, IndexType, Writer
 
 from fleet.config import FleetConfig
 from fleet.contract.keys import Keys
@@ -86,7 +86,14 @@ class Recording:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._file = self.path.open("wb")
-        self._writer = Writer(self._file, chunk_size=256 * 1024, compression=CompressionType.ZSTD)
+        # No message indexes (optional in MCAP; readers seek by chunk): the writer holds every chunk's index
+        # until the summary at close, and with one per channel it grew 10-16 MB an hour at a flush a second.
+        self._writer = Writer(
+            self._file,
+            chunk_size=256 * 1024,
+            compression=CompressionType.ZSTD,
+            index_types=IndexType.ALL & ~IndexType.MESSAGE,
+        )
         self._writer.start(profile="", library="hierarchical-fleet")
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}

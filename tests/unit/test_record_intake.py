@@ -210,3 +210,28 @@ def test_the_closest_pair_is_the_brute_force_one() -> None:
                     best, pair = gap, (str(a.label), str(b.label))
         summary = safety_summary(Scene(T0, marks, (), (), {}))
         assert summary.closest_m == pytest.approx(best, abs=1e-12) and (summary.first, summary.second) == pair
+
+
+def test_a_long_recording_holds_no_index_that_grows_with_each_flush(tmp_path: Path) -> None:
+    """A recorder flushes a chunk a second so that a SIGKILL loses at most that; the MCAP writer keeps every
+    chunk's index until the summary at close. With a message index per channel (40 channels here) that
+    grew 10 MB an hour; without, what is held for an hour of flushes is about 1.5 MB."""
+    import tracemalloc
+
+    recording = Recording(tmp_path / "long.mcap")
+    data = json.dumps({"t": T0}).encode()
+    tracemalloc.start()
+    try:
+        before = tracemalloc.get_traced_memory()[0]
+        for second in range(600):  # ten minutes of a 40-channel fleet at a flush a second
+            for channel in range(40):
+                recording.write_json(f"/fleet/mem/pose/1/0/{channel}", Pose, data, T0 + second)
+            recording.flush()
+        grown_mb = (tracemalloc.get_traced_memory()[0] - before) / 1e6
+    finally:
+        tracemalloc.stop()
+    recording.close()
+    assert grown_mb < 0.5, f"held {grown_mb:.2f} MB after 600 flushes (at most 0.5 MB: 3 MB an hour)"
+    with (tmp_path / "long.mcap").open("rb") as stream:
+        reader = make_reader(stream)
+        assert sum(1 for _ in reader.iter_messages(topics=["/fleet/mem/pose/1/0/7"])) == 600, "still read by topic"
