@@ -51,8 +51,6 @@ class BridgeTable(Table):
     0: off, the paper's law untouched. ArduRover SITL: 5 (docs/ardurover.md)."""
     lead_s: NonNegativeFloat = 0.0
     """How far ahead the control step steers from, for a vehicle's dead time; 0: off."""
-    feedforward_s: NonNegativeFloat = 0.0
-    """A vehicle's lag from command to speed: the control step adds this times its slot's v̄̇ and ω̄̇; 0: off."""
     signing_key: str | None = Field(default=None, pattern=r"^[0-9a-fA-F]{64}$")
     """MAVLink 2 signing key, 64 hex digits; else taken from $FLEET_MAVLINK_SIGNING_KEY if set."""
 

@@ -93,13 +93,9 @@ class Control:
         self.last_error_m = 0.0
         bridge_table = config.bridge
         self.response = VehicleResponse(
-            bridge_table.trim_s,
-            bridge_table.lead_s,
-            config.robot.max_speed_mps,
-            config.robot.max_omega_radps,
-            bridge_table.feedforward_s,
+            bridge_table.trim_s, bridge_table.lead_s, config.robot.max_speed_mps, config.robot.max_omega_radps
         )
-        """A real vehicle's trim, feed-forward and lead (all off by default: the paper's law)."""
+        """A real vehicle's trim and lead (both off by default: the paper's law)."""
         self.safety: SafetyLayer | None = None
         """The collision-safety filter between the law and the vehicle (set by the agent when `[safety]` is on)."""
 
@@ -147,20 +143,16 @@ class Control:
         x, y, theta = extrapolated_pose(pose, now)
         v_mps, omega_radps, error_m = steer_one(x, y, theta, reference, self.gains, self.rest)
         response = self.response
-        moving = abs(reference[3]) >= REST_SPEED_MPS or abs(reference[4]) >= REST_RATE_RADPS
-        if response.lead_s > 0.0 or response.feedforward_s > 0.0:
+        if response.lead_s > 0.0:  # steer from where the vehicle and its slot will be when the command acts
+            ahead = extrapolated_pose(pose, now + response.lead_s)
             if f is not None:
                 point = (f[2], f[3], f[4], f[5])
             else:
                 k = chosen.point
                 velocity, acceleration = k.velocity_mps.reshape(-1), k.acceleration_mps2.reshape(-1)
                 point = (float(velocity[0]), float(velocity[1]), float(acceleration[0]), float(acceleration[1]))
-            if response.lead_s > 0.0:  # steer from where the vehicle and its slot will be when the command acts
-                ahead = extrapolated_pose(pose, now + response.lead_s)
-                v_mps, omega_radps, _ = steer_one(*ahead, response.ahead(reference, point), self.gains, self.rest)
-            if moving:  # the slot's speeding up and turning, for a vehicle that follows its command late
-                forward_v, forward_omega = response.feedforward(now, reference, point)
-                v_mps, omega_radps = v_mps + forward_v, omega_radps + forward_omega
+            v_mps, omega_radps, _ = steer_one(*ahead, response.ahead(reference, point), self.gains, self.rest)
+        moving = abs(reference[3]) >= REST_SPEED_MPS or abs(reference[4]) >= REST_RATE_RADPS
         if response.trim_s > 0.0 and moving:  # learnt from plain tracking only (not while the filter acted last)
             learn = self.safety is None or not self.safety.active
             trim_v, trim_omega = response.trim(now, (x, y, theta), reference, learn)

@@ -6,19 +6,15 @@ faster than its own speed and turn-rate readings, and a little to one side of it
 the law settles 2 to 4 cm off its slot (a bias, not noise); and it answers a step of speed after about
 0.1 s and 0.25 s more. `[bridge] trim_s` adds to (v, ω) the integral of the robot's own along-track error
 and of v̄ times its cross-track error, over that time constant, which takes any constant mismatch of speed,
-turn rate or heading to zero; `[bridge] feedforward_s` adds that time times the rates of change of its
-virtual leader's v̄ and ω̄, so that a vehicle whose speed follows its command that much late still moves
-as its slot does while the slot speeds up and turns (a formation change); `[bridge] lead_s` steers from
-the pose and reference carried that far ahead. With all 0 (the default) the law is the paper's,
-untouched; the trim is frozen while the robot holds or the safety filter acts, so it learns only from
-plain tracking.
+turn rate or heading to zero; `[bridge] lead_s` steers from the pose and reference carried that far ahead.
+With both 0 (the default) the law is the paper's, untouched; the trim is frozen while the robot holds or
+the safety filter acts, so it learns only from plain tracking.
 """
 
 from __future__ import annotations
 
 import math
 
-from fleet.core.estimation import RateEstimator
 from fleet.core.tracking import tracking_error_one
 from fleet.core.unicycle import arc_one
 
@@ -28,25 +24,12 @@ TRIM_FRACTION = 0.1
 """The trim never exceeds this fraction of the robot's speed and turn-rate limits."""
 
 
-Steered = tuple[float, float, float, float, float]
-"""A virtual leader as the law steers to it: x, y, θ, v̄, ω̄."""
-Point = tuple[float, float, float, float]
-"""Its point's velocity and acceleration: vx, vy, ax, ay."""
-
-OMEGA_RATE_S = 0.05
-"""Smoothing of the virtual leader's ω̄ differenced for ω̄̇ (its v̄̇ comes exact from the slot's acceleration)."""
-
-
 class VehicleResponse:
-    """One robot's trim integrals, feed-forward and lead, fixed at construction."""
+    """One robot's trim integrals and lead, fixed at construction."""
 
-    def __init__(
-        self, trim_s: float, lead_s: float, max_speed_mps: float, max_omega_radps: float, feedforward_s: float = 0.0
-    ) -> None:
+    def __init__(self, trim_s: float, lead_s: float, max_speed_mps: float, max_omega_radps: float) -> None:
         self.trim_s = trim_s
         self.lead_s = lead_s
-        self.feedforward_s = feedforward_s
-        self._omega_rate = RateEstimator(OMEGA_RATE_S)
         self.max_v = TRIM_FRACTION * max_speed_mps
         self.max_omega = TRIM_FRACTION * max_omega_radps
         self.v_mps = 0.0
@@ -54,7 +37,9 @@ class VehicleResponse:
         """The trims added to the law's command, m/s and rad/s."""
         self._last_s: float | None = None
 
-    def ahead(self, reference: Steered, point: Point | None) -> Steered:
+    def ahead(
+        self, reference: tuple[float, float, float, float, float], point: tuple[float, float, float, float] | None
+    ) -> tuple[float, float, float, float, float]:
         """The reference (x, y, θ, v̄, ω̄) `lead_s` ahead: at the constant acceleration of its point (vx, vy, ax,
         ay) when given, so that a formation change's speeding up and turning is anticipated; else along its arc."""
         if self.lead_s <= 0.0:
@@ -71,23 +56,11 @@ class VehicleResponse:
         x, y = rx + vx * lead + 0.5 * ax * lead * lead, ry + vy * lead + 0.5 * ay * lead * lead
         return x, y, math.atan2(wy, wx), math.sqrt(speed_sq), (wx * ay - wy * ax) / speed_sq
 
-    def feedforward(self, now_s: float, reference: Steered, point: Point) -> tuple[float, float]:
-        """`feedforward_s` × (v̄̇, ω̄̇) of the virtual leader, from its point's velocity and acceleration (vx, vy,
-        ax, ay) and its ω̄ differenced: what a vehicle lagging that long needs added to follow it."""
-        if self.feedforward_s <= 0.0:
-            return 0.0, 0.0
-        vx, vy, ax, ay = point
-        speed = math.hypot(vx, vy)
-        along = (vx * ax + vy * ay) / speed if speed > 1e-3 else 0.0  # d|w|/dt
-        dv = along if reference[3] >= 0.0 else -along  # v̄ is signed: negative when reversing
-        domega = self._omega_rate.update(now_s, reference[4])
-        return self.feedforward_s * dv, self.feedforward_s * domega
-
     def trim(
         self,
         now_s: float,
         pose: tuple[float, float, float],
-        reference: Steered,
+        reference: tuple[float, float, float, float, float],
         learn: bool,
     ) -> tuple[float, float]:
         """The trims to add this step; they integrate the robot-frame error only when `learn`."""
