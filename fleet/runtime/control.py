@@ -110,6 +110,9 @@ class Control:
 
     def command(self, now: float, pose: MeasuredPose | None, chosen: Chosen | None) -> None:
         """Publish the reference and drive the vehicle onto it, or hold it still and say why."""
+        if chosen is None and self.link.is_leader:
+            self._hold(RobotState.WAITING, "asking whether the fleet is under way", "holding still until it knows")
+            return
         if chosen is None:
             self.counters.stale_periods += 1
             latest = self.source.latest

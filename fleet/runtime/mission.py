@@ -160,10 +160,13 @@ class LeaderMission:
             return True
         return any(label != self.link.label for label in self.link.liveliness.alive())
 
-    def choose(self, now_s: float, pose: MeasuredPose | None = None) -> Chosen:
-        """The path at the leader's own mission time (0 until it sets off), held while paused."""
+    def choose(self, now_s: float, pose: MeasuredPose | None = None) -> Chosen | None:
+        """The path at the leader's own mission time (0 until it sets off), held while paused; None until
+        it knows whether its fleet is under way (a restarted leader's start would mislead its robots)."""
         path_time = 0.0
         t0 = self.link.mission_t0
+        if t0 is None and not self.link.mission_asked:
+            return None
         if t0 is not None and not self._scheduled:  # heard in this period's intake, before the tick
             self._join(t0, now_s)
         if t0 is not None:

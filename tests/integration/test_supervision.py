@@ -1,8 +1,9 @@
-"""`fleet launch` heals its fleet: a killed agent, a frozen one, the router and the recorder come
-back, and a launcher SIGKILLed while it restarts one leaves nothing behind (a short bench/chaos.py)."""
+"""`fleet launch` heals its fleet: a killed agent, a frozen one, the router, the leader and the recorder
+come back, and a launcher SIGKILLed while it restarts one leaves nothing behind (a short bench/chaos.py)."""
 
 from __future__ import annotations
 
+import math
 import os
 import signal
 import socket
@@ -28,7 +29,7 @@ from fleet_harness import (
 
 from fleet.config import load_config
 from fleet.contract.keys import Keys
-from fleet.core.hierarchy import Label
+from fleet.core.hierarchy import LEADER, Label
 from fleet.runtime.liveliness import LivelinessWatcher
 from fleet.runtime.zenoh_session import open_session
 
@@ -119,14 +120,31 @@ def test_the_launcher_restarts_what_dies_and_nothing_outlives_it(tmp_path: Path)
         w.wait_for(lambda: all(on_slot(label, cut_at + 0.5) for label in labels), 10.0, "every robot after the router")
         print(f"measured: every robot on its slot {time.time() - cut_at:.2f} s after the router's kill")
 
-        # 4. The recorder SIGKILLed: the next segment.
+        # 4. The leader SIGKILLed (its path paused a moment ago, for the router): the restarted leader
+        # carries on its path from where the last one was, not from its config's start or ahead of it.
+        _, before = w.latest(LEADER)
+        assert before is not None
+        killed_at = time.time()
+        os.kill(_pid(config_path, LEADER), signal.SIGKILL)
+        w.wait_for(lambda: tokens.back_after(LEADER, killed_at) is not None, FIRST_BACKOFF_S + 5.0, "its token")
+        back_at = tokens.back_after(LEADER, killed_at)
+        assert back_at is not None
+        w.wait_for(lambda: (w.latest(LEADER)[1] or before).t > back_at, 10.0, "the restarted leader's reference")
+        with w.lock:
+            after = next(r for r in w.references[LEADER] if r.t > back_at)
+        jump_m = math.hypot(after.x - before.x, after.y - before.y)
+        print(f"measured: the restarted leader's path {jump_m:.3f} m on from its predecessor's last reference")
+        assert jump_m < 0.5, f"the path jumped {jump_m:.2f} m over the leader's restart (its pauses and absence lost)"
+        w.wait_for(lambda: all(on_slot(label, back_at) for label in labels), 10.0, "every robot after the leader")
+
+        # 5. The recorder SIGKILLed: the next segment.
         recorder = [pid for pid, cmd in processes_mentioning(f"record {config_path}")]
         assert len(recorder) == 1, recorder
         os.kill(recorder[0], signal.SIGKILL)
         segment = tmp_path / "run.1.mcap"
         w.wait_for(lambda: segment.exists() and segment.stat().st_size > 20_000, 15.0, f"{segment.name} growing")
 
-        # 5. The launcher SIGKILLed just as it has started an agent again: nothing is left.
+        # 6. The launcher SIGKILLed just as it has started an agent again: nothing is left.
         leaf = CHILDREN[-1]
         old = _pid(config_path, leaf)
         os.kill(old, signal.SIGKILL)

@@ -360,8 +360,11 @@ def test_a_restarted_leader_carries_on_its_path_from_where_the_last_one_was(
         scene.period()
         follower.step(scene.now)
     assert restarted.mission_t0 == t0, "the fleet's t0, not a new start"
-    back = scene.references(LEADER)[-1]
-    assert math.hypot(back.x - last.x, back.y - last.y) < 1.0 * 6 * PERIOD_S, "a few periods on from the last"
+    again = [r for r in scene.references(LEADER) if r.t > last.t]
+    assert again, "the restarted leader leads"
+    jumps = [math.hypot(r.x - last.x, r.y - last.y) for r in again]
+    assert max(jumps) < 1.0 * 6 * PERIOD_S, f"each reference a few periods on from the last one's: {jumps}"
+    back = again[-1]
     forgetful = cfg.leader.build().at(scene.now - t0)  # a leader that forgot its pauses and its absence
     assert math.hypot(back.x - forgetful.x_m, back.y - forgetful.y_m) > 5.0
     assert len(tokens) == 2
