@@ -274,9 +274,16 @@ def least_violation(a: Array, b: Array, limit_a: Array, limit_b: Array) -> tuple
 
 
 def _solve_rows(
-    a: Array, b: Array, theta_rad: Array, u_nom: Array, u_sat: Array, limits: SafetyLimits
+    a: Array,
+    b: Array,
+    theta_rad: Array,
+    u_nom: Array,
+    u_sat: Array,
+    limits: SafetyLimits,
+    wall: NDArrayBool | None = None,
 ) -> tuple[Array, NDArrayBool, NDArrayBool]:
-    """Filtered u of n robots from their barrier rows (a (n, m, 2), b (n, m); a = 0 pads): u, fallback, deadlock."""
+    """Filtered u of n robots from their barrier rows (a (n, m, 2), b (n, m); a = 0 pads): u, fallback, deadlock.
+    `wall` (n, m): the rows that are obstacles', which the fallback keeps whole while it can (`_fallback`)."""
     la, lb = limit_rows(theta_rad, limits)
     # Rows no command within the limits can reach are implied by the limits: drop them (mark as padding).
     reachable = b < limits.max_point_speed_mps
@@ -284,6 +291,7 @@ def _solve_rows(
     b = np.where(reachable, b, 1.0)
     keep = np.any(reachable, axis=0)
     a, b = a[:, keep], b[:, keep]
+    wall = np.zeros(b.shape, dtype=bool) if wall is None else wall[:, keep] & reachable[:, keep]
     full_a, full_b = np.concatenate((a, la), axis=1), np.concatenate((b, lb), axis=1)
     u, ok = _qp_chunked(full_a, full_b, u_nom, FEASIBILITY_TOL)
     fallback = ~ok
@@ -291,10 +299,9 @@ def _solve_rows(
     if len(lost):
         live = np.any(a[lost] != 0.0, axis=2)
         u_lp = np.zeros((len(lost), 2))
-        t_star = np.zeros(len(lost))
+        relaxed = np.ones((len(lost), a.shape[1]))
         for j, i in enumerate(lost):
-            u_lp[j], t_star[j] = least_violation(a[i][live[j]], b[i][live[j]], la[i], lb[i])
-        relaxed = np.where(live, b[lost] + np.maximum(t_star, 0.0)[:, None] + FEASIBILITY_TOL, 1.0)
+            u_lp[j], relaxed[j] = _fallback(a[i], b[i], live[j], wall[i] & live[j], la[i], lb[i], u_nom[i])
         u_fb, ok_fb = _qp_chunked(full_a[lost], np.concatenate((relaxed, lb[lost]), axis=1), u_nom[lost], 2e-9)
         u[lost] = np.where(ok_fb[:, None], u_fb, u_lp)
     speed_nom = np.hypot(u_sat[:, 0], u_sat[:, 1])
@@ -315,6 +322,24 @@ def _solve_rows(
         moved = np.hypot(u_still[:, 0], u_still[:, 1]) > limits.deadlock_fraction * speed_nom[still]
         still[np.flatnonzero(still)[moved]] = False
     return u, fallback, stalled
+
+
+def _fallback(
+    a: Array, b: Array, live: NDArrayBool, wall: NDArrayBool, la: Array, lb: Array, u_nom: Array
+) -> tuple[Array, Array]:
+    """One boxed-in robot's least violating command (`least_violation`) and its rows relaxed by that violation
+    (padding 1), for the QP nearest the nominal among the commands violating no row by more.
+
+    Walls first: a neighbour runs the same filter and makes way too, an obstacle does not. So while the
+    obstacles' rows and the limits alone leave a command, those rows stay whole and only the neighbours'
+    are relaxed; else (inside an obstacle's barrier already) every row is, equally."""
+    soft = live & ~wall
+    hard_a, hard_b = np.concatenate((la, a[wall])), np.concatenate((lb, b[wall]))
+    if wall.any() and soft.any() and solve_qp_2d(hard_a, hard_b, u_nom) is not None:
+        u_lp, t_star = least_violation(a[soft], b[soft], hard_a, hard_b)
+        return u_lp, np.where(soft, b + max(t_star, 0.0) + FEASIBILITY_TOL, np.where(wall, b, 1.0))
+    u_lp, t_star = least_violation(a[live], b[live], la, lb)
+    return u_lp, np.where(live, b + max(t_star, 0.0) + FEASIBILITY_TOL, 1.0)
 
 
 def _to_command(theta_rad: Array, u: Array, limits: SafetyLimits) -> tuple[Array, Array]:
@@ -528,7 +553,8 @@ def filter_command(
         return SafeCommand(v_nom_mps, omega_nom_radps, False, closest, False)
     u_nom = to_point_velocity(theta_rad, np.float64(v_nom_mps), np.float64(omega_nom_radps), look)
     theta = np.array([theta_rad])
-    u, fallback, deadlock = _solve_rows(a[None], b[None], theta, u_nom[None], u_sat[None], limits)
+    wall = np.arange(len(b)) >= len(poses)  # barrier_rows: the neighbours' rows, then the obstacles'
+    u, fallback, deadlock = _solve_rows(a[None], b[None], theta, u_nom[None], u_sat[None], limits, wall[None])
     v, omega = _to_command(theta, u, limits)
     return SafeCommand(float(v[0]), float(omega[0]), True, closest, bool(fallback[0]), bool(deadlock[0]))
 
@@ -832,19 +858,22 @@ def filter_fleet(
 
     # Pad each active robot's rows into (n, m_max) arrays; padding rows are 0·u ≤ 1.
     mine = np.isin(owner, robots)
-    owner_m, a_m, b_m = owner[mine], a[mine], b[mine]
+    is_wall = np.arange(len(owner)) >= len(owner_r)  # the obstacles' rows come after the pairs'
+    owner_m, a_m, b_m, wall_m = owner[mine], a[mine], b[mine], is_wall[mine]
     order = np.argsort(owner_m, kind="stable")
-    owner_m, a_m, b_m = owner_m[order], a_m[order], b_m[order]
+    owner_m, a_m, b_m, wall_m = owner_m[order], a_m[order], b_m[order], wall_m[order]
     slot_of = np.searchsorted(robots, owner_m)
     counts = np.bincount(slot_of, minlength=len(robots))
     column = np.arange(len(owner_m)) - np.repeat(np.cumsum(counts) - counts, counts)
     a_pad = np.zeros((len(robots), int(counts.max()), 2))
     b_pad = np.ones((len(robots), int(counts.max())))
+    wall_pad = np.zeros((len(robots), int(counts.max())), dtype=bool)
     a_pad[slot_of, column] = a_m
     b_pad[slot_of, column] = b_m
+    wall_pad[slot_of, column] = wall_m
 
     u_nom = to_point_velocity(theta[robots], nominal[robots, 0], nominal[robots, 1], look)
-    u, fb, dl = _solve_rows(a_pad, b_pad, theta[robots], u_nom, u_sat[robots], limits)
+    u, fb, dl = _solve_rows(a_pad, b_pad, theta[robots], u_nom, u_sat[robots], limits, wall_pad)
     v_out[robots], omega_out[robots] = _to_command(theta[robots], u, limits)
     active[robots], fallback[robots], deadlock[robots] = True, fb, dl
     return SafeFleetCommand(v_out, omega_out, active, closest, fallback, deadlock)

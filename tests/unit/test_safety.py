@@ -173,6 +173,29 @@ def test_boxed_in_beyond_its_barriers_falls_back_to_the_least_violating_command(
     assert np.max(-b) >= t_star
 
 
+def test_pushed_by_a_neighbour_towards_a_wall_the_fallback_keeps_the_wall() -> None:
+    """A neighbour 0.2 m behind (deep inside the pair's barrier: its row asks for 2.25 m/s forward, beyond the
+    limits) and an obstacle ahead whose row allows 0.19 m/s: no command keeps both. The neighbour runs the
+    same filter and makes way too; the obstacle does not. So the fallback keeps the obstacle's row whole and
+    relaxes the pair's, where splitting the violation evenly (the old fallback) drove at full speed into the
+    wall's barrier."""
+    behind = np.array([[-0.2, 0.0, 0.0]])
+    wall = np.array([[0.6, 0.0, 0.1]])
+    a, b = rows_of(0.0, 0.0, 0.0, behind, wall)
+    assert b[0] == pytest.approx(-2.25) and b[1] == pytest.approx(0.19), "the rows the docstring works out"
+    la, lb = limit_rows(np.array(0.0), LIMITS)
+    u_even, t_even = least_violation(a, b, la, lb)
+    assert t_even > 0.0 and a[1] @ u_even - b[1] > 0.8, "the even split breaks the wall's row"
+    one = filter_command(0.0, 0.0, 0.0, 1.0, 0.0, behind, wall, LIMITS)
+    assert one.fallback
+    both = filter_fleet(np.vstack(([0.0, 0.0, 0.0], behind)), np.array([[1.0, 0.0], [0.0, 0.0]]), LIMITS, 3.0, wall)
+    assert both.fallback[0]
+    for v_mps, omega_radps in ((one.v_mps, one.omega_radps), (both.v_mps[0], both.omega_radps[0])):
+        u = to_point_velocity(0.0, v_mps, omega_radps, LIMITS.lookahead_m)
+        assert a[1] @ u <= b[1] + 1e-8, f"the wall's row kept ({a[1] @ u:.3f} <= {b[1]:.3f})"
+        assert u[0] == pytest.approx(b[1], abs=1e-6), "and as far from the neighbour as the wall allows"
+
+
 def test_fleet_form_equals_the_single_robot_form() -> None:
     rng = np.random.default_rng(7)
     states = np.column_stack((rng.uniform(-2, 2, 12), rng.uniform(-2, 2, 12), rng.uniform(-3, 3, 12)))
