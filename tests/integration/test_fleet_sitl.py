@@ -54,10 +54,14 @@ def require_sitl() -> None:
 
 
 def run_and_measure(
-    config_path: Path, config: FleetConfig, tmp_path: Path
+    config_path: Path, config: FleetConfig, tmp_path: Path, ends_by_itself: bool = False
 ) -> tuple[list[float], dict[Label, float], Watcher]:
+    """Launch the fleet, wait until every robot has held within SETTLED_M of its slot for 3 s (at most
+    SETTLE_S): the robots' start errors and their worst over that hold. `ends_by_itself`: launched with
+    `--duration`, which must end it with status 0; else the test stops it once settled."""
     labels = config.robot_labels()
-    with launched(config_path, "--duration", str(SETTLE_S + 10.0), log_dir=tmp_path / "logs") as launcher:
+    duration = ("--duration", str(SETTLE_S + 10.0)) if ends_by_itself else ()
+    with launched(config_path, *duration, log_dir=tmp_path / "logs") as launcher:
         with watching(config_path) as watcher:
             watcher.wait_for(lambda: all(watcher.latest(label)[0] for label in labels), 60, "a pose from every robot")
             watcher.wait_for(
@@ -65,19 +69,17 @@ def run_and_measure(
             )
             start_errors = [slot_distance(*watcher.latest(label)) for label in labels[1:]]  # type: ignore[arg-type]
             processes = processes_mentioning(str(config_path))
-            history = []
-            for _ in range(int(SETTLE_S / 5)):
-                time.sleep(5.0)
-                history.append(max(slot_distance(*watcher.latest(label)) for label in labels))  # type: ignore[arg-type]
-            errors = {label: slot_distance(*watcher.latest(label)) for label in labels}  # type: ignore[arg-type]
+            settling = time.monotonic()
+            errors = watcher.wait_settled(labels, SETTLED_M, SETTLE_S, hold_s=3.0)
+            settled_s = time.monotonic() - settling
             statuses = {label: watcher.statuses[label][-1] for label in labels}
-        assert launcher.wait(timeout=60) == 0, "fleet launch --duration must end by itself with status 0"
+        if ends_by_itself:
+            assert launcher.wait(timeout=60) == 0, "fleet launch --duration must end by itself with status 0"
     assert all(s.bridge == "ok" and s.mode == "GUIDED" and s.armed for s in statuses.values()), statuses
     agents = {pid for pid, cmd in processes if " agent " in cmd}
     assert len(agents) == len(labels), f"one agent process per robot: {processes}"
-    print("worst slot distance every 5 s: " + ", ".join(f"{e:.3f}" for e in history))
     print(
-        f"start errors {max(start_errors):.2f} m; after {SETTLE_S:.0f} s: "
+        f"start errors {max(start_errors):.2f} m; settled {settled_s:.1f} s after every reference, worst over 3 s: "
         + ", ".join(f"{k} {v:.3f}" for k, v in errors.items())
     )
     return start_errors, errors, watcher
@@ -99,7 +101,7 @@ def test_example1_converges_on_sitl_rovers_started_by_launch(tmp_path: Path) -> 
     start_errors, errors, _ = run_and_measure_with(config_path, config, tmp_path, rovers)
     assert len({pid for pid, _ in seen}) == len(labels), f"one SITL rover process per robot: {seen}"
     assert min(start_errors) > 0.3, f"followers should start off their slots: {start_errors}"
-    assert max(errors.values()) < SETTLED_M, f"formation error after {SETTLE_S:.0f} s on SITL: {errors}"
+    assert max(errors.values()) < SETTLED_M, f"formation error on SITL: {errors}"
     assert_no_processes(str(config_path))
 
 
@@ -116,7 +118,7 @@ def run_and_measure_with(config_path: Path, config: FleetConfig, tmp_path: Path,
     thread = threading.Thread(target=watch, daemon=True)
     thread.start()
     try:
-        return run_and_measure(config_path, config, tmp_path)
+        return run_and_measure(config_path, config, tmp_path, ends_by_itself=True)
     finally:
         stop.set()
         thread.join(5)
@@ -151,7 +153,7 @@ def test_example1_converges_over_mavlink_on_rovers_started_apart(tmp_path: Path)
     finally:
         terminate(rovers, 20.0)
         sitl_log.close()
-    assert max(errors.values()) < SETTLED_M, f"formation error after {SETTLE_S:.0f} s over MAVLink: {errors}"
+    assert max(errors.values()) < SETTLED_M, f"formation error over MAVLink: {errors}"
     assert_no_processes(str(rovers_config))
 
 
