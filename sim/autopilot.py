@@ -13,6 +13,7 @@ unicycle (ENU, fleet frame) stepped at a fixed rate.
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass
 from enum import IntEnum
 
@@ -134,13 +135,15 @@ class RoverSettings:
     init_s: float = 0.0
     """Seconds in INITIALISING after boot (`[sitl] init_s`, ArduRover's INIT_S by default); 0: the rover
     boots straight into `initial_mode`."""
+    dead_time_s: float = 0.0
+    """A velocity target acts this long after it arrives (ArduRover's controllers: about 0.1 s)."""
 
     def __post_init__(self) -> None:
         for name in ("max_speed_mps", "max_omega_radps", "max_accel_mps2", "physics_hz", "wp_radius_m"):
             if not getattr(self, name) > 0.0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)!r}")
-        if min(self.time_constant_s, self.prearm_delay_s, self.ekf_ready_s, self.init_s) < 0.0:
-            raise ValueError("time_constant_s, prearm_delay_s, ekf_ready_s and init_s must be >= 0")
+        if min(self.time_constant_s, self.prearm_delay_s, self.ekf_ready_s, self.init_s, self.dead_time_s) < 0.0:
+            raise ValueError("time_constant_s, prearm_delay_s, ekf_ready_s, init_s and dead_time_s must be >= 0")
 
 
 class RoverAutopilot:
@@ -156,6 +159,8 @@ class RoverAutopilot:
         """Past INITIALISING: the start-up has set `initial_mode`."""
         self.armed = False
         self.target: GuidedTarget | None = None
+        self._arriving: deque[GuidedTarget] = deque()
+        """Velocity targets taken but not acting yet (`dead_time_s`)."""
         self.goal: PositionTarget | None = None
         """A position target (ENU); it does not time out, and it is held once reached."""
         self.steering: Steering | None = None
@@ -230,7 +235,7 @@ class RoverAutopilot:
         if not self.armed:
             return Result.ACCEPTED
         self.armed = False
-        self.target = None
+        self._drop_targets()
         self.goal = None
         self._say(Severity.INFO, "Throttle disarmed")
         return Result.ACCEPTED
@@ -248,7 +253,7 @@ class RoverAutopilot:
             return Result.FAILED
         if mode != self.mode:
             self.mode = mode
-            self.target = None  # GUIDED starts by holding where it is
+            self._drop_targets()  # GUIDED starts by holding where it is
             self.goal = None
         return Result.ACCEPTED
 
@@ -260,7 +265,7 @@ class RoverAutopilot:
         if speed_mps is not None and not (math.isfinite(speed_mps) and speed_mps > 0.0):
             speed_mps = None
         self.goal = PositionTarget(x_m, y_m, speed_mps)
-        self.target = None
+        self._drop_targets()
         self.steering = None
         return True
 
@@ -312,11 +317,11 @@ class RoverAutopilot:
             if frame in (Frame.BODY_NED, Frame.BODY_OFFSET_NED):
                 heading = wrap_pi(theta - yaw_rad)
         if use_yaw_rate and not use_yaw:
-            self.target = GuidedTarget(speed, -yaw_rate_radps, None, now_s)
+            self._aim(GuidedTarget(speed, -yaw_rate_radps, None, now_s))
         elif use_velocity or use_yaw:
             if use_yaw and use_yaw_rate:
                 return False  # yaw and yaw rate together: not a combination Rover takes
-            self.target = GuidedTarget(speed, None, heading, now_s)
+            self._aim(GuidedTarget(speed, None, heading, now_s))
         else:
             return False
         self.goal = None
@@ -362,7 +367,8 @@ class RoverAutopilot:
         if not self.initialised and now_s - self.boot_s >= self.settings.init_s:
             self.initialised = True  # whatever mode was asked for during the start-up, it ends here
             self.mode = self.settings.initial_mode
-            self.target, self.goal = None, None
+            self.goal = None
+            self._drop_targets()
             self._say(Severity.INFO, "ArduPilot Ready")
         self._estimator_texts(now_s)
         dt_s = 1.0 / self.settings.physics_hz
@@ -386,7 +392,20 @@ class RoverAutopilot:
             self._next_prearm_text_s = now_s + ekf.PREARM_DISPLAY_PERIOD_S
             self._say(Severity.CRITICAL, ekf.PREARM_TEXT)
 
+    def _aim(self, target: GuidedTarget) -> None:
+        if self.settings.dead_time_s > 0.0:
+            self._arriving.append(target)
+        else:
+            self.target = target
+
+    def _drop_targets(self) -> None:
+        self.target = None
+        self._arriving.clear()
+
     def _command(self, t_s: float) -> tuple[float, float]:
+        arriving = self._arriving
+        while arriving and arriving[0].received_s + self.settings.dead_time_s <= t_s:
+            self.target = arriving.popleft()
         if self.mode == Mode.GUIDED and self.goal is not None:
             s = self.settings
             steering = steer_to(

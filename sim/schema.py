@@ -37,6 +37,9 @@ class SitlTable(Table):
     init_s: NonNegativeFloat = INIT_S
     """Seconds the rover says INITIALISING from its first connection, as ArduRover's 2.3 s: a mode asked
     for then is taken, and replaced by MANUAL when the start-up ends; arming is refused."""
+    dead_time_s: NonNegativeFloat = 0.0
+    """A velocity target acts this long after it arrives (ArduRover SITL measured about 0.1 s,
+    docs/ardurover.md); 0: at once."""
     require_signing: bool = False
     """Refuse unsigned commands; the key is `[bridge] signing_key` or $FLEET_MAVLINK_SIGNING_KEY."""
     physics_hz: PositiveFloat = 100.0
@@ -54,6 +57,7 @@ class SitlTable(Table):
             ekf_ready_s=self.ekf_ready_s,
             wp_radius_m=self.wp_radius_m,
             init_s=self.init_s,
+            dead_time_s=self.dead_time_s,
         )
 
     def fault_settings(self) -> FaultSettings:

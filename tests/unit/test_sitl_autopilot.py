@@ -196,3 +196,19 @@ def test_a_mode_taken_while_initialising_is_replaced_by_manual_when_the_start_up
     assert ap.arm(7.4) == Result.ACCEPTED and ap.mode == Mode.MANUAL
     assert not ap.set_position_target(7.5, Frame.BODY_NED, VELOCITY_AND_YAW_RATE_MASK, 1.0, 0.0, 0.0, 0.0)
     assert RoverSettings().init_s == 0.0, "the pure model's default; `[sitl] init_s` is ArduRover's"
+
+
+def test_a_velocity_target_acts_after_the_dead_time() -> None:
+    """ArduRover's controllers answer a velocity target about 0.1 s after it arrives (docs/ardurover.md):
+    with `dead_time_s` the rover drives the target it had until then, and stops as late."""
+    late = guided_armed(RoverSettings(**{**SETTINGS.__dict__, "dead_time_s": 0.1}))
+    drive(late, 1.0, 0.0, 0.0, 0.1, period_s=0.01)
+    assert late.pose_enu[0] == pytest.approx(0.0, abs=1e-9), "nothing yet in the first 0.1 s"
+    drive(late, 1.0, 0.0, 0.1, 1.1, period_s=0.01)
+    assert late.pose_enu[0] == pytest.approx(1.0, abs=0.02), "then as commanded, 0.1 s behind"
+    drive(late, 0.0, 0.0, 1.1, 1.15, period_s=0.01)
+    assert late.speed_mps == pytest.approx(1.0), "a stop, too, acts 0.1 s later"
+    drive(late, 0.0, 0.0, 1.15, 1.3, period_s=0.01)
+    assert late.speed_mps == pytest.approx(0.0)
+    late.disarm(1.3)
+    assert late.target is None, "disarming forgets targets still on their way"
