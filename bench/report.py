@@ -91,7 +91,7 @@ def main() -> None:
                 f"+{r['steady']['excess_mean_mm']:.1f} mm (ideal {1e3 * r['steady']['ideal']['mean_m']:.1f} mm) | "
                 f"{load_note(doc)} |"
             )
-    if doc := load("scale"):
+    for doc in filter(None, (load("scale"), load("scale-shapes"))):
         machine = machine or doc["machine"]
         for r in doc["results"]["cases"]:
             if "error" in r:
@@ -253,9 +253,10 @@ def headline() -> list[str]:
                 doc,
             )
         )
-    if doc := load("scale"):
-        for r in doc["results"]["cases"]:
-            if "error" in r or not r.get("cpu_cores"):
+    for name in ("scale", "scale-shapes"):  # the second: trees of agent processes by shape (docs: sizing)
+        doc = load(name)
+        for r in doc["results"]["cases"] if doc else []:
+            if "error" in r or not r.get("cpu_cores") or (name != "scale" and r["robots_per_process"] != 1):
                 continue
             per_core = r["robots"] / r["cpu_cores"]
             shape = (
@@ -268,7 +269,8 @@ def headline() -> list[str]:
                 (
                     f"{r['robots']} {shape} at 50 Hz",
                     f"{r['cpu_cores']:.2f} cores (about {per_core:.0f} a core), worst robot "
-                    f"{100 * r['missed_fraction_worst']:.2f} % missed{slowest}; {r['pss_mb_per_robot']:.0f} MB/robot",
+                    f"{100 * r['missed_fraction_worst']:.2f} % missed{slowest}; {r['pss_mb_per_robot']:.0f} MB/robot"
+                    + (f"; {r['cpu_per_robot_over_floor']:.2f}x the floor" if "cpu_per_robot_over_floor" in r else ""),
                     doc,
                 )
             )

@@ -300,8 +300,11 @@ def main() -> None:
     parser.add_argument("--start-wait", type=float, default=120.0, help="seconds a case may take to set off")
     parser.add_argument("--log-dir", type=Path, default=None, help="keep every process's log here")
     parser.add_argument("--no-floor", action="store_true", help="skip the floor beside each case (no ratios)")
+    parser.add_argument(
+        "--name", default="scale", help="results name: bench/results/NAME.json (scale-shapes: the trees by shape)"
+    )
     args = parser.parse_args()
-    run = benchlib.Run("scale")
+    run = benchlib.Run(args.name)
     rows = []
     floors: dict[int, dict[str, Any]] = {}
     with tempfile.TemporaryDirectory(prefix="bench-scale-") as tmp:
