@@ -8,8 +8,9 @@ leader on a 15 m circle at 0.8 m/s and two followers 2 m to either side, `[robot
 - circle: each robot's distance from its slot (its published reference), RMS over 25-45 s of the mission;
 - change: level 1 turned by 0.6 rad and stretched to β = 1.5 over 4 s at 45 s: RMS and max over 45-57 s;
 - safety: at 60 s level 1 β to 0.2 (the followers' slots 0.4 m from the leader's) on the wire, and an
-  obstacle of 0.4 m on the leader's path 5 m ahead for 8 s; closest pair and closest to the obstacle's
-  edge, against 0.5 m and 0.25 m; then undone.
+  obstacle of 0.4 m on the leader's path 5 m ahead for 8 s; closest pair (59-71 s) and closest to the
+  obstacle's edge while it binds (from its first put heard to its last + OBSTACLE_KEEP_S), against 0.5 m
+  and 0.25 m, each with who and when; then undone.
 `--response` instead drives one instance through speed and turn-rate steps through the bridge and reports
 its dead time, time constants and steady-state ratios (docs/ardurover.md). ArduRover is not on any package
 index and CI cannot fetch it: this is a benchmark, not a test (docs/ardurover.md says how to build it).
@@ -35,7 +36,7 @@ from fleet_harness import REPO, fleet_cmd, launched, terminate, watching, write_
 
 from fleet.config import FleetConfig, load_config
 from fleet.contract.keys import Keys
-from fleet.contract.wire import FormationMsg, encode
+from fleet.contract.wire import OBSTACLE_KEEP_S, FormationMsg, encode
 from fleet.core.hierarchy import LEADER
 from fleet.runtime.zenoh_session import open_session
 from sim.geo import offset_to_latlon
@@ -51,10 +52,14 @@ SEPARATION_M, OBSTACLE_RADIUS_M = 0.5, 0.4
 
 
 def fleet_table(
-    extra_bridge: dict[str, Any], kind: str = "mavlink", safety: dict[str, Any] | None = None
+    extra_bridge: dict[str, Any],
+    kind: str = "mavlink",
+    safety: dict[str, Any] | None = None,
+    sitl: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     return {
         "safety": safety or {},
+        "sitl": sitl or {},
         "fleet": {"rate_hz": 20.0},
         "leader": {"path": "circle", "speed_mps": SPEED_MPS, "radius_m": RADIUS_M, "start": [0.0, 0.0, 0.0]},
         "levels": [{"children": 2, "offsets": [[0.0, 2.0], [0.0, -2.0]]}],
@@ -129,8 +134,9 @@ def summary_of(errors: np.ndarray, count: int) -> dict[str, Any]:
 
 def closest(
     watcher: Any, labels: list[Any], t_from: float, t_to: float, obstacle: tuple[float, float]
-) -> tuple[float, float]:
-    """The closest two robots and the closest robot to the obstacle's edge, over poses carried to a 20 ms grid."""
+) -> tuple[dict[str, Any], dict[str, Any]]:
+    """The closest two robots and the closest robot to the obstacle's edge, over poses carried to a 20 ms grid
+    from `t_from` to `t_to`: each the distance (m), who and when (s after `t_from`)."""
     grid = np.arange(t_from, t_to, 0.02)
     xy = np.full((len(grid), len(labels), 2), np.nan)
     with watcher.lock:
@@ -142,7 +148,15 @@ def closest(
     gaps = np.linalg.norm(xy[:, :, None] - xy[:, None], axis=-1)
     gaps[:, np.arange(len(labels)), np.arange(len(labels))] = np.inf
     to_obstacle = np.hypot(xy[:, :, 0] - obstacle[0], xy[:, :, 1] - obstacle[1]) - OBSTACLE_RADIUS_M
-    return float(np.nanmin(gaps)), float(np.nanmin(to_obstacle))
+    k, i, j = np.unravel_index(int(np.nanargmin(gaps)), gaps.shape)
+    m, r = np.unravel_index(int(np.nanargmin(to_obstacle)), to_obstacle.shape)
+    pair = {
+        "m": float(gaps[k, i, j]),
+        "robots": [str(labels[i]), str(labels[j])],
+        "at_s": round(float(grid[k] - t_from), 2),
+    }
+    edge = {"m": float(to_obstacle[m, r]), "robot": str(labels[r]), "at_s": round(float(grid[m] - t_from), 2)}
+    return pair, edge
 
 
 def wait_mission(watcher: Any, keys_label: Any, timeout_s: float) -> float:
@@ -159,10 +173,15 @@ def wait_mission(watcher: Any, keys_label: Any, timeout_s: float) -> float:
 
 
 def fleet_run(
-    binary: Path | None, workdir: Path, bridge: dict[str, Any], kind: str, safety: dict[str, Any]
+    binary: Path | None,
+    workdir: Path,
+    bridge: dict[str, Any],
+    kind: str,
+    safety: dict[str, Any],
+    sitl: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     """The run above on ArduRover (`binary`), or with `kind` "sitl" / "sim" on the project's own vehicles."""
-    config_path = write_config(workdir, fleet_table(bridge, kind, safety))
+    config_path = write_config(workdir, fleet_table(bridge, kind, safety, sitl))
     config = load_config(config_path)
     labels = config.robot_labels()
     keys = Keys(config.fleet.name)
@@ -171,6 +190,8 @@ def fleet_run(
         launched_s = time.time()
         with launched(config_path, "--duration", str(END_S + 5.0), log_dir=workdir / "logs"):
             with watching(config_path) as watcher, open_session(config.zenoh, wait_s=30.0) as session:
+                heard: list[float] = []  # when the obstacle's puts came: it binds from the first to the last + keep
+                session.declare_subscriber(keys.obstacle("rock"), lambda sample: heard.append(time.time()))
                 t0 = wait_mission(watcher, LEADER, 150.0)
                 arming_s = t0 - launched_s
                 time.sleep(max(0.0, t0 + CHANGE_AT_S - 1.0 - time.time()))
@@ -193,9 +214,11 @@ def fleet_run(
                 time.sleep(max(0.0, t0 + END_S - time.time()))
                 circle = errors_in(watcher, labels, t0, CIRCLE_S)
                 change = errors_in(watcher, labels, t0, CHANGE_WINDOW_S)
-                pair_m, edge_m = closest(
-                    watcher, labels, t0 + SAFETY_AT_S - 1.0, t0 + SAFETY_AT_S + SAFETY_S + 3.0, (ox, oy)
-                )
+                window = (t0 + SAFETY_AT_S - 1.0, t0 + SAFETY_AT_S + SAFETY_S + 3.0)
+                pair, _ = closest(watcher, labels, *window, (ox, oy))
+                assert heard, "the obstacle was never heard"
+                _, edge = closest(watcher, labels, heard[0], heard[-1] + OBSTACLE_KEEP_S, (ox, oy))
+                edge["in_force_s"] = [round(heard[0] - t0, 2), round(heard[-1] + OBSTACLE_KEEP_S - t0, 2)]
                 with watcher.lock:
                     held = sum(1 for s in watcher.statuses.values() for st in s if st.safety_active)
                     modes = sorted({st.mode for s in watcher.statuses.values() for st in s if st.t > t0})
@@ -211,8 +234,10 @@ def fleet_run(
         "arming_s": arming_s,
         "circle": summary_of(circle, len(labels)),
         "change": summary_of(change, len(labels)),
-        "closest_pair_m": pair_m,
-        "closest_to_obstacle_edge_m": edge_m,
+        "closest_pair_m": pair["m"],
+        "closest_to_obstacle_edge_m": edge["m"],
+        "closest_pair": pair,
+        "closest_to_obstacle": edge,
         "statuses_held_by_safety": held,
         "modes": modes,
     }
@@ -305,14 +330,16 @@ def inside(args: argparse.Namespace) -> None:
             bridge = dict(item.split("=", 1) for item in args.bridge)
             settings = {k: float(v) for k, v in bridge.items()}
             safety = {k: float(v) for k, v in (item.split("=", 1) for item in args.safety)}
-            row = {"kind": args.kind, "bridge": bridge, "safety": safety}
-            row.update(fleet_run(binary, workdir, settings, args.kind, safety))
+            sitl = {k: float(v) for k, v in (item.split("=", 1) for item in args.sitl)}
+            row = {"kind": args.kind, "bridge": bridge, "safety": safety, "sitl": sitl}
+            row.update(fleet_run(binary, workdir, settings, args.kind, safety, sitl))
             circle, change = row["circle"], row["change"]
             summary = (
                 f"fleet started {row['arming_s']:.1f} s after launch; circle {1e3 * circle['rms_m']:.1f} mm RMS "
                 f"({1e3 * circle['max_m']:.1f} max; along/cross bias mm {circle['bias_along_cross_mm']}); change "
                 f"{1e3 * change['rms_m']:.1f} mm RMS ({1e3 * change['max_m']:.1f} max); closest pair "
-                f"{row['closest_pair_m']:.3f} m, obstacle edge {row['closest_to_obstacle_edge_m']:.3f} m; "
+                f"{row['closest_pair_m']:.3f} m {row['closest_pair']}, obstacle edge "
+                f"{row['closest_to_obstacle_edge_m']:.3f} m {row['closest_to_obstacle']}; "
                 f"modes {row['modes']}"
             )
     run.finish(row, summary)
@@ -324,6 +351,9 @@ def main() -> None:
     parser.add_argument("--response", action="store_true", help="measure one vehicle's response instead")
     parser.add_argument("--bridge", action="append", default=[], metavar="KEY=VALUE", help="[bridge] setting")
     parser.add_argument("--safety", action="append", default=[], metavar="KEY=VALUE", help="[safety] setting")
+    parser.add_argument(
+        "--sitl", action="append", default=[], metavar="KEY=VALUE", help="[sitl] setting (with --kind sitl)"
+    )
     parser.add_argument(
         "--kind",
         choices=["mavlink", "sitl", "sim"],

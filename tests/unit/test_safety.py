@@ -305,3 +305,40 @@ def test_closed_loop_obstacle_on_the_path_is_driven_round() -> None:
     assert run["gap"] >= LIMITS.min_separation_m / 2
     assert np.all(run["error"] < 0.05)
     assert FEASIBILITY_TOL < 1e-6
+
+
+def late_approach(gain_per_s: float, dead_s: float, lag_s: float, margin_m: float = 0.0) -> float:
+    """A robot sent at 2 m/s straight at an obstacle of 0.4 m, its filter at 20 Hz, its vehicle answering
+    each command `dead_s` late and following it with a first-order lag of `lag_s`: its closest to the edge."""
+    limits = SafetyLimits(0.5, 2.0, 2.0, gain_per_s=gain_per_s, margin_m=margin_m)
+    vehicle = VehicleLimits(2.0, 2.0, 100.0, lag_s)
+    state = VehicleState.at(np.array([-4.0]), np.array([0.05]), np.array([0.0]))
+    obstacle = np.array([[0.0, 0.0, 0.4]])
+    sent: list[tuple[float, float, float]] = []  # (acts at, v, ω)
+    acting, t, physics_s, closest = (0.0, 0.0), 0.0, 0.001, math.inf
+    for _ in range(int(8.0 * 20)):
+        cmd = filter_command(
+            float(state.x_m[0]), float(state.y_m[0]), float(state.theta_rad[0]), 2.0, 0.0, None, obstacle, limits
+        )
+        sent.append((t + dead_s, cmd.v_mps, cmd.omega_radps))
+        for _ in range(50):
+            while sent and sent[0][0] <= t:
+                _, *command = sent.pop(0)
+                acting = (command[0], command[1])
+            step(state, np.array([acting[0]]), np.array([acting[1]]), physics_s, vehicle)
+            t += physics_s
+            closest = min(closest, float(np.hypot(state.x_m[0], state.y_m[0] - 0.0)) - 0.4)
+    return closest
+
+
+def test_a_vehicle_that_answers_late_needs_a_gentler_barrier() -> None:
+    """The barriers assume a command acts at once (docs/safety.md). ArduRover's acts about 0.1 s late and its
+    speed follows 0.25 s after (docs/ardurover.md): at γ = 4 per second (γτ ≈ 1.4) a robot braking at an
+    obstacle's barrier at 2 m/s comes nearer than half the separation, and a 0.1 m margin does not cover it;
+    with γτ below 1 (γ = 2, docs/ardurover.md's recommendation is 1) every distance is kept."""
+    half = 0.25
+    assert late_approach(4.0, 0.0, 0.0) >= half, "a vehicle that answers at once: kept at γ = 4"
+    assert late_approach(4.0, 0.1, 0.25) < half, "the late vehicle at the default γ: broken"
+    assert late_approach(4.0, 0.1, 0.25, margin_m=0.1) < half, "a margin of 0.1 m does not make up for it"
+    assert late_approach(2.0, 0.1, 0.25) >= half
+    assert late_approach(1.0, 0.1, 0.25) >= half
