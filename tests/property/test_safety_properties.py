@@ -135,7 +135,15 @@ def test_filtered_command_keeps_every_barrier_and_the_limits(
         live = np.any(a != 0.0, axis=1)
         if not np.all(live):  # a lookahead point on another's: no direction to part in
             assert np.any(np.all(np.isclose(neighbour_offsets(me, poses), 0.0), axis=1))
-        if np.any(live):
+        wall = live & (np.arange(len(b)) >= len(poses))  # barrier_rows: the neighbours', then the obstacles'
+        soft = live & ~wall
+        hard_a, hard_b = np.concatenate((la, a[wall])), np.concatenate((lb, b[wall]))
+        if wall.any() and soft.any() and solve_qp_2d(hard_a, hard_b, np.zeros(2)) is not None:
+            # walls first: the obstacles' rows kept, and no such command violates the neighbours' less
+            assert np.all(a[wall] @ u <= b[wall] + 1e-7)
+            _, t_star = least_violation(a[soft], b[soft], hard_a, hard_b)
+            assert np.max(a[soft] @ u - b[soft]) <= max(t_star, 0.0) + 1e-7
+        elif np.any(live):
             _, t_star = least_violation(a[live], b[live], la, lb)
             assert t_star > -1e-9 or not np.all(live)  # infeasible because of the coincident pair alone
             assert np.max(a[live] @ u - b[live]) <= max(t_star, 0.0) + 1e-7

@@ -12,8 +12,8 @@ from test_agent import FLEET_EPOCH_S, PERIOD_S, FixedSource, config
 
 from fleet.contract.keys import Keys
 from fleet.contract.wire import Mission, Reference, RobotState, Status, Trace, decode
-from fleet.runtime.fleet_time import FleetTime
 from fleet.runtime.bridge_factory import make_bridge
+from fleet.runtime.fleet_time import FleetTime
 from fleet.runtime.host import Host
 
 
