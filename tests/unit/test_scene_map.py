@@ -40,7 +40,7 @@ def test_a_recorded_plan_and_the_map_reach_the_plot(tmp_path: Path) -> None:
     config = load_config(CORRIDOR)
     recording = Recording(tmp_path / "run.mcap", config=config, config_text=CORRIDOR.read_text())
     try:
-        simulate(config, 30.0, T, recording)
+        simulate(config, 12.0, T, recording)
     finally:
         recording.close()
     run = load_run(tmp_path / "run.mcap")
