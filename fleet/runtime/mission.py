@@ -104,9 +104,13 @@ class LeaderMission:
             self._join(t0, now)
         self._publish_due_commands(now)
         if self.planner is not None and self.link.mission_t0 is not None:
-            if self.planner.replanner is None:
-                self.planner.set_off(self.link.mission_t0, self._resumed)
+            self._start_planner(self.link.mission_t0)
             self.planner.tick(now, self._mission_s)
+
+    def _start_planner(self, t0: float) -> None:
+        """The planner from the fleet's start on (and a restarted leader's path clock from its kept place)."""
+        if self.planner is not None and self.planner.replanner is None:
+            self.planner.set_off(t0, self._resumed)
 
     def _join(self, t0: float, now: float) -> None:
         """Restarted mid-run: the schedule from the fleet's t0, what has not ended; the path from the
@@ -169,6 +173,7 @@ class LeaderMission:
             return None
         if t0 is not None and not self._scheduled:  # heard in this period's intake, before the tick
             self._join(t0, now_s)
+            self._start_planner(t0)  # its clock now, not at the next tick: it may have slowed the path
         if t0 is not None:
             in_sight = self._fleet_in_sight()
             if not in_sight and not self.paused:
