@@ -3,8 +3,9 @@
 Small fleets (9 to 40 robots) from random start poses, random valid formation commands (many of them
 bring slots together: a squeeze of β or α, a shear γ) and random obstacles standing near the leader's
 path. Whatever the command, no two robot centres come closer than min_separation_m, and no centre
-comes closer than min_separation_m / 2 to an obstacle's edge (the promise itself, docs/safety.md). The fraction of runs that
-end in deadlock (the breaker still firing in the last second) is printed, and a seed reproduces its run.
+comes closer than min_separation_m / 2 to an obstacle's edge (the promise itself, docs/safety.md). The
+fraction of runs that end in deadlock (the breaker still firing in the last second) is printed, and a
+seed reproduces its run.
 """
 
 from __future__ import annotations
