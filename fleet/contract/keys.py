@@ -15,6 +15,8 @@ Keys, under `fleet/<name>/`:
 - `cell/<cx>/<cy>/<level>/<i>/<j>`  Pose, the same payload as `pose/...` again, under the spatial cell the robot is
                                in (safety on): a robot's safety layer hears only the cells around it (docs/safety.md)
 - `tools/<name>`               liveliness tokens of tools (a recorder, a viewer)
+- `batch/<level>/<i>/<j>`      Batch, every pose and reference a process put in one period, named for its first
+                               robot; put only while a watcher subscribes (README, "Seeing the fleet")
 """
 
 from __future__ import annotations
@@ -27,6 +29,10 @@ from fleet.core.hierarchy import Label
 RobotKind = Literal["pose", "reference", "alive", "status", "teleop", "trace"]
 ROBOT_KINDS: tuple[RobotKind, ...] = ("pose", "reference", "alive", "status", "teleop", "trace")
 """Key families with one key per robot, `<kind>/<level>/<i>/<j>`."""
+PROCESS_KINDS: tuple[str, ...] = ("batch",)
+"""Key families with one key per process, named for its first robot: `<kind>/<level>/<i>/<j>`."""
+BATCHED_KINDS: tuple[RobotKind, ...] = ("pose", "reference")
+"""The per-robot families a process's batch carries too (watchers take them from there)."""
 
 
 @dataclass(frozen=True)
@@ -70,6 +76,10 @@ class Keys:
     def trace(self, label: Label) -> str:
         return self.robot("trace", label)
 
+    def batch(self, first: Label) -> str:
+        """The key of the watchers' batch of the process whose first robot is `first`."""
+        return f"{self.prefix}/batch/{first.key()}"
+
     # ----- the fleet's keys ---------------------------------------------------------------
     def formation(self, level: int) -> str:
         return f"{self.prefix}/formation/{level}"
@@ -110,6 +120,10 @@ class Keys:
     def every(self, kind: RobotKind) -> str:
         """Every robot's key of one family, e.g. `fleet/<name>/pose/**`."""
         return f"{self.prefix}/{kind}/**"
+
+    @property
+    def every_batch(self) -> str:
+        return f"{self.prefix}/batch/**"
 
     @property
     def every_formation(self) -> str:
@@ -167,7 +181,7 @@ def parse_key(key: str) -> ParsedKey | None:
     if len(parts) < 3 or parts[0] != "fleet" or not parts[1]:
         return None
     fleet, kind, rest = parts[1], parts[2], parts[3:]
-    if kind in ROBOT_KINDS:
+    if kind in ROBOT_KINDS or kind in PROCESS_KINDS:
         if len(rest) != 3:
             return None
         try:

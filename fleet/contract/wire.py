@@ -294,6 +294,27 @@ class Liveliness(Message):
     alive: bool
 
 
+class Batch(Message):
+    """What one process put in one period, for watchers: each of its robots' pose and reference payloads
+    as they were put on `pose/...` and `reference/...`, keyed by the robot's label (`L/I/J`). A process
+    puts it on `batch/<its first robot>` only while someone subscribes there (a recorder, a viewer), so
+    that watching a fleet costs the router a message a process a period, not two a robot. Only the
+    robots of the process's own group (`host_groups`) may be in it: a receiver refuses any other."""
+
+    t: Time
+    """When the process put it (its own clock)."""
+    pose: dict[str, bytes] = Field(default_factory=dict)
+    reference: dict[str, bytes] = Field(default_factory=dict)
+
+
+def encode_batch(t: float, poses: dict[str, bytes], references: dict[str, bytes]) -> bytes:
+    """`encode(Batch(t=t, pose=poses, reference=references))` without the model: the payloads in it were
+    checked when they were encoded, and a host of 250 robots puts one every period."""
+    if type(t) is not float or not MIN_TIME_S <= t <= MAX_TIME_S:
+        return encode(Batch(t=t, pose=poses, reference=references))
+    return msgpack.packb({"t": t, "pose": poses, "reference": references}, use_bin_type=True)
+
+
 # The payload model of each key family (`fleet/<name>/<family>/...`) that carries messages.
 MODELS: dict[str, type[Message]] = {
     "pose": Pose,
@@ -306,6 +327,7 @@ MODELS: dict[str, type[Message]] = {
     "status": Status,
     "teleop": Teleop,
     "trace": Trace,
+    "batch": Batch,
 }
 
 

@@ -37,6 +37,7 @@ from fleet.runtime.mission import ExternalLeader, LeaderMission, MissionMemory, 
 from fleet.runtime.pacing import Pacer
 from fleet.runtime.references import Chooser, Chosen, ReferenceSource
 from fleet.runtime.safety_layer import Neighbourhood, SafetyLayer
+from fleet.runtime.watch_batch import WatchBatch
 
 __all__ = ["STATUS_PERIOD_S", "Agent", "Counters", "LinkMode"]
 
@@ -59,11 +60,13 @@ class Agent:
         link_mode: LinkMode | None = None,
         restarts: int = 0,
         kept: bool = False,
+        batch: WatchBatch | None = None,
     ) -> None:
         """`alone`: in a process of its own (`fleet agent`), a follower steps as soon as the reference it
         builds on arrives and hears the ancestors above its parent only while the parent ails
         (`LinkMode.agent`); `link_mode` instead: how a host's robot hears. `kept`: the leader keeps its
-        place on its path on disk for a restart (`MissionMemory`)."""
+        place on its path on disk for a restart (`MissionMemory`). `batch`: its host's batch for watchers,
+        shared by every hosted robot (None: its own)."""
         self.config = config
         self.restarts = restarts
         """How many times this robot's process was started again after failing (its status says it)."""
@@ -88,6 +91,9 @@ class Agent:
             config, self.robot, session, self.book, self.source, self.counters, clock, monotonic, link_mode
         )
         self.keys: Keys = self.link.keys
+        self.owns_batch = batch is None
+        self.batch = WatchBatch(session, self.keys, label) if batch is None else batch
+        self.link.batch = self.batch
         self.is_leader = self.link.is_leader
         self.mission: LeaderMission | None = None
         if self.is_leader:
@@ -169,6 +175,8 @@ class Agent:
         """Declare publishers, subscribers, queryables and, last, the liveliness token."""
         if self.control.safety is not None and self.owns_neighbourhood:
             self.neighbourhood.declare(self.link.session)
+        if self.owns_batch:
+            self.batch.declare()
         self.link.declare()
         if self.trace:
             self._trace_pub = self.link.session.declare_publisher(
@@ -212,6 +220,8 @@ class Agent:
     def end(self) -> None:
         """The end of a period: counted, and the status and syncs when due."""
         self.counters.periods += 1
+        if self.owns_batch:
+            self.batch.flush()
         self.link.after_period(self.status)
 
     def step(self, now: float | None = None) -> None:
@@ -274,6 +284,8 @@ class Agent:
             if self.mission is not None:
                 self.mission.close()
             self.link.close()
+            if self.owns_batch:
+                self.batch.close()
             if self.owns_neighbourhood:
                 self.neighbourhood.close()
 

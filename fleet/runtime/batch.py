@@ -246,9 +246,9 @@ class BatchedStep:
         return drive
 
     def _publish_references(self, now: float, ks: list[int]) -> None:
-        """The references of a group's driving robots `ks` that someone hears (`FleetLink.reference_heard`),
-        encoded at once and put."""
-        ks = [k for k in ks if self.agents[k].link.reference_heard]
+        """The references of a group's driving robots `ks` that someone hears (`FleetLink.reference_heard`,
+        or the host's batch is `watched`), encoded at once and put."""
+        ks = [k for k in ks if (link := self.agents[k].link).reference_heard or link.watched]
         if not ks:
             return
         values = np.empty((len(ks), 13))

@@ -45,6 +45,7 @@ from bridges.sim_state import SAVE_PERIOD_S, state_path
 from fleet.config import FleetConfig
 from fleet.contract.bridge import Bridge, MeasuredPose
 from fleet.contract.kept import Kept
+from fleet.contract.keys import Keys
 from fleet.contract.wire import Reference, Trace, WireError, decode, encode
 from fleet.core.hierarchy import Label
 from fleet.runtime.agent import STATUS_PERIOD_S, Agent
@@ -55,6 +56,7 @@ from fleet.runtime.link import Counters, LinkMode
 from fleet.runtime.pacing import Pacer, Wake
 from fleet.runtime.safety_layer import Neighbourhood
 from fleet.runtime.sim_fleet import SimFleet
+from fleet.runtime.watch_batch import WatchBatch
 
 log = logging.getLogger("fleet.runtime.host")
 
@@ -157,6 +159,8 @@ class Host:
         self.wake = None if waker is None else Wake()
         """Set when the reference the host's top robots build on arrives (None: the host has the leader)."""
         decoder = ReferenceDecoder() if vectorised else None
+        self.watch = WatchBatch(session, Keys(config.fleet.name), labels[0])
+        """Every hosted robot's pose and reference of a period, on one key while a watcher listens."""
         for k, (label, bridge) in enumerate(zip(labels, bridges, strict=True)):
             step_clock = _StepClock(clock)
             mode = _link_mode(config, label, k, len(labels), waker, self.wake, decoder)
@@ -172,6 +176,7 @@ class Host:
                 link_mode=mode,
                 restarts=restarts,
                 kept=kept,
+                batch=self.watch,
             )
             self.hosted.append(_Hosted(agent, step_clock))
         self.agents = [h.agent for h in self.hosted]
@@ -189,6 +194,7 @@ class Host:
         """Declare every agent (their statuses and syncs spread over their periods), and the traces."""
         if self.ears is not None:  # before any robot's token
             self.ears.declare()
+        self.watch.declare()
         for hosted in self.hosted:
             hosted.agent.declare()
         if self.config.safety.on(self.config.robot):
@@ -211,13 +217,14 @@ class Host:
             if self.trace:
                 for hosted, step in zip(self.hosted, self.batch.steps, strict=True):
                     self._publish_batched_trace(hosted, step, self.batch.now)
-            return
-        for hosted in self.hosted:
-            hosted.agent.counters.missed_periods += missed
-            hosted.clock.arm()
-            hosted.agent.tick()
-            if self.trace:
-                self._publish_trace(hosted, self._clock())
+        else:
+            for hosted in self.hosted:
+                hosted.agent.counters.missed_periods += missed
+                hosted.clock.arm()
+                hosted.agent.tick()
+                if self.trace:
+                    self._publish_trace(hosted, self._clock())
+        self.watch.flush()
 
     def close(self) -> None:
         """Stop every vehicle and undeclare every agent, whatever one of them raises."""
@@ -229,6 +236,7 @@ class Host:
             except Exception as error:  # one robot's failing bridge must not keep the others going
                 log.error("robot %s: stopping it failed: %s", agent.label, error)
         self.neighbourhood.close()
+        self.watch.close()
         if self.ears is not None:
             self.ears.close()
         for bridge in self._sim_bridges:  # the vehicles the sim fleet stood in for

@@ -53,11 +53,13 @@ from fleet.runtime.formation_sync import (
 )
 from fleet.runtime.link_references import STANDBY_HOLD_S, LinkReferences, standby_after_s
 from fleet.runtime.liveliness import LivelinessWatcher
+from fleet.runtime.matching import Heard
 from fleet.runtime.pacing import Wake
 from fleet.runtime.ratelimit import RateLimitedLog
 from fleet.runtime.reference_inbox import REFERENCE_RING, ReferenceInbox
 from fleet.runtime.references import Chosen, ReferenceSource
 from fleet.runtime.status_pacing import STATUS_PERIOD_S, SYNC_MAX_PERIOD_S, SYNC_PERIOD_S, StatusPacing
+from fleet.runtime.watch_batch import WatchBatch
 from fleet.runtime.zenoh_session import robot_identity
 
 __all__ = [
@@ -184,12 +186,11 @@ class FleetLink:
         )
         self.sync = FormationSync(session, self.keys, book, self.is_leader, monotonic, self._reject)
         self.pacing = StatusPacing(mode.status_phase_s)
-        self.reference_heard = True
-        """Whether anyone subscribes to this robot's reference (zenoh's matching status); while nobody does,
-        `publish_reference` does nothing (and a host encodes and puts no reference for it). True until zenoh
-        has said otherwise."""
-        self._matching_events = 0
-        self._reference_matching: zenoh.MatchingListener[None] | None = None
+        self._reference_heard: Heard | None = None
+        self.batch: WatchBatch | None = None
+        """Where this robot's pose and reference also go for watchers (its process's batch, `watch_batch.py`);
+        set by the agent or host that owns it, before `declare()`."""
+        self._label_key = self.label.key()
         self._parent_pose_sub: Samples | None = None
         self._teleop_sub: Samples | None = None
         self._ever_alive: set[int] = set()
@@ -248,9 +249,7 @@ class FleetLink:
         express = bool(self.hierarchy.children(self.robot.number))
         self._pose_pub = s.declare_publisher(k.pose(self.label), congestion_control=drop, express=express)
         self._reference_pub = s.declare_publisher(k.reference(self.label), congestion_control=drop, express=express)
-        # On zenoh's own thread, as the inbox (no Python thread of its own): it only sets a flag.
-        matching = zenoh.handlers.Callback(self._on_reference_matching, indirect=False)
-        self._reference_matching = self._reference_pub.declare_matching_listener(matching)
+        self._reference_heard = Heard(self._reference_pub)
         self._status_pub = s.declare_publisher(k.status(self.label), congestion_control=drop)
         self.sync.declare(mode.hears, mode.syncs)
         if mode.hears:
@@ -276,23 +275,20 @@ class FleetLink:
     def close(self) -> None:
         """Undeclare the liveliness token: the fleet sees this robot leave at once."""
         self._token.undeclare()
-        if self._reference_matching is not None:
-            self._reference_matching.undeclare()
-            self._reference_matching = None
+        if self._reference_heard is not None:
+            self._reference_heard.close()
 
-    def _on_reference_matching(self, status: zenoh.MatchingStatus) -> None:
-        """Someone began to subscribe to this robot's reference, or the last one stopped (zenoh's thread)."""
-        self._matching_events += 1
-        self.reference_heard = status.matching
+    @property
+    def reference_heard(self) -> bool:
+        """Whether anyone subscribes to this robot's reference (zenoh's matching status); while nobody does,
+        `publish_reference` puts none (and a host encodes and puts no reference for it). True until zenoh
+        has said otherwise."""
+        return self._reference_heard is None or self._reference_heard.heard
 
-    def _read_reference_matching(self) -> None:
-        """Read the matching status (the listener tells changes, but nothing when nobody was there from the
-        start); a change told while reading wins over what was read."""
-        events = self._matching_events
-        # The stub says bool; zenoh 1.10 returns a MatchingStatus (test_memory_zenoh holds it to that).
-        heard = self._reference_pub.matching_status.matching  # type: ignore[attr-defined]
-        if events == self._matching_events:
-            self.reference_heard = heard
+    @property
+    def watched(self) -> bool:
+        """Whether a watcher subscribes to this robot's process's batch (its reference is then built for it)."""
+        return self.batch is not None and self.batch.heard
 
     def wake_from(self, number: int | None) -> None:
         """Let arrivals from ancestor `number` (None: the parent) wake the loop, and no other's."""
@@ -310,22 +306,30 @@ class FleetLink:
     def publish_pose(self, pose: MeasuredPose) -> bytes:
         """Publish the vehicle's pose; returns the payload put (the safety layer sends it on under its cell)."""
         payload = encode_fields(Pose, (pose.t_s, pose.x_m, pose.y_m, pose.theta_rad, pose.v_mps, pose.omega_radps))
-        self._pose_pub.put(payload)
+        self.put_pose(payload)
         return payload
 
     def publish_reference(self, now: float, chosen: Chosen) -> None:
-        if not self.reference_heard:
-            return
-        self._reference_pub.put(encode_fields(Reference, chosen.reference_values(now)))  # reference_message's bytes
+        """Put the reference, if anyone hears it on its key or in the batch (`reference_heard`, `watched`)."""
+        if self.reference_heard or self.watched:
+            self.put_reference(encode_fields(Reference, chosen.reference_values(now)))  # reference_message's bytes
 
     def put_pose(self, payload: bytes) -> None:
-        """Put a pose encoded already (a vectorised host encodes all its robots' at once)."""
+        """Put a pose encoded already (a vectorised host encodes all its robots' at once), and into the
+        batch while it is watched."""
         self._pose_pub.put(payload)
+        batch = self.batch
+        if batch is not None and batch.heard:
+            batch.poses[self._label_key] = payload
 
     def put_reference(self, payload: bytes) -> None:
-        """Put a reference encoded already: a vectorised host encodes at once those of its robots whose
-        reference is heard (`reference_heard`, looked at before encoding)."""
-        self._reference_pub.put(payload)
+        """Put a reference encoded already, on its key while heard there and into the batch while it is
+        watched: a vectorised host encodes at once those of its robots for whom either holds."""
+        if self.reference_heard:
+            self._reference_pub.put(payload)
+        batch = self.batch
+        if batch is not None and batch.heard:
+            batch.references[self._label_key] = payload
 
     def publish_status(self, status: Status) -> None:
         self._status_pub.put(encode(status))
@@ -355,7 +359,8 @@ class FleetLink:
             if self.references.waiting:  # lazily kept references are checked at least this often
                 self.references.take_all(self._last_now)
             self.publish_status(status())
-            self._read_reference_matching()
+            if self._reference_heard is not None:
+                self._reference_heard.read()
             self.pacing.status_said(tick)
         if self.pacing.sync_due(tick):
             if self.mode.syncs:

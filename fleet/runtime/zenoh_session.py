@@ -271,9 +271,12 @@ def access_rules(
                     "flows": ["ingress"],
                     "permission": "allow",
                     "key_exprs": [
-                        k
-                        for own in owned
-                        for k in (keys.pose(own), keys.cells_of(own), keys.reference(own), keys.status(own))
+                        *(
+                            k
+                            for own in owned
+                            for k in (keys.pose(own), keys.cells_of(own), keys.reference(own), keys.status(own))
+                        ),
+                        keys.batch(owned[0]),  # its watchers' batch, named for its first robot
                     ],
                 }
             )

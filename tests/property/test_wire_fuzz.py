@@ -8,6 +8,7 @@ from hypothesis import strategies as st
 
 from fleet.contract import wire
 from fleet.contract.wire import (
+    Batch,
     FormationMsg,
     Liveliness,
     Mission,
@@ -23,7 +24,7 @@ from fleet.contract.wire import (
     encode,
 )
 
-MODELS = [Pose, Reference, FormationMsg, Mission, Status, Teleop, Trace, Liveliness, Obstacle, Plan]
+MODELS = [Pose, Reference, FormationMsg, Mission, Status, Teleop, Trace, Liveliness, Obstacle, Plan, Batch]
 """Every payload on the wire, and the liveliness message a recording holds."""
 NOW = 1_800_000_000.0
 

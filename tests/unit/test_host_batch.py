@@ -10,7 +10,7 @@ from memory_zenoh import MemoryZenoh
 
 from fleet.config import FleetConfig, parse_config
 from fleet.contract.keys import Keys
-from fleet.contract.wire import FormationMsg, Reference, RobotState, Trace, decode, encode
+from fleet.contract.wire import Batch, FormationMsg, Reference, RobotState, Trace, decode, encode
 from fleet.core.hierarchy import Label
 from fleet.runtime.bridge_factory import make_bridge
 from fleet.runtime.host import Host
@@ -220,3 +220,29 @@ def test_only_the_references_someone_subscribes_to_go_on_the_wire(vectorised: bo
     for label in labels:
         assert any(v != 0.0 for v, _ in run.bridges[label].commands[5:]), f"robot {label} drove"
     assert all(agent.state == RobotState.RUNNING for host in run.hosts for agent in host.agents)
+
+
+@pytest.mark.parametrize("vectorised", [False, True], ids=["per-agent", "vectorised"])
+def test_a_watcher_of_the_batches_gets_every_robots_pose_and_reference_and_leaves_put_none_of_their_own(
+    vectorised: bool,
+) -> None:
+    cfg = config()
+    labels = cfg.robot_labels()
+    keys = Keys("mem")
+    groups = [labels[:3], labels[3:]]
+    run = Run(cfg, groups, vectorised, observed=False)
+    run.periods(10)
+    assert run.network.published(keys.every_batch) == []  # nobody watching: no batch is put
+    run.network.observe(keys.every_batch)  # a recorder comes
+    before = {str(label): len(run.references(label)) for label in labels[3:]}
+    run.periods(10)
+    for group in groups:
+        batches = [decode(Batch, p) for p in run.network.published(keys.batch(group[0]))]
+        assert len(batches) == 10, "one batch a period from each host"  # the very next period's on
+        for batch in batches:
+            assert set(batch.pose) == set(batch.reference) == {label.key() for label in group}
+    # What a batch holds is what was put on the robot's own key, byte for byte.
+    last_pose = run.network.published(keys.pose(labels[4]))[-1]
+    assert decode(Batch, run.network.published(keys.batch(labels[3]))[-1]).pose[labels[4].key()] == last_pose
+    # A leaf nobody subscribes to on its own key still puts no reference there: the batch carries it.
+    assert {str(label): len(run.references(label)) for label in labels[3:]} == before

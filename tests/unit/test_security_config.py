@@ -99,6 +99,7 @@ def test_each_identity_gets_its_own_credentials_and_only_the_router_gets_rules(t
         "fleet/x/cell/*/*/2/1/3",  # its pose copies under any spatial cell (the safety layer's neighbours)
         "fleet/x/reference/2/1/3",
         "fleet/x/status/2/1/3",
+        "fleet/x/batch/2/1/3",  # its process's batch for watchers
     ]
     assert (
         "command" in granted["operator"]
@@ -142,7 +143,8 @@ def test_hosts_get_identities_speaking_for_exactly_their_robots(tmp_path: Path) 
     rules = {rule["id"]: rule for rule in acl["rules"]}
     granted = {policy["subjects"][0]: set(policy["rules"]) for policy in acl["policies"]}
     own = rules["own-host-2-1-2"]["key_exprs"]
-    assert len(own) == 16 and "fleet/x/pose/2/2/1" in own and "fleet/x/pose/2/2/3" not in own
+    assert len(own) == 17 and "fleet/x/pose/2/2/1" in own and "fleet/x/pose/2/2/3" not in own
+    assert "fleet/x/batch/2/1/2" in own and "fleet/x/batch/2/2/1" not in own  # one batch, named for its first
     assert "fleet/x/cell/*/*/2/2/1" in own and "fleet/x/cell/*/*/2/2/3" not in own
     assert rules["alive-host-0-0-0"]["key_exprs"] == [f"fleet/x/alive/{label}" for label in labels[:4]]
     assert LEADER in labels[:4] and "command" in granted["host-0-0-0"] and "command" not in granted["host-2-1-2"]
