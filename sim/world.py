@@ -38,7 +38,7 @@ from fleet.core.unicycle import VehicleLimits, VehicleState, step
 class Recorder(Protocol):
     """Where a run's messages go (`fleet.observe.record.Recording` is one)."""
 
-    def write(self, key: str, message: Message, log_time_s: float, publish_time_s: float | None = None, /) -> None: ...
+    def write(self, key: str, message: Message, log_time_s: float, /) -> None: ...
 
 
 @dataclass(frozen=True)

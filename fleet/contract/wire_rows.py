@@ -1,4 +1,4 @@
-"""Many robots' poses or references encoded at once: one numpy pass instead of a msgpack call each.
+"""Many robots' poses or references encoded (or read) at once: one numpy pass instead of a call each.
 
 A host of hundreds of robots puts a pose and a reference per robot per period; `encode_fields`
 costs a bounds check and a `msgpack.packb` of a dict each time. A message of `FAST_FIELDS` is a
@@ -6,13 +6,17 @@ msgpack map of fixed keys, each value a float64 (`0xcb` and 8 big-endian bytes),
 N messages are one structured array: the keys written once, the values as columns. Each row is
 exactly `encode_fields`' payload (tested byte for byte); a row with a value out of bounds or not
 finite goes through `encode_fields`, which raises the model's own error as it always did.
+`RowDecoder` is the way back for a recorder: the values of a host's batch of payloads, each row
+`read_fields` of its payload (None for one laid out otherwise or out of bounds).
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import numpy as np
 
-from fleet.contract.wire import FAST_FIELDS, Message, encode_fields
+from fleet.contract.wire import FAST_FIELDS, Message, encode_fields, read_fields
 from fleet.core.arrays import Array
 
 FLOAT64 = b"\xcb"
@@ -53,3 +57,26 @@ class RowEncoder:
             for r in np.flatnonzero(~good):
                 payloads[r] = encode_fields(self.model, tuple(float(v) for v in values[r]))  # its error
         return payloads
+
+
+class RowDecoder:
+    """The values of many payloads of `model` (a model of FAST_FIELDS) at once, each `read_fields` of it."""
+
+    def __init__(self, model: type[Message]) -> None:
+        self.model = model
+        self.layout = RowEncoder(model)
+
+    def read(self, payloads: Sequence[bytes]) -> list[tuple[float, ...] | None]:
+        """Per payload its values in the fields' order, or None for one not laid out as `encode_fields` writes
+        it or with a value out of bounds (then `decode` says whether it is one at all)."""
+        layout, count = self.layout, len(payloads)
+        if count < 8 or any(len(payload) != layout.size for payload in payloads):  # few, or another layout
+            return [read_fields(self.model, payload) for payload in payloads]
+        packed = np.frombuffer(b"".join(payloads), layout.dtype)
+        good = packed["map"] == FIXMAP | len(layout.keys)
+        for n, key in enumerate(layout.keys):
+            good &= packed[f"k{n}"] == key
+        values = np.column_stack([packed[f"v{n}"] for n in range(len(layout.keys))]).astype(np.float64)
+        with np.errstate(invalid="ignore"):
+            good &= ((values >= layout.low) & (values <= layout.high)).all(axis=1)  # NaN fails both
+        return [tuple(row) if ok else None for row, ok in zip(values.tolist(), good.tolist(), strict=True)]

@@ -5,7 +5,7 @@ simulated clock and `fleet record` feeds it from a live fleet. Chunks are finish
 `FLUSH_PERIOD_S`, so a recorder that is killed leaves a file readable up to its last flush.
 
 A key this module has no model for (a newer sender's) is still recorded: its msgpack map as
-JSON on a channel with no schema. A live recording (`record_fleet`) takes what arrives through
+JSON on a channel whose schema, `{}`, holds of any JSON. A live recording (`record_fleet`) takes what arrives through
 `fleet.observe.record_intake` (queued on arrival, written in batches), may keep only some robots
 or some families at a lower rate (`fleet.observe.record_options`), and says in its metadata
 `fleet-recording` what it received, wrote and knows it missed (`fleet.observe.record_ledger`).
@@ -25,12 +25,13 @@ import re
 import threading
 import time
 from collections import Counter
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
+import foxglove
 import zenoh
-from mcap.writer import CompressionType, IndexType, Writer
+from foxglove.mcap import MCAPWriteOptions
 
 from fleet.config import FleetConfig
 from fleet.contract.keys import Keys
@@ -50,7 +51,7 @@ from fleet.observe.scene_foxglove import (
     schema_record,
 )
 from fleet.runtime.liveliness import LivelinessWatcher
-from fleet.runtime.zenoh_session import Replies, get_all, open_session
+from fleet.runtime.zenoh_session import Replies, get_all, host_groups, open_session
 
 log = logging.getLogger("fleet.observe.record")
 
@@ -85,18 +86,22 @@ class Recording:
     ) -> None:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._file = self.path.open("wb")
-        # No message indexes (optional in MCAP; readers seek by chunk): the writer holds every chunk's index
-        # until the summary at close, and with one per channel it grew 10-16 MB an hour at a flush a second.
-        self._writer = Writer(
-            self._file,
-            chunk_size=256 * 1024,
-            compression=CompressionType.ZSTD,
-            index_types=IndexType.ALL & ~IndexType.MESSAGE,
+        # foxglove-sdk's writer (Rust): a message costs a call, its framing, chunking and zstd are not Python's,
+        # a third of the Python `mcap` writer's cost a message (docs/benchmarks.md, "Watching"). Its own
+        # context, so nothing else of the process (a live view) sees these channels. No message indexes
+        # (optional in MCAP; readers seek by chunk): a writer holds every chunk's index until the summary, and
+        # with one per channel they grew 10-16 MB an hour at a flush a second. One thread: the recorder's.
+        # Without seeking, a chunk is written whole once finished, never its header first and its lengths
+        # after: a recorder killed mid-chunk leaves a file whose last record ends where the file does.
+        self._context = foxglove.Context()
+        options = MCAPWriteOptions(
+            chunk_size=256 * 1024, emit_message_indexes=False, compression_threads=0, disable_seeking=True
         )
-        self._writer.start(profile="", library="hierarchical-fleet")
-        self._schemas: dict[str, int] = {}
-        self._channels: dict[str, int] = {}
+        self._writer = foxglove.open_mcap(
+            str(self.path), allow_overwrite=True, context=self._context, writer_options=options
+        )
+        self._schemas: dict[str, foxglove.Schema] = {}
+        self._channels: dict[str, foxglove.Channel] = {}
         self._lock = threading.Lock()
         self._last_flush = time.monotonic()
         self.messages = 0
@@ -115,40 +120,45 @@ class Recording:
         if config_text is not None:
             name = config.fleet.name if config is not None else ""
             text, redacted = redacted_config(config_text)
-            self._writer.add_metadata(CONFIG_METADATA, {"toml": text, "fleet": name, "redacted": ",".join(redacted)})
+            self._writer.write_metadata(CONFIG_METADATA, {"toml": text, "fleet": name, "redacted": ",".join(redacted)})
 
-    def _schema(self, model: type[Message]) -> int:
-        name = model.__name__
+    def _schema(self, name: str, encoding: str, data: Callable[[], bytes]) -> foxglove.Schema:
         if name not in self._schemas:
-            schema = json.dumps(model.model_json_schema()).encode()
-            self._schemas[name] = self._writer.register_schema(name, "jsonschema", schema)
+            self._schemas[name] = foxglove.Schema(name=name, encoding=encoding, data=data())
         return self._schemas[name]
 
-    def _channel(self, topic: str, model: type[Message]) -> int:
-        if topic not in self._channels:
-            self._channels[topic] = self._writer.register_channel(topic, "json", self._schema(model))
-        return self._channels[topic]
+    def _new_channel(self, topic: str, encoding: str, schema: foxglove.Schema | None) -> foxglove.Channel:
+        channel = self._channels[topic] = foxglove.Channel(
+            topic, message_encoding=encoding, schema=schema, context=self._context
+        )
+        return channel
 
-    def _foxglove_channel(self, topic: str, message_type: Any) -> int:
-        if topic not in self._channels:
+    def _channel(self, topic: str, model: type[Message]) -> foxglove.Channel:
+        channel = self._channels.get(topic)
+        if channel is None:
+            schema = self._schema(model.__name__, "jsonschema", lambda: json.dumps(model.model_json_schema()).encode())
+            channel = self._new_channel(topic, "json", schema)
+        return channel
+
+    def _foxglove_channel(self, topic: str, message_type: Any) -> foxglove.Channel:
+        channel = self._channels.get(topic)
+        if channel is None:
             record = schema_record(message_type)
-            if record.name not in self._schemas:
-                self._schemas[record.name] = self._writer.register_schema(record.name, record.encoding, record.data)
-            self._channels[topic] = self._writer.register_channel(
-                topic, record.message_encoding, self._schemas[record.name]
+            schema = self._schema(record.name, record.encoding, lambda: record.data)
+            channel = self._new_channel(topic, record.message_encoding, schema)
+        return channel
+
+    def _json_channel(self, topic: str, name: str, schema: dict[str, Any]) -> foxglove.Channel:
+        channel = self._channels.get(topic)
+        if channel is None:
+            channel = self._new_channel(
+                topic, "json", self._schema(name, "jsonschema", lambda: json.dumps(schema).encode())
             )
-        return self._channels[topic]
+        return channel
 
-    def _json_channel(self, topic: str, name: str, schema: dict[str, Any]) -> int:
-        if topic not in self._channels:
-            if name not in self._schemas:
-                self._schemas[name] = self._writer.register_schema(name, "jsonschema", json.dumps(schema).encode())
-            self._channels[topic] = self._writer.register_channel(topic, "json", self._schemas[name])
-        return self._channels[topic]
-
-    def write(self, topic: str, message: Message, log_time_s: float, publish_time_s: float | None = None) -> None:
+    def write(self, topic: str, message: Message, log_time_s: float) -> None:
         data = json.dumps(message.model_dump()).encode()
-        self.write_json(topic, type(message), data, log_time_s, publish_time_s)
+        self.write_json(topic, type(message), data, log_time_s)
         if self._scene is not None:
             with self._lock:
                 self._observe(topic, message, log_time_s)
@@ -160,11 +170,10 @@ class Recording:
         values: tuple[float, ...],
         data: bytes,
         log_time_s: float,
-        publish_time_s: float | None = None,
     ) -> None:
         """A pose or reference (a FAST_FIELDS model) given its values and their JSON `data`: written as
         `write` writes its message, and the scene takes the newest of each key when it is next drawn."""
-        self.write_json(topic, model, data, log_time_s, publish_time_s)
+        self.write_json(topic, model, data, log_time_s)
         if self._scene is not None:
             with self._lock:
                 if self._closed:
@@ -173,6 +182,36 @@ class Recording:
                     self._write_pending_scene()
                 self._pending[topic] = (model, values)
                 self._seen(log_time_s)
+
+    def write_rows(
+        self, model: type[Message], rows: Sequence[tuple[str, tuple[float, ...], bytes]], log_time_s: float
+    ) -> None:
+        """`write_values` of many poses or references that arrived together (a process's batch): each row
+        its topic, values and JSON, published at its own `t` (its first value)."""
+        if not rows:
+            return
+        log_ns = int(log_time_s * 1e9)
+        with self._lock:
+            if self._closed:
+                return
+            channels, written = self._channels, self.written
+            for topic, _, data in rows:
+                channel = channels.get(topic)
+                if channel is None:
+                    channel = self._channel(topic, model)
+                channel.log(data, log_time=log_ns)
+                written[topic] += 1
+            self.messages += len(rows)
+            if self._scene is not None:
+                if self._scene_due(log_time_s):
+                    self._write_pending_scene()
+                pending = self._pending
+                for topic, values, _ in rows:
+                    pending[topic] = (model, values)
+                self._seen(log_time_s)
+            if time.monotonic() - self._last_flush >= FLUSH_PERIOD_S:
+                self._writer.flush()
+                self._last_flush = time.monotonic()
 
     def _write_pending_scene(self) -> None:
         """The scene as it stood at the last message: what `write_values` kept fed in, then drawn."""
@@ -215,14 +254,11 @@ class Recording:
             (SCENE_TOPIC, type(update), update.encode()),
             (TF_TOPIC, type(transforms), transforms.encode()),
         ):
-            self._writer.add_message(
-                self._foxglove_channel(topic, kind), log_time=log_ns, data=data, publish_time=log_ns
-            )
-        channel = self._json_channel(ERROR_TOPIC, "FormationError", error_json_schema())
-        self._writer.add_message(channel, log_time=log_ns, data=encode_error(error), publish_time=log_ns)
+            self._foxglove_channel(topic, kind).log(data, log_time=log_ns)
+        self._json_channel(ERROR_TOPIC, "FormationError", error_json_schema()).log(encode_error(error), log_time=log_ns)
         safety = safety_summary(scene)
         channel = self._json_channel(SAFETY_TOPIC, "SafetySummary", SafetySummary.model_json_schema())
-        self._writer.add_message(channel, log_time=log_ns, data=safety.model_dump_json().encode(), publish_time=log_ns)
+        channel.log(safety.model_dump_json().encode(), log_time=log_ns)
         for topic in (SCENE_TOPIC, TF_TOPIC, ERROR_TOPIC, SAFETY_TOPIC):
             self.written[topic] += 1
 
@@ -234,28 +270,27 @@ class Recording:
                 self._last_flush = time.monotonic()
 
     def write_schemaless(self, topic: str, data: dict[str, Any], log_time_s: float) -> None:
-        """A key with no model here (a newer sender's): its map as JSON on a channel with no schema."""
+        """A key with no model here (a newer sender's): its map as JSON on a channel whose schema is `{}`
+        (any JSON)."""
         payload = json.dumps(data, default=repr).encode()
         with self._lock:
             if self._closed:
                 return
-            if topic not in self._channels:
-                self._channels[topic] = self._writer.register_channel(topic, "json", 0)
-            self._add(topic, self._channels[topic], payload, log_time_s, None)
+            channel = self._channels.get(topic)
+            if channel is None:  # the JSON schema that holds of any JSON (the writer gives every channel one)
+                channel = self._new_channel(topic, "json", self._schema("Unknown", "jsonschema", lambda: b"{}"))
+            self._add(topic, channel, payload, log_time_s)
 
-    def write_json(
-        self, topic: str, model: type[Message], data: bytes, log_time_s: float, publish_time_s: float | None = None
-    ) -> None:
+    def write_json(self, topic: str, model: type[Message], data: bytes, log_time_s: float) -> None:
         with self._lock:
             if self._closed:
                 return
-            self._add(topic, self._channel(topic, model), data, log_time_s, publish_time_s)
+            self._add(topic, self._channel(topic, model), data, log_time_s)
 
-    def _add(self, topic: str, channel: int, data: bytes, log_time_s: float, publish_time_s: float | None) -> None:
-        """Under the lock: one message, and a flush if one is due."""
-        log_ns = int(log_time_s * 1e9)
-        publish_ns = log_ns if publish_time_s is None else int(publish_time_s * 1e9)
-        self._writer.add_message(channel, log_time=log_ns, data=data, publish_time=publish_ns)
+    def _add(self, topic: str, channel: foxglove.Channel, data: bytes, log_time_s: float) -> None:
+        """Under the lock: one message (its publish time is its log time, as the writer has it), and a flush
+        if one is due."""
+        channel.log(data, log_time=int(log_time_s * 1e9))
         self.messages += 1
         self.written[topic] += 1
         if time.monotonic() - self._last_flush >= FLUSH_PERIOD_S:
@@ -271,10 +306,9 @@ class Recording:
             if self._scene is not None and self._last_log_s is not None:
                 self._write_pending_scene()
             if metadata is not None:
-                self._writer.add_metadata(METADATA_NAME, metadata())
+                self._writer.write_metadata(METADATA_NAME, metadata())
             self._closed = True
-            self._writer.finish()
-            self._file.close()
+            self._writer.close()
 
 
 def _ask_for_the_mission(
@@ -318,7 +352,8 @@ def record_fleet(
         path, config=config, config_text=config_text, scene_period_s=1.0 / scene_hz if scene_hz else SCENE_PERIOD_S
     )
     keys = Keys(config.fleet.name)
-    intake = Intake(recording, keys, options)
+    groups = host_groups(config)
+    intake = Intake(recording, keys, options, groups)
     started_s = time.time()
 
     finished = threading.Event()
@@ -331,7 +366,7 @@ def record_fleet(
 
     try:
         with open_session(config.zenoh) as session:
-            for expression in options.key_expressions(keys):
+            for expression in options.key_expressions(keys, groups):
                 session.declare_subscriber(expression, intake.arrived)
             LivelinessWatcher(session, keys, on_change=intake.alive)
             token = session.liveliness().declare_token(keys.recorder)
@@ -339,7 +374,7 @@ def record_fleet(
             asked = _ask_for_the_mission(session, keys, None, intake.mission_heard, intake.arrived)
             next_flush = time.monotonic() + FLUSH_PERIOD_S
             while not stop.wait(DRAIN_PERIOD_S):
-                intake.drain()
+                intake.drain(stop=stop)
                 if time.monotonic() >= next_flush:
                     asked = _ask_for_the_mission(session, keys, asked, intake.mission_heard, intake.arrived)
                     recording.flush()

@@ -15,6 +15,7 @@ import logging
 import threading
 import time
 from collections import deque
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -26,22 +27,29 @@ from fleet.contract.wire import (
     FAST_FIELDS,
     Liveliness,
     Message,
+    Pose,
+    Reference,
     Status,
     WireError,
     decode,
     model_for_key,
     read_fields,
 )
+from fleet.contract.wire_rows import RowDecoder
 from fleet.core.hierarchy import Label
+from fleet.observe.batches import BatchReader
 from fleet.observe.record_ledger import Ledger
 from fleet.observe.record_options import RateGate, RecordOptions
 
 log = logging.getLogger("fleet.observe.record")
 
 DRAIN_PERIOD_S = 0.05
-MAX_BACKLOG = 400_000
-"""Messages waiting beyond this (about 100 MB) are dropped on arrival and counted (`overflowed`):
-a recorder that cannot keep up loses messages, never the memory of the machine."""
+MAX_BACKLOG_BYTES = 100_000_000
+"""Samples arriving while this much payload waits are dropped on arrival and counted (`overflowed`; a
+process's batch is one sample): a recorder that cannot keep up loses messages, never the memory of the
+machine."""
+CHECK_EVERY = 16
+"""Samples between two looks at the clock and the stop event while draining."""
 FINAL_DRAIN_S = 1.0
 """What a stopping recorder spends on its backlog before it finishes the file (the launcher and the
 recorder's own watchdog end it 4-5 s after SIGTERM)."""
@@ -71,12 +79,19 @@ class Route:
 class Intake:
     """Queue on arrival, write on `drain`; counts in `ledger` (the recording's written counts inside)."""
 
-    def __init__(self, recording: Any, keys: Keys, options: RecordOptions) -> None:
+    def __init__(
+        self, recording: Any, keys: Keys, options: RecordOptions, groups: Sequence[Sequence[Label]] = ()
+    ) -> None:
+        """`groups`: the robots of each of the fleet's processes (`host_groups`), whose batches are opened."""
         self.recording = recording
         self.keys = keys
         self.options = options
+        self.batches = BatchReader(keys, groups)
+        self._rows = {Pose: RowDecoder(Pose), Reference: RowDecoder(Reference)}
         self.ledger = Ledger(written=recording.written)
         self._queue: deque[tuple[float, str, bytes | bool]] = deque()
+        self._arrived_bytes = 0
+        self._taken_bytes = 0
         self._routes: dict[str, Route] = {}
         self._gate = RateGate(options.rate_hz)
         self._cell_prefix = keys.every_cell.removesuffix("**")
@@ -85,14 +100,17 @@ class Intake:
     # ----- zenoh's threads ---------------------------------------------------------------------
     def arrived(self, sample: zenoh.Sample) -> None:
         """A subscriber's callback: the sample queued, nothing else."""
-        if len(self._queue) < MAX_BACKLOG:
-            self._queue.append((time.time(), str(sample.key_expr), sample.payload.to_bytes()))
+        if self._arrived_bytes - self._taken_bytes < MAX_BACKLOG_BYTES:  # each counter written by one thread
+            payload = sample.payload.to_bytes()
+            self._queue.append((time.time(), str(sample.key_expr), payload))
+            self._arrived_bytes += len(payload)
         else:
             self.ledger.overflowed += 1
 
     def put(self, log_time_s: float, key: str, payload: bytes) -> None:
         """A payload on `key` at `log_time_s`, as `arrived` queues it (tests, replays)."""
         self._queue.append((log_time_s, key, payload))
+        self._arrived_bytes += len(payload)
 
     def alive(self, label: Label, alive: bool) -> None:
         """A liveliness watcher's callback: the change queued."""
@@ -100,25 +118,30 @@ class Intake:
             self._queue.append((time.time(), self.keys.alive(label), alive))
 
     # ----- the recorder's thread ---------------------------------------------------------------
-    def drain(self, within_s: float | None = None) -> int:
+    def drain(self, within_s: float | None = None, stop: threading.Event | None = None) -> int:
         """Write everything queued so far, in arrival order; returns how many were taken. With `within_s`
         (a recorder told to stop), what is still waiting after that long is dropped and counted
-        (`overflowed`): a finished file soon beats a complete one the launcher kills unfinished."""
+        (`overflowed`): a finished file soon beats a complete one the launcher kills unfinished. With
+        `stop`, the drain ends early once it is set, the rest left for the final drain: a recorder far
+        behind would otherwise still be writing its backlog when its watchdog ends it, the file unfinished."""
         queue = self._queue
         waiting = len(queue)
         self.ledger.backlog_max = max(self.ledger.backlog_max, waiting)
         take = self._take
-        if within_s is None:
-            for _ in range(waiting):
-                take(*queue.popleft())
-            return waiting
-        deadline = time.monotonic() + within_s
+        deadline = None if within_s is None else time.monotonic() + within_s
         for done in range(waiting):
-            if done % 1000 == 0 and time.monotonic() > deadline:
-                self.ledger.overflowed += len(queue)
-                queue.clear()
-                return done
-            take(*queue.popleft())
+            if done % CHECK_EVERY == 0 and done:  # a process's batch is hundreds of messages: look often
+                if deadline is not None and time.monotonic() > deadline:
+                    self.ledger.overflowed += len(queue)
+                    self._taken_bytes = self._arrived_bytes  # nothing waits: what comes now is queued
+                    queue.clear()
+                    return done
+                if stop is not None and stop.is_set():
+                    return done
+            log_time_s, key, payload = queue.popleft()
+            if type(payload) is bytes:
+                self._taken_bytes += len(payload)
+            take(log_time_s, key, payload)
         return waiting
 
     def _take(self, log_time_s: float, key: str, payload: bytes | bool) -> None:
@@ -128,6 +151,9 @@ class Intake:
         if not route.kept:
             return
         ledger = self.ledger
+        if route.kind == "batch":
+            self._take_batch(key, payload, log_time_s)  # type: ignore[arg-type]
+            return
         ledger.received[key] += 1
         if isinstance(payload, bool):
             self.recording.write(key, Liveliness(t=log_time_s, alive=payload), log_time_s=log_time_s)
@@ -140,9 +166,48 @@ class Intake:
                 ledger.rate_limited[key] += 1
                 return
             data = (route.json_format % values).encode()  # type: ignore[operator]
-            self.recording.write_values(key, route.model, values, data, log_time_s, values[0])
+            self.recording.write_values(key, route.model, values, data, log_time_s)
             return
         self._take_slow(route, key, payload, log_time_s)
+
+    def _take_batch(self, key: str, payload: bytes, log_time_s: float) -> None:
+        """A process's batch: each robot's payload in it taken as if it had come on its own key."""
+        ledger = self.ledger
+        ledger.batches[key] += 1
+        try:
+            opened = self.batches.open(key, payload)
+        except WireError:
+            ledger.refused[key] += 1
+            return
+        if opened.strangers:
+            ledger.refused[key] += opened.strangers
+        for model, entries in ((Pose, opened.poses), (Reference, opened.references)):
+            if entries:
+                self._take_rows(model, entries, log_time_s)
+
+    def _take_rows(self, model: type[Message], entries: list[tuple[str, bytes]], log_time_s: float) -> None:
+        """A batch's payloads of one family, as `_take` takes each, read and written together."""
+        ledger, routes = self.ledger, self._routes
+        kept: list[tuple[str, Route, bytes]] = []
+        for robot_key, data in entries:
+            route = routes.get(robot_key)
+            if route is None:
+                route = routes[robot_key] = self._route(robot_key)
+            if route.kept:
+                kept.append((robot_key, route, data))
+        rows: list[tuple[str, tuple[float, ...], bytes]] = []
+        form = _FORMATS[model]
+        for (robot_key, route, data), values in zip(kept, self._rows[model].read([d for _, _, d in kept]), strict=True):
+            ledger.received[robot_key] += 1
+            if route.kind == "pose" and route.label is not None:
+                ledger.pose(route.label)
+            if values is None:  # laid out otherwise: through the model
+                self._take_slow(route, robot_key, data, log_time_s)
+            elif route.period_s is not None and not self._gate.due(robot_key, route.period_s, values[0]):
+                ledger.rate_limited[robot_key] += 1
+            else:
+                rows.append((robot_key, values, (form % values).encode()))
+        self.recording.write_rows(model, rows, log_time_s)
 
     def _take_slow(self, route: Route, key: str, payload: bytes, log_time_s: float) -> None:
         """A family without a fixed layout (or a payload laid out otherwise): through its model."""
@@ -168,7 +233,7 @@ class Intake:
         if route.period_s is not None and not self._gate.due(key, route.period_s, t_s):
             ledger.rate_limited[key] += 1
             return
-        self.recording.write(key, message, log_time_s=log_time_s, publish_time_s=t_s)
+        self.recording.write(key, message, log_time_s=log_time_s)
 
     def _route(self, key: str) -> Route:
         if key.startswith(self._cell_prefix):  # a pose again under its spatial cell: recorded once, as `pose/...`
@@ -176,7 +241,7 @@ class Intake:
         parsed = parse_key(key)
         kind = parsed.kind if parsed is not None else ""
         label = parsed.label if parsed is not None else None
-        kept = label is None or self.options.admits(label)
+        kept = label is None or kind == "batch" or self.options.admits(label)  # a batch's robots: each on its own
         model = model_for_key(key)
         form = _FORMATS.get(model) if model is not None else None
         return Route(kind, label, model, self._gate.period_s(kind), kept, form)

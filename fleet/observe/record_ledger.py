@@ -1,7 +1,8 @@
 """What a recorder knows of what it got and what it missed, for the recording's metadata and its exit line.
 
 Per key: messages received, written, left out by a rate limit (`--rate-hz`), and refused (not
-the wire's payloads). Per robot, from its statuses: a status carries `periods`, the control periods
+the wire's payloads); a process's batch (`batch/...`) counts as a batch, and each payload in it
+under its robot's own key. Per robot, from its statuses: a status carries `periods`, the control periods
 the robot has stepped, and a robot puts one pose each period it steps, before that period's status;
 so the poses that arrived between two of its statuses, against the difference of their `periods`,
 say how many of its poses never reached the recorder (zenoh drops nothing a subscriber can see: a
@@ -66,10 +67,12 @@ class Ledger:
     rate_limited: Counter[str] = field(default_factory=Counter)
     refused: Counter[str] = field(default_factory=Counter)
     robots: dict[Label, RobotTally] = field(default_factory=dict)
+    batches: Counter[str] = field(default_factory=Counter)
+    """Per process's batch key, the batches received (their payloads are counted under each robot's key)."""
     backlog_max: int = 0
     """The most messages waiting to be written at one time (the recorder falling behind, then catching up)."""
     overflowed: int = 0
-    """Messages the recorder itself dropped: on arrival with too many waiting (`record_intake.MAX_BACKLOG`),
+    """Messages the recorder itself dropped: on arrival with too much waiting (`record_intake.MAX_BACKLOG_BYTES`),
     or still waiting when it had to finish the file."""
 
     def pose(self, label: Label) -> None:
@@ -96,6 +99,7 @@ class Ledger:
             "robot_periods_stepped": sum(t.stepped_periods() for t in tallies),
             "robot_periods_missed": sum(t.missed_periods() for t in tallies),
             "robots_counted": sum(1 for t in tallies if t.statuses >= 2),
+            "batches": sum(self.batches.values()),
             "backlog_max": self.backlog_max,
             "overflowed": self.overflowed,
         }
@@ -136,6 +140,7 @@ class Ledger:
             "totals": json.dumps(self.totals()),
             "families": json.dumps(self.by_family()),
             "channels": json.dumps(channels),
+            "batches": json.dumps(dict(sorted(self.batches.items()))),
             "robots_missing": json.dumps(missed),
             "zenoh_drops": "not visible to a subscriber: a pose dropped on the way shows in poses_missed",
         }

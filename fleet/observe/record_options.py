@@ -8,16 +8,17 @@ the message's own time where it has one: a key of a limited family is written at
 submultiple of the robots' rate. Everything chosen is stated in the recording's metadata.
 
 Spatial cell copies of poses (`cell/...`, safety on) are never recorded: they are the `pose/...`
-payloads again. The subscriptions cover every key of one to four chunks below `fleet/<name>/`,
-which is every family of the wire but the cells (six chunks).
+payloads again. The subscriptions cover every key of one to three chunks below `fleet/<name>/`,
+every per-robot family but poses and references, and the processes' batches, which carry those:
+every family of the wire but the cells (six chunks).
 """
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 
-from fleet.contract.keys import ROBOT_KINDS, Keys, parse_key
+from fleet.contract.keys import BATCHED_KINDS, ROBOT_KINDS, Keys, parse_key
 from fleet.core.hierarchy import Label
 
 RATE_KINDS: tuple[str, ...] = (*(kind for kind in ROBOT_KINDS if kind != "alive"), "scene")
@@ -51,15 +52,23 @@ class RecordOptions:
         """Every key at the rate it comes."""
         return not self.rate_hz and self.robots is None and self.levels is None
 
-    def key_expressions(self, keys: Keys) -> list[str]:
-        """What to subscribe to: the fleet-wide keys, and the admitted robots' keys."""
+    def key_expressions(self, keys: Keys, groups: Sequence[Sequence[Label]] = ()) -> list[str]:
+        """What to subscribe to: the fleet-wide keys; the admitted robots' keys of every family but the
+        batched ones (poses and references); and the batches of the processes (`groups`) that run an
+        admitted robot, which carry those. (Subscribed to on their own keys, poses and references would
+        make every robot put its reference for the recorder, and the router pass on two samples a robot
+        a period: `watch_batch.py`.)"""
         prefix = keys.prefix
         wide = [f"{prefix}/*", f"{prefix}/*/*", f"{prefix}/*/*/*"]
+        kinds = [kind for kind in ROBOT_KINDS if kind not in BATCHED_KINDS]
+        if self.robots is None and self.levels is None:
+            return [*wide, *(f"{prefix}/{kind}/*/*/*" for kind in kinds), keys.every_batch]
         if self.robots is not None:
-            return wide + [f"{prefix}/*/{label.key()}" for label in self.robots if self.admits(label)]
-        if self.levels is not None:
-            return wide + [f"{prefix}/*/{level}/*/*" for level in self.levels]
-        return [*wide, f"{prefix}/*/*/*/*"]
+            own = [f"{prefix}/{kind}/{label.key()}" for label in self.robots if self.admits(label) for kind in kinds]
+        else:
+            own = [f"{prefix}/{kind}/{level}/*/*" for level in self.levels or () for kind in kinds]
+        batches = [keys.batch(group[0]) for group in groups if any(self.admits(label) for label in group)]
+        return [*wide, *own, *batches]
 
     def describe(self) -> dict[str, object]:
         """What the metadata says was chosen."""

@@ -1,8 +1,9 @@
 """`fleet replay`: a recording's raw channels back onto zenoh, on the recording's own keys.
 
 Messages go out at the pace they were logged (divided by `speed`), msgpack-encoded as the
-agents send them, so `fleet view`, `fleet status` and `fleet record` see the past as they see
-the present. Recorded liveliness changes become liveliness tokens held by the replay.
+agents send them (poses and references also in their processes' batches, `watch_batch.py`), so
+`fleet view`, `fleet status` and `fleet record` see the past as they see the present. Recorded
+liveliness changes become liveliness tokens held by the replay.
 A replay refuses to start while any robot of the recorded fleet is alive on the router: old
 poses and references must never reach live robots. Under `[security]` the router's access
 rules refuse a tool's puts anyway.
@@ -25,10 +26,11 @@ import zenoh
 from pydantic import ValidationError
 
 from fleet.config import FleetConfig
-from fleet.contract.keys import Keys, fleet_of, parse_key
-from fleet.contract.wire import encode, model_for_key
+from fleet.contract.keys import BATCHED_KINDS, Keys, ParsedKey, fleet_of, parse_key
+from fleet.contract.wire import encode, encode_batch, model_for_key
+from fleet.core.hierarchy import Label
 from fleet.observe.recording_reader import RecordedMessage, read_recording
-from fleet.runtime.zenoh_session import open_session
+from fleet.runtime.zenoh_session import host_groups, open_session
 
 log = logging.getLogger("fleet.observe.replay")
 
@@ -81,6 +83,7 @@ def replay(
             config.fleet.name,
         )
     first_s = messages[0].log_time_ns * 1e-9
+    first_of = {label: group[0] for group in host_groups(config) for label in group}
     published = 0
     with open_session(config.zenoh) as session:
         _refuse_live_fleets(session, names)
@@ -121,6 +124,8 @@ def replay(
                     publisher = publishers[message.topic] = session.declare_publisher(message.topic)
                 publisher.put(payload)
                 published += 1
+                if parsed is not None and parsed.kind in BATCHED_KINDS and parsed.label in first_of:
+                    _put_batched(session, publishers, parsed, first_of[parsed.label], payload)
         finally:
             for token in tokens.values():
                 token.undeclare()
@@ -128,6 +133,20 @@ def replay(
                 publisher.undeclare()
     log.info("replayed %d messages in %.1f s", published, time.monotonic() - started)
     return published
+
+
+def _put_batched(
+    session: zenoh.Session, publishers: dict[str, zenoh.Publisher], parsed: ParsedKey, first: Label, payload: bytes
+) -> None:
+    """A pose or reference again in its process's batch, as the process put it for watchers (`watch_batch.py`):
+    a recorder or a viewer takes them from there."""
+    key = Keys(parsed.fleet).batch(first)
+    publisher = publishers.get(key)
+    if publisher is None:
+        publisher = publishers[key] = session.declare_publisher(key)
+    entry = {parsed.label.key(): payload}  # type: ignore[union-attr]
+    pose = parsed.kind == "pose"
+    publisher.put(encode_batch(time.time(), entry if pose else {}, {} if pose else entry))
 
 
 class LiveFleet(RuntimeError):

@@ -1,8 +1,9 @@
 """`fleet view`: the fleet's scene, live, on a Foxglove WebSocket.
 
-A zenoh subscription on the fleet's poses and references keeps the newest payload of each key
-(nothing decoded on arrival: at 1000 robots 100 000 a second come); every `period_s` the keys
-that changed are decoded into a `SceneState` and the scene is sent on the same topics a recording
+A zenoh subscription on the fleet's batches (each process's poses and references of a period on
+one key, `watch_batch.py`) keeps the newest batch of each process (nothing decoded on arrival: at
+1000 robots 100 000 poses and references a second come); every `period_s` the batches that came
+are opened and decoded into a `SceneState` and the scene is sent on the same topics a recording
 holds (`/scene`, `/tf`, `/formation_error`), so `configs/foxglove-layout.json` serves both. Open
 Foxglove, connect to `ws://HOST:PORT` (Foxglove WebSocket), and import the layout. A frame that
 takes longer than a period delays the next: the view drops frames, the fleet nothing (it
@@ -22,6 +23,7 @@ from foxglove.channels import FrameTransformsChannel, SceneUpdateChannel
 from fleet.config import FleetConfig
 from fleet.contract.keys import Keys
 from fleet.contract.wire import FAST_FIELDS, Message, Obstacle, Plan, Pose, Reference, WireError, decode, read_fields
+from fleet.observe.batches import BatchReader
 from fleet.observe.scene import SceneState, formation_error
 from fleet.observe.scene_foxglove import (
     ERROR_TOPIC,
@@ -31,7 +33,7 @@ from fleet.observe.scene_foxglove import (
     frame_transforms,
     scene_update,
 )
-from fleet.runtime.zenoh_session import open_session
+from fleet.runtime.zenoh_session import host_groups, open_session
 
 log = logging.getLogger("fleet.observe.view")
 
@@ -49,7 +51,7 @@ def serve_view(
     """Serve the live scene until `stop`; returns the number of scenes sent."""
     state = SceneState(config.hierarchy, world=config.world_map)
     keys = Keys(config.fleet.name)
-    newest = Newest()
+    newest = Newest(BatchReader(keys, host_groups(config)))
 
     def on_sample(sample: zenoh.Sample) -> None:
         newest.payloads[str(sample.key_expr)] = sample.payload.to_bytes()  # one dict store: atomic under the GIL
@@ -61,8 +63,7 @@ def serve_view(
         tf_channel = FrameTransformsChannel(TF_TOPIC)
         error_channel = foxglove.Channel(ERROR_TOPIC, schema=error_json_schema())
         with open_session(config.zenoh, wait_s=30.0) as session:
-            session.declare_subscriber(keys.every("pose"), on_sample)
-            session.declare_subscriber(keys.every("reference"), on_sample)
+            session.declare_subscriber(keys.every_batch, on_sample)
             log.info("serving fleet %s on ws://%s:%d (Foxglove WebSocket)", config.fleet.name, host, server.port)
             while not stop.wait(period_s):
                 newest.feed(state)
@@ -82,23 +83,37 @@ def serve_view(
 
 
 class Newest:
-    """The newest pose or reference payload of each key, decoded only when a frame is drawn."""
+    """The newest batch of each process (or payload of each key), decoded only when a frame is drawn."""
 
-    def __init__(self) -> None:
+    def __init__(self, batches: BatchReader) -> None:
         self.payloads: dict[str, bytes] = {}
+        self.batches = batches
         self.refused = 0
 
     def feed(self, state: SceneState) -> int:
         """Decode what arrived since the last call into `state`; returns how many keys changed."""
         taken, self.payloads = self.payloads, {}
         items = list(taken.items())  # at once (C, under the GIL): a callback late on the old dict is harmless
+        changed = 0
         for key, payload in items:
-            message = _decoded(key, payload)
-            if message is None:
-                self.refused += 1
+            if self.batches.is_batch(key):
+                try:
+                    opened = self.batches.open(key, payload)
+                except WireError:
+                    self.refused += 1
+                    continue
+                self.refused += opened.strangers
+                pairs = opened.pairs()
             else:
-                state.observe(key, message)
-        return len(items)
+                pairs = [(key, payload)]
+            for robot_key, data in pairs:
+                message = _decoded(robot_key, data)
+                if message is None:
+                    self.refused += 1
+                else:
+                    state.observe(robot_key, message)
+                    changed += 1
+        return changed
 
 
 _MODELS: dict[str, type[Message]] = {"pose": Pose, "reference": Reference, "obstacle": Obstacle, "plan": Plan}

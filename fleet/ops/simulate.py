@@ -49,5 +49,5 @@ def simulate(
         recording.write(keys.mission, Mission(t0=t0_s), t0_s)
         for level, command in world.commands(t0_s):
             publish_s = max(t0_s, command.start_s - SCHEDULE_LEAD_S)
-            recording.write(keys.formation(level), to_message(command), publish_s, publish_s)
+            recording.write(keys.formation(level), to_message(command), publish_s)
     return run(world, duration_s, t0_s, recording, progress)

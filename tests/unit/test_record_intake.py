@@ -18,7 +18,7 @@ from mcap.reader import make_reader
 from fleet.cli import EXIT_USAGE, main
 from fleet.config import load_config
 from fleet.contract.keys import Keys
-from fleet.contract.wire import Pose, Reference, Status, decode, encode, encode_fields
+from fleet.contract.wire import Batch, Pose, Reference, Status, decode, encode, encode_batch, encode_fields
 from fleet.core.hierarchy import Label
 from fleet.observe.plot import load_run
 from fleet.observe.record import Recording
@@ -157,13 +157,72 @@ def test_robot_and_level_filters_keep_only_their_keys(tmp_path: Path) -> None:
     assert levels.admits(Label(1, 0, 2)) and not levels.admits(Label(2, 1, 1))
 
 
-def test_every_key_but_the_cell_copies_is_subscribed() -> None:
+def test_every_key_but_the_cell_copies_is_subscribed_poses_and_references_in_their_batches() -> None:
     keys = Keys("f")
     subscribed = [zenoh.KeyExpr(e) for e in RecordOptions().key_expressions(keys)]
     robot = Label(2, 1, 3)
-    for key in (keys.pose(robot), keys.status(robot), keys.mission, keys.formation(2), keys.obstacle("a")):
+    for key in (keys.batch(robot), keys.status(robot), keys.mission, keys.formation(2), keys.obstacle("a")):
         assert any(e.intersects(zenoh.KeyExpr(key)) for e in subscribed), key
-    assert not any(e.intersects(zenoh.KeyExpr(keys.cell(robot, -1, 2))) for e in subscribed)
+    # On their own keys they would make every robot put its reference for the recorder alone.
+    for key in (keys.pose(robot), keys.reference(robot), keys.cell(robot, -1, 2)):
+        assert not any(e.intersects(zenoh.KeyExpr(key)) for e in subscribed), key
+
+
+def test_a_filter_subscribes_to_the_batches_of_the_processes_that_run_its_robots() -> None:
+    keys = Keys("f")
+    groups = [[Label(0, 0, 0), Label(1, 0, 1)], [Label(1, 0, 2), Label(2, 1, 1)], [Label(2, 1, 2)]]
+    subscribed = RecordOptions(levels=(2,)).key_expressions(keys, groups)
+    assert keys.batch(Label(1, 0, 2)) in subscribed and keys.batch(Label(2, 1, 2)) in subscribed
+    assert keys.batch(Label(0, 0, 0)) not in subscribed
+
+
+def test_a_batch_is_written_as_its_payloads_on_their_own_keys_and_a_stranger_in_it_refused(tmp_path: Path) -> None:
+    config = load_config(CONFIG)
+    keys = Keys(config.fleet.name)
+    labels = config.robot_labels()
+    groups = [labels[0:3], labels[3:9]]  # a host of the leader and two others, and one of six
+    path = tmp_path / "batches.mcap"
+    recording = Recording(path, config=config)
+    intake = Intake(recording, keys, RecordOptions(levels=(2,)), groups)
+    for period in range(1, 11):
+        t = T0 + period / RATE_HZ
+        poses = {label.key(): _pose(t, k) for k, label in enumerate(labels[3:9])}
+        poses[labels[1].key()] = _pose(t, 99)  # not of this host: refused, however well formed
+        references = {label.key(): _reference(t, k) for k, label in enumerate(labels[3:9])}
+        intake.put(t, keys.batch(labels[3]), encode_batch(t, poses, references))
+    intake.put(t, keys.batch(labels[4]), encode_batch(t, {}, {}))  # no process's key
+    intake.put(t, keys.batch(labels[0]), b"\xc1")  # garbage
+    intake.drain()
+    recording.close(metadata=lambda: intake.ledger.metadata({}, T0, t))
+    counts, metadata, messages = _file(path)
+    level_two = [label for label in labels[3:9] if label.level == 2]
+    assert level_two and {topic for topic in counts if topic.startswith("fleet/")} == {
+        key for label in level_two for key in (keys.pose(label), keys.reference(label))
+    }  # level 1's robots in the batch are left out by --levels, as on their own keys
+    assert all(counts[keys.pose(label)] == 10 for label in level_two)
+    assert (
+        json.loads(messages[keys.pose(level_two[0])][0])
+        == decode(Pose, _pose(T0 + 1 / RATE_HZ, labels[3:9].index(level_two[0]))).model_dump()
+    )
+    recorded = metadata[METADATA_NAME]
+    assert json.loads(recorded["batches"]) == {
+        keys.batch(labels[3]): 10,
+        keys.batch(labels[4]): 1,
+        keys.batch(labels[0]): 1,
+    }
+    assert intake.ledger.refused == Counter(
+        {keys.batch(labels[3]): 10, keys.batch(labels[4]): 1, keys.batch(labels[0]): 1}
+    )
+    assert json.loads(recorded["channels"])[keys.pose(level_two[0])] == [10, 10]
+
+
+def test_a_batch_is_the_bytes_of_its_model() -> None:
+    poses, references = {"1/0/1": _pose(T0, 1)}, {"1/0/1": _reference(T0, 1), "2/1/1": _reference(T0, 2)}
+    payload = encode_batch(T0 + 0.5, poses, references)
+    assert payload == encode(Batch(t=T0 + 0.5, pose=poses, reference=references))
+    assert decode(Batch, payload) == Batch(t=T0 + 0.5, pose=poses, reference=references)
+    with pytest.raises(ValueError):
+        encode_batch(0.0, poses, references)  # a time no clock gives: through the model, refused
 
 
 @pytest.mark.parametrize(

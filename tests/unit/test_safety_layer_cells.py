@@ -17,7 +17,7 @@ from small_fleet import small_fleet_toml
 
 from fleet.config import ConfigError, parse_config
 from fleet.contract.keys import Keys
-from fleet.contract.wire import Pose, Teleop, encode
+from fleet.contract.wire import Pose, Teleop, encode, encode_batch
 from fleet.core.hierarchy import LEADER, Label
 from fleet.observe.record import record_fleet
 from fleet.observe.recording_reader import read_recording
@@ -220,7 +220,7 @@ def test_the_recorder_keeps_each_pose_once_not_its_cell_copy(tmp_path: Path) -> 
                 time.sleep(0.05)
             time.sleep(1.0)  # the recorder's subscriber is declared
             for _ in range(5):
-                router.put(KEYS.pose(FOLLOWER), payload)
+                router.put(KEYS.batch(FOLLOWER), encode_batch(T0, {FOLLOWER.key(): payload}, {}))  # as its agent
                 router.put(KEYS.cell(FOLLOWER, 0, 0), payload)
                 time.sleep(0.05)
         finally:

@@ -141,14 +141,14 @@ def test_a_robot_that_went_silent_leaves_the_scene() -> None:
     assert len(state.snapshot(T0 + 5.0, forget_after_s=None).robots) == 2
 
 
-def test_a_key_with_no_model_is_recorded_schemaless(tmp_path: Path) -> None:
+def test_a_key_with_no_model_is_recorded_with_a_schema_of_any_json(tmp_path: Path) -> None:
     path = tmp_path / "r.mcap"
     recording = Recording(path)
     recording.write_schemaless("fleet/example1/newthing/0/0/0", {"t": T0, "level": 3}, T0)
     recording.close()
     with path.open("rb") as stream:
         [(schema, channel, message)] = list(make_reader(stream).iter_messages())
-    assert schema is None and channel.message_encoding == "json"
+    assert schema.encoding == "jsonschema" and schema.data == b"{}" and channel.message_encoding == "json"
     assert channel.topic == "fleet/example1/newthing/0/0/0" and b'"level": 3' in message.data
 
 

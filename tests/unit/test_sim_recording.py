@@ -38,7 +38,7 @@ class ListRecorder:
     def __init__(self) -> None:
         self.messages: list[tuple[str, Message, float]] = []
 
-    def write(self, key: str, message: Message, log_time_s: float, publish_time_s: float | None = None) -> None:
+    def write(self, key: str, message: Message, log_time_s: float) -> None:
         self.messages.append((key, message, log_time_s))
 
 
