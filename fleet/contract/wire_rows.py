@@ -59,6 +59,10 @@ class RowEncoder:
         return payloads
 
 
+ROWS_AT_ONCE = 32
+"""Fewer payloads than this are read one by one: numpy's cost a call is more than theirs (measured)."""
+
+
 class RowDecoder:
     """The values of many payloads of `model` (a model of FAST_FIELDS) at once, each `read_fields` of it."""
 
@@ -70,7 +74,7 @@ class RowDecoder:
         """Per payload its values in the fields' order, or None for one not laid out as `encode_fields` writes
         it or with a value out of bounds (then `decode` says whether it is one at all)."""
         layout, count = self.layout, len(payloads)
-        if count < 8 or any(len(payload) != layout.size for payload in payloads):  # few, or another layout
+        if count < ROWS_AT_ONCE or any(len(payload) != layout.size for payload in payloads):  # few, or another layout
             return [read_fields(self.model, payload) for payload in payloads]
         packed = np.frombuffer(b"".join(payloads), layout.dtype)
         good = packed["map"] == FIXMAP | len(layout.keys)

@@ -57,6 +57,10 @@ log = logging.getLogger("fleet.observe.record")
 
 FLUSH_PERIOD_S = 1.0
 SCENE_PERIOD_S = 0.1
+SCENE_SHARE = 0.05
+"""A live recorder draws its scene in at most this share of its time, unless `--rate-hz scene=` is given:
+the scene is the robots' poses and slots drawn again (`fleet plot` draws it from them), and a big fleet's
+costs more than recording them (docs/benchmarks.md, "Watching")."""
 CONFIG_METADATA = "fleet-config"
 
 
@@ -83,7 +87,11 @@ class Recording:
         config: FleetConfig | None = None,
         config_text: str | None = None,
         scene_period_s: float = SCENE_PERIOD_S,
+        scene_share: float | None = None,
     ) -> None:
+        """`scene_share` (a live recorder): the scene is drawn less often than every `scene_period_s` when
+        drawing it would take more than this share of the recorder's time (a scene of 1000 robots takes
+        tens of milliseconds: at 10 Hz, more than all their poses and references)."""
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         # foxglove-sdk's writer (Rust): a message costs a call, its framing, chunking and zstd are not Python's,
@@ -114,7 +122,10 @@ class Recording:
         if config is not None:
             separation_m = config.robot.min_separation_m if config.safety.on(config.robot) else 0.0
             self._scene = SceneState(config.hierarchy, separation_m=separation_m, world=config.world_map)
-        self._scene_period_s = scene_period_s
+        self.scene_period_s = scene_period_s
+        self.scene_share = scene_share
+        self.scene_cost_s = 0.0
+        """What drawing the last scene took (wall time)."""
         self._next_scene_s = float("-inf")
         self._last_log_s: float | None = None
         if config_text is not None:
@@ -221,12 +232,16 @@ class Recording:
             self._scene.observe(topic, model.model_construct(None, **dict(zip(names, values, strict=True))))
         self._pending.clear()
         if self._scene.poses and self._last_log_s is not None:
+            started = time.perf_counter()
             self._write_scene(self._last_log_s)
+            self.scene_cost_s = time.perf_counter() - started
+            if self.scene_share is not None:  # the next one no sooner than its cost allows
+                self._next_scene_s = max(self._next_scene_s, self._last_log_s + self.scene_cost_s / self.scene_share)
 
     def _scene_due(self, log_time_s: float) -> bool:
         """Whether `log_time_s` passes the next scene instant (and if so, the one after is set)."""
         if log_time_s >= self._next_scene_s and self._last_log_s is not None and log_time_s > self._last_log_s:
-            self._next_scene_s = log_time_s + self._scene_period_s
+            self._next_scene_s = log_time_s + self.scene_period_s
             return True
         return False
 
@@ -349,8 +364,13 @@ def record_fleet(
     options = options or RecordOptions()
     scene_hz = options.rate_hz.get("scene")
     recording = Recording(
-        path, config=config, config_text=config_text, scene_period_s=1.0 / scene_hz if scene_hz else SCENE_PERIOD_S
+        path,
+        config=config,
+        config_text=config_text,
+        scene_period_s=1.0 / scene_hz if scene_hz else SCENE_PERIOD_S,
+        scene_share=None if scene_hz else SCENE_SHARE,  # a rate asked for is kept
     )
+    scene = {"scene": json.dumps({"period_s": recording.scene_period_s, "share": recording.scene_share})}
     keys = Keys(config.fleet.name)
     groups = host_groups(config)
     intake = Intake(recording, keys, options, groups)
@@ -362,7 +382,9 @@ def record_fleet(
         if not finished.is_set():
             finished.set()
             intake.drain(within_s=FINAL_DRAIN_S)
-            recording.close(metadata=lambda: intake.ledger.metadata(options.describe(), started_s, time.time()))
+            recording.close(
+                metadata=lambda: {**intake.ledger.metadata(options.describe(), started_s, time.time()), **scene}
+            )
 
     try:
         with open_session(config.zenoh) as session:

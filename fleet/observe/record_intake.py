@@ -38,7 +38,7 @@ from fleet.contract.wire import (
 from fleet.contract.wire_rows import RowDecoder
 from fleet.core.hierarchy import Label
 from fleet.observe.batches import BatchReader
-from fleet.observe.record_ledger import Ledger
+from fleet.observe.record_ledger import Ledger, RobotTally
 from fleet.observe.record_options import RateGate, RecordOptions
 
 log = logging.getLogger("fleet.observe.record")
@@ -88,6 +88,8 @@ class Intake:
         self.options = options
         self.batches = BatchReader(keys, groups)
         self._rows = {Pose: RowDecoder(Pose), Reference: RowDecoder(Reference)}
+        self._tallies: dict[str, RobotTally] = {}
+        """Per pose key, its robot's tally in the ledger."""
         self.ledger = Ledger(written=recording.written)
         self._queue: deque[tuple[float, str, bytes | bool]] = deque()
         self._arrived_bytes = 0
@@ -196,11 +198,14 @@ class Intake:
             if route.kept:
                 kept.append((robot_key, route, data))
         rows: list[tuple[str, tuple[float, ...], bytes]] = []
-        form = _FORMATS[model]
+        form, tallies, received = _FORMATS[model], self._tallies, ledger.received
         for (robot_key, route, data), values in zip(kept, self._rows[model].read([d for _, _, d in kept]), strict=True):
-            ledger.received[robot_key] += 1
-            if route.kind == "pose" and route.label is not None:
-                ledger.pose(route.label)
+            received[robot_key] += 1
+            if model is Pose and route.label is not None:
+                tally = tallies.get(robot_key)
+                if tally is None:
+                    tally = tallies[robot_key] = ledger.tally(route.label)
+                tally.poses += 1
             if values is None:  # laid out otherwise: through the model
                 self._take_slow(route, robot_key, data, log_time_s)
             elif route.period_s is not None and not self._gate.due(robot_key, route.period_s, values[0]):

@@ -76,7 +76,14 @@ class Ledger:
     or still waiting when it had to finish the file."""
 
     def pose(self, label: Label) -> None:
-        self.robots.setdefault(label, RobotTally()).poses += 1
+        self.tally(label).poses += 1
+
+    def tally(self, label: Label) -> RobotTally:
+        """Robot `label`'s tally (a recorder keeps it by key: a label's hash is a dataclass's, in Python)."""
+        tally = self.robots.get(label)
+        if tally is None:
+            tally = self.robots[label] = RobotTally()
+        return tally
 
     def status(self, label: Label, periods: int, missed_periods: int) -> None:
         tally = self.robots.setdefault(label, RobotTally())

@@ -18,7 +18,7 @@ from mcap.reader import make_reader
 from fleet.cli import EXIT_USAGE, main
 from fleet.config import load_config
 from fleet.contract.keys import Keys
-from fleet.contract.wire import Batch, Pose, Reference, Status, decode, encode, encode_batch, encode_fields
+from fleet.contract.wire import Batch, Pose, Reference, Status, decode, encode, encode_batch, encode_fields, read_fields
 from fleet.core.hierarchy import Label
 from fleet.observe.plot import load_run
 from fleet.observe.record import Recording
@@ -294,3 +294,21 @@ def test_a_long_recording_holds_no_index_that_grows_with_each_flush(tmp_path: Pa
     with (tmp_path / "long.mcap").open("rb") as stream:
         reader = make_reader(stream)
         assert sum(1 for _ in reader.iter_messages(topics=["/fleet/mem/pose/1/0/7"])) == 600, "still read by topic"
+
+
+def test_a_live_recorders_scene_takes_at_most_its_share_of_the_time(tmp_path: Path) -> None:
+    config = load_config(CONFIG)
+    keys = Keys(config.fleet.name)
+    counts = []
+    for share in (None, 1e-6):  # every 0.1 s of log time; or no sooner than a million times its cost
+        recording = Recording(tmp_path / f"scene-{share}.mcap", config=config, scene_share=share)
+        for period in range(250):  # 5 s at 50 Hz
+            t = T0 + period / RATE_HZ
+            rows = [
+                (keys.pose(label), read_fields(Pose, _pose(t, k)), b"{}")
+                for k, label in enumerate(config.robot_labels())
+            ]
+            recording.write_rows(Pose, rows, t)  # type: ignore[arg-type]
+        recording.close()
+        counts.append(recording.written["/scene"])
+    assert counts[0] >= 45 and counts[1] == 1 + 1, counts  # the first, and the last one at close
