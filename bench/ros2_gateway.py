@@ -34,7 +34,7 @@ from floor import cpu_seconds
 
 from fleet.config import load_config
 from fleet.contract.keys import Keys
-from fleet.contract.wire import Pose, Reference, Status, encode, encode_fields
+from fleet.contract.wire import Pose, Reference, Status, encode, encode_batch, encode_fields
 from fleet.runtime.zenoh_session import open_session
 
 CASES = ((9, 10.0), (9, 50.0), (100, 10.0), (100, 50.0))
@@ -44,23 +44,24 @@ FLEET_RATE_HZ = 50.0
 
 
 def feed(config_path: str) -> None:
-    """The fleet's wire for every robot of the config: poses and references at 50 Hz, statuses at 2 Hz."""
+    """The fleet's wire for every robot of the config as its agents put it for a watcher: a batch of its
+    pose and reference at 50 Hz (`watch_batch.py`), statuses at 2 Hz."""
     config = load_config(config_path)
     keys, labels = Keys(config.fleet.name), config.robot_labels()
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     with open_session(config.zenoh) as session:
-        pose_pubs = [session.declare_publisher(keys.pose(label)) for label in labels]
-        ref_pubs = [session.declare_publisher(keys.reference(label)) for label in labels]
+        batch_pubs = [session.declare_publisher(keys.batch(label)) for label in labels]  # one robot a process
         status_pubs = [session.declare_publisher(keys.status(label)) for label in labels]
         period, step, started = 1.0 / FLEET_RATE_HZ, 0, time.monotonic()
         while not stop.is_set():
             now = time.time()
-            for n, (pose_pub, ref_pub) in enumerate(zip(pose_pubs, ref_pubs, strict=True)):
+            for n, (label, batch_pub) in enumerate(zip(labels, batch_pubs, strict=True)):
                 angle = math.remainder(0.03 * step * period + 0.1 * n, math.tau)
                 x, y, theta = 30.0 * math.cos(angle), 30.0 * math.sin(angle), angle + math.pi / 2
-                pose_pub.put(encode_fields(Pose, (now, x, y, theta, 0.9, 0.03)))
-                ref_pub.put(encode_fields(Reference, (now, x, y, 0.1, 0.2, 0.0, 0.0, theta, 0.9, 0.03, 0.0, 0.0, 0.0)))
+                pose = encode_fields(Pose, (now, x, y, theta, 0.9, 0.03))
+                reference = encode_fields(Reference, (now, x, y, 0.1, 0.2, 0.0, 0.0, theta, 0.9, 0.03, 0.0, 0.0, 0.0))
+                batch_pub.put(encode_batch(now, {label.key(): pose}, {label.key(): reference}))
             if step % int(FLEET_RATE_HZ / 2) == 0:
                 for status_pub in status_pubs:
                     status_pub.put(encode(Status(t=now, state="running", periods=step)))

@@ -1,20 +1,25 @@
 """What the gateway knows of the fleet: each robot's newest pose, reference and status.
 
-zenoh's callbacks only keep the newest payload of each key (a dict assignment); the gateway's loop
-decodes, once a period, only what changed since. A payload that does not decode is refused and
-counted, and the robot's last good message is kept, as everywhere on the fleet's wire.
+Poses and references come in each process's batch (`batch/...`, one sample a process a period: a
+watcher subscribed to `pose/**` and `reference/**` would make every leaf put its reference for it),
+statuses on their own keys. zenoh's callbacks only keep the newest payload of each key (a dict
+assignment); the gateway's loop opens and decodes, once a period, only what changed since. A payload
+that does not decode is refused and counted, and the robot's last good message is kept, as
+everywhere on the fleet's wire.
 """
 
 from __future__ import annotations
 
 import threading
 from collections import Counter
+from collections.abc import Sequence
 
 import zenoh
 
 from fleet.contract.keys import Keys
 from fleet.contract.wire import Pose, Reference, Status, WireError, decode
 from fleet.core.hierarchy import Label
+from fleet.observe.batches import BatchReader
 from fleet.ops.status import loop_rate_hz
 
 STATUS_STALE_S = 2.0
@@ -26,10 +31,12 @@ POSE_STALE_S = 2.0
 class FleetView:
     """The fleet's robots as last heard; subscribe with `subscribe`, read after `update`."""
 
-    def __init__(self, keys: Keys, labels: list[Label]) -> None:
+    def __init__(self, keys: Keys, labels: list[Label], groups: Sequence[Sequence[Label]] = ()) -> None:
+        """`groups`: the robots of each of the fleet's processes (`host_groups`), whose batches are opened."""
         self.keys = keys
         self.labels = labels
         self._known = set(labels)
+        self._batches = BatchReader(keys, groups)
         self._raw: dict[tuple[str, Label], bytes] = {}
         self._decoded: dict[tuple[str, Label], bytes] = {}
         self._lock = threading.Lock()
@@ -42,8 +49,8 @@ class FleetView:
         self._subscribers: list[zenoh.Subscriber[None]] = []
 
     def subscribe(self, session: zenoh.Session) -> None:
-        for kind in ("pose", "reference", "status"):
-            self._subscribers.append(session.declare_subscriber(self.keys.every(kind), self._on_sample))
+        for key in (self.keys.every_batch, self.keys.every("status")):
+            self._subscribers.append(session.declare_subscriber(key, self._on_sample))
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         parsed = self.keys.parse(str(sample.key_expr))
@@ -57,7 +64,7 @@ class FleetView:
         with self._lock:
             fresh = [(key, raw) for key, raw in self._raw.items() if self._decoded.get(key) is not raw]
             self._decoded.update(fresh)
-        for (kind, label), raw in fresh:
+        for (kind, label), raw in self._opened(fresh):
             try:
                 if kind == "pose":
                     self.poses[label] = decode(Pose, raw)
@@ -71,6 +78,25 @@ class FleetView:
                     self.status_heard_s[label] = now_s
             except WireError:
                 self.refused[f"fleet {kind}"] += 1
+
+    def _opened(self, fresh: list[tuple[tuple[str, Label], bytes]]) -> list[tuple[tuple[str, Label], bytes]]:
+        """Each batch among `fresh` as the (kind, robot) payloads it holds; a batch refused is counted."""
+        opened: list[tuple[tuple[str, Label], bytes]] = []
+        for (kind, label), raw in fresh:
+            if kind != "batch":
+                opened.append(((kind, label), raw))
+                continue
+            try:
+                batch = self._batches.open(self.keys.batch(label), raw)
+            except WireError:
+                self.refused["fleet batch"] += 1
+                continue
+            self.refused["fleet batch"] += batch.strangers
+            for robot_key, data in batch.pairs():
+                robot = self.keys.label_of(robot_key)
+                if robot in self._known:
+                    opened.append(((robot_key.split("/")[2], robot), data))
+        return opened
 
     def status_stale(self, label: Label, now_s: float) -> bool:
         heard = self.status_heard_s.get(label)

@@ -19,6 +19,7 @@ from fleet.ros2.convert import RobotHealth, diagnostic_array, gateway_status, od
 from fleet.ros2.fleet_view import POSE_STALE_S, FleetView
 from fleet.ros2.messages import Ros2Types
 from fleet.ros2.topics import DIAGNOSTICS, ROBOT_TOPICS, TF, Topic, robot_topic
+from fleet.runtime.zenoh_session import host_groups
 
 DIAGNOSTICS_PERIOD_S = 1.0
 """diagnostic_updater's default period."""
@@ -45,7 +46,7 @@ class Republisher:
         self.name = name
         """Who speaks on /diagnostics besides the robots: `<fleet>/<name>`."""
         self.labels = config.robot_labels()
-        self.view = FleetView(Keys(config.fleet.name), self.labels)
+        self.view = FleetView(Keys(config.fleet.name), self.labels, host_groups(config))
         self.sinks = {
             (label, kind): make_sink(robot_topic(label, kind)) for label in self.labels for kind in ROBOT_TOPICS
         }

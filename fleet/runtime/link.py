@@ -8,11 +8,12 @@ not decode is counted as rejected and logged (rate limited). Who is alive comes 
 once, when it is built, by a `LinkMode`: an agent in its own process, a robot in a host, and so on.
 
 A robot's own reference goes out only while someone subscribes to its key (`reference_heard`, from
-zenoh's matching status): its children, an ancestor standing by for them, a recorder or a viewer.
+zenoh's matching status): its children, an ancestor standing by for them, any other subscriber.
 A robot without children, watched by nobody, skips encoding and putting it (half of what a leaf
 publishes). Zenoh tells the link at once when the first subscriber comes (a matching listener), and
 that subscriber hears the next period's reference. Poses, the fleet's output to the world, go out
-always.
+always. While a watcher (a recorder, a viewer) subscribes to its process's batch (`watch_batch.py`),
+both also go into the batch, the reference built for it, and nowhere else it is not heard.
 """
 
 from __future__ import annotations
