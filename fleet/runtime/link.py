@@ -13,7 +13,8 @@ A robot without children, watched by nobody, skips encoding and putting it (half
 publishes). Zenoh tells the link at once when the first subscriber comes (a matching listener), and
 that subscriber hears the next period's reference. Poses, the fleet's output to the world, go out
 always. While a watcher (a recorder, a viewer) subscribes to its process's batch (`watch_batch.py`),
-both also go into the batch, the reference built for it, and nowhere else it is not heard.
+both also go into the batch: the reference is then built even when nobody hears its own key, and
+goes into the batch only.
 """
 
 from __future__ import annotations
