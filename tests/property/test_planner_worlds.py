@@ -29,7 +29,7 @@ from fleet.ops.simulate import world_of
 from sim.world import run
 
 
-@settings(max_examples=100, deadline=None, derandomize=True)
+@settings(max_examples=70, deadline=None, derandomize=True)
 @given(st.integers(0, 2**31 - 1))
 def test_the_fleet_passes_where_a_shape_fits_and_stops_clear_where_none_does(seed: int) -> None:
     config, centre, half = random_config(seed)

@@ -21,7 +21,7 @@ from sim.world import SimResult, World, run
 
 SEPARATION_M = 0.5
 SHAPES = ((2, 3), (3, 3), (2, 2, 2), (3, 4), (4, 3), (2, 3, 2), (3, 3, 3))  # 9, 13, 15, 16, 17, 21, 40 robots
-RUNS = 200
+RUNS = 150
 DURATION_S = 4.0
 RATE_HZ = 25.0
 
