@@ -17,6 +17,7 @@ from fleet.core.hierarchy import Label
 from fleet.ops.process import (
     LAUNCHER_PID_ENV,
     control_nice,
+    limit_malloc_arenas,
     lower_own_session,
     lower_python_threads,
     session_nice,
@@ -302,6 +303,7 @@ def cmd_record(args: argparse.Namespace) -> int:
     options = _record_options(config, args)
     if args.ros2:
         return _record_ros2(config, args.output)
+    limit_malloc_arenas(WATCHER_ARENAS)  # before any thread: its memory levels sooner, and lower
     stop = supervised()
     lower_own_session(WATCHER_NICE)  # below every robot: a recorder short of CPU drops messages, not periods
     ledger = record_fleet(config, args.output, stop, config_text=Path(args.config).read_text(), options=options)
@@ -332,6 +334,8 @@ def cmd_ros2(args: argparse.Namespace) -> int:
 
 WATCHER_NICE = 19
 """The scheduling group's nice of a recorder or viewer `fleet launch` started: below the robots' (15)."""
+WATCHER_ARENAS = 2
+"""The malloc arenas a recorder or viewer may make (`limit_malloc_arenas`)."""
 
 
 def _record_options(config: FleetConfig, args: argparse.Namespace) -> RecordOptions:
@@ -390,6 +394,7 @@ def cmd_view(args: argparse.Namespace) -> int:
     config = _config(args.config)
     if not 0 <= args.port <= 65535:
         raise UsageError(f"--port: must be 0..65535 (got {args.port})")
+    limit_malloc_arenas(WATCHER_ARENAS)
     stop = supervised(exit_after_s=None)
     lower_own_session(WATCHER_NICE)
     serve_view(config, stop, host=args.host, port=args.port)

@@ -165,6 +165,23 @@ def lower_own_session(nice: int) -> bool:
         time.sleep(0.02 + 0.1 * random.random())
 
 
+M_ARENA_MAX = -8
+"""glibc's mallopt parameter for the most malloc arenas a process makes (one a thread by default, up to
+eight a core)."""
+
+
+def limit_malloc_arenas(arenas: int) -> bool:
+    """Let glibc's malloc make at most `arenas` arenas from now on (threads started later share them);
+    whether it took (False off glibc). A recorder's zenoh and writer threads each filled an arena of
+    their own: its memory grew 17 MB over its first 17 minutes before it levelled, against 5 MB with
+    two (`MALLOC_ARENA_MAX=2`, the same run, docs/faults.md)."""
+    try:
+        libc = ctypes.CDLL(None)
+        return bool(libc.mallopt(M_ARENA_MAX, arenas))
+    except (OSError, AttributeError):
+        return False
+
+
 def lower_python_threads(increment: int) -> int:
     """Lower every Python thread of this process by `increment` nice steps (capped at 19); returns
     how many threads were changed.

@@ -1,0 +1,40 @@
+"""A recorder or viewer limits glibc's malloc arenas before its threads start (`limit_malloc_arenas`)."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[2]
+CHILD = """
+import ctypes, sys, threading
+from fleet.ops.process import limit_malloc_arenas
+if sys.argv[1] == "limit":
+    assert limit_malloc_arenas(2)
+barrier = threading.Barrier(6)
+def work():
+    held = [b"x" * 600 for _ in range(2000)]  # above pymalloc's 512 bytes: from this thread's malloc arena
+    barrier.wait()  # all at once, so that each wants an arena of its own
+    barrier.wait()
+    del held
+threads = [threading.Thread(target=work) for _ in range(5)]
+for t in threads: t.start()
+barrier.wait()
+ctypes.CDLL(None).malloc_stats()  # per arena, to stderr
+barrier.wait()
+for t in threads: t.join()
+"""
+
+
+def _arenas(mode: str) -> int:
+    result = subprocess.run(
+        [sys.executable, "-c", CHILD, mode], cwd=REPO, capture_output=True, text=True, timeout=60, check=True
+    )
+    return sum(1 for line in result.stderr.splitlines() if line.startswith("Arena "))
+
+
+def test_a_watcher_makes_at_most_two_arenas_where_its_threads_would_make_one_each() -> None:
+    unlimited, limited = _arenas("free"), _arenas("limit")
+    assert unlimited > 2, f"threads at once made {unlimited} arenas: the test cannot tell a limit from none"
+    assert limited <= 2, f"{limited} arenas with the limit"
