@@ -173,8 +173,8 @@ eight a core)."""
 def limit_malloc_arenas(arenas: int) -> bool:
     """Let glibc's malloc make at most `arenas` arenas from now on (threads started later share them);
     whether it took (False off glibc). A recorder's zenoh and writer threads each filled an arena of
-    their own: its memory grew 17 MB over its first 17 minutes before it levelled, against 5 MB with
-    two (`MALLOC_ARENA_MAX=2`, the same run, docs/faults.md)."""
+    their own: its memory rose 17 MB over its first 17 minutes before it levelled, against 5.5 MB with
+    two (`MALLOC_ARENA_MAX=2`, the same run; docs/faults.md)."""
     try:
         libc = ctypes.CDLL(None)
         return bool(libc.mallopt(M_ARENA_MAX, arenas))
