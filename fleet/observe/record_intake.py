@@ -3,10 +3,12 @@
 zenoh's threads only append (arrival time, key, payload bytes) to a queue, so a recorder busy
 compressing a chunk never holds up the session. The recorder's thread drains the queue every
 `DRAIN_PERIOD_S` and writes what it holds in arrival order. Poses and references, nearly every
-message of a fleet, are read straight from their fixed msgpack layout (`read_fields`) and written
-as JSON from a format string: no map, no model, no `json.dumps` (a fraction of the cost, measured
-in docs/benchmarks.md, "Watching"); a payload laid out otherwise goes through the models, as every
-other family does. What arrived, was written, was left out or refused is counted in a `Ledger`.
+message of a fleet, come in each process's batch (`batch/...`, `batches.py`): opened, each payload
+is taken as if it had come on its own robot's key, a family at a time. They are read straight from
+their fixed msgpack layout (`read_fields`, `RowDecoder` for many) and written as JSON from a format
+string: no map, no model, no `json.dumps` (a fraction of the cost, measured in docs/benchmarks.md,
+"Watching"); a payload laid out otherwise goes through the models, as every other family does. What
+arrived, was written, was left out or refused is counted in a `Ledger`.
 """
 
 from __future__ import annotations
