@@ -214,7 +214,7 @@ def measure(
             recorder = _own_session(
                 ["record", str(config_path), "-o", str(path)], directory / "recorder.log", recorder_python
             )
-            time.sleep(4.0)  # its session open, its subscriptions matched, the leaves' references flowing
+            time.sleep(4.0)  # its session open, its subscriptions matched, every process's batch flowing
             cpu0, fleet0, router0 = cpu_seconds([recorder.pid]), cpu_seconds(fleet_pids), cpu_seconds(router_pids)
             row["recording"] = statuses.measure(window_s, rate_hz)
             row["recording"]["recorder_cores"] = round((cpu_seconds([recorder.pid]) - cpu0) / window_s, 3)
