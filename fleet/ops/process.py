@@ -172,9 +172,9 @@ eight a core)."""
 
 def limit_malloc_arenas(arenas: int) -> bool:
     """Let glibc's malloc make at most `arenas` arenas from now on (threads started later share them);
-    whether it took (False off glibc). A recorder's zenoh and writer threads each filled an arena of
-    their own: its memory rose 17 MB over its first 17 minutes before it levelled, against 5.5 MB with
-    two (`MALLOC_ARENA_MAX=2`, the same run; docs/faults.md)."""
+    whether it took (False off glibc). A recorder's memory rose 17 MB over its first 17 minutes before
+    it levelled, and 5.5 MB with two arenas (`MALLOC_ARENA_MAX=2`; under chaos 7.0 against 5.6 MB:
+    docs/faults.md)."""
     try:
         libc = ctypes.CDLL(None)
         return bool(libc.mallopt(M_ARENA_MAX, arenas))
