@@ -87,13 +87,12 @@ class Agent:
             link_mode = LinkMode.agent(follower=self.robot.reference is not None, alone=alone, trace=trace)
         # A follower's parent's references decoded as they come, the other ancestors' when the choice needs
         # them (`_decode_references`): most periods, one decode instead of one per ancestor.
+        self.owns_batch = batch is None
+        self.batch = WatchBatch(session, Keys(config.fleet.name), label) if batch is None else batch
         self.link = FleetLink(
-            config, self.robot, session, self.book, self.source, self.counters, clock, monotonic, link_mode
+            config, self.robot, session, self.book, self.source, self.counters, clock, monotonic, link_mode, self.batch
         )
         self.keys: Keys = self.link.keys
-        self.owns_batch = batch is None
-        self.batch = WatchBatch(session, self.keys, label) if batch is None else batch
-        self.link.batch = self.batch
         self.is_leader = self.link.is_leader
         self.mission: LeaderMission | None = None
         if self.is_leader:

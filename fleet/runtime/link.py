@@ -152,7 +152,10 @@ class FleetLink:
         clock: Clock,
         monotonic: Clock = time.monotonic,
         mode: LinkMode | None = None,
+        batch: WatchBatch | None = None,
     ) -> None:
+        """`batch`: where this robot's pose and reference also go for watchers (its process's batch,
+        `watch_batch.py`), declared and flushed by the agent or host that owns it."""
         self.keys = Keys(config.fleet.name)
         self.hierarchy = config.hierarchy
         self.robot, self.label = robot, robot.label
@@ -189,9 +192,7 @@ class FleetLink:
         self.sync = FormationSync(session, self.keys, book, self.is_leader, monotonic, self._reject)
         self.pacing = StatusPacing(mode.status_phase_s)
         self._reference_heard: Heard | None = None
-        self.batch: WatchBatch | None = None
-        """Where this robot's pose and reference also go for watchers (its process's batch, `watch_batch.py`);
-        set by the agent or host that owns it, before `declare()`."""
+        self.batch = batch
         self._label_key = self.label.key()
         self._parent_pose_sub: Samples | None = None
         self._teleop_sub: Samples | None = None
