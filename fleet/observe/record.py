@@ -5,10 +5,11 @@ simulated clock and `fleet record` feeds it from a live fleet. Chunks are finish
 `FLUSH_PERIOD_S`, so a recorder that is killed leaves a file readable up to its last flush.
 
 A key this module has no model for (a newer sender's) is still recorded: its msgpack map as
-JSON on a channel whose schema, `{}`, holds of any JSON. A live recording (`record_fleet`) takes what arrives through
-`fleet.observe.record_intake` (queued on arrival, written in batches), may keep only some robots
-or some families at a lower rate (`fleet.observe.record_options`), and says in its metadata
-`fleet-recording` what it received, wrote and knows it missed (`fleet.observe.record_ledger`).
+JSON on a channel whose schema, `{}`, holds of any JSON. A live recording (`record_fleet`) takes
+what arrives through `fleet.observe.record_intake` (queued on arrival, written in batches), may
+keep only some robots or some families at a lower rate (`fleet.observe.record_options`), and says
+in its metadata `fleet-recording` what it received, wrote and knows it missed
+(`fleet.observe.record_ledger`).
 
 Given the fleet's config, a recording also holds what Foxglove shows with no set-up: the scene
 of `fleet.observe.scene_foxglove` (`/scene`, `/tf`, `/formation_error`) every `SCENE_PERIOD_S` of log
@@ -124,8 +125,6 @@ class Recording:
             self._scene = SceneState(config.hierarchy, separation_m=separation_m, world=config.world_map)
         self.scene_period_s = scene_period_s
         self.scene_share = scene_share
-        self.scene_cost_s = 0.0
-        """What drawing the last scene took (wall time)."""
         self._next_scene_s = float("-inf")
         self._last_log_s: float | None = None
         if config_text is not None:
@@ -198,7 +197,7 @@ class Recording:
         self, model: type[Message], rows: Sequence[tuple[str, tuple[float, ...], bytes]], log_time_s: float
     ) -> None:
         """`write_values` of many poses or references that arrived together (a process's batch): each row
-        its topic, values and JSON, published at its own `t` (its first value)."""
+        its topic, values and JSON, under one lock."""
         if not rows:
             return
         log_ns = int(log_time_s * 1e9)
@@ -220,9 +219,7 @@ class Recording:
                 for topic, values, _ in rows:
                     pending[topic] = (model, values)
                 self._seen(log_time_s)
-            if time.monotonic() - self._last_flush >= FLUSH_PERIOD_S:
-                self._writer.flush()
-                self._last_flush = time.monotonic()
+            self._flush_if_due()
 
     def _write_pending_scene(self) -> None:
         """The scene as it stood at the last message: what `write_values` kept fed in, then drawn."""
@@ -234,9 +231,9 @@ class Recording:
         if self._scene.poses and self._last_log_s is not None:
             started = time.perf_counter()
             self._write_scene(self._last_log_s)
-            self.scene_cost_s = time.perf_counter() - started
             if self.scene_share is not None:  # the next one no sooner than its cost allows
-                self._next_scene_s = max(self._next_scene_s, self._last_log_s + self.scene_cost_s / self.scene_share)
+                cost_s = time.perf_counter() - started
+                self._next_scene_s = max(self._next_scene_s, self._last_log_s + cost_s / self.scene_share)
 
     def _scene_due(self, log_time_s: float) -> bool:
         """Whether `log_time_s` passes the next scene instant (and if so, the one after is set)."""
@@ -308,6 +305,10 @@ class Recording:
         channel.log(data, log_time=int(log_time_s * 1e9))
         self.messages += 1
         self.written[topic] += 1
+        self._flush_if_due()
+
+    def _flush_if_due(self) -> None:
+        """Under the lock: finish the chunk if the last was finished FLUSH_PERIOD_S ago."""
         if time.monotonic() - self._last_flush >= FLUSH_PERIOD_S:
             self._writer.flush()
             self._last_flush = time.monotonic()

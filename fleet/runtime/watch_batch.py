@@ -36,8 +36,6 @@ class WatchBatch:
         self.references: dict[str, bytes] = {}
         self.heard = False
         """Whether a watcher subscribes (set at once by zenoh's matching listener); False until declared."""
-        self.put = 0
-        """Batches put so far."""
         self._publisher: zenoh.Publisher | None = None
         self._matching: Heard | None = None
         self._periods = 0
@@ -61,7 +59,6 @@ class WatchBatch:
         if self.poses or self.references:
             if matching.heard:
                 self._publisher.put(encode_batch(time.time(), self.poses, self.references))  # type: ignore[union-attr]
-                self.put += 1
             self.poses, self.references = {}, {}
         self._periods += 1
         if self._periods % READ_EVERY == 0:
