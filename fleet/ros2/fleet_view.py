@@ -31,7 +31,7 @@ POSE_STALE_S = 2.0
 class FleetView:
     """The fleet's robots as last heard; subscribe with `subscribe`, read after `update`."""
 
-    def __init__(self, keys: Keys, labels: list[Label], groups: Sequence[Sequence[Label]] = ()) -> None:
+    def __init__(self, keys: Keys, labels: list[Label], groups: Sequence[Sequence[Label]]) -> None:
         """`groups`: the robots of each of the fleet's processes (`host_groups`), whose batches are opened."""
         self.keys = keys
         self.labels = labels
