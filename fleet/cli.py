@@ -15,6 +15,7 @@ from typing import TYPE_CHECKING, NoReturn
 from fleet.config import ConfigError, FleetConfig, load_config
 from fleet.core.hierarchy import Label
 from fleet.ops.process import (
+    HEAP_TRIM_PERIOD_S,
     LAUNCHER_PID_ENV,
     control_nice,
     limit_malloc_arenas,
@@ -24,6 +25,7 @@ from fleet.ops.process import (
     setup_logging,
     stop_on_signals,
     supervised,
+    trim_heap_every,
 )
 from fleet.ops.supervision import EXIT_USAGE, restarts_from_env
 
@@ -306,6 +308,7 @@ def cmd_record(args: argparse.Namespace) -> int:
     limit_malloc_arenas(WATCHER_ARENAS)  # before any thread: its memory levels sooner, and lower
     stop = supervised()
     lower_own_session(WATCHER_NICE)  # below every robot: a recorder short of CPU drops messages, not periods
+    trim_heap_every(HEAP_TRIM_PERIOD_S, stop)
     ledger = record_fleet(config, args.output, stop, config_text=Path(args.config).read_text(), options=options)
     print(f"recorded {args.output}: {ledger.summary()}")
     return 0
@@ -397,6 +400,7 @@ def cmd_view(args: argparse.Namespace) -> int:
     limit_malloc_arenas(WATCHER_ARENAS)
     stop = supervised(exit_after_s=None)
     lower_own_session(WATCHER_NICE)
+    trim_heap_every(HEAP_TRIM_PERIOD_S, stop)
     serve_view(config, stop, host=args.host, port=args.port)
     return 0
 

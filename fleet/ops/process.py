@@ -182,6 +182,32 @@ def limit_malloc_arenas(arenas: int) -> bool:
         return False
 
 
+HEAP_TRIM_PERIOD_S = 60.0
+"""How often a recorder or viewer gives its malloc heap's free pages back (`trim_heap_every`)."""
+
+
+def release_free_heap() -> bool:
+    """Give the pages glibc's malloc holds free, in every arena, back to the system (`malloc_trim(0)`);
+    whether any were (False off glibc). A long-lived process that frees as much as it allocates,
+    message by message on several threads, otherwise keeps the high-water mark of each arena."""
+    try:
+        return bool(ctypes.CDLL(None).malloc_trim(0))
+    except (OSError, AttributeError):
+        return False
+
+
+def trim_heap_every(period_s: float, stop: threading.Event) -> threading.Thread:
+    """A daemon thread that calls `release_free_heap` every `period_s` until `stop` is set."""
+
+    def run() -> None:
+        while not stop.wait(period_s):
+            release_free_heap()
+
+    thread = threading.Thread(target=run, name="heap-trim", daemon=True)
+    thread.start()
+    return thread
+
+
 def lower_python_threads(increment: int) -> int:
     """Lower every Python thread of this process by `increment` nice steps (capped at 19); returns
     how many threads were changed.

@@ -38,3 +38,34 @@ def test_a_watcher_makes_at_most_two_arenas_where_its_threads_would_make_one_eac
     unlimited, limited = _arenas("free"), _arenas("limit")
     assert unlimited > 2, f"threads at once made {unlimited} arenas: the test cannot tell a limit from none"
     assert limited <= 2, f"{limited} arenas with the limit"
+
+
+TRIM_CHILD = """
+import threading
+from fleet.ops.process import release_free_heap
+
+def rss_kb():
+    with open("/proc/self/status") as status:
+        return next(int(line.split()[1]) for line in status if line.startswith("VmRSS:"))
+
+def work():
+    held = [bytearray(600) for _ in range(200_000)]  # about 130 MB from this thread's arena
+    kept = held[::100]  # one block in a hundred: the arena cannot shrink from its top
+    del held
+    before = rss_kb()
+    trimmed = release_free_heap()
+    print(before, rss_kb(), int(trimmed), len(kept))
+
+thread = threading.Thread(target=work)
+thread.start()
+thread.join()
+"""
+
+
+def test_a_watcher_gives_back_the_free_pages_its_threads_leave_in_their_arenas() -> None:
+    result = subprocess.run(
+        [sys.executable, "-c", TRIM_CHILD], cwd=REPO, capture_output=True, text=True, timeout=60, check=True
+    )
+    before_kb, after_kb, trimmed, _ = (int(word) for word in result.stdout.split())
+    assert trimmed, "malloc_trim gave nothing back"
+    assert before_kb - after_kb > 50_000, f"RSS {before_kb} kB before the trim, {after_kb} kB after"
