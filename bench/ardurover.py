@@ -94,8 +94,9 @@ def formation(level: int, start_s: float, duration_s: float, phi: float = 0.0, b
 
 
 def errors_in(watcher: Any, labels: list[Any], t0: float, window: tuple[float, float]) -> np.ndarray:
-    """(K, 3): robot number, along-track and cross-track (left) offset of every published pose in the window
-    from its robot's slot (its newest reference at or before the pose, carried to the pose's time)."""
+    """(K, 4): robot number, along-track and cross-track (left) offset of every published pose in the window
+    from its robot's slot (its newest reference at or before the pose, carried to the pose's time), and the
+    pose's time after the fleet's start."""
     out = []
     with watcher.lock:
         series = [(list(watcher.poses[label]), list(watcher.references[label])) for label in labels]
@@ -112,8 +113,33 @@ def errors_in(watcher: Any, labels: list[Any], t0: float, window: tuple[float, f
             dy = pose.y - (r.y + r.vy * dt + 0.5 * r.ay * dt * dt)
             heading = math.atan2(r.vy, r.vx) if math.hypot(r.vx, r.vy) > 1e-3 else r.theta
             c, s_ = math.cos(heading), math.sin(heading)
-            out.append((number, c * dx + s_ * dy, -s_ * dx + c * dy))
-    return np.array(out).reshape(-1, 3)
+            out.append((number, c * dx + s_ * dy, -s_ * dx + c * dy, pose.t - t0))
+    return np.array(out).reshape(-1, 4)
+
+
+def slip_in(watcher: Any, labels: list[Any], t0: float, window: tuple[float, float]) -> dict[str, list[list[float]]]:
+    """Per robot at 10 Hz over the window: t s, v m/s and ω rad/s as the vehicle reports them, and its course
+    (the direction it moved over 0.2 s) less its heading, degrees: the slip the unicycle law does not know."""
+    out: dict[str, list[list[float]]] = {}
+    with watcher.lock:
+        series = [sorted(watcher.poses[label], key=lambda p: p.t) for label in labels]
+    for number, poses in enumerate(series):
+        kept = [p for p in poses if t0 + window[0] - 0.2 <= p.t < t0 + window[1] + 0.2]
+        t = np.array([p.t for p in kept])
+        rows = []
+        for at in np.arange(t0 + window[0], t0 + window[1], 0.1):
+            a, b = int(np.searchsorted(t, at - 0.1)), int(np.searchsorted(t, at + 0.1))
+            if a >= len(kept) or b >= len(kept) or b <= a:
+                continue
+            p, q = kept[a], kept[b]
+            if math.hypot(q.x - p.x, q.y - p.y) < 0.02:
+                continue
+            course = math.atan2(q.y - p.y, q.x - p.x)
+            heading = math.atan2(math.sin(p.theta) + math.sin(q.theta), math.cos(p.theta) + math.cos(q.theta))
+            slip = math.degrees(math.remainder(course - heading, 2.0 * math.pi))
+            rows.append([round(at - t0, 2), round(p.v, 3), round(p.omega, 3), round(slip, 2)])
+        out[str(number)] = rows
+    return out
 
 
 def summary_of(errors: np.ndarray, count: int) -> dict[str, Any]:
@@ -124,11 +150,19 @@ def summary_of(errors: np.ndarray, count: int) -> dict[str, Any]:
         for n in range(count)
         if np.any(errors[:, 0] == n)
     }
+    series: dict[str, list[list[float]]] = {}
+    for n in range(count):  # each robot's offset at 10 Hz: t s, along and cross mm
+        rows = errors[errors[:, 0] == n]
+        kept = rows[np.unique(np.floor(rows[:, 3] * 10.0), return_index=True)[1]]
+        series[str(n)] = [
+            [round(float(r[3]), 2), round(1e3 * float(r[1]), 1), round(1e3 * float(r[2]), 1)] for r in kept
+        ]
     return {
         "rms_m": float(np.sqrt(np.mean(distance**2))),
         "max_m": float(distance.max()),
         "samples": len(distance),
         "bias_along_cross_mm": bias,
+        "series_t_along_cross_mm": series,
     }
 
 
@@ -156,6 +190,9 @@ def closest(
         "at_s": round(float(grid[k] - t_from), 2),
     }
     edge = {"m": float(to_obstacle[m, r]), "robot": str(labels[r]), "at_s": round(float(grid[m] - t_from), 2)}
+    edge["series_s_m"] = [
+        [round(float(grid[k] - t_from), 2), round(float(to_obstacle[k, r]), 3)] for k in range(0, len(grid), 5)
+    ]
     return pair, edge
 
 
@@ -214,6 +251,7 @@ def fleet_run(
                 time.sleep(max(0.0, t0 + END_S - time.time()))
                 circle = errors_in(watcher, labels, t0, CIRCLE_S)
                 change = errors_in(watcher, labels, t0, CHANGE_WINDOW_S)
+                slip = slip_in(watcher, labels, t0, (CIRCLE_S[0], CHANGE_WINDOW_S[1]))
                 window = (t0 + SAFETY_AT_S - 1.0, t0 + SAFETY_AT_S + SAFETY_S + 3.0)
                 pair, _ = closest(watcher, labels, *window, (ox, oy))
                 assert heard, "the obstacle was never heard"
@@ -234,6 +272,7 @@ def fleet_run(
         "arming_s": arming_s,
         "circle": summary_of(circle, len(labels)),
         "change": summary_of(change, len(labels)),
+        "slip_t_v_omega_deg": slip,
         "closest_pair_m": pair["m"],
         "closest_to_obstacle_edge_m": edge["m"],
         "closest_pair": pair,
@@ -252,6 +291,10 @@ RESPONSE_PLAN = [
     (3.0, 0.0, 0.0),
 ]
 """(duration s, v m/s, ω rad/s) held in turn: the circle's own (0.8, 0.8/15), then steps of each."""
+SINES = [(8.0, "v", 0.5), (8.0, "w", 0.5), (8.0, "v", 1.0), (8.0, "w", 1.0)]
+"""(duration s, channel, frequency Hz) after the steps: the circle's (v, ω) with 0.3 of a sine on one channel."""
+SINE_AMPLITUDE = 0.3
+FIT_STEP_S = 0.01
 
 
 def response_run(binary: Path, workdir: Path) -> dict[str, Any]:
@@ -268,20 +311,65 @@ def response_run(binary: Path, workdir: Path) -> dict[str, Any]:
         bridge.start()
         arming_s = time.time() - booted_s
         poses: list[tuple[float, float, float]] = []
+        sent: list[tuple[float, float, float]] = []
         t0 = time.time()
-        for duration_s, v_mps, omega_radps in RESPONSE_PLAN:
-            end = time.time() + duration_s
-            while time.time() < end:
+
+        def hold(until_s: float, command: Any) -> None:
+            while (now := time.time()) < until_s:
+                v_mps, omega_radps = command(now)
                 bridge.send(v_mps, omega_radps)
+                sent.append((now - t0, v_mps, omega_radps))
                 pose = bridge.latest_pose()
                 if pose is not None and (not poses or pose.t_s - t0 > poses[-1][0]):
                     poses.append((pose.t_s - t0, pose.v_mps, pose.omega_radps))
                 time.sleep(0.05)
+
+        for duration_s, v_mps, omega_radps in RESPONSE_PLAN:
+            hold(time.time() + duration_s, lambda now, v=v_mps, w=omega_radps: (v, w))
+        steps = step_figures(np.array(poses))
+        circle = RESPONSE_PLAN[1][1:]
+        for duration_s, channel, hz in SINES:
+            began = time.time()
+
+            def sine(now: float, channel: str = channel, hz: float = hz, began: float = began) -> tuple[float, float]:
+                wave = SINE_AMPLITUDE * math.sin(2.0 * math.pi * hz * (now - began))
+                return (circle[0] + wave, circle[1]) if channel == "v" else (circle[0], circle[1] + wave)
+
+            hold(began + duration_s, sine)
         bridge.stop()
     finally:
         rover.terminate()
         rover.wait(timeout=10)
-    return {"arming_s": arming_s, **step_figures(np.array(poses))}
+    fit = fit_response(np.array(sent), np.array(poses), start_s=RESPONSE_PLAN[0][0])
+    return {"arming_s": arming_s, **steps, "fit": fit}
+
+
+def fit_response(sent: np.ndarray, poses: np.ndarray, start_s: float) -> dict[str, Any]:
+    """The dead time and first-order lag per channel that best turn the commands sent (t, v, ω) into the speeds
+    the vehicle reported (t, v, ω; both stamped on this machine's clock, so the dead time includes the
+    telemetry's way back): least squares over a grid, from `start_s` on. What `[bridge] lead_s`,
+    `speed_lag_s` and `turn_lag_s` take (one dead time for both: the larger channel's weighs most)."""
+    grid = np.arange(sent[0, 0], sent[-1, 0], FIT_STEP_S)
+    held = {k: sent[np.clip(np.searchsorted(sent[:, 0], grid, side="right") - 1, 0, None), k] for k in (1, 2)}
+    keep = poses[:, 0] >= start_s
+    out: dict[str, Any] = {}
+    for name, k in (("speed", 1), ("turn", 2)):
+        best: tuple[float, float, float] | None = None
+        for dead_s in np.arange(0.0, 0.31, 0.01):
+            shifted = np.interp(grid - dead_s, grid, held[k], left=0.0)
+            for lag_s in np.arange(0.0, 0.41, 0.01):
+                response = shifted.copy()
+                if lag_s > 0.0:
+                    blend = 1.0 - math.exp(-FIT_STEP_S / lag_s)
+                    for j in range(1, len(response)):  # a first-order lag, step by step
+                        response[j] = response[j - 1] + (shifted[j] - response[j - 1]) * blend
+                model = np.interp(poses[keep, 0], grid, response)
+                rms = float(np.sqrt(np.mean((model - poses[keep, k]) ** 2)))
+                if best is None or rms < best[2]:
+                    best = (float(dead_s), float(lag_s), rms)
+        assert best is not None
+        out[name] = {"dead_time_s": round(best[0], 3), "lag_s": round(best[1], 3), "rms": round(best[2], 4)}
+    return out
 
 
 def step_figures(poses: np.ndarray) -> dict[str, Any]:
@@ -311,6 +399,14 @@ def step_figures(poses: np.ndarray) -> dict[str, Any]:
     return out
 
 
+def _value(text: str) -> float | str:
+    """A KEY=VALUE setting's value: a number where it reads as one (`trim_s=5`), else the word (`steer_by=course`)."""
+    try:
+        return float(text)
+    except ValueError:
+        return text
+
+
 def inside(args: argparse.Namespace) -> None:
     subprocess.run(["ip", "link", "set", "lo", "up"], check=True)
     # Three agents, not a hundred: each keeps its session group at the machine's share (fleet.ops.process
@@ -318,6 +414,7 @@ def inside(args: argparse.Namespace) -> None:
     os.environ.setdefault("FLEET_SESSION_NICE", "0")
     binary = Path(args.ardurover).resolve() if args.kind == "mavlink" else None
     name = "ardurover-response" if args.response else "ardurover" if binary is not None else f"ardurover-{args.kind}"
+    name = args.results or name
     run = benchlib.Run(name)
     workdir = Path(tempfile.mkdtemp(prefix="ardurover-"))
     print(f"logs and the instances' files in {workdir}", flush=True)
@@ -325,10 +422,10 @@ def inside(args: argparse.Namespace) -> None:
         if args.response:
             assert binary is not None, "--response drives ArduRover"
             row: dict[str, Any] = response_run(binary, workdir)
-            summary = f"armed in {row['arming_s']:.1f} s; steps {row['steps']}"
+            summary = f"armed in {row['arming_s']:.1f} s; steps {row['steps']}; fitted {row['fit']}"
         else:
             bridge = dict(item.split("=", 1) for item in args.bridge)
-            settings = {k: float(v) for k, v in bridge.items()}
+            settings = {k: _value(v) for k, v in bridge.items()}
             safety = {k: float(v) for k, v in (item.split("=", 1) for item in args.safety)}
             sitl = {k: float(v) for k, v in (item.split("=", 1) for item in args.sitl)}
             row = {"kind": args.kind, "bridge": bridge, "safety": safety, "sitl": sitl}
@@ -360,6 +457,7 @@ def main() -> None:
         default="mavlink",
         help="sitl / sim: the same run without ArduRover",
     )
+    parser.add_argument("--results", help="the results' name in bench/results (default: ardurover[-KIND])")
     parser.add_argument("--inside", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.kind == "mavlink" and (not args.ardurover or not Path(args.ardurover).is_file()):

@@ -50,7 +50,17 @@ class BridgeTable(Table):
     """Time constant of the control step's trim of a vehicle's steady mismatch (fleet.runtime.vehicle_response);
     0: off, the paper's law untouched. ArduRover SITL: 5 (docs/ardurover.md)."""
     lead_s: NonNegativeFloat = 0.0
-    """How far ahead the control step steers from, for a vehicle's dead time; 0: off."""
+    """The vehicle's dead time: the control step steers the pose it will have this long after now onto the
+    virtual leader of then (fleet.core.vehicle_model); 0: off. ArduRover SITL: 0.12 (docs/ardurover.md)."""
+    speed_lag_s: NonNegativeFloat = 0.0
+    """The time constant with which the vehicle's speed follows a command, undone by the control step; 0: off.
+    ArduRover SITL: 0.22."""
+    turn_lag_s: NonNegativeFloat = 0.0
+    """The same for its turn rate. ArduRover SITL: 0.05."""
+    steer_by: Literal["heading", "course"] = "heading"
+    """The angle the control step takes for the unicycle's θ: the vehicle's heading (the paper's), or its
+    course over ground while it moves (for a vehicle that slips: ArduRover's skid-steered rover, whose
+    course runs 1 to 4° off its heading as it turns; docs/ardurover.md)."""
     signing_key: str | None = Field(default=None, pattern=r"^[0-9a-fA-F]{64}$")
     """MAVLink 2 signing key, 64 hex digits; else taken from $FLEET_MAVLINK_SIGNING_KEY if set."""
 

@@ -125,6 +125,8 @@ class RoverSettings:
     """ATC_STR_RAT_MAX."""
     max_accel_mps2: float = 2.0
     time_constant_s: float = 0.15
+    turn_time_constant_s: float | None = None
+    """The turn rate's own time constant; None: `time_constant_s`."""
     physics_hz: float = 100.0
     prearm_delay_s: float = 0.0
     initial_mode: Mode = Mode.MANUAL
@@ -137,13 +139,22 @@ class RoverSettings:
     boots straight into `initial_mode`."""
     dead_time_s: float = 0.0
     """A velocity target acts this long after it arrives (ArduRover's controllers: about 0.1 s)."""
+    slip_rad: float = 0.0
+    slip_rad_per_radps: float = 0.0
+    """The course runs `slip_rad` + `slip_rad_per_radps` × ω to the left of the heading (ArduRover's skid-steered
+    rover: about 1.5° and 2.5° per rad/s); the vehicle moves, and reports its velocity, along its course."""
 
     def __post_init__(self) -> None:
         for name in ("max_speed_mps", "max_omega_radps", "max_accel_mps2", "physics_hz", "wp_radius_m"):
             if not getattr(self, name) > 0.0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)!r}")
-        if min(self.time_constant_s, self.prearm_delay_s, self.ekf_ready_s, self.init_s, self.dead_time_s) < 0.0:
-            raise ValueError("time_constant_s, prearm_delay_s, ekf_ready_s, init_s and dead_time_s must be >= 0")
+        turn_s = self.time_constant_s if self.turn_time_constant_s is None else self.turn_time_constant_s
+        times = (self.time_constant_s, turn_s, self.prearm_delay_s, self.ekf_ready_s, self.init_s, self.dead_time_s)
+        if min(times) < 0.0:
+            raise ValueError(
+                "time_constant_s, turn_time_constant_s, prearm_delay_s, ekf_ready_s, init_s and dead_time_s "
+                "must be >= 0"
+            )
 
 
 class RoverAutopilot:
@@ -183,6 +194,12 @@ class RoverAutopilot:
     @property
     def speed_mps(self) -> float:
         return float(self.vehicle.v_mps[0])
+
+    @property
+    def slip_rad(self) -> float:
+        """How far left of its heading the vehicle moves now."""
+        s = self.settings
+        return s.slip_rad + s.slip_rad_per_radps * float(self.vehicle.omega_radps[0])
 
     @property
     def omega_radps(self) -> float:
@@ -379,6 +396,13 @@ class RoverAutopilot:
             v_mps, omega_radps = self._command(self._physics_s)
             self.commanded_mps, self.commanded_radps = v_mps, omega_radps
             step(self.vehicle, np.array([v_mps]), np.array([omega_radps]), dt_s, self._limits)
+            slip = self.slip_rad
+            if slip != 0.0:  # sideways by v sin(slip) over the step, as a skid-steered vehicle slides
+                state = self.vehicle
+                lateral = float(state.v_mps[0]) * math.sin(slip) * dt_s
+                theta = float(state.theta_rad[0])
+                state.x_m -= lateral * math.sin(theta)
+                state.y_m += lateral * math.cos(theta)
 
     def _estimator_texts(self, now_s: float) -> None:
         """ "EKF3 IMU0 is using GPS" once, and the failing pre-arm check every 30 s until then."""
@@ -434,7 +458,9 @@ class RoverAutopilot:
 
     def _vehicle_limits(self) -> VehicleLimits:
         s = self.settings
-        return VehicleLimits(s.max_speed_mps, s.max_omega_radps, s.max_accel_mps2, s.time_constant_s)
+        return VehicleLimits(
+            s.max_speed_mps, s.max_omega_radps, s.max_accel_mps2, s.time_constant_s, s.turn_time_constant_s
+        )
 
     def _say(self, severity: Severity, text: str) -> None:
         self._texts.append(StatusText(severity, text))

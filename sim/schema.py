@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from typing import Annotated
 
 from pydantic import Field
@@ -24,6 +25,9 @@ class SitlTable(Table):
     max_accel_mps2: PositiveFloat = 2.0
     time_constant_s: NonNegativeFloat = 0.15
     """First-order response of speed and turn rate to their targets."""
+    turn_time_constant_s: NonNegativeFloat | None = None
+    """The turn rate's own response, when it differs (ArduRover SITL: 0.05 s against 0.22 s for its speed,
+    docs/ardurover.md); unset: `time_constant_s`."""
     position_noise_m: NonNegativeFloat = 0.0
     latency_s: NonNegativeFloat = 0.0
     packet_loss: Annotated[float, Field(ge=0.0, lt=1.0)] = 0.0
@@ -40,6 +44,10 @@ class SitlTable(Table):
     dead_time_s: NonNegativeFloat = 0.0
     """A velocity target acts this long after it arrives (ArduRover SITL measured about 0.1 s,
     docs/ardurover.md); 0: at once."""
+    slip_deg: FiniteFloat = 0.0
+    slip_deg_per_radps: FiniteFloat = 0.0
+    """The course runs `slip_deg` + `slip_deg_per_radps` × ω left of the heading, as ArduRover's skid-steered
+    rover does (about 1.5 and 2.5, docs/ardurover.md); 0: the vehicle moves along its heading."""
     require_signing: bool = False
     """Refuse unsigned commands; the key is `[bridge] signing_key` or $FLEET_MAVLINK_SIGNING_KEY."""
     physics_hz: PositiveFloat = 100.0
@@ -52,12 +60,15 @@ class SitlTable(Table):
             max_omega_radps=limits.max_omega_radps,
             max_accel_mps2=self.max_accel_mps2,
             time_constant_s=self.time_constant_s,
+            turn_time_constant_s=self.turn_time_constant_s,
             physics_hz=self.physics_hz,
             prearm_delay_s=self.prearm_delay_s,
             ekf_ready_s=self.ekf_ready_s,
             wp_radius_m=self.wp_radius_m,
             init_s=self.init_s,
             dead_time_s=self.dead_time_s,
+            slip_rad=math.radians(self.slip_deg),
+            slip_rad_per_radps=math.radians(self.slip_deg_per_radps),
         )
 
     def fault_settings(self) -> FaultSettings:

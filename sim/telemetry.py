@@ -314,8 +314,9 @@ class Telemetry:
             dn, de = self.faults.position_noise_m()
             north_m, east_m = north_m + dn, east_m + de
         yaw_rad = wrap_pi(math.pi / 2.0 - theta_rad)
+        course_rad = yaw_rad - ap.slip_rad  # NED turns clockwise: a slip to the left is a smaller course
         v_mps = ap.speed_mps
-        return north_m, east_m, v_mps * math.cos(yaw_rad), v_mps * math.sin(yaw_rad), yaw_rad, -ap.omega_radps
+        return north_m, east_m, v_mps * math.cos(course_rad), v_mps * math.sin(course_rad), yaw_rad, -ap.omega_radps
 
     def _latlon_e7(self, north_m: float, east_m: float) -> tuple[int, int]:
         lat_deg, lon_deg = offset_to_latlon(self.datum_deg, north_m, east_m)

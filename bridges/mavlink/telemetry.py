@@ -4,7 +4,8 @@ Position: LOCAL_POSITION_NED plus the vehicle's GPS_GLOBAL_ORIGIN once that orig
 (every vehicle has its own origin; its offset from the fleet datum places it), because the local
 solution comes at the requested rate in float metres; GLOBAL_POSITION_INT (1e-7°, ≈1 cm steps)
 until then, so a vehicle is placed even if it never tells its origin. Heading and turn rate come
-from ATTITUDE, forward speed from the position message's velocity projected on the heading.
+from ATTITUDE, forward speed from the position message's velocity projected on the heading, and the course
+(that velocity's direction) once the vehicle moves.
 A pose is stamped with the arrival time of its position message (the clock is the caller's):
 no boot-time offset estimation, so a pose is late by the link's latency, which the agent's
 extrapolation absorbs. Pure: the caller passes decoded values and times.
@@ -17,6 +18,9 @@ from dataclasses import dataclass
 
 from bridges.mavlink.frames import Datum, forward_speed, ned_to_enu, yaw_rate_to_omega, yaw_to_theta
 from fleet.contract.bridge import MeasuredPose
+
+COURSE_MIN_SPEED_MPS = 0.2
+"""Below this speed over ground the velocity's direction is the estimator's noise, not a course."""
 
 
 @dataclass(frozen=True)
@@ -63,7 +67,10 @@ class PoseTracker:
         v = forward_speed(vx_mps, vy_mps, theta)
         if not all(math.isfinite(value) for value in (x_m, y_m, theta, v, self._omega_radps)):
             return
-        self._pose = MeasuredPose(t_s, x_m, y_m, theta, v, self._omega_radps)
+        course = None
+        if math.hypot(vx_mps, vy_mps) >= COURSE_MIN_SPEED_MPS:
+            course = math.atan2(vy_mps, vx_mps) if v >= 0.0 else math.atan2(-vy_mps, -vx_mps)  # reversing: its back
+        self._pose = MeasuredPose(t_s, x_m, y_m, theta, v, self._omega_radps, course)
         self.source = source
 
     def pose(self) -> MeasuredPose | None:

@@ -28,6 +28,9 @@ class MeasuredPose:
     theta_rad: float
     v_mps: float
     omega_radps: float
+    course_rad: float | None = None
+    """The direction it moves over ground, when it moves fast enough to tell (a skid-steered vehicle slips, so
+    its course is not quite its heading); None: not measured, or too slow."""
 
 
 @dataclass(frozen=True)

@@ -23,6 +23,13 @@ class VehicleLimits:
     max_omega_radps: float = 2.0
     max_accel_mps2: float = float("inf")
     time_constant_s: float = 0.0
+    """First-order response of speed (and of turn rate, unless `turn_time_constant_s` says otherwise)."""
+    turn_time_constant_s: float | None = None
+    """The turn rate's own first-order response (ArduRover's is a fifth of its speed's); None: `time_constant_s`."""
+
+    @property
+    def turn_lag_s(self) -> float:
+        return self.time_constant_s if self.turn_time_constant_s is None else self.turn_time_constant_s
 
 
 @dataclass
@@ -76,9 +83,10 @@ def step(state: VehicleState, v_cmd_mps: Array, omega_cmd_radps: Array, dt_s: fl
         return
     v_target, omega_target = saturate(np.asarray(v_cmd_mps, float), np.asarray(omega_cmd_radps, float), limits)
     if limits.time_constant_s > 0.0:
-        blend = 1.0 - np.exp(-dt_s / limits.time_constant_s)
-        v_target = state.v_mps + (v_target - state.v_mps) * blend
-        omega_target = state.omega_radps + (omega_target - state.omega_radps) * blend
+        v_target = state.v_mps + (v_target - state.v_mps) * (1.0 - np.exp(-dt_s / limits.time_constant_s))
+    if limits.turn_lag_s > 0.0:
+        turn_blend = 1.0 - np.exp(-dt_s / limits.turn_lag_s)
+        omega_target = state.omega_radps + (omega_target - state.omega_radps) * turn_blend
     if np.isfinite(limits.max_accel_mps2):
         dv_max = limits.max_accel_mps2 * dt_s
         v_target = state.v_mps + np.clip(v_target - state.v_mps, -dv_max, dv_max)
@@ -138,9 +146,9 @@ def step_one(state: OneState, v_cmd_mps: float, omega_cmd_radps: float, dt_s: fl
     v_target = min(max(v_cmd_mps, -limits.max_speed_mps), limits.max_speed_mps)
     omega_target = min(max(omega_cmd_radps, -limits.max_omega_radps), limits.max_omega_radps)
     if limits.time_constant_s > 0.0:
-        blend = 1.0 - math.exp(-dt_s / limits.time_constant_s)
-        v_target = v_prev + (v_target - v_prev) * blend
-        omega_target = omega_prev + (omega_target - omega_prev) * blend
+        v_target = v_prev + (v_target - v_prev) * (1.0 - math.exp(-dt_s / limits.time_constant_s))
+    if limits.turn_lag_s > 0.0:
+        omega_target = omega_prev + (omega_target - omega_prev) * (1.0 - math.exp(-dt_s / limits.turn_lag_s))
     if math.isfinite(limits.max_accel_mps2):
         dv_max = limits.max_accel_mps2 * dt_s
         v_target = v_prev + min(max(v_target - v_prev, -dv_max), dv_max)

@@ -8,6 +8,7 @@ otherwise the law C steers it onto its reference, from its pose carried to now.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 
 import numpy as np
@@ -93,9 +94,15 @@ class Control:
         self.last_error_m = 0.0
         bridge_table = config.bridge
         self.response = VehicleResponse(
-            bridge_table.trim_s, bridge_table.lead_s, config.robot.max_speed_mps, config.robot.max_omega_radps
+            bridge_table.trim_s,
+            bridge_table.lead_s,
+            config.robot.max_speed_mps,
+            config.robot.max_omega_radps,
+            bridge_table.speed_lag_s,
+            bridge_table.turn_lag_s,
         )
-        """A real vehicle's trim and lead (both off by default: the paper's law)."""
+        """A real vehicle's trim and response model (all off by default: the paper's law)."""
+        self.steer_by_course = bridge_table.steer_by == "course"
         self.safety: SafetyLayer | None = None
         """The collision-safety filter between the law and the vehicle (set by the agent when `[safety]` is on)."""
 
@@ -143,18 +150,16 @@ class Control:
         if self.link.mission_t0 is None and abs(reference[3]) < REST_SPEED_MPS and abs(reference[4]) < REST_RATE_RADPS:
             self._hold(RobotState.WAITING, self._waiting_for(), "holding still until the leader sets off")
             return
+        if self.steer_by_course and pose.course_rad is not None:
+            pose = dataclasses.replace(pose, theta_rad=pose.course_rad)  # the unicycle that it moves as
         x, y, theta = extrapolated_pose(pose, now)
         v_mps, omega_radps, error_m = steer_one(x, y, theta, reference, self.gains, self.rest)
         response = self.response
-        if response.lead_s > 0.0:  # steer from where the vehicle and its slot will be when the command acts
-            ahead = extrapolated_pose(pose, now + response.lead_s)
-            if f is not None:
-                point = (f[2], f[3], f[4], f[5])
-            else:
-                k = chosen.point
-                velocity, acceleration = k.velocity_mps.reshape(-1), k.acceleration_mps2.reshape(-1)
-                point = (float(velocity[0]), float(velocity[1]), float(acceleration[0]), float(acceleration[1]))
-            v_mps, omega_radps, _ = steer_one(*ahead, response.ahead(reference, point), self.gains, self.rest)
+        if response.models:  # steer where the vehicle and its slot will be when the command acts, through its lags
+            ahead = self._reference_ahead(chosen, reference, now + response.lead_s)
+            predicted = response.predicted_pose(pose, now)
+            v_law, omega_law, _ = steer_one(*predicted, ahead, self.gains, self.rest)
+            v_mps, omega_radps = response.undo_lag(now, v_law, omega_law)
         moving = abs(reference[3]) >= REST_SPEED_MPS or abs(reference[4]) >= REST_RATE_RADPS
         if response.trim_s > 0.0 and moving:  # learnt from plain tracking only (not while the filter acted last)
             learn = self.safety is None or not self.safety.active
@@ -166,6 +171,7 @@ class Control:
             if self.safety.active:
                 held = f"held by the safety filter against {self.safety.holder(x, y)}"
         self.bridge.send(v_mps, omega_radps)
+        response.sent(now, v_mps, omega_radps)
         self.last_error_m = error_m
         health = self.bridge.health()
         ok = health.ok
@@ -181,6 +187,30 @@ class Control:
         else:
             detail = held if ok else health.detail
         self.state, self.detail = state, detail
+
+    def _reference_ahead(
+        self, chosen: Chosen, reference: tuple[float, float, float, float, float], t_s: float
+    ) -> tuple[float, float, float, float, float]:
+        """The virtual leader (x, y, θ, v̄, ω̄) at `t_s`: built again on the same ancestor's reference, with this
+        robot's levels' F then (exact through a formation change); the leader's own carried at its acceleration."""
+        source = self.source
+        if chosen.source is not None and chosen.source in source.latest:
+            actual = None
+            parent = source.parent_pose
+            if parent is not None and source.fresh(parent.t, t_s):
+                p = MeasuredPose(parent.t, parent.x, parent.y, parent.theta, parent.v, parent.omega)
+                actual = np.array(extrapolated_pose(p, t_s)[:2])
+            f = source.at(chosen.source, t_s, actual).floats
+            if f is not None:
+                return f[0], f[1], f[6], f[7], f[8]
+        f = chosen.floats
+        if f is not None:
+            point = (f[2], f[3], f[4], f[5])
+        else:
+            k = chosen.point
+            velocity, acceleration = k.velocity_mps.reshape(-1), k.acceleration_mps2.reshape(-1)
+            point = (float(velocity[0]), float(velocity[1]), float(acceleration[0]), float(acceleration[1]))
+        return self.response.ahead(reference, point)
 
     def _label(self, number: int | None) -> str:
         return "nobody" if number is None else str(self.hierarchy.robots[number].label)
@@ -202,6 +232,7 @@ class Control:
 
     def _hold(self, state: RobotState, detail: str, message: str) -> None:
         self.bridge.send(0.0, 0.0)
+        self.response.held()
         if state != self.state:
             (log.info if state == RobotState.WAITING else log.warning)("%s: %s", state, message)
         self.state, self.detail = state, detail

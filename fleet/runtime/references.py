@@ -187,6 +187,11 @@ class ReferenceSource:
                 return self._chosen(ancestor, reference, now_s, actual_position_m)
         return None
 
+    def at(self, ancestor: int, t_s: float, actual_position_m: np.ndarray | None = None) -> Chosen:
+        """The virtual leader at `t_s` built on `ancestor`'s latest reference, as `choose` built it for now: the
+        same reference carried further, and this robot's levels' F at `t_s` (for a vehicle's dead time)."""
+        return self._chosen(ancestor, self.latest[ancestor], t_s, actual_position_m)
+
     def _chosen(
         self, ancestor: int, reference: ReferenceLike, now_s: float, actual_position_m: np.ndarray | None
     ) -> Chosen:

@@ -118,3 +118,18 @@ def test_signing_key_from_config_or_environment() -> None:
     assert resolve_key(None, {"FLEET_MAVLINK_SIGNING_KEY": ""}) is None
     with pytest.raises(SigningKeyError, match="FLEET_MAVLINK_SIGNING_KEY"):
         resolve_key(None, {"FLEET_MAVLINK_SIGNING_KEY": "xyz"})
+
+
+def test_a_moving_vehicle_reports_its_course_apart_from_its_heading() -> None:
+    tracker = PoseTracker(DATUM)
+    tracker.on_origin(*DATUM.to_geodetic(0.0, 0.0))
+    tracker.on_attitude(1.0, 0.0, 0.0)  # facing north
+    tracker.on_local_position(1.0, 0.0, 0.0, 1.0, 0.05)  # moving north and a little east: a slip to the right
+    pose = tracker.pose()
+    assert pose is not None and pose.course_rad == pytest.approx(math.pi / 2 - math.atan2(0.05, 1.0))
+    tracker.on_local_position(1.1, 0.0, 0.0, -1.0, -0.05)  # reversing: its course is the way it faces, slipped
+    pose = tracker.pose()
+    assert pose is not None and pose.v_mps < 0.0 and pose.course_rad == pytest.approx(math.pi / 2 - 0.05, abs=1e-3)
+    tracker.on_local_position(1.2, 0.0, 0.0, 0.05, 0.1)  # too slow for the velocity to say where it goes
+    pose = tracker.pose()
+    assert pose is not None and pose.course_rad is None

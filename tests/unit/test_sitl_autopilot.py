@@ -212,3 +212,21 @@ def test_a_velocity_target_acts_after_the_dead_time() -> None:
     assert late.speed_mps == pytest.approx(0.0)
     late.disarm(1.3)
     assert late.target is None, "disarming forgets targets still on their way"
+
+
+def test_a_turn_rate_of_its_own_and_a_slip_to_the_left_as_ardurover_skid_steers() -> None:
+    """ArduRover's rover-skid turns within 0.05 s where its speed takes 0.22 s, and moves 1.5° left of its
+    heading plus 2.5° per rad/s of turn (docs/ardurover.md); `fleet sitl` does so when told."""
+    settings = RoverSettings(
+        **{**SETTINGS.__dict__, "time_constant_s": 0.22, "turn_time_constant_s": 0.05}
+        | {"slip_rad": math.radians(1.5), "slip_rad_per_radps": math.radians(2.5)}
+    )
+    ap = guided_armed(settings)
+    drive(ap, 1.0, -0.4, 0.0, 0.15, period_s=0.01)  # ω = 0.4 left: NED yaw rate −0.4
+    assert ap.omega_radps == pytest.approx(0.4 * (1.0 - math.exp(-3.0)), abs=0.01), "three turn lags in 0.15 s"
+    assert ap.speed_mps == pytest.approx(1.0 - math.exp(-0.15 / 0.22), abs=0.02)
+    straight = guided_armed(settings)
+    drive(straight, 1.0, 0.0, 0.0, 5.0)
+    x, y, theta = straight.pose_enu
+    assert theta == pytest.approx(0.0) and y / x == pytest.approx(math.tan(math.radians(1.5)), rel=0.02)
+    assert straight.slip_rad == pytest.approx(math.radians(1.5))
