@@ -11,8 +11,11 @@ leader on a 15 m circle at 0.8 m/s and two followers 2 m to either side, `[robot
   obstacle of 0.4 m on the leader's path 5 m ahead for 8 s; closest pair (59-71 s) and closest to the
   obstacle's edge while it binds (from its first put heard to its last + OBSTACLE_KEEP_S), against 0.5 m
   and 0.25 m, each with who and when; then undone.
-`--response` instead drives one instance through speed and turn-rate steps through the bridge and reports
-its dead time, time constants and steady-state ratios (docs/ardurover.md). ArduRover is not on any package
+Each robot's along/cross-track offset through the change and its slip (course less heading) go into the
+JSON at 10 Hz. `--bridge`, `--safety`, `--gains`, `--sitl KEY=VALUE` set the config's tables.
+`--response` instead drives one instance through speed and turn-rate steps and sines through the bridge
+and reports its step times, steady-state ratios and each channel's fitted dead time and lag
+(docs/ardurover.md). ArduRover is not on any package
 index and CI cannot fetch it: this is a benchmark, not a test (docs/ardurover.md says how to build it).
 """
 
@@ -56,10 +59,12 @@ def fleet_table(
     kind: str = "mavlink",
     safety: dict[str, Any] | None = None,
     sitl: dict[str, Any] | None = None,
+    gains: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     return {
         "safety": safety or {},
         "sitl": sitl or {},
+        "gains": gains or {},
         "fleet": {"rate_hz": 20.0},
         "leader": {"path": "circle", "speed_mps": SPEED_MPS, "radius_m": RADIUS_M, "start": [0.0, 0.0, 0.0]},
         "levels": [{"children": 2, "offsets": [[0.0, 2.0], [0.0, -2.0]]}],
@@ -216,9 +221,10 @@ def fleet_run(
     kind: str,
     safety: dict[str, Any],
     sitl: dict[str, Any] | None = None,
+    gains: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     """The run above on ArduRover (`binary`), or with `kind` "sitl" / "sim" on the project's own vehicles."""
-    config_path = write_config(workdir, fleet_table(bridge, kind, safety, sitl))
+    config_path = write_config(workdir, fleet_table(bridge, kind, safety, sitl, gains))
     config = load_config(config_path)
     labels = config.robot_labels()
     keys = Keys(config.fleet.name)
@@ -418,27 +424,28 @@ def inside(args: argparse.Namespace) -> None:
     run = benchlib.Run(name)
     workdir = Path(tempfile.mkdtemp(prefix="ardurover-"))
     print(f"logs and the instances' files in {workdir}", flush=True)
-    if True:
-        if args.response:
-            assert binary is not None, "--response drives ArduRover"
-            row: dict[str, Any] = response_run(binary, workdir)
-            summary = f"armed in {row['arming_s']:.1f} s; steps {row['steps']}; fitted {row['fit']}"
-        else:
-            bridge = dict(item.split("=", 1) for item in args.bridge)
-            settings = {k: _value(v) for k, v in bridge.items()}
-            safety = {k: float(v) for k, v in (item.split("=", 1) for item in args.safety)}
-            sitl = {k: float(v) for k, v in (item.split("=", 1) for item in args.sitl)}
-            row = {"kind": args.kind, "bridge": bridge, "safety": safety, "sitl": sitl}
-            row.update(fleet_run(binary, workdir, settings, args.kind, safety, sitl))
-            circle, change = row["circle"], row["change"]
-            summary = (
-                f"fleet started {row['arming_s']:.1f} s after launch; circle {1e3 * circle['rms_m']:.1f} mm RMS "
-                f"({1e3 * circle['max_m']:.1f} max; along/cross bias mm {circle['bias_along_cross_mm']}); change "
-                f"{1e3 * change['rms_m']:.1f} mm RMS ({1e3 * change['max_m']:.1f} max); closest pair "
-                f"{row['closest_pair_m']:.3f} m {row['closest_pair']}, obstacle edge "
-                f"{row['closest_to_obstacle_edge_m']:.3f} m {row['closest_to_obstacle']}; "
-                f"modes {row['modes']}"
-            )
+    if args.response:
+        assert binary is not None, "--response drives ArduRover"
+        row: dict[str, Any] = response_run(binary, workdir)
+        summary = f"armed in {row['arming_s']:.1f} s; steps {row['steps']}; fitted {row['fit']}"
+    else:
+        bridge = dict(item.split("=", 1) for item in args.bridge)
+        settings = {k: _value(v) for k, v in bridge.items()}
+        safety = {k: float(v) for k, v in (item.split("=", 1) for item in args.safety)}
+        sitl = {k: _value(v) for k, v in (item.split("=", 1) for item in args.sitl)}
+        gains = {k: float(v) for k, v in (item.split("=", 1) for item in args.gains)}
+        row = {"kind": args.kind, "bridge": bridge, "safety": safety, "sitl": sitl, "gains": gains}
+        row.update(fleet_run(binary, workdir, settings, args.kind, safety, sitl, gains))
+        circle, change = row["circle"], row["change"]
+        summary = (
+            f"fleet started {row['arming_s']:.1f} s after launch; circle {1e3 * circle['rms_m']:.1f} mm RMS "
+            f"({1e3 * circle['max_m']:.1f} max; along/cross bias mm {circle['bias_along_cross_mm']}); change "
+            f"{1e3 * change['rms_m']:.1f} mm RMS ({1e3 * change['max_m']:.1f} max); closest pair "
+            f"{row['closest_pair_m']:.3f} m {row['closest_pair']}, obstacle edge "
+            f"{row['closest_to_obstacle_edge_m']:.3f} m by {row['closest_to_obstacle']['robot']} "
+            f"at {row['closest_to_obstacle']['at_s']} s; "
+            f"modes {row['modes']}"
+        )
     run.finish(row, summary)
 
 
@@ -457,6 +464,7 @@ def main() -> None:
         default="mavlink",
         help="sitl / sim: the same run without ArduRover",
     )
+    parser.add_argument("--gains", action="append", default=[], metavar="KEY=VALUE", help="[gains] setting")
     parser.add_argument("--results", help="the results' name in bench/results (default: ardurover[-KIND])")
     parser.add_argument("--inside", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()

@@ -100,6 +100,7 @@ class Control:
             config.robot.max_omega_radps,
             bridge_table.speed_lag_s,
             bridge_table.turn_lag_s,
+            self.gains,
         )
         """A real vehicle's trim and response model (all off by default: the paper's law)."""
         self.steer_by_course = bridge_table.steer_by == "course"

@@ -1,14 +1,14 @@
-"""Compensation of a real vehicle's response in the control step: a slow trim and a model of its lag, off by default.
+"""Compensation of a real vehicle's response in the control step: a slow trim and a model of it, off by default.
 
 The law C (fleet.core.tracking) assumes a unicycle that moves as commanded, at once. ArduRover measured
 (docs/ardurover.md) does not quite: its estimated position moves about 2 % faster and turns about 3 %
 faster than its own speed and turn-rate readings, and a little to one side of its heading, so on a circle
-the law settles 2 to 4 cm off its slot (a bias, not noise); and it answers a command after about 0.1 s,
-its speed following 0.22 s later and its turn rate 0.05 s later.
-- `[bridge] trim_s` adds to (v, ω) the integral of the robot's own along-track error and of v̄ times its
-  cross-track error, over that time constant, which takes any constant mismatch of speed, turn rate or
-  heading to zero. It is frozen while the robot holds or the safety filter acts: it learns only from plain
-  tracking.
+the law settles 2 to 4 cm off its slot (a bias, not noise); and it answers a command about 0.1 s late.
+- `[bridge] trim_s` adds to (v, ω) the integral of what the law's feedback asks (K_x times the robot's
+  own along-track error, K_y v̄ times its cross-track error) over that time constant, which takes any
+  constant mismatch of speed, turn rate or heading to zero. It learns only from plain tracking of a
+  steady reference: not while the robot holds, the safety filter acts or the reference speeds up or turns
+  harder (a formation change).
 - `[bridge] lead_s` (the vehicle's dead time), `speed_lag_s` and `turn_lag_s` (its lags) model the response
   (fleet.core.vehicle_model): the step steers the pose the vehicle will have when its command acts (the
   commands on their way included) onto the virtual leader of that instant, and undoes the lags.
@@ -21,7 +21,7 @@ import math
 from collections import deque
 
 from fleet.contract.bridge import MeasuredPose
-from fleet.core.tracking import tracking_error_one
+from fleet.core.tracking import Gains, tracking_error_one
 from fleet.core.unicycle import arc_one
 from fleet.core.vehicle_model import VehicleModel, lag_inverse_one, predict_one
 
@@ -53,8 +53,12 @@ class VehicleResponse:
         max_omega_radps: float,
         speed_lag_s: float = 0.0,
         turn_lag_s: float = 0.0,
+        gains: Gains | None = None,
     ) -> None:
         self.trim_s = trim_s
+        self.gains = gains or Gains()
+        """The law's gains: the trim integrates what the law's feedback asks (K_x x_e, K_y v̄ y_e), so that
+        `trim_s` is the time its learning takes whatever the gains."""
         self.lead_s = lead_s
         self.model = VehicleModel(lead_s, speed_lag_s, turn_lag_s)
         self.max_v = TRIM_FRACTION * max_speed_mps
@@ -140,7 +144,7 @@ class VehicleResponse:
         steady = steady and abs(reference[4] - last_omega) <= STEADY_ANGULAR_ACCEL_RADPS2 * dt
         if learn and steady and dt > 0.0:
             x_e, y_e, _ = tracking_error_one(*pose, *reference[:3])
-            self.v_mps = min(max(self.v_mps + x_e * dt / self.trim_s, -self.max_v), self.max_v)
-            step = reference[3] * y_e * dt / self.trim_s
+            self.v_mps = min(max(self.v_mps + self.gains.kx * x_e * dt / self.trim_s, -self.max_v), self.max_v)
+            step = self.gains.ky * reference[3] * y_e * dt / self.trim_s
             self.omega_radps = min(max(self.omega_radps + step, -self.max_omega), self.max_omega)
         return self.v_mps, self.omega_radps

@@ -70,3 +70,17 @@ def test_lead_carries_the_reference_along_its_arc_or_at_its_acceleration() -> No
     assert (x, y) == pytest.approx((0.55, 0.025)) and v == pytest.approx(math.hypot(1.2, 0.1))
     assert theta == pytest.approx(math.atan2(0.1, 1.2))
     assert omega == pytest.approx((1.2 * 0.2 - 0.1 * 0.4) / (1.2**2 + 0.1**2))
+
+
+def test_the_trim_learns_nothing_while_its_reference_speeds_up_and_scales_with_the_gains() -> None:
+    """A formation change's transient is no steady mismatch: learnt, it biased the robots for seconds after."""
+    response = VehicleResponse(1.0, 0.0, 2.0, 2.0)
+    for k in range(20):  # the reference speeds up at 0.5 m/s², the robot 1 m behind
+        response.trim(0.1 * k, (-1.0, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0 + 0.05 * k, 0.0), learn=True)
+    assert response.v_mps == 0.0
+    stiff = VehicleResponse(1.0, 0.0, 2.0, 2.0, gains=Gains(2.0, 1.0, 1.0))
+    plain = VehicleResponse(1.0, 0.0, 2.0, 2.0)
+    for k in range(3):  # steady now: 0.1 m behind for 0.2 s
+        for trimmed in (stiff, plain):
+            trimmed.trim(0.1 * k, (-0.1, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0, 0.0), learn=True)
+    assert stiff.v_mps == pytest.approx(2.0 * plain.v_mps) and plain.v_mps == pytest.approx(0.02)
