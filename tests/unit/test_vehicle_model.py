@@ -1,7 +1,7 @@
 """A vehicle that answers late (fleet.core.vehicle_model): the predictor and the lag's inverse on their own,
-then a follower's agent through a formation change on a vehicle with ArduRover's response (docs/ardurover.md:
-0.1 s dead time, speed 0.22 s and turn rate 0.05 s behind), with `[bridge] lead_s`, `speed_lag_s` and
-`turn_lag_s` off and on."""
+then a follower's agent through a formation change on `fleet sitl`'s rover told ArduRover's response
+(docs/ardurover.md: 0.1 s dead time, speed 0.22 s and turn rate 0.05 s behind, a slip as it turns), with
+`[bridge] lead_s`, `speed_lag_s`, `turn_lag_s` and `steer_by` off and on."""
 
 from __future__ import annotations
 
@@ -21,6 +21,7 @@ from fleet.core.hierarchy import LEADER, Label
 from fleet.core.vehicle_model import VehicleModel, lag_inverse_one, predict_one
 from fleet.runtime.agent import Agent
 from fleet.runtime.commands import to_command
+from sim.autopilot import VELOCITY_AND_YAW_RATE_MASK, Frame, Mode, Result, RoverAutopilot, RoverSettings
 
 ARDUROVER = VehicleModel(dead_time_s=0.1, speed_lag_s=0.22, turn_lag_s=0.05)
 FOLLOWER = Label(1, 0, 1)
@@ -60,45 +61,40 @@ def test_the_lag_inverse_makes_a_first_order_lag_put_out_the_law() -> None:
     assert lag_inverse_one((1.0, 1.0), (0.0, 0.0), period_s, VehicleModel(), (0.5, 0.5)) == (1.0, 1.0)
 
 
-class LateVehicle(MemoryBridge):
-    """A vehicle whose command acts `dead_time_s` after it is sent, speed and turn rate following through lags;
-    it moves `slip_rad` + `slip_per_radps` × ω to the left of its heading (its course), as a skid-steered
-    vehicle slips. Integrated here in 5 ms steps, apart from the predictor under test."""
+class SitlVehicle(MemoryBridge):
+    """`fleet sitl`'s rover (sim.autopilot, armed in GUIDED) told ArduRover's response: each (v, ω) sent is its
+    velocity target, as the MAVLink bridge would send it; its pose and speeds are what it would report."""
 
-    def __init__(
-        self,
-        clock: VirtualClock,
-        model: VehicleModel,
-        pose: MeasuredPose,
-        slip_rad: float = 0.0,
-        slip_per_radps: float = 0.0,
-    ) -> None:
+    def __init__(self, clock: VirtualClock, pose: MeasuredPose, slip_deg: tuple[float, float] = (0.0, 0.0)) -> None:
         super().__init__(pose)
-        self.clock, self.model = clock, model
-        self.slip_rad, self.slip_per_radps = slip_rad, slip_per_radps
-        self.sent: list[tuple[float, float, float]] = []
+        settings = RoverSettings(
+            max_accel_mps2=10.0,
+            time_constant_s=ARDUROVER.speed_lag_s,
+            turn_time_constant_s=ARDUROVER.turn_lag_s,
+            dead_time_s=ARDUROVER.dead_time_s,
+            slip_rad=math.radians(slip_deg[0]),
+            slip_rad_per_radps=math.radians(slip_deg[1]),
+            ekf_ready_s=0.0,
+            physics_hz=200.0,
+        )
+        self.clock = clock
+        self.rover = RoverAutopilot((pose.x_m, pose.y_m, pose.theta_rad), settings, now_s=clock())
+        self.rover.vehicle.v_mps[0] = pose.v_mps  # under way, as on the circle
+        assert (
+            self.rover.set_mode(Mode.GUIDED, clock()) == Result.ACCEPTED and self.rover.arm(clock()) == Result.ACCEPTED
+        )
 
     def send(self, v_mps: float, omega_radps: float) -> None:
         super().send(v_mps, omega_radps)
-        self.sent.append((self.clock(), v_mps, omega_radps))
+        self.rover.set_position_target(
+            self.clock(), Frame.BODY_NED, VELOCITY_AND_YAW_RATE_MASK, v_mps, 0.0, 0.0, -omega_radps
+        )
 
     def move_to(self, t_s: float) -> None:
-        p = self.pose
-        assert p is not None
-        x, y, theta, v, omega = p.x_m, p.y_m, p.theta_rad, p.v_mps, p.omega_radps
-        steps = max(1, round((t_s - p.t_s) / 0.005))
-        h = (t_s - p.t_s) / steps
-        for k in range(steps):
-            at = p.t_s + k * h
-            acting = [c for c in self.sent if c[0] + self.model.dead_time_s <= at]
-            command = acting[-1][1:] if acting else (v, omega)
-            v += (command[0] - v) * (1.0 - math.exp(-h / self.model.speed_lag_s))
-            omega += (command[1] - omega) * (1.0 - math.exp(-h / self.model.turn_lag_s))
-            course = theta + self.slip_rad + self.slip_per_radps * omega
-            x, y, theta = x + v * math.cos(course) * h, y + v * math.sin(course) * h, theta + omega * h
-        course = theta + self.slip_rad + self.slip_per_radps * omega
-        self.pose = MeasuredPose(t_s, x, y, theta, v, omega, course)
-        self.sent = self.sent[-20:]
+        rover = self.rover
+        rover.advance(t_s)
+        x, y, theta = rover.pose_enu
+        self.pose = MeasuredPose(t_s, x, y, theta, rover.speed_mps, rover.omega_radps, theta + rover.slip_rad)
 
 
 def pair(compensated: bool, steer_by: str = "heading") -> FleetConfig:
@@ -117,7 +113,7 @@ radius_m = 15.0
 
 [[levels]]
 children = 1
-offsets = [[0.0, -2.0]]
+offsets = [[0.0, 2.0]]  # through the change it speeds up to 1.5 m/s and slows again, within its limits
 
 [bridge]
 kind = "sim"
@@ -145,7 +141,7 @@ def follower_error_m(
 
     points, targets, _ = slots(t0)
     start = MeasuredPose(t0, *(float(v) for v in points.position_m[number]), float(targets.theta_rad[number]), 0.8, 0.0)
-    vehicle = LateVehicle(clock, ARDUROVER, start, *slip)
+    vehicle = SitlVehicle(clock, start, slip)
     agent = Agent(config, FOLLOWER, network.session(), vehicle, clock, clock, alone=True)
     agent.declare()
     fleet, keys = network.session(), Keys(config.fleet.name)
@@ -175,7 +171,7 @@ def test_a_follower_on_a_late_vehicle_keeps_its_slot_through_a_change_only_with_
 def test_a_follower_that_slips_keeps_its_slot_only_steering_by_its_course() -> None:
     """ArduRover's skid-steered rover runs 1.5° left of its heading on the circle, and 2 to 3° more per rad/s of
     turn (docs/ardurover.md): the law, told its heading, steers the wrong unicycle."""
-    slip = (math.radians(1.5), math.radians(2.5))
+    slip = (1.5, 2.5)
     by_heading = follower_error_m(True, "heading", slip)
     by_course = follower_error_m(True, "course", slip)
     rms = {name: float(np.sqrt(np.mean(e**2))) for name, e in (("heading", by_heading), ("course", by_course))}
