@@ -31,7 +31,7 @@ lint: $(VENV)/.installed
 	$(PY) -m mypy
 
 test: lint
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q --durations=20  # the slowest twenty: where the suite's time goes
 
 # The unit and property layers alone, no process started: under 2 minutes (50 s of CPU), to check a
 # change in seconds. `make test`, every layer with the multi-process integration tests, is the gate.
