@@ -101,7 +101,6 @@ class FormationSync:
         self._subs: list[Any] = []
         self._pending_replies: list[tuple[float, Replies]] = []
         self._mission_asked: Replies | None = None
-        self._mission_asked_at = 0.0
         self._synced_digest = ""
 
     # ----- set-up ---------------------------------------------------------------------------
@@ -140,18 +139,18 @@ class FormationSync:
 
     def ask_mission(self) -> None:
         self._mission_asked = self._query(self.keys.mission)
-        self._mission_asked_at = self.monotonic()
 
     @property
     def mission_asked(self) -> bool:
-        """Whether the last question for the mission is answered (every reply in and taken), or none was
-        asked. A question zenoh never ends (seen at start-up across two routers in namespaces) counts as
-        answered once its timeout has passed twice with no reply waiting."""
+        """Whether the last question for the mission is answered (every reply in and taken), given up on, or
+        none was asked. `drain_replies` gives a question up once its timeout has passed, taking what came by
+        then: zenoh may never end one (seen at start-up across two routers in namespaces), and a reply that
+        comes later is not taken, so it must not keep the leader waiting for ever (seen on a loaded machine: a
+        leader that never set off, every robot up, its question's one reply waiting untaken)."""
         asked = self._mission_asked
-        if asked is None:
+        if asked is None or all(replies is not asked for _, replies in self._pending_replies):
             return True
-        overdue = self.monotonic() - self._mission_asked_at > 2.0 * QUERY_TIMEOUT_S
-        return (asked.complete or overdue) and asked.waiting == 0
+        return asked.complete and asked.waiting == 0
 
     def _query(self, selector: str) -> Replies:
         replies = get_all(self.session, selector, QUERY_TIMEOUT_S)
