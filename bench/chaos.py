@@ -548,7 +548,8 @@ def main() -> None:
         result["load_end"] = benchlib.loadavg()
         results[config.stem] = result
         print(table(result), flush=True)
-        slowest = max((r["fleet_on_slot_s"] or math.inf for r in result["events"]), default=0.0)
+        on_slot = [r["fleet_on_slot_s"] for r in result["events"]]
+        slowest = max((math.inf if s is None else s for s in on_slot), default=0.0)  # 0.0 is back at once
         summaries.append(f"{config.stem}: {len(result['events'])} events, every robot back within {slowest} s")
     bench.finish(results, "; ".join(summaries))
 
