@@ -1,8 +1,9 @@
 """A real vehicle's response to (v, ω) commands, and how a controller undoes it.
 
 The model: a command acts `dead_time_s` after it is sent, and the vehicle's speed and turn rate then
-follow it through first-order lags (`speed_lag_s`, `turn_lag_s`). ArduRover 4.7's SITL rover answers so
-(docs/ardurover.md): about 0.1 s of dead time, 0.22 s of speed lag, 0.05 s of turn-rate lag.
+follow it through first-order lags (`speed_lag_s`, `turn_lag_s`): `fleet sitl`'s rover exactly. ArduRover
+4.7's SITL rover nearly (docs/ardurover.md): about 0.1 s of dead time and its turn rate 0.03 s behind, but
+its speed slew-limited (`ATC_ACCEL_MAX`) rather than lagging, so for it only the dead time is modelled.
 
 Two pieces undo it, both exact for the model:
 - `predict_one`, a Smith predictor: where the vehicle will be when a command sent now acts, from its
