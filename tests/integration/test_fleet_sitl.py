@@ -54,14 +54,13 @@ def require_sitl() -> None:
 
 
 def run_and_measure(
-    config_path: Path, config: FleetConfig, tmp_path: Path, ends_by_itself: bool = False
+    config_path: Path, config: FleetConfig, tmp_path: Path
 ) -> tuple[list[float], dict[Label, float], Watcher]:
     """Launch the fleet, wait until every robot has held within SETTLED_M of its slot for 3 s (at most
-    SETTLE_S): the robots' start errors and their worst over that hold. `ends_by_itself`: launched with
-    `--duration`, which must end it with status 0; else the test stops it once settled."""
+    SETTLE_S): the robots' start errors and their worst over that hold. The test stops it once settled
+    (`--duration` ending a launch with status 0 is test_fleet_launch's)."""
     labels = config.robot_labels()
-    duration = ("--duration", str(SETTLE_S + 10.0)) if ends_by_itself else ()
-    with launched(config_path, *duration, log_dir=tmp_path / "logs") as launcher:
+    with launched(config_path, log_dir=tmp_path / "logs"):
         with watching(config_path) as watcher:
             watcher.wait_for(lambda: all(watcher.latest(label)[0] for label in labels), 60, "a pose from every robot")
             watcher.wait_for(
@@ -73,8 +72,6 @@ def run_and_measure(
             errors = watcher.wait_settled(labels, SETTLED_M, SETTLE_S, hold_s=3.0)
             settled_s = time.monotonic() - settling
             statuses = {label: watcher.statuses[label][-1] for label in labels}
-        if ends_by_itself:
-            assert launcher.wait(timeout=60) == 0, "fleet launch --duration must end by itself with status 0"
     assert all(s.bridge == "ok" and s.mode == "GUIDED" and s.armed for s in statuses.values()), statuses
     agents = {pid for pid, cmd in processes if " agent " in cmd}
     assert len(agents) == len(labels), f"one agent process per robot: {processes}"
@@ -118,7 +115,7 @@ def run_and_measure_with(config_path: Path, config: FleetConfig, tmp_path: Path,
     thread = threading.Thread(target=watch, daemon=True)
     thread.start()
     try:
-        return run_and_measure(config_path, config, tmp_path, ends_by_itself=True)
+        return run_and_measure(config_path, config, tmp_path)
     finally:
         stop.set()
         thread.join(5)
