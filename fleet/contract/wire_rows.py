@@ -6,13 +6,14 @@ msgpack map of fixed keys, each value a float64 (`0xcb` and 8 big-endian bytes),
 N messages are one structured array: the keys written once, the values as columns. Each row is
 exactly `encode_fields`' payload (tested byte for byte); a row with a value out of bounds or not
 finite goes through `encode_fields`, which raises the model's own error as it always did.
-`RowDecoder` is the way back for a recorder: the values of a host's batch of payloads, each row
-`read_fields` of its payload (None for one laid out otherwise or out of bounds).
+`RowDecoder` is the way back for a recorder: the values of a host's batch of payloads as one array,
+each row `read_fields` of its payload (marked not good for one laid out otherwise or out of bounds).
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import NamedTuple
 
 import numpy as np
 
@@ -63,6 +64,14 @@ ROWS_AT_ONCE = 32
 """Fewer payloads than this are read one by one: numpy's cost a call is more than theirs (measured)."""
 
 
+class Rows(NamedTuple):
+    """A batch of payloads read: their values (payloads × fields, float64) and, per payload, whether it was laid
+    out as `encode_fields` writes it with every value within bounds (a row that was not holds no values)."""
+
+    values: Array
+    good: list[bool]
+
+
 class RowDecoder:
     """The values of many payloads of `model` (a model of FAST_FIELDS) at once, each `read_fields` of it."""
 
@@ -70,12 +79,15 @@ class RowDecoder:
         self.model = model
         self.layout = RowEncoder(model)
 
-    def read(self, payloads: Sequence[bytes]) -> list[tuple[float, ...] | None]:
-        """Per payload its values in the fields' order, or None for one not laid out as `encode_fields` writes
-        it or with a value out of bounds (then `decode` says whether it is one at all)."""
+    def read(self, payloads: Sequence[bytes]) -> Rows:
+        """Per payload its values in the fields' order; a payload not laid out as `encode_fields` writes it, or with
+        a value out of bounds, is not good (then `decode` says whether it is one at all)."""
         layout, count = self.layout, len(payloads)
-        if count < ROWS_AT_ONCE or any(len(payload) != layout.size for payload in payloads):  # few, or another layout
-            return [read_fields(self.model, payload) for payload in payloads]
+        if count < ROWS_AT_ONCE or set(map(len, payloads)) != {layout.size}:  # few, or another layout
+            width = len(layout.keys)
+            read = [read_fields(self.model, payload) for payload in payloads]
+            values = np.array([row if row is not None else (0.0,) * width for row in read], np.float64)
+            return Rows(values.reshape(count, width), [row is not None for row in read])
         packed = np.frombuffer(b"".join(payloads), layout.dtype)
         good = packed["map"] == FIXMAP | len(layout.keys)
         for n, key in enumerate(layout.keys):
@@ -83,4 +95,4 @@ class RowDecoder:
         values = np.column_stack([packed[f"v{n}"] for n in range(len(layout.keys))]).astype(np.float64)
         with np.errstate(invalid="ignore"):
             good &= ((values >= layout.low) & (values <= layout.high)).all(axis=1)  # NaN fails both
-        return [tuple(row) if ok else None for row, ok in zip(values.tolist(), good.tolist(), strict=True)]
+        return Rows(values, good.tolist())

@@ -37,6 +37,7 @@ from foxglove.mcap import MCAPWriteOptions
 from fleet.config import FleetConfig
 from fleet.contract.keys import Keys
 from fleet.contract.wire import FAST_FIELDS, Message
+from fleet.core.arrays import Array
 from fleet.observe.record_intake import DRAIN_PERIOD_S, FINAL_DRAIN_S, Intake
 from fleet.observe.record_ledger import METADATA_NAME, Ledger
 from fleet.observe.record_options import RecordOptions
@@ -101,10 +102,15 @@ class Recording:
         # (optional in MCAP; readers seek by chunk): a writer holds every chunk's index until the summary, and
         # with one per channel they grew 10-16 MB an hour at a flush a second. One thread: the recorder's.
         # Without seeking, a chunk is written whole once finished, never its header first and its lengths
-        # after: a recorder killed mid-chunk leaves a file whose last record ends where the file does.
+        # after: a recorder killed mid-chunk leaves a file whose last record ends where the file does. zstd at
+        # level 1: a fifth less of a message's cost than the default (3), the file no larger (a fleet's JSON).
         self._context = foxglove.Context()
         options = MCAPWriteOptions(
-            chunk_size=256 * 1024, emit_message_indexes=False, compression_threads=0, disable_seeking=True
+            chunk_size=256 * 1024,
+            emit_message_indexes=False,
+            compression_threads=0,
+            compression_level=1,
+            disable_seeking=True,
         )
         self._writer = foxglove.open_mcap(
             str(self.path), allow_overwrite=True, context=self._context, writer_options=options
@@ -116,8 +122,10 @@ class Recording:
         self.messages = 0
         self.written: Counter[str] = Counter()
         """Messages written per topic, the scene's included: what the file's statistics will count."""
-        self._pending: dict[str, tuple[type[Message], tuple[float, ...]]] = {}
-        """Poses and references written by value since the last scene (`write_values`), newest per key."""
+        self._pending: dict[type[Message], dict[str, Sequence[float]]] = {model: {} for model in FAST_FIELDS}
+        """Per model, the poses' and references' values written since the last scene, the newest per key."""
+        self._loggers: dict[str, Callable[[bytes, int], None]] = {}
+        """Per topic of `write_rows`, its channel's log."""
         self._closed = False
         self._scene = None
         if config is not None:
@@ -150,6 +158,14 @@ class Recording:
             channel = self._new_channel(topic, "json", schema)
         return channel
 
+    def _logger(self, topic: str, model: type[Message]) -> Callable[[bytes, int], None]:
+        """The log of `topic`'s channel, as `write_rows` calls it (bytes, log time in ns): the SDK's native
+        channel's own, past the Python wrapper's checks of the message's type (a sixth of a pose's cost)."""
+        channel = self._channel(topic, model)
+        base = getattr(channel, "base", None)  # foxglove-sdk's BaseChannel (Rust), 0.30
+        log = self._loggers[topic] = base.log if base is not None else lambda data, ns: channel.log(data, log_time=ns)
+        return log
+
     def _foxglove_channel(self, topic: str, message_type: Any) -> foxglove.Channel:
         channel = self._channels.get(topic)
         if channel is None:
@@ -177,7 +193,7 @@ class Recording:
         self,
         topic: str,
         model: type[Message],
-        values: tuple[float, ...],
+        values: Sequence[float],
         data: bytes,
         log_time_s: float,
     ) -> None:
@@ -190,44 +206,43 @@ class Recording:
                     return
                 if self._scene_due(log_time_s):
                     self._write_pending_scene()
-                self._pending[topic] = (model, values)
+                self._pending[model][topic] = values
                 self._seen(log_time_s)
 
     def write_rows(
-        self, model: type[Message], rows: Sequence[tuple[str, tuple[float, ...], bytes]], log_time_s: float
+        self, model: type[Message], topics: Sequence[str], values: Array, data: Sequence[bytes], log_time_s: float
     ) -> None:
-        """`write_values` of many poses or references that arrived together (a process's batch): each row
-        its topic, values and JSON, under one lock."""
-        if not rows:
+        """`write_values` of many poses or references that arrived together (a process's batch): per topic its
+        row of `values` and its JSON in `data`, under one lock."""
+        if not topics:
             return
         log_ns = int(log_time_s * 1e9)
         with self._lock:
             if self._closed:
                 return
-            channels, written = self._channels, self.written
-            for topic, _, data in rows:
-                channel = channels.get(topic)
-                if channel is None:
-                    channel = self._channel(topic, model)
-                channel.log(data, log_time=log_ns)
-                written[topic] += 1
-            self.messages += len(rows)
+            loggers = self._loggers
+            for topic, payload in zip(topics, data, strict=True):
+                log = loggers.get(topic)
+                if log is None:
+                    log = self._logger(topic, model)
+                log(payload, log_ns)
+            self.written.update(topics)
+            self.messages += len(topics)
             if self._scene is not None:
                 if self._scene_due(log_time_s):
                     self._write_pending_scene()
-                pending = self._pending
-                for topic, values, _ in rows:
-                    pending[topic] = (model, values)
+                self._pending[model].update(zip(topics, values.tolist(), strict=True))
                 self._seen(log_time_s)
             self._flush_if_due()
 
     def _write_pending_scene(self) -> None:
         """The scene as it stood at the last message: what `write_values` kept fed in, then drawn."""
         assert self._scene is not None
-        for topic, (model, values) in self._pending.items():
+        for model, pending in self._pending.items():
             names = [name for name, _ in FAST_FIELDS[model]]
-            self._scene.observe(topic, model.model_construct(None, **dict(zip(names, values, strict=True))))
-        self._pending.clear()
+            for topic, values in pending.items():
+                self._scene.observe(topic, model.model_construct(None, **dict(zip(names, values, strict=True))))
+            pending.clear()
         if self._scene.poses and self._last_log_s is not None:
             started = time.perf_counter()
             self._write_scene(self._last_log_s)

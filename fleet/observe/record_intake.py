@@ -5,9 +5,10 @@ compressing a chunk never holds up the session. The recorder's thread drains the
 `DRAIN_PERIOD_S` and writes what it holds in arrival order. Poses and references, nearly every
 message of a fleet, come in each process's batch (`batch/...`, `batches.py`): opened, each payload
 is taken as if it had come on its own robot's key, a family at a time. They are read straight from
-their fixed msgpack layout (`read_fields`, `RowDecoder` for many) and written as JSON from a format
-string: no map, no model, no `json.dumps` (a fraction of the cost, measured in docs/benchmarks.md,
-"Watching"); a payload laid out otherwise goes through the models, as every other family does. What
+their fixed msgpack layout (`read_fields`, `RowDecoder` for a batch's) into arrays and written as
+JSON by `JsonRows`, a batch's family at a time: no map, no model, no `json.dumps` (a fraction of the
+cost, measured in docs/benchmarks.md, "Watching"); a payload laid out otherwise goes through the
+models, as every other family does. What
 arrived, was written, was left out or refused is counted in a `Ledger`.
 """
 
@@ -40,6 +41,7 @@ from fleet.contract.wire import (
 from fleet.contract.wire_rows import RowDecoder
 from fleet.core.hierarchy import Label
 from fleet.observe.batches import BatchReader
+from fleet.observe.json_rows import JsonRows
 from fleet.observe.record_ledger import Ledger, RobotTally
 from fleet.observe.record_options import RateGate, RecordOptions
 
@@ -57,15 +59,6 @@ FINAL_DRAIN_S = 1.0
 recorder's own watchdog end it 4-5 s after SIGTERM)."""
 
 
-def json_format(model: type[Message]) -> str:
-    """A %-format writing a FAST_FIELDS model's values as the JSON object `json.dumps` would hold
-    (`%r` of a float is its shortest exact form, a valid JSON number: bounds exclude NaN and inf)."""
-    return "{" + ", ".join(f'"{name}": %r' for name, _ in FAST_FIELDS[model]) + "}"
-
-
-_FORMATS = {model: json_format(model) for model in FAST_FIELDS}
-
-
 @dataclass(frozen=True, slots=True)
 class Route:
     """What the intake does with one key: its family, robot, model, rate limit, and whether it is kept."""
@@ -75,7 +68,8 @@ class Route:
     model: type[Message] | None
     period_s: float | None
     kept: bool
-    json_format: str | None
+    fast: bool
+    """A model of FAST_FIELDS: read from its fixed layout, written by `JsonRows`."""
 
 
 class Intake:
@@ -90,6 +84,7 @@ class Intake:
         self.options = options
         self.batches = BatchReader(keys, groups)
         self._rows = {Pose: RowDecoder(Pose), Reference: RowDecoder(Reference)}
+        self._json = {model: JsonRows(model) for model in FAST_FIELDS}
         self._tallies: dict[str, RobotTally] = {}
         """Per pose key, its robot's tally in the ledger."""
         self.ledger = Ledger(written=recording.written)
@@ -164,12 +159,12 @@ class Intake:
             return
         if route.kind == "pose" and route.label is not None:
             ledger.pose(route.label)
-        values = read_fields(route.model, payload) if route.json_format is not None else None  # type: ignore[arg-type]
+        values = read_fields(route.model, payload) if route.fast else None  # type: ignore[arg-type]
         if values is not None:
             if route.period_s is not None and not self._gate.due(key, route.period_s, values[0]):
                 ledger.rate_limited[key] += 1
                 return
-            data = (route.json_format % values).encode()  # type: ignore[operator]
+            data = self._json[route.model].encode_one(values)  # type: ignore[index]
             self.recording.write_values(key, route.model, values, data, log_time_s)
             return
         self._take_slow(route, key, payload, log_time_s)
@@ -192,29 +187,41 @@ class Intake:
     def _take_rows(self, model: type[Message], entries: list[tuple[str, bytes]], log_time_s: float) -> None:
         """A batch's payloads of one family, as `_take` takes each, read and written together."""
         ledger, routes = self.ledger, self._routes
-        kept: list[tuple[str, Route, bytes]] = []
+        topics: list[str] = []
+        kept: list[Route] = []
+        payloads: list[bytes] = []
         for robot_key, data in entries:
             route = routes.get(robot_key)
             if route is None:
                 route = routes[robot_key] = self._route(robot_key)
             if route.kept:
-                kept.append((robot_key, route, data))
-        rows: list[tuple[str, tuple[float, ...], bytes]] = []
-        form, tallies, received = _FORMATS[model], self._tallies, ledger.received
-        for (robot_key, route, data), values in zip(kept, self._rows[model].read([d for _, _, d in kept]), strict=True):
-            received[robot_key] += 1
-            if model is Pose and route.label is not None:
+                topics.append(robot_key)
+                kept.append(route)
+                payloads.append(data)
+        if not topics:
+            return
+        ledger.received.update(topics)
+        if model is Pose:
+            tallies = self._tallies
+            for robot_key, route in zip(topics, kept, strict=True):
                 tally = tallies.get(robot_key)
-                if tally is None:
+                if tally is None and route.label is not None:
                     tally = tallies[robot_key] = ledger.tally(route.label)
-                tally.poses += 1
-            if values is None:  # laid out otherwise: through the model
-                self._take_slow(route, robot_key, data, log_time_s)
-            elif route.period_s is not None and not self._gate.due(robot_key, route.period_s, values[0]):
-                ledger.rate_limited[robot_key] += 1
-            else:
-                rows.append((robot_key, values, (form % values).encode()))
-        self.recording.write_rows(model, rows, log_time_s)
+                if tally is not None:
+                    tally.poses += 1
+        values, good = self._rows[model].read(payloads)
+        period_s = kept[0].period_s  # one family: one rate
+        if period_s is not None or not all(good):
+            written: list[int] = []
+            for n, robot_key in enumerate(topics):
+                if not good[n]:  # laid out otherwise: through the model
+                    self._take_slow(kept[n], robot_key, payloads[n], log_time_s)
+                elif period_s is not None and not self._gate.due(robot_key, period_s, float(values[n, 0])):
+                    ledger.rate_limited[robot_key] += 1
+                else:
+                    written.append(n)
+            topics, values = [topics[n] for n in written], values[written]
+        self.recording.write_rows(model, topics, values, self._json[model].encode(values), log_time_s)
 
     def _take_slow(self, route: Route, key: str, payload: bytes, log_time_s: float) -> None:
         """A family without a fixed layout (or a payload laid out otherwise): through its model."""
@@ -244,14 +251,13 @@ class Intake:
 
     def _route(self, key: str) -> Route:
         if key.startswith(self._cell_prefix):  # a pose again under its spatial cell: recorded once, as `pose/...`
-            return Route("cell", None, None, None, False, None)
+            return Route("cell", None, None, None, False, False)
         parsed = parse_key(key)
         kind = parsed.kind if parsed is not None else ""
         label = parsed.label if parsed is not None else None
         kept = label is None or kind == "batch" or self.options.admits(label)  # a batch's robots: each on its own
         model = model_for_key(key)
-        form = _FORMATS.get(model) if model is not None else None
-        return Route(kind, label, model, self._gate.period_s(kind), kept, form)
+        return Route(kind, label, model, self._gate.period_s(kind), kept, model in FAST_FIELDS)
 
 
 def message_time(message: Message, fallback_s: float) -> float:

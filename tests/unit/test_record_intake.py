@@ -11,6 +11,7 @@ import random
 from collections import Counter
 from pathlib import Path
 
+import numpy as np
 import pytest
 import zenoh
 from mcap.reader import make_reader
@@ -304,11 +305,9 @@ def test_a_live_recorders_scene_takes_at_most_its_share_of_the_time(tmp_path: Pa
         recording = Recording(tmp_path / f"scene-{share}.mcap", config=config, scene_share=share)
         for period in range(250):  # 5 s at 50 Hz
             t = T0 + period / RATE_HZ
-            rows = [
-                (keys.pose(label), read_fields(Pose, _pose(t, k)), b"{}")
-                for k, label in enumerate(config.robot_labels())
-            ]
-            recording.write_rows(Pose, rows, t)  # type: ignore[arg-type]
+            labels = config.robot_labels()
+            values = np.array([read_fields(Pose, _pose(t, k)) for k in range(len(labels))])
+            recording.write_rows(Pose, [keys.pose(label) for label in labels], values, [b"{}"] * len(labels), t)
         recording.close()
         counts.append(recording.written["/scene"])
     assert counts[0] >= 45 and counts[1] == 1 + 1, counts  # the first, and the last one at close
