@@ -76,6 +76,12 @@ def _colour(rgba: Colour) -> Color:
     return Color(r=r, g=g, b=b, a=a)
 
 
+@functools.cache
+def _level_colour(level: int, alpha: float = 1.0) -> Color:
+    """A level's colour, made once: a scene of 1000 robots asks for it thousands of times (the SDK copies it)."""
+    return _colour(level_colour(level, alpha))
+
+
 def _yaw(theta_rad: float) -> Quaternion:
     half = 0.5 * theta_rad
     return Quaternion(x=0.0, y=0.0, z=math.sin(half), w=math.cos(half))
@@ -91,7 +97,7 @@ def scene_update(scene: Scene) -> SceneUpdate:
     lifetime = Duration.from_secs(LIFETIME_S)
     entities = []
     for mark in scene.robots:
-        colour = _colour(level_colour(mark.level))
+        colour = _level_colour(mark.level)
         arrow = ArrowPrimitive(
             pose=_pose(mark.x_m, mark.y_m, mark.theta_rad, 0.05),
             shaft_length=0.6 * ROBOT_LENGTH_M,
@@ -118,13 +124,14 @@ def scene_update(scene: Scene) -> SceneUpdate:
                 texts=[text],
             )
         )
+    slot_size = Vector3(x=SLOT_DIAMETER_M, y=SLOT_DIAMETER_M, z=0.02)
     for mark in scene.slots:
         disc = CylinderPrimitive(
             pose=_pose(mark.x_m, mark.y_m, mark.theta_rad, 0.01),
-            size=Vector3(x=SLOT_DIAMETER_M, y=SLOT_DIAMETER_M, z=0.02),
+            size=slot_size,
             bottom_scale=1.0,
             top_scale=1.0,
-            color=_colour(level_colour(mark.level, SLOT_ALPHA)),
+            color=_level_colour(mark.level, SLOT_ALPHA),
         )
         entities.append(
             SceneEntity(
@@ -142,13 +149,14 @@ def scene_update(scene: Scene) -> SceneUpdate:
             Point3(x=link.end_m[0], y=link.end_m[1], z=0.05),
         ]
     if scene.separation_m > 0.0:  # discs touching: two robots exactly min_separation_m apart
+        separation_size = Vector3(x=scene.separation_m, y=scene.separation_m, z=0.01)
         discs = [
             CylinderPrimitive(
                 pose=_pose(mark.x_m, mark.y_m, 0.0, 0.005),
-                size=Vector3(x=scene.separation_m, y=scene.separation_m, z=0.01),
+                size=separation_size,
                 bottom_scale=1.0,
                 top_scale=1.0,
-                color=_colour(level_colour(mark.level, SEPARATION_ALPHA)),
+                color=_level_colour(mark.level, SEPARATION_ALPHA),
             )
             for mark in scene.robots
         ]
