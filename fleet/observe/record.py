@@ -60,9 +60,11 @@ log = logging.getLogger("fleet.observe.record")
 FLUSH_PERIOD_S = 1.0
 SCENE_PERIOD_S = 0.1
 SCENE_SHARE = 0.05
-"""A live recorder draws its scene in at most this share of its time, unless `--rate-hz scene=` is given:
+"""A live recorder draws its scene in at most this share of a core, unless `--rate-hz scene=` is given:
 the scene is the robots' poses and slots drawn again (`fleet plot` draws it from them), and a big fleet's
-costs more than recording them (docs/benchmarks.md, "Watching")."""
+costs more than recording them (docs/benchmarks.md, "Watching"). A scene's cost is the CPU its thread spent
+on it: measured on the wall clock, the time a recorder below the robots waited for them counted too, and on
+a loaded machine 9 robots' recording had 2 scenes in 9 s."""
 CONFIG_METADATA = "fleet-config"
 
 
@@ -92,7 +94,7 @@ class Recording:
         scene_share: float | None = None,
     ) -> None:
         """`scene_share` (a live recorder): the scene is drawn less often than every `scene_period_s` when
-        drawing it would take more than this share of the recorder's time (a scene of 1000 robots takes
+        drawing it would take more than this share of a core (a scene of 1000 robots takes
         tens of milliseconds: at 10 Hz, more than all their poses and references)."""
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
@@ -244,10 +246,10 @@ class Recording:
                 self._scene.observe(topic, model.model_construct(None, **dict(zip(names, values, strict=True))))
             pending.clear()
         if self._scene.poses and self._last_log_s is not None:
-            started = time.perf_counter()
+            started = time.thread_time()  # the CPU it took: a recorder below the robots waits for them meanwhile
             self._write_scene(self._last_log_s)
             if self.scene_share is not None:  # the next one no sooner than its cost allows
-                cost_s = time.perf_counter() - started
+                cost_s = time.thread_time() - started
                 self._next_scene_s = max(self._next_scene_s, self._last_log_s + cost_s / self.scene_share)
 
     def _scene_due(self, log_time_s: float) -> bool:
