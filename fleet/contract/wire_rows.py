@@ -78,6 +78,18 @@ class RowDecoder:
     def __init__(self, model: type[Message]) -> None:
         self.model = model
         self.layout = RowEncoder(model)
+        dtype = self.layout.dtype
+        offsets = [dtype.fields[name][1] for name in dtype.names if name.startswith("v")]  # type: ignore[index,union-attr]
+        value_bytes = [range(offset, offset + 8) for offset in offsets]
+        self._values = np.array([b for field in value_bytes for b in field], np.intp)
+        """The byte columns of a payload that hold its values, field after field."""
+        self._fixed = np.setdiff1d(np.arange(self.layout.size), self._values)
+        """Every other byte column: the map's header and the keys, the same in every payload."""
+        template = np.zeros(1, dtype)
+        template["map"] = FIXMAP | len(self.layout.keys)
+        for n, key in enumerate(self.layout.keys):
+            template[f"k{n}"] = key
+        self._expected = np.frombuffer(template.tobytes(), np.uint8)[self._fixed]
 
     def read(self, payloads: Sequence[bytes]) -> Rows:
         """Per payload its values in the fields' order; a payload not laid out as `encode_fields` writes it, or with
@@ -88,11 +100,9 @@ class RowDecoder:
             read = [read_fields(self.model, payload) for payload in payloads]
             values = np.array([row if row is not None else (0.0,) * width for row in read], np.float64)
             return Rows(values.reshape(count, width), [row is not None for row in read])
-        packed = np.frombuffer(b"".join(payloads), layout.dtype)
-        good = packed["map"] == FIXMAP | len(layout.keys)
-        for n, key in enumerate(layout.keys):
-            good &= packed[f"k{n}"] == key
-        values = np.column_stack([packed[f"v{n}"] for n in range(len(layout.keys))]).astype(np.float64)
+        raw = np.frombuffer(b"".join(payloads), np.uint8).reshape(count, layout.size)
+        good = (raw.take(self._fixed, axis=1) == self._expected).all(axis=1)  # the map's header and every key in place
+        values = raw.take(self._values, axis=1).view(">f8").astype(np.float64)  # gathered: rows of big-endian floats
         with np.errstate(invalid="ignore"):
             good &= ((values >= layout.low) & (values <= layout.high)).all(axis=1)  # NaN fails both
         return Rows(values, good.tolist())

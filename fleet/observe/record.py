@@ -31,6 +31,7 @@ from pathlib import Path
 from typing import Any
 
 import foxglove
+import numpy as np
 import zenoh
 from foxglove.mcap import MCAPWriteOptions
 
@@ -124,8 +125,11 @@ class Recording:
         self.messages = 0
         self.written: Counter[str] = Counter()
         """Messages written per topic, the scene's included: what the file's statistics will count."""
-        self._pending: dict[type[Message], dict[str, Sequence[float]]] = {model: {} for model in FAST_FIELDS}
-        """Per model, the poses' and references' values written since the last scene, the newest per key."""
+        self._pending: dict[tuple[type[Message], str], tuple[int, Sequence[str], Array]] = {}
+        """The poses and references written by value since the last scene, as written: per (model, first topic) of
+        a `write_rows` (a process's batch; one topic of `write_values`) the newest one's sequence number, topics and
+        values. Only a scene reads them, ten times a second at most, so nothing is taken apart before."""
+        self._pending_seq = 0
         self._loggers: dict[str, Callable[[bytes, int], None]] = {}
         """Per topic of `write_rows`, its channel's log."""
         self._closed = False
@@ -208,7 +212,7 @@ class Recording:
                     return
                 if self._scene_due(log_time_s):
                     self._write_pending_scene()
-                self._pending[model][topic] = values
+                self._pend(model, [topic], np.array([values], np.float64))
                 self._seen(log_time_s)
 
     def write_rows(
@@ -233,18 +237,23 @@ class Recording:
             if self._scene is not None:
                 if self._scene_due(log_time_s):
                     self._write_pending_scene()
-                self._pending[model].update(zip(topics, values.tolist(), strict=True))
+                self._pend(model, topics, values)
                 self._seen(log_time_s)
             self._flush_if_due()
+
+    def _pend(self, model: type[Message], topics: Sequence[str], values: Array) -> None:
+        """Under the lock: rows written by value, kept for the next scene."""
+        self._pending_seq += 1
+        self._pending[model, topics[0]] = (self._pending_seq, topics, values)
 
     def _write_pending_scene(self) -> None:
         """The scene as it stood at the last message: what `write_values` kept fed in, then drawn."""
         assert self._scene is not None
-        for model, pending in self._pending.items():
-            names = [name for name, _ in FAST_FIELDS[model]]
-            for topic, values in pending.items():
-                self._scene.observe(topic, model.model_construct(None, **dict(zip(names, values, strict=True))))
-            pending.clear()
+        for (model, _), (_, topics, values) in sorted(self._pending.items(), key=lambda item: item[1][0]):
+            names = [name for name, _ in FAST_FIELDS[model]]  # in the order written: the newest of a topic wins
+            for topic, row in zip(topics, values.tolist(), strict=True):
+                self._scene.observe(topic, model.model_construct(None, **dict(zip(names, row, strict=True))))
+        self._pending.clear()
         if self._scene.poses and self._last_log_s is not None:
             started = time.thread_time()  # the CPU it took: a recorder below the robots waits for them meanwhile
             self._write_scene(self._last_log_s)
