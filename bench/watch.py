@@ -11,8 +11,8 @@ Each case launches a fleet (`fleet launch`, sim bridges; 9 robots one process ea
 - viewing: a `fleet view` started the same way with a Foxglove WebSocket client subscribed to
   `/scene`, `/tf` and `/formation_error`; the view's CPU, the scenes the client got a second and
   the robots in the last one; the fleet's missed periods and slowest rate meanwhile.
-`--recorder-python` runs another checkout's recorder (e.g. /work/main/.venv/bin/python: the code
-before this benchmark's) in the same place, for a before/after pair.
+`--recorder-python` runs another checkout's recorder (its `.venv/bin/python`, from that checkout's
+directory) in the same place, for a before/after pair.
 """
 
 from __future__ import annotations
@@ -93,12 +93,11 @@ def _own_session(argv: list[str], out: Path, python: str | None = None) -> subpr
     """A watcher as `fleet launch` starts one: its own session, told the launcher's pid (so it lowers its group)."""
     env = dict(os.environ, **{LAUNCHER_PID_ENV: str(os.getpid())})
     command = benchlib.fleet_argv(*argv)
-    if python is not None:
-        command[0] = python
+    root = benchlib.REPO
+    if python is not None:  # `-m fleet` imports the package of the working directory: that checkout's
+        command[0], root = python, Path(python).resolve().parents[2]
     with out.open("wb") as log:
-        return subprocess.Popen(
-            command, cwd=benchlib.REPO, env=env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True
-        )
+        return subprocess.Popen(command, cwd=root, env=env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
 
 
 def _stop(process: subprocess.Popen[bytes]) -> int:
