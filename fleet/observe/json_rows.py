@@ -2,10 +2,10 @@
 
 A recording holds each pose and reference as the JSON object `json.dumps` would give of the
 model's fields. Written one at a time from a format string, each float's `repr` was the recorder's
-largest cost: about 0.35 µs a value, 4.5 µs a reference of 13 (docs/benchmarks.md, "Watching").
-orjson (Rust; the shortest repr that reads back the same float) writes a batch's rows as one array
-in a call; each row's text is then set into the object's keys with a bytes format, which copies
-what orjson wrote. `json.loads` of a row gives back exactly its values (tested): only the spelling
+largest cost: 5-7 µs a reference of 13 values on this project's 2-core machine (docs/benchmarks.md,
+"Watching"). orjson (Rust; the shortest repr that reads back the same float) writes a batch's rows
+as one array in a call; each row's text is then set into the object's keys with a bytes format,
+which copies what orjson wrote: about a fifth of the cost. `json.loads` of a row gives back exactly its values (tested): only the spelling
 of a few numbers differs from `repr`'s (2.5e-05 is 0.000025).
 """
 
