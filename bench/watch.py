@@ -97,7 +97,9 @@ def _own_session(argv: list[str], out: Path, python: str | None = None) -> subpr
     if python is not None:  # `-m fleet` imports the package of the working directory: that checkout's
         command[0], root = python, Path(python).resolve().parents[2]
     with out.open("wb") as log:
-        return subprocess.Popen(command, cwd=root, env=env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+        return subprocess.Popen(
+            command, cwd=root, env=env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True
+        )
 
 
 def _stop(process: subprocess.Popen[bytes]) -> int:

@@ -5,8 +5,8 @@ model's fields. Written one at a time from a format string, each float's `repr` 
 largest cost: 5-7 µs a reference of 13 values on this project's 2-core machine (docs/benchmarks.md,
 "Watching"). orjson (Rust; the shortest repr that reads back the same float) writes a batch's rows
 as one array in a call; each row's text is then set into the object's keys with a bytes format,
-which copies what orjson wrote: about a fifth of the cost. `json.loads` of a row gives back exactly its values (tested): only the spelling
-of a few numbers differs from `repr`'s (2.5e-05 is 0.000025).
+which copies what orjson wrote: about a fifth of the cost. `json.loads` of a row gives back exactly
+its values (tested): only the spelling of a few numbers differs from `repr`'s (2.5e-05 is 0.000025).
 """
 
 from __future__ import annotations

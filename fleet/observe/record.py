@@ -37,7 +37,7 @@ from foxglove.mcap import MCAPWriteOptions
 
 from fleet.config import FleetConfig
 from fleet.contract.keys import Keys
-from fleet.contract.wire import FAST_FIELDS, Message
+from fleet.contract.wire import Message
 from fleet.core.arrays import Array
 from fleet.observe.record_intake import DRAIN_PERIOD_S, FINAL_DRAIN_S, Intake
 from fleet.observe.record_ledger import METADATA_NAME, Ledger
@@ -250,9 +250,7 @@ class Recording:
         """The scene as it stood at the last message: what `write_values` kept fed in, then drawn."""
         assert self._scene is not None
         for (model, _), (_, topics, values) in sorted(self._pending.items(), key=lambda item: item[1][0]):
-            names = [name for name, _ in FAST_FIELDS[model]]  # in the order written: the newest of a topic wins
-            for topic, row in zip(topics, values.tolist(), strict=True):
-                self._scene.observe(topic, model.model_construct(None, **dict(zip(names, row, strict=True))))
+            self._scene.observe_rows(model, topics, values)  # type: ignore[arg-type]  # in the order written: the newest wins
         self._pending.clear()
         if self._scene.poses and self._last_log_s is not None:
             started = time.thread_time()  # the CPU it took: a recorder below the robots waits for them meanwhile

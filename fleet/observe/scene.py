@@ -9,14 +9,16 @@ recorder (on the sim's clock or the wall clock) and the live view build the same
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import Any, NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict
 
 from fleet.contract.keys import parse_key
-from fleet.contract.wire import OBSTACLE_KEEP_S, Obstacle, Plan, Pose, Reference
+from fleet.contract.wire import FAST_FIELDS, OBSTACLE_KEEP_S, Obstacle, Plan, Pose, Reference
 from fleet.core.hierarchy import Hierarchy, Label
 from fleet.core.planner.world_map import WorldMap
 from fleet.core.safety import neighbour_pairs
@@ -34,6 +36,22 @@ _LEVEL_RGB: tuple[tuple[float, float, float], ...] = (
 )
 SLOT_ALPHA = 0.35
 FORGET_AFTER_S = 2.0
+
+
+class Placed(NamedTuple):
+    """What a scene takes of a pose or a reference: when, and where it puts the robot (or its slot)."""
+
+    t: float
+    x: float
+    y: float
+    theta: float
+
+
+_PLACED_COLUMNS = {
+    model: [[name for name, _ in FAST_FIELDS[model]].index(name) for name in Placed._fields]
+    for model in (Pose, Reference)
+}
+"""Where a Placed's values stand in a pose's (a reference's) values, FAST_FIELDS order."""
 
 
 def level_colour(level: int, alpha: float = 1.0) -> Colour:
@@ -193,8 +211,8 @@ class SceneState:
     """The newest pose and reference of every robot of one hierarchy."""
 
     hierarchy: Hierarchy
-    poses: dict[Label, Pose] = field(default_factory=dict)
-    references: dict[Label, Reference] = field(default_factory=dict)
+    poses: dict[Label, Pose | Placed] = field(default_factory=dict)
+    references: dict[Label, Reference | Placed] = field(default_factory=dict)
     obstacles: dict[str, Obstacle] = field(default_factory=dict)
     separation_m: float = 0.0
     """The safety layer's min_separation_m when it is on (separation discs), else 0."""
@@ -236,6 +254,25 @@ class SceneState:
             self.references[label] = message
             return True
         return False
+
+    def observe_rows(
+        self, model: type[Pose] | type[Reference], keys: Sequence[str], values: NDArray[np.float64]
+    ) -> int:
+        """Take many poses (or references) at once, as `observe` takes each: per key its row of `values` (the
+        model's fields, FAST_FIELDS order), kept as a `Placed`; returns how many were used. A process's batch
+        is hundreds: a model built for each was most of a live view's frame."""
+        kind = "pose" if model is Pose else "reference"
+        kept: dict[Label, Any] = self.poses if model is Pose else self.references
+        known, labels = self._keys, self._labels
+        used = 0
+        for key, row in zip(keys, values[:, _PLACED_COLUMNS[model]].tolist(), strict=True):
+            found = known.get(key)
+            if found is None:
+                found = known[key] = _kind_and_label(key, labels)
+            if found[1] is not None and found[0] == kind:
+                kept[found[1]] = Placed._make(row)
+                used += 1
+        return used
 
     def snapshot(self, t_s: float, forget_after_s: float | None = FORGET_AFTER_S) -> Scene:
         """The scene at `t_s`; a robot whose last pose (or slot) is `forget_after_s` older than the

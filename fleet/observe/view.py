@@ -23,6 +23,7 @@ from foxglove.channels import FrameTransformsChannel, SceneUpdateChannel
 from fleet.config import FleetConfig
 from fleet.contract.keys import Keys
 from fleet.contract.wire import FAST_FIELDS, Message, Obstacle, Plan, Pose, Reference, WireError, decode, read_fields
+from fleet.contract.wire_rows import RowDecoder
 from fleet.observe.batches import BatchReader
 from fleet.observe.scene import SceneState, formation_error
 from fleet.observe.scene_foxglove import (
@@ -53,8 +54,8 @@ def serve_view(
     keys = Keys(config.fleet.name)
     newest = Newest(BatchReader(keys, host_groups(config)))
 
-    def on_sample(sample: zenoh.Sample) -> None:
-        newest.payloads[str(sample.key_expr)] = sample.payload.to_bytes()  # one dict store: atomic under the GIL
+    def on_sample(sample: zenoh.Sample) -> None:  # one dict store, atomic under the GIL; copied only if drawn
+        newest.payloads[str(sample.key_expr)] = sample.payload
 
     server = foxglove.start_server(name=f"fleet {config.fleet.name}", host=host, port=port)
     sent = 0
@@ -86,34 +87,47 @@ class Newest:
     """The newest batch of each process (or payload of each key), decoded only when a frame is drawn."""
 
     def __init__(self, batches: BatchReader) -> None:
-        self.payloads: dict[str, bytes] = {}
+        self.payloads: dict[str, bytes | zenoh.ZBytes] = {}
+        """Per key its newest payload, as zenoh gave it: most are replaced before a frame is drawn."""
         self.batches = batches
         self.refused = 0
+        self._rows = {Pose: RowDecoder(Pose), Reference: RowDecoder(Reference)}
 
     def feed(self, state: SceneState) -> int:
         """Decode what arrived since the last call into `state`; returns how many keys changed."""
         taken, self.payloads = self.payloads, {}
         items = list(taken.items())  # at once (C, under the GIL): a callback late on the old dict is harmless
         changed = 0
-        for key, payload in items:
-            if self.batches.is_batch(key):
-                try:
-                    opened = self.batches.open(key, payload)
-                except WireError:
-                    self.refused += 1
-                    continue
-                self.refused += opened.strangers
-                pairs = opened.pairs()
-            else:
-                pairs = [(key, payload)]
-            for robot_key, data in pairs:
-                message = _decoded(robot_key, data)
-                if message is None:
-                    self.refused += 1
-                else:
-                    state.observe(robot_key, message)
-                    changed += 1
+        for key, zbytes in items:
+            payload = zbytes if type(zbytes) is bytes else zbytes.to_bytes()  # type: ignore[union-attr]
+            if not self.batches.is_batch(key):
+                changed += self._observe(state, [(key, payload)])
+                continue
+            try:
+                opened = self.batches.open(key, payload)
+            except WireError:
+                self.refused += 1
+                continue
+            self.refused += opened.strangers
+            for model, entries in ((Pose, opened.poses), (Reference, opened.references)):
+                values, good = self._rows[model].read([data for _, data in entries])
+                if all(good):
+                    changed += state.observe_rows(model, [robot_key for robot_key, _ in entries], values)
+                else:  # one laid out otherwise among them: each through `_decoded`
+                    changed += self._observe(state, entries)
         return changed
+
+    def _observe(self, state: SceneState, pairs: list[tuple[str, bytes]]) -> int:
+        """Each (key, payload) decoded on its own into `state`; returns how many were taken."""
+        taken = 0
+        for robot_key, data in pairs:
+            message = _decoded(robot_key, data)
+            if message is None:
+                self.refused += 1
+            else:
+                state.observe(robot_key, message)
+                taken += 1
+        return taken
 
 
 _MODELS: dict[str, type[Message]] = {"pose": Pose, "reference": Reference, "obstacle": Obstacle, "plan": Plan}

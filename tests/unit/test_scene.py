@@ -5,11 +5,12 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
+import numpy as np
 from mcap.reader import make_reader
 
 from fleet.config import load_config, parse_config
 from fleet.contract.keys import Keys
-from fleet.contract.wire import Liveliness, Pose, Reference
+from fleet.contract.wire import FAST_FIELDS, Liveliness, Pose, Reference
 from fleet.core.hierarchy import Label
 from fleet.observe.record import CONFIG_METADATA, Recording
 from fleet.observe.recording_reader import read_recording
@@ -61,6 +62,22 @@ def test_snapshot_holds_robots_slots_links_and_errors() -> None:
     assert math.isclose(scene.error_m[Label(1, 0, 1)], 1.0)
     error = formation_error(scene, levels=2)
     assert error.levels_m == [1.0, 0.0] and error.worst_m == 1.0 and error.t == T0 + 0.1
+
+
+def test_rows_observed_at_once_make_the_scene_each_observed_alone_makes() -> None:
+    config = load_config(CONFIG)
+    keys = Keys("example1")
+    labels = config.robot_labels()
+    alone, rows = SceneState(config.hierarchy), SceneState(config.hierarchy)
+    for model, key, make in ((Pose, keys.pose, _pose), (Reference, keys.reference, _reference)):
+        messages = [make(T0 + 0.01 * k, 0.5 * k, -1.0 * k) for k in range(len(labels))]
+        topics = [key(label) for label in labels] + [key(Label(7, 0, 1))]  # and a robot of no hierarchy
+        messages.append(make(T0, 0.0, 0.0))
+        for topic, message in zip(topics, messages, strict=True):
+            alone.observe(topic, message)
+        values = np.array([[getattr(m, name) for name, _ in FAST_FIELDS[model]] for m in messages])
+        assert rows.observe_rows(model, topics, values) == len(labels)
+    assert alone.snapshot(T0 + 1.0) == rows.snapshot(T0 + 1.0)
 
 
 def test_foxglove_messages_encode() -> None:

@@ -47,3 +47,17 @@ def test_a_batch_reaches_the_scene_robot_by_robot_and_a_robot_not_of_its_sender_
     assert newest.feed(state) == 2
     assert state.poses[follower].x == 3.0 and state.references[follower].x == 3.5
     assert newest.refused == 1 and leader not in state.poses
+
+
+def test_a_hosts_batch_with_a_payload_laid_out_otherwise_reaches_the_scene_whole() -> None:
+    config = load_config(CONFIG)
+    keys = Keys(config.fleet.name)
+    labels = config.robot_labels()
+    state = SceneState(config.hierarchy)
+    newest = Newest(BatchReader(keys, [labels]))  # one host of every robot
+    poses = {label.key(): encode_fields(Pose, (T0, float(k), 1.0, 0.0, 1.0, 0.0)) for k, label in enumerate(labels)}
+    poses[labels[3].key()] = encode(Pose(t=T0, x=-3, y=2.0, theta=0.5, v=0.0, omega=0.0))  # an int x
+    poses[labels[4].key()] = b"\xc1garbage"
+    newest.payloads[keys.batch(labels[0])] = encode_batch(T0, poses, {})
+    assert newest.feed(state) == len(labels) - 1 and newest.refused == 1
+    assert [state.poses[label].x for label in labels if label != labels[4]] == [0.0, 1.0, 2.0, -3.0, 5.0, 6.0, 7.0, 8.0]
