@@ -59,6 +59,7 @@ bench: $(VENV)/.installed
 	$(PY) bench/planner.py
 	nice -n 10 $(PY) bench/record_cost.py
 	nice -n 10 $(PY) bench/watch.py
+	$(PY) bench/watch_cost.py
 	$(PY) bench/report.py
 
 # The chaos run (bench/chaos.py): Example 1, then the 31-robot fleet, each SOAK_S seconds under

@@ -75,7 +75,7 @@ def measure(
         command = benchlib.fleet_argv("record", str(config_path), "-o", str(directory / "cost.mcap"))
         root = benchlib.REPO
         if python is not None:  # `-m fleet` imports the package of the working directory: that checkout's
-            command[0], root = python, Path(python).resolve().parents[2]
+            command[0], root = python, Path(python).absolute().parents[2]
         with out.open("wb") as log:
             recorder = subprocess.Popen(command, cwd=root, stdout=log, stderr=subprocess.STDOUT)
         try:

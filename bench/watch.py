@@ -95,7 +95,8 @@ def _own_session(argv: list[str], out: Path, python: str | None = None) -> subpr
     command = benchlib.fleet_argv(*argv)
     root = benchlib.REPO
     if python is not None:  # `-m fleet` imports the package of the working directory: that checkout's
-        command[0], root = python, Path(python).resolve().parents[2]
+        # (absolute, not resolved: a venv's python is a link to the system's, far from its checkout)
+        command[0], root = python, Path(python).absolute().parents[2]
     with out.open("wb") as log:
         return subprocess.Popen(
             command, cwd=root, env=env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True
