@@ -17,6 +17,9 @@ from fleet.contract.keys import Keys
 from fleet.contract.wire import Batch, WireError, decode
 from fleet.core.hierarchy import Label
 
+CACHED_SHAPES = 1024
+"""The batch shapes (a process's robots of one family, in order) whose per-robot keys are kept."""
+
 
 class BatchReader:
     """Opens the batches of a fleet whose processes run `groups` of robots."""
@@ -26,6 +29,7 @@ class BatchReader:
         self._prefix = keys.every_batch.removesuffix("**")
         self._pose = f"{keys.prefix}/pose/"
         self._reference = f"{keys.prefix}/reference/"
+        self._shapes: dict[tuple[str, str, tuple[str, ...]], Shape] = {}
 
     def is_batch(self, key: str) -> bool:
         return key.startswith(self._prefix)
@@ -37,20 +41,56 @@ class BatchReader:
         if group is None:
             raise WireError(f"{key}: no process of the config's groups puts a batch there")
         batch = decode(Batch, payload)
-        poses = [(self._pose + label, data) for label, data in batch.pose.items() if label in group]
-        references = [(self._reference + label, data) for label, data in batch.reference.items() if label in group]
-        return Opened(poses, references, len(batch.pose) + len(batch.reference) - len(poses) - len(references))
+        poses = self._family(key, self._pose, group, batch.pose)
+        references = self._family(key, self._reference, group, batch.reference)
+        strangers = len(batch.pose) + len(batch.reference) - len(poses.topics) - len(references.topics)
+        return Opened(poses, references, strangers)
+
+    def _family(self, key: str, prefix: str, group: frozenset[str], entries: dict[str, bytes]) -> Family:
+        """One family's entries of a batch from `key`: those of its sender's group, under their own keys."""
+        labels = tuple(entries)
+        shape = self._shapes.get((key, prefix, labels))
+        if shape is None:
+            if len(self._shapes) >= CACHED_SHAPES:  # a process whose robots change every period: start again
+                self._shapes.clear()
+            kept = [n for n, label in enumerate(labels) if label in group]
+            shape = Shape(tuple(prefix + labels[n] for n in kept), None if len(kept) == len(labels) else kept)
+            self._shapes[key, prefix, labels] = shape
+        payloads = list(entries.values())
+        return Family(shape.topics, payloads if shape.kept is None else [payloads[n] for n in shape.kept])
+
+
+@dataclass(frozen=True, slots=True)
+class Shape:
+    """What a batch of given robots opens into: the per-robot keys of those of its sender's group, and
+    their places among its entries (None: every one)."""
+
+    topics: tuple[str, ...]
+    kept: list[int] | None
+
+
+@dataclass(frozen=True, slots=True)
+class Family:
+    """A batch's poses (or references): per robot of its sender's group its own key and payload. A batch of
+    the same robots as one before gives the same `topics` object, so what a reader keeps by it can be too."""
+
+    topics: tuple[str, ...]
+    payloads: list[bytes]
 
 
 @dataclass(frozen=True, slots=True)
 class Opened:
-    """A batch opened: its poses and references as (per-robot key, payload), and how many entries were
-    refused (robots not of its sender's group)."""
+    """A batch opened: its poses and references, and how many entries were refused (robots not of its
+    sender's group)."""
 
-    poses: list[tuple[str, bytes]]
-    references: list[tuple[str, bytes]]
+    poses: Family
+    references: Family
     strangers: int
 
     def pairs(self) -> list[tuple[str, bytes]]:
         """Every (per-robot key, payload), poses first."""
-        return self.poses + self.references
+        poses, references = self.poses, self.references
+        return [
+            *zip(poses.topics, poses.payloads, strict=True),
+            *zip(references.topics, references.payloads, strict=True),
+        ]

@@ -40,7 +40,7 @@ from fleet.contract.wire import (
 )
 from fleet.contract.wire_rows import RowDecoder
 from fleet.core.hierarchy import Label
-from fleet.observe.batches import BatchReader
+from fleet.observe.batches import CACHED_SHAPES, BatchReader, Family
 from fleet.observe.json_rows import JsonRows
 from fleet.observe.record_ledger import Ledger, RobotTally
 from fleet.observe.record_options import RateGate, RecordOptions
@@ -57,6 +57,17 @@ CHECK_EVERY = 16
 FINAL_DRAIN_S = 1.0
 """What a stopping recorder spends on its backlog before it finishes the file (the launcher and the
 recorder's own watchdog end it 4-5 s after SIGTERM)."""
+
+
+@dataclass(frozen=True, slots=True)
+class Kept:
+    """Of a batch's family of given robots, those the options keep: their keys, routes, places among the
+    family (None: all), and (poses) their robots' tallies."""
+
+    topics: tuple[str, ...]
+    routes: list[Route]
+    places: list[int] | None
+    tallies: list[RobotTally]
 
 
 @dataclass(frozen=True, slots=True)
@@ -87,6 +98,8 @@ class Intake:
         self._json = {model: JsonRows(model) for model in FAST_FIELDS}
         self._tallies: dict[str, RobotTally] = {}
         """Per pose key, its robot's tally in the ledger."""
+        self._kept: dict[tuple[type[Message], tuple[str, ...]], Kept] = {}
+        """Per family and batch shape (`Family.topics`), what is kept of it."""
         self.ledger = Ledger(written=recording.written)
         self._queue: deque[tuple[float, str, bytes | bool]] = deque()
         self._arrived_bytes = 0
@@ -180,48 +193,63 @@ class Intake:
             return
         if opened.strangers:
             ledger.refused[key] += opened.strangers
-        for model, entries in ((Pose, opened.poses), (Reference, opened.references)):
-            if entries:
-                self._take_rows(model, entries, log_time_s)
+        for model, family in ((Pose, opened.poses), (Reference, opened.references)):
+            if family.topics:
+                self._take_rows(model, family, log_time_s)
 
-    def _take_rows(self, model: type[Message], entries: list[tuple[str, bytes]], log_time_s: float) -> None:
+    def _take_rows(self, model: type[Message], family: Family, log_time_s: float) -> None:
         """A batch's payloads of one family, as `_take` takes each, read and written together."""
-        ledger, routes = self.ledger, self._routes
-        topics: list[str] = []
-        kept: list[Route] = []
-        payloads: list[bytes] = []
-        for robot_key, data in entries:
-            route = routes.get(robot_key)
-            if route is None:
-                route = routes[robot_key] = self._route(robot_key)
-            if route.kept:
-                topics.append(robot_key)
-                kept.append(route)
-                payloads.append(data)
+        ledger = self.ledger
+        kept = self._kept.get((model, family.topics))
+        if kept is None:
+            kept = self._keep(model, family.topics)
+        topics, routes = kept.topics, kept.routes
         if not topics:
             return
+        payloads = family.payloads if kept.places is None else [family.payloads[n] for n in kept.places]
         ledger.received.update(topics)
-        if model is Pose:
-            tallies = self._tallies
-            for robot_key, route in zip(topics, kept, strict=True):
-                tally = tallies.get(robot_key)
-                if tally is None and route.label is not None:
-                    tally = tallies[robot_key] = ledger.tally(route.label)
-                if tally is not None:
-                    tally.poses += 1
+        for tally in kept.tallies:
+            tally.poses += 1
         values, good = self._rows[model].read(payloads)
-        period_s = kept[0].period_s  # one family: one rate
+        period_s = routes[0].period_s  # one family: one rate
         if period_s is not None or not all(good):
             written: list[int] = []
             for n, robot_key in enumerate(topics):
                 if not good[n]:  # laid out otherwise: through the model
-                    self._take_slow(kept[n], robot_key, payloads[n], log_time_s)
+                    self._take_slow(routes[n], robot_key, payloads[n], log_time_s)
                 elif period_s is not None and not self._gate.due(robot_key, period_s, float(values[n, 0])):
                     ledger.rate_limited[robot_key] += 1
                 else:
                     written.append(n)
-            topics, values = [topics[n] for n in written], values[written]
+            topics, values = tuple(topics[n] for n in written), values[written]
         self.recording.write_rows(model, topics, values, self._json[model].encode(values), log_time_s)
+
+    def _keep(self, model: type[Message], topics: tuple[str, ...]) -> Kept:
+        """What `_take_rows` keeps of a batch's family of these robots (its options' filters applied)."""
+        if len(self._kept) >= CACHED_SHAPES:
+            self._kept.clear()
+        routes = self._routes
+        for topic in topics:
+            if topic not in routes:
+                routes[topic] = self._route(topic)
+        places = [n for n, topic in enumerate(topics) if routes[topic].kept]
+        tallies = []
+        if model is Pose:
+            for n in places:
+                label = routes[topics[n]].label
+                if label is not None:
+                    tally = self._tallies.get(topics[n])
+                    if tally is None:
+                        tally = self._tallies[topics[n]] = self.ledger.tally(label)
+                    tallies.append(tally)
+        kept = Kept(
+            tuple(topics[n] for n in places),
+            [routes[topics[n]] for n in places],
+            None if len(places) == len(topics) else places,
+            tallies,
+        )
+        self._kept[model, topics] = kept
+        return kept
 
     def _take_slow(self, route: Route, key: str, payload: bytes, log_time_s: float) -> None:
         """A family without a fixed layout (or a payload laid out otherwise): through its model."""

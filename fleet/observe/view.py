@@ -109,12 +109,12 @@ class Newest:
                 self.refused += 1
                 continue
             self.refused += opened.strangers
-            for model, entries in ((Pose, opened.poses), (Reference, opened.references)):
-                values, good = self._rows[model].read([data for _, data in entries])
+            for model, family in ((Pose, opened.poses), (Reference, opened.references)):
+                values, good = self._rows[model].read(family.payloads)
                 if all(good):
-                    changed += state.observe_rows(model, [robot_key for robot_key, _ in entries], values)
+                    changed += state.observe_rows(model, family.topics, values)
                 else:  # one laid out otherwise among them: each through `_decoded`
-                    changed += self._observe(state, entries)
+                    changed += self._observe(state, list(zip(family.topics, family.payloads, strict=True)))
         return changed
 
     def _observe(self, state: SceneState, pairs: list[tuple[str, bytes]]) -> int:

@@ -217,6 +217,27 @@ def test_a_batch_is_written_as_its_payloads_on_their_own_keys_and_a_stranger_in_
     assert json.loads(recorded["channels"])[keys.pose(level_two[0])] == [10, 10]
 
 
+def test_a_hosts_batches_of_changing_robots_are_each_written_whole(tmp_path: Path) -> None:
+    config = load_config(CONFIG)
+    keys = Keys(config.fleet.name)
+    labels = config.robot_labels()
+    recording = Recording(tmp_path / "changing.mcap", config=config)
+    intake = Intake(recording, keys, RecordOptions(), [labels])  # one host of every robot
+    present = [labels, labels[:4] + labels[5:], labels, labels[2:]]  # a robot missing, back, two gone
+    for period, robots in enumerate(present * 3, start=1):
+        t = T0 + period / RATE_HZ
+        poses = {label.key(): _pose(t, k) for k, label in enumerate(robots)}
+        intake.put(t, keys.batch(labels[0]), encode_batch(t, poses, {}))
+    intake.drain()
+    recording.close(metadata=lambda: intake.ledger.metadata({}, T0, t))
+    counts, _, messages = _file(tmp_path / "changing.mcap")
+    for label in labels:
+        expected = 3 * sum(label in robots for robots in present)
+        assert counts[keys.pose(label)] == intake.ledger.received[keys.pose(label)] == expected, label
+        assert intake.ledger.robots[label].poses == expected
+    assert json.loads(messages[keys.pose(labels[8])][-1])["x"] == 0.5 * 6  # its place in the last batch
+
+
 def test_a_batch_is_the_bytes_of_its_model() -> None:
     poses, references = {"1/0/1": _pose(T0, 1)}, {"1/0/1": _reference(T0, 1), "2/1/1": _reference(T0, 2)}
     payload = encode_batch(T0 + 0.5, poses, references)
