@@ -8,8 +8,8 @@ is taken as if it had come on its own robot's key, a family at a time. They are 
 their fixed msgpack layout (`read_fields`, `RowDecoder` for a batch's) into arrays and written as
 JSON by `JsonRows`, a batch's family at a time: no map, no model, no `json.dumps` (a fraction of the
 cost, measured in docs/benchmarks.md, "Watching"); a payload laid out otherwise goes through the
-models, as every other family does. What
-arrived, was written, was left out or refused is counted in a `Ledger`.
+models, as every other family does. What arrived, was written, was left out or refused is counted
+in a `Ledger`.
 """
 
 from __future__ import annotations
