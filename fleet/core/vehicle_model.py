@@ -62,13 +62,10 @@ def predict_one(
     x, y, theta, v, omega = pose
     commands = [(t_s + model.dead_time_s, cv, cw) for t_s, cv, cw in sent]
     acting = 0
-    command = (0.0, 0.0)
-    found = False
+    command = (v, omega)  # until one of `sent` acts, the vehicle's own speeds stand for the command acting
     for k, (acts_s, cv, cw) in enumerate(commands):
         if acts_s <= pose_t_s:
-            command, acting, found = (cv, cw), k + 1, True
-    if not found:  # the vehicle's own speeds stand for the command that acts now
-        command = (v, omega)
+            command, acting = (cv, cw), k + 1
     t = pose_t_s
     while t < until_s - 1e-9:
         next_s = until_s
